@@ -1,0 +1,19 @@
+//! The vocabulary every valuerl crate shares: episodes and their ground-truth annotations
+//! (stages, subgoal boundaries, error segments, human interventions), the gymnasium-like
+//! [`Env`] trait with [`Agent`]s that act in it, seeded random streams derived from one run
+//! seed, a deterministic parallel episode runner, and normalisation statistics.
+//!
+//! This crate must not know about tensors, files or any specific task: simulated tasks live in
+//! `valuerl-sim`, datasets on disk in `valuerl-data`.
+
+pub mod env;
+pub mod episode;
+pub mod rng;
+pub mod runner;
+pub mod stats;
+
+pub use env::{ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, StepInfo, StepResult};
+pub use episode::{AnnotationError, Episode, EpisodeMeta, ErrorSegment, Frame, OperatorProfile};
+pub use rng::{episode_seeds, stream_rng, EpisodeSeeds, Stream};
+pub use runner::{rollout, run_indexed, RolloutMeta};
+pub use stats::FeatureStats;
