@@ -7,6 +7,7 @@
 //! This crate must not know about tensors or datasets on disk: it produces
 //! [`valuerl_core::Episode`]s in memory.
 
+pub mod block;
 pub mod chip;
 pub mod math;
 pub mod profile;
