@@ -117,6 +117,9 @@ pub struct EpisodeMeta {
     pub seeds: Option<EpisodeSeeds>,
     /// Number of frames.
     pub length: usize,
+    /// Number of frames whose action a human chose.
+    #[serde(default)]
+    pub intervention_frames: usize,
 }
 
 /// A recorded episode.
@@ -307,6 +310,7 @@ mod tests {
             error_segments: vec![ErrorSegment { start: 2, end: 4, kind: "x".into() }],
             seeds: None,
             length: 10,
+            intervention_frames: 0,
         }
     }
 

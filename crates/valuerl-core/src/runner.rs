@@ -124,6 +124,7 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: R
         error_segments: segments_from_flags(&flags, &kinds),
         seeds: Some(meta.seeds),
         length,
+        intervention_frames: frames.iter().filter(|f| f.intervention).count(),
     };
     Episode { meta: episode_meta, frames }
 }

@@ -16,7 +16,7 @@
 //! block down in the shared band and regrasping it with the other hand is allowed.
 
 use crate::math::{dist_xy, step_towards, V3};
-use crate::profile::{chance, gauss, Noise, ProfileParams};
+use crate::profile::{chance, Noise, ProfileParams};
 use crate::render::{BoxPrim, Camera, Rasterizer};
 use rand::seq::SliceRandom;
 use rand::Rng;
@@ -357,7 +357,8 @@ impl BlockEnv {
         p
     }
 
-    fn observe(&mut self) -> Observation {
+    /// The current observation (state, and the three camera views when rendering is on).
+    pub fn observe(&mut self) -> Observation {
         let w = &self.world;
         let state = vec![
             w.arms[0].pos[0], w.arms[0].pos[1], w.arms[0].pos[2], w.arms[0].grip,

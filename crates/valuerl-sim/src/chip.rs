@@ -323,7 +323,8 @@ impl ChipEnv {
         }
     }
 
-    fn observe(&mut self) -> Observation {
+    /// The current observation (state, and the three camera views when rendering is on).
+    pub fn observe(&mut self) -> Observation {
         let w = &self.world;
         let state = vec![w.ee[0], w.ee[1], w.ee[2], w.yaw, w.tilt, w.grip];
         let mut images = Vec::new();
@@ -540,7 +541,7 @@ impl ChipEnv {
                 let over_socket = w.pcb_state == PcbState::Mounted
                     && (cx - s[0]).abs() < SOCKET_HALF[0] + CHIP_W_MM / 2.0
                     && (cy - s[1]).abs() < SOCKET_HALF[1] + CHIP_T_MM / 2.0;
-                let mut floor = 0.0f32;
+                let floor;
                 if over_socket {
                     let outcome = insertion_outcome(cx - s[0], cy - s[1], tilt, w.yaw, cl);
                     let stop = match outcome {

@@ -12,3 +12,6 @@ pub mod chip;
 pub mod math;
 pub mod profile;
 pub mod render;
+pub mod task;
+
+pub use task::{demonstration, OperatorMix, SimOptions, Task, TaskError};

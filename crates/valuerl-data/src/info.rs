@@ -1,0 +1,106 @@
+//! `meta/info.json`.
+
+use crate::DataError;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// One entry of `features`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Feature {
+    /// `float32`, `int64`, `bool`, `image`, `video`, `string`, ...
+    pub dtype: String,
+    /// Shape, e.g. `[6]` or `[64, 64, 3]`.
+    pub shape: Vec<usize>,
+    /// Dimension names (a list, or for images `["height", "width", "channels"]`), or null.
+    #[serde(default)]
+    pub names: serde_json::Value,
+    /// Extra information (video codec, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub info: Option<serde_json::Value>,
+}
+
+/// `meta/info.json` of a LeRobot dataset (the keys valuerl reads or writes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Info {
+    /// `v3.0` or `v2.1`.
+    pub codebase_version: String,
+    /// Robot type.
+    #[serde(default)]
+    pub robot_type: Option<String>,
+    /// Number of episodes.
+    pub total_episodes: usize,
+    /// Number of frames.
+    pub total_frames: usize,
+    /// Number of distinct tasks.
+    pub total_tasks: usize,
+    /// Episodes (v2.1) or files (v3.0) per chunk directory.
+    #[serde(default = "default_chunks")]
+    pub chunks_size: usize,
+    /// Target size of a data file (v3.0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data_files_size_in_mb: Option<usize>,
+    /// Target size of a video file (v3.0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub video_files_size_in_mb: Option<usize>,
+    /// Frames per second.
+    pub fps: u32,
+    /// Split ranges, e.g. `{"train": "0:N"}`.
+    #[serde(default)]
+    pub splits: BTreeMap<String, String>,
+    /// Data file path template.
+    pub data_path: String,
+    /// Video file path template (null for image datasets).
+    #[serde(default)]
+    pub video_path: Option<String>,
+    /// Features in column order.
+    pub features: serde_json::Map<String, serde_json::Value>,
+    /// v2.1 only: number of chunk directories.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total_chunks: Option<usize>,
+    /// v2.1 only: number of videos.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total_videos: Option<usize>,
+}
+
+fn default_chunks() -> usize {
+    1000
+}
+
+impl Info {
+    /// Read and check `meta/info.json` under `root`.
+    pub fn read(root: &Path) -> Result<Info, DataError> {
+        let path = root.join("meta").join("info.json");
+        if !path.exists() {
+            return Err(DataError::Missing { path });
+        }
+        let text = std::fs::read_to_string(&path).map_err(DataError::io(&path))?;
+        let info: Info =
+            serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.clone(), message: e.to_string() })?;
+        if info.codebase_version != "v3.0" && info.codebase_version != "v2.1" {
+            return Err(DataError::Version { path, version: info.codebase_version });
+        }
+        for (name, v) in &info.features {
+            let f: Feature = serde_json::from_value(v.clone())
+                .map_err(|e| DataError::invalid(&path, &format!("features.{name}"), e.to_string()))?;
+            if f.dtype == "video" {
+                return Err(DataError::Video { path, feature: name.clone() });
+            }
+        }
+        Ok(info)
+    }
+
+    /// Feature `name`, parsed.
+    pub fn feature(&self, name: &str) -> Option<Feature> {
+        self.features.get(name).and_then(|v| serde_json::from_value(v.clone()).ok())
+    }
+
+    /// Names of image features (`observation.images.*` with dtype `image`), in order.
+    pub fn image_keys(&self) -> Vec<String> {
+        self.features
+            .iter()
+            .filter(|(_, v)| v.get("dtype").and_then(|d| d.as_str()) == Some("image"))
+            .map(|(k, _)| k.clone())
+            .collect()
+    }
+}

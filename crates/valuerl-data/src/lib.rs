@@ -1,0 +1,21 @@
+//! LeRobotDataset on disk: write format v3.0 (parquet data files with camera frames as PNG
+//! `image` features, `meta/info.json`, `meta/episodes/`, `meta/tasks.parquet`,
+//! `meta/stats.json`) and read v3.0 and v2.1, with valuerl's ground-truth annotations
+//! (subgoals, error segments, interventions, success, operator, seeds) as extra per-frame
+//! columns and per-episode metadata columns, all declared in `info.json` so `lerobot` loads it.
+//!
+//! This crate must not know about models or specific tasks: it stores
+//! [`valuerl_core::Episode`]s described by an [`valuerl_core::EnvSpec`].
+
+mod error;
+mod info;
+mod read;
+mod write;
+
+pub use error::DataError;
+pub use info::{Feature, Info};
+pub use read::{Dataset, FrameColumns};
+pub use write::{encode_episode, DatasetWriter, EncodedEpisode, WriteSummary};
+
+/// Columns valuerl adds to every frame.
+pub const EXTRA_FRAME_COLUMNS: [&str; 3] = ["subgoal_index", "is_error", "human_intervention"];

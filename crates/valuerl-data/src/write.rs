@@ -1,0 +1,522 @@
+//! Writing LeRobotDataset v3.0.
+//!
+//! The dataset is assembled in `<out>.partial/` and renamed to `<out>` when [`DatasetWriter::finish`]
+//! succeeds, so an interrupted run never leaves a half-written dataset under the final name.
+
+use crate::info::Info;
+use crate::DataError;
+use arrow_array::builder::{ListBuilder, StringBuilder, Int64Builder};
+use arrow_array::{
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
+    StructArray, UInt64Array,
+};
+use arrow_schema::{DataType, Field, Fields, Schema};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde_json::json;
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use valuerl_core::{EnvSpec, EpisodeMeta, FeatureStats, Frame};
+
+/// An episode whose camera frames are already PNG-encoded (encoding is the expensive part and
+/// runs on the worker threads that simulate).
+#[derive(Debug, Clone)]
+pub struct EncodedEpisode {
+    /// Ground truth.
+    pub meta: EpisodeMeta,
+    /// Frames without images.
+    pub frames: Vec<Frame>,
+    /// PNG bytes per frame per camera.
+    pub png: Vec<Vec<Vec<u8>>>,
+    /// Pixel histograms per camera per channel, for `stats.json`.
+    pub hist: Vec<[[u64; 256]; 3]>,
+}
+
+fn png_encode(img: &valuerl_core::Image) -> Result<Vec<u8>, png::EncodingError> {
+    let mut buf = Vec::with_capacity(4096);
+    {
+        let mut enc = png::Encoder::new(&mut buf, img.width, img.height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_compression(png::Compression::Fast);
+        let mut w = enc.write_header()?;
+        w.write_image_data(&img.rgb)?;
+    }
+    Ok(buf)
+}
+
+/// PNG-encode an episode's frames and histogram its pixels. Deterministic.
+pub fn encode_episode(mut ep: valuerl_core::Episode) -> Result<EncodedEpisode, DataError> {
+    let n_cams = ep.frames.first().map(|f| f.images.len()).unwrap_or(0);
+    let mut hist = vec![[[0u64; 256]; 3]; n_cams];
+    let mut png = Vec::with_capacity(ep.frames.len());
+    for f in ep.frames.iter_mut() {
+        let mut per = Vec::with_capacity(n_cams);
+        for (c, img) in f.images.iter().enumerate() {
+            if let Some(h) = hist.get_mut(c) {
+                for px in img.rgb.chunks_exact(3) {
+                    h[0][px[0] as usize] += 1;
+                    h[1][px[1] as usize] += 1;
+                    h[2][px[2] as usize] += 1;
+                }
+            }
+            per.push(png_encode(img).map_err(|e| DataError::invalid("<memory>", "observation.images", e.to_string()))?);
+        }
+        f.images.clear();
+        png.push(per);
+    }
+    Ok(EncodedEpisode { meta: ep.meta, frames: ep.frames, png, hist })
+}
+
+/// What was written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WriteSummary {
+    /// The dataset root.
+    pub root: PathBuf,
+    /// Episodes written.
+    pub episodes: usize,
+    /// Frames written.
+    pub frames: usize,
+}
+
+/// Streams episodes into a new LeRobotDataset v3.0.
+pub struct DatasetWriter {
+    root: PathBuf,
+    tmp: PathBuf,
+    spec: EnvSpec,
+    schema: Arc<Schema>,
+    writer: Option<(ArrowWriter<File>, PathBuf)>,
+    file_index: usize,
+    file_bytes: usize,
+    max_file_bytes: usize,
+    episodes: Vec<(EpisodeMeta, usize, usize, usize)>,
+    tasks: Vec<String>,
+    task_ids: HashMap<String, usize>,
+    state_cols: Vec<Vec<f64>>,
+    action_cols: Vec<Vec<f64>>,
+    scalars: HashMap<&'static str, Vec<f64>>,
+    hist: Vec<[[u64; 256]; 3]>,
+    frames: usize,
+}
+
+fn list_field() -> Arc<Field> {
+    Arc::new(Field::new("item", DataType::Float32, true))
+}
+
+fn image_type() -> DataType {
+    DataType::Struct(Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]))
+}
+
+fn props() -> WriterProperties {
+    WriterProperties::builder().set_compression(Compression::SNAPPY).build()
+}
+
+impl DatasetWriter {
+    /// Start a dataset at `root` for episodes of `spec`. Fails if `root` exists unless
+    /// `overwrite` (the old dataset is replaced only when the new one is complete).
+    pub fn create(root: &Path, spec: &EnvSpec, overwrite: bool) -> Result<Self, DataError> {
+        if root.exists() && !overwrite {
+            return Err(DataError::Exists { path: root.to_path_buf() });
+        }
+        let mut tmp = root.as_os_str().to_owned();
+        tmp.push(".partial");
+        let tmp = PathBuf::from(tmp);
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(DataError::io(&tmp))?;
+        }
+        std::fs::create_dir_all(tmp.join("meta")).map_err(DataError::io(&tmp))?;
+        let mut fields = vec![
+            Field::new("observation.state", DataType::FixedSizeList(list_field(), spec.state_dim() as i32), true),
+            Field::new("action", DataType::FixedSizeList(list_field(), spec.action_dim() as i32), true),
+        ];
+        for cam in &spec.cameras {
+            fields.push(Field::new(format!("observation.images.{cam}"), image_type(), true));
+        }
+        fields.extend([
+            Field::new("timestamp", DataType::Float32, true),
+            Field::new("frame_index", DataType::Int64, true),
+            Field::new("episode_index", DataType::Int64, true),
+            Field::new("index", DataType::Int64, true),
+            Field::new("task_index", DataType::Int64, true),
+            Field::new("next.reward", DataType::Float32, true),
+            Field::new("next.done", DataType::Boolean, true),
+            Field::new("subgoal_index", DataType::Int64, true),
+            Field::new("is_error", DataType::Boolean, true),
+            Field::new("human_intervention", DataType::Boolean, true),
+        ]);
+        Ok(DatasetWriter {
+            root: root.to_path_buf(),
+            tmp,
+            spec: spec.clone(),
+            schema: Arc::new(Schema::new(fields)),
+            writer: None,
+            file_index: 0,
+            file_bytes: 0,
+            max_file_bytes: 100 * 1024 * 1024,
+            episodes: Vec::new(),
+            tasks: Vec::new(),
+            task_ids: HashMap::new(),
+            state_cols: vec![Vec::new(); spec.state_dim()],
+            action_cols: vec![Vec::new(); spec.action_dim()],
+            scalars: HashMap::new(),
+            hist: vec![[[0; 256]; 3]; spec.cameras.len()],
+            frames: 0,
+        })
+    }
+
+    fn data_rel(file_index: usize) -> String {
+        format!("data/chunk-{:03}/file-{:03}.parquet", file_index / 1000, file_index % 1000)
+    }
+
+    /// Append one episode (its index must equal the number of episodes written so far).
+    pub fn append(&mut self, ep: &EncodedEpisode) -> Result<(), DataError> {
+        let n = ep.frames.len();
+        let ep_index = self.episodes.len();
+        let where_ = self.tmp.join("meta/info.json");
+        if ep.meta.episode_index != ep_index {
+            return Err(DataError::invalid(&where_, "episode_index", format!("got episode {} but expected {ep_index}", ep.meta.episode_index)));
+        }
+        for (t, f) in ep.frames.iter().enumerate() {
+            if f.state.len() != self.spec.state_dim() || f.action.len() != self.spec.action_dim() {
+                return Err(DataError::invalid(&where_, "observation.state", format!("episode {ep_index} frame {t}: state/action has the wrong length")));
+            }
+            if ep.png.get(t).map(|p| p.len()).unwrap_or(0) != self.spec.cameras.len() {
+                return Err(DataError::invalid(&where_, "observation.images", format!("episode {ep_index} frame {t}: expected {} camera images", self.spec.cameras.len())));
+            }
+        }
+        let task_index = match self.task_ids.get(&ep.meta.instruction) {
+            Some(&i) => i,
+            None => {
+                self.tasks.push(ep.meta.instruction.clone());
+                self.task_ids.insert(ep.meta.instruction.clone(), self.tasks.len() - 1);
+                self.tasks.len() - 1
+            }
+        };
+        // Roll over to a new data file by size.
+        if self.writer.is_some() && self.file_bytes > self.max_file_bytes {
+            self.close_file()?;
+            self.file_index += 1;
+        }
+        if self.writer.is_none() {
+            let rel = Self::data_rel(self.file_index);
+            let path = self.tmp.join(&rel);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).map_err(DataError::io(parent))?;
+            }
+            let file = File::create(&path).map_err(DataError::io(&path))?;
+            let w = ArrowWriter::try_new(file, self.schema.clone(), Some(props())).map_err(DataError::pq(&path))?;
+            self.writer = Some((w, path));
+            self.file_bytes = 0;
+        }
+        let fps = self.spec.fps as f32;
+        let start = self.frames;
+        let fsl = |vals: Vec<f32>, d: usize| -> Result<ArrayRef, DataError> {
+            let a = FixedSizeListArray::try_new(list_field(), d as i32, Arc::new(Float32Array::from(vals)), None)
+                .map_err(DataError::arrow(&where_))?;
+            Ok(Arc::new(a))
+        };
+        let mut cols: Vec<ArrayRef> = vec![
+            fsl(ep.frames.iter().flat_map(|f| f.state.iter().copied()).collect(), self.spec.state_dim())?,
+            fsl(ep.frames.iter().flat_map(|f| f.action.iter().copied()).collect(), self.spec.action_dim())?,
+        ];
+        for c in 0..self.spec.cameras.len() {
+            let bytes = BinaryArray::from_iter_values(ep.png.iter().map(|p| p[c].as_slice()));
+            self.file_bytes += ep.png.iter().map(|p| p[c].len()).sum::<usize>();
+            let paths = StringArray::from(vec![None::<&str>; n]);
+            let fields = match image_type() {
+                DataType::Struct(f) => f,
+                _ => Fields::empty(),
+            };
+            let s = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None).map_err(DataError::arrow(&where_))?;
+            cols.push(Arc::new(s));
+        }
+        cols.push(Arc::new(Float32Array::from_iter_values((0..n).map(|t| t as f32 / fps))));
+        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|t| t as i64))));
+        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|_| ep_index as i64))));
+        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|t| (start + t) as i64))));
+        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|_| task_index as i64))));
+        cols.push(Arc::new(Float32Array::from_iter_values(ep.frames.iter().map(|f| f.reward))));
+        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.done).collect::<Vec<_>>())));
+        cols.push(Arc::new(Int64Array::from_iter_values(ep.frames.iter().map(|f| f.stage as i64))));
+        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.is_error).collect::<Vec<_>>())));
+        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.intervention).collect::<Vec<_>>())));
+        let batch = RecordBatch::try_new(self.schema.clone(), cols).map_err(DataError::arrow(&where_))?;
+        if let Some((w, path)) = self.writer.as_mut() {
+            w.write(&batch).map_err(DataError::pq(path.as_path()))?;
+            w.flush().map_err(DataError::pq(path.as_path()))?; // one row group per episode
+        }
+        // Statistics.
+        for f in &ep.frames {
+            for (d, v) in f.state.iter().enumerate() {
+                self.state_cols[d].push(*v as f64);
+            }
+            for (d, v) in f.action.iter().enumerate() {
+                self.action_cols[d].push(*v as f64);
+            }
+        }
+        for (t, f) in ep.frames.iter().enumerate() {
+            let s = &mut self.scalars;
+            s.entry("timestamp").or_default().push(t as f64 / fps as f64);
+            s.entry("frame_index").or_default().push(t as f64);
+            s.entry("episode_index").or_default().push(ep_index as f64);
+            s.entry("index").or_default().push((start + t) as f64);
+            s.entry("task_index").or_default().push(task_index as f64);
+            s.entry("next.reward").or_default().push(f.reward as f64);
+            s.entry("next.done").or_default().push(f.done as u8 as f64);
+            s.entry("subgoal_index").or_default().push(f.stage as f64);
+            s.entry("is_error").or_default().push(f.is_error as u8 as f64);
+            s.entry("human_intervention").or_default().push(f.intervention as u8 as f64);
+        }
+        for (c, h) in ep.hist.iter().enumerate() {
+            if let Some(acc) = self.hist.get_mut(c) {
+                for ch in 0..3 {
+                    for k in 0..256 {
+                        acc[ch][k] += h[ch][k];
+                    }
+                }
+            }
+        }
+        self.episodes.push((ep.meta.clone(), self.file_index, start, start + n));
+        self.frames += n;
+        Ok(())
+    }
+
+    fn close_file(&mut self) -> Result<(), DataError> {
+        if let Some((w, path)) = self.writer.take() {
+            w.close().map_err(DataError::pq(&path))?;
+        }
+        Ok(())
+    }
+
+    fn info(&self) -> Info {
+        let mut features = serde_json::Map::new();
+        let s = &self.spec;
+        features.insert("observation.state".into(), json!({"dtype": "float32", "shape": [s.state_dim()], "names": s.state_names}));
+        features.insert("action".into(), json!({"dtype": "float32", "shape": [s.action_dim()], "names": s.action_names}));
+        for cam in &s.cameras {
+            features.insert(
+                format!("observation.images.{cam}"),
+                json!({"dtype": "image", "shape": [s.image_size, s.image_size, 3], "names": ["height", "width", "channels"]}),
+            );
+        }
+        for (k, dt) in [
+            ("timestamp", "float32"),
+            ("frame_index", "int64"),
+            ("episode_index", "int64"),
+            ("index", "int64"),
+            ("task_index", "int64"),
+            ("next.reward", "float32"),
+            ("next.done", "bool"),
+            ("subgoal_index", "int64"),
+            ("is_error", "bool"),
+            ("human_intervention", "bool"),
+        ] {
+            features.insert(k.into(), json!({"dtype": dt, "shape": [1], "names": null}));
+        }
+        let mut splits = std::collections::BTreeMap::new();
+        splits.insert("train".to_string(), format!("0:{}", self.episodes.len()));
+        Info {
+            codebase_version: "v3.0".into(),
+            robot_type: Some(s.robot_type.clone()),
+            total_episodes: self.episodes.len(),
+            total_frames: self.frames,
+            total_tasks: self.tasks.len(),
+            chunks_size: 1000,
+            data_files_size_in_mb: Some(100),
+            video_files_size_in_mb: Some(200),
+            fps: s.fps,
+            splits,
+            data_path: "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet".into(),
+            video_path: None,
+            features,
+            total_chunks: None,
+            total_videos: None,
+        }
+    }
+
+    /// Write the metadata and move the dataset to its final place.
+    pub fn finish(mut self) -> Result<WriteSummary, DataError> {
+        self.close_file()?;
+        let meta = self.tmp.join("meta");
+        write_json(&meta.join("info.json"), &serde_json::to_value(self.info()).unwrap_or_default())?;
+        self.write_tasks(&meta.join("tasks.parquet"))?;
+        self.write_episodes()?;
+        self.write_stats(&meta.join("stats.json"))?;
+        if self.root.exists() {
+            let mut old = self.root.as_os_str().to_owned();
+            old.push(".old");
+            let old = PathBuf::from(old);
+            if old.exists() {
+                std::fs::remove_dir_all(&old).map_err(DataError::io(&old))?;
+            }
+            std::fs::rename(&self.root, &old).map_err(DataError::io(&self.root))?;
+            std::fs::rename(&self.tmp, &self.root).map_err(DataError::io(&self.root))?;
+            std::fs::remove_dir_all(&old).map_err(DataError::io(&old))?;
+        } else {
+            std::fs::rename(&self.tmp, &self.root).map_err(DataError::io(&self.root))?;
+        }
+        Ok(WriteSummary { root: self.root.clone(), episodes: self.episodes.len(), frames: self.frames })
+    }
+
+    fn write_tasks(&self, path: &Path) -> Result<(), DataError> {
+        // lerobot reads the task string back as the pandas index, so store it as
+        // `__index_level_0__` with pandas metadata naming it the index.
+        let pandas = json!({
+            "index_columns": ["__index_level_0__"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
+                {"name": null, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}
+            ],
+            "creator": {"library": "valuerl", "version": env!("CARGO_PKG_VERSION")},
+            "pandas_version": "2.2.3"
+        });
+        let mut md = HashMap::new();
+        md.insert("pandas".to_string(), pandas.to_string());
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![Field::new("task_index", DataType::Int64, true), Field::new("__index_level_0__", DataType::Utf8, true)],
+            md,
+        ));
+        let batch = RecordBatch::try_new(
+            schema.clone(),
+            vec![
+                Arc::new(Int64Array::from_iter_values((0..self.tasks.len()).map(|i| i as i64))),
+                Arc::new(StringArray::from_iter_values(self.tasks.iter())),
+            ],
+        )
+        .map_err(DataError::arrow(path))?;
+        write_parquet(path, schema, &batch)
+    }
+
+    fn write_episodes(&self) -> Result<(), DataError> {
+        let path = self.tmp.join("meta/episodes/chunk-000/file-000.parquet");
+        if let Some(p) = path.parent() {
+            std::fs::create_dir_all(p).map_err(DataError::io(p))?;
+        }
+        let eps = &self.episodes;
+        let i64col = |f: &dyn Fn(&(EpisodeMeta, usize, usize, usize)) -> i64| -> ArrayRef {
+            Arc::new(Int64Array::from_iter_values(eps.iter().map(f)))
+        };
+        let strlist = |f: &dyn Fn(&EpisodeMeta) -> Vec<String>| -> ArrayRef {
+            let mut b = ListBuilder::new(StringBuilder::new());
+            for e in eps {
+                for s in f(&e.0) {
+                    b.values().append_value(s);
+                }
+                b.append(true);
+            }
+            Arc::new(b.finish())
+        };
+        let intlist = |f: &dyn Fn(&EpisodeMeta) -> Vec<i64>| -> ArrayRef {
+            let mut b = ListBuilder::new(Int64Builder::new());
+            for e in eps {
+                for s in f(&e.0) {
+                    b.values().append_value(s);
+                }
+                b.append(true);
+            }
+            Arc::new(b.finish())
+        };
+        let ls = |dt: DataType| DataType::List(Arc::new(Field::new("item", dt, true)));
+        let mut fields = vec![
+            Field::new("episode_index", DataType::Int64, true),
+            Field::new("tasks", ls(DataType::Utf8), true),
+            Field::new("length", DataType::Int64, true),
+            Field::new("data/chunk_index", DataType::Int64, true),
+            Field::new("data/file_index", DataType::Int64, true),
+            Field::new("dataset_from_index", DataType::Int64, true),
+            Field::new("dataset_to_index", DataType::Int64, true),
+            Field::new("meta/episodes/chunk_index", DataType::Int64, true),
+            Field::new("meta/episodes/file_index", DataType::Int64, true),
+        ];
+        let mut cols: Vec<ArrayRef> = vec![
+            i64col(&|e| e.0.episode_index as i64),
+            strlist(&|m| vec![m.instruction.clone()]),
+            i64col(&|e| e.0.length as i64),
+            i64col(&|e| (e.1 / 1000) as i64),
+            i64col(&|e| (e.1 % 1000) as i64),
+            i64col(&|e| e.2 as i64),
+            i64col(&|e| e.3 as i64),
+            i64col(&|_| 0),
+            i64col(&|_| 0),
+        ];
+        // valuerl's ground truth, namespaced.
+        let opt_str = |f: &dyn Fn(&EpisodeMeta) -> Option<String>| -> ArrayRef {
+            Arc::new(StringArray::from(eps.iter().map(|e| f(&e.0)).collect::<Vec<_>>()))
+        };
+        fields.push(Field::new("valuerl/task", DataType::Utf8, true));
+        cols.push(opt_str(&|m| Some(m.task.clone())));
+        fields.push(Field::new("valuerl/operator", DataType::Utf8, true));
+        cols.push(opt_str(&|m| m.operator.clone()));
+        fields.push(Field::new("valuerl/success", DataType::Boolean, true));
+        cols.push(Arc::new(BooleanArray::from(eps.iter().map(|e| e.0.success).collect::<Vec<_>>())));
+        fields.push(Field::new("valuerl/success_frame", DataType::Int64, true));
+        cols.push(Arc::new(Int64Array::from(eps.iter().map(|e| e.0.success_frame.map(|f| f as i64)).collect::<Vec<_>>())));
+        fields.push(Field::new("valuerl/intervention_frames", DataType::Int64, true));
+        cols.push(i64col(&|e| e.0.intervention_frames as i64));
+        fields.push(Field::new("valuerl/subgoal_boundaries", ls(DataType::Int64), true));
+        cols.push(intlist(&|m| m.subgoal_boundaries.iter().map(|&b| b as i64).collect()));
+        fields.push(Field::new("valuerl/stage_names", ls(DataType::Utf8), true));
+        cols.push(strlist(&|m| m.stage_names.clone()));
+        fields.push(Field::new("valuerl/error_starts", ls(DataType::Int64), true));
+        cols.push(intlist(&|m| m.error_segments.iter().map(|s| s.start as i64).collect()));
+        fields.push(Field::new("valuerl/error_ends", ls(DataType::Int64), true));
+        cols.push(intlist(&|m| m.error_segments.iter().map(|s| s.end as i64).collect()));
+        fields.push(Field::new("valuerl/error_kinds", ls(DataType::Utf8), true));
+        cols.push(strlist(&|m| m.error_segments.iter().map(|s| s.kind.clone()).collect()));
+        for (name, get) in [
+            ("valuerl/seed_layout", (|s: &valuerl_core::EpisodeSeeds| s.layout) as fn(&valuerl_core::EpisodeSeeds) -> u64),
+            ("valuerl/seed_operator", |s| s.operator),
+            ("valuerl/seed_intervener", |s| s.intervener),
+            ("valuerl/seed_profile", |s| s.profile),
+        ] {
+            fields.push(Field::new(name, DataType::UInt64, true));
+            cols.push(Arc::new(UInt64Array::from(eps.iter().map(|e| e.0.seeds.as_ref().map(get)).collect::<Vec<_>>())));
+        }
+        let schema = Arc::new(Schema::new(fields));
+        let batch = RecordBatch::try_new(schema.clone(), cols).map_err(DataError::arrow(&path))?;
+        write_parquet(&path, schema, &batch)
+    }
+
+    fn write_stats(&self, path: &Path) -> Result<(), DataError> {
+        let mut out = serde_json::Map::new();
+        let to = |s: FeatureStats| serde_json::to_value(s).unwrap_or_default();
+        out.insert("observation.state".into(), to(FeatureStats::from_columns(&self.state_cols)));
+        out.insert("action".into(), to(FeatureStats::from_columns(&self.action_cols)));
+        for (c, cam) in self.spec.cameras.iter().enumerate() {
+            let s = FeatureStats::from_histograms(&self.hist[c]);
+            // Image statistics have shape (3, 1, 1).
+            let nest = |v: &Vec<f64>| json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>());
+            out.insert(
+                format!("observation.images.{cam}"),
+                json!({"min": nest(&s.min), "max": nest(&s.max), "mean": nest(&s.mean), "std": nest(&s.std), "count": s.count,
+                       "q01": nest(&s.q01), "q10": nest(&s.q10), "q50": nest(&s.q50), "q90": nest(&s.q90), "q99": nest(&s.q99)}),
+            );
+        }
+        let mut keys: Vec<_> = self.scalars.keys().copied().collect();
+        keys.sort();
+        for k in keys {
+            out.insert(k.into(), to(FeatureStats::from_columns(&[self.scalars[k].clone()])));
+        }
+        write_json(path, &serde_json::Value::Object(out))
+    }
+}
+
+fn write_parquet(path: &Path, schema: Arc<Schema>, batch: &RecordBatch) -> Result<(), DataError> {
+    let file = File::create(path).map_err(DataError::io(path))?;
+    let mut w = ArrowWriter::try_new(file, schema, Some(props())).map_err(DataError::pq(path))?;
+    w.write(batch).map_err(DataError::pq(path))?;
+    w.close().map_err(DataError::pq(path))?;
+    Ok(())
+}
+
+/// Write JSON atomically (temp file + rename).
+pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), DataError> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| DataError::Json { path: path.to_path_buf(), message: e.to_string() })?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).map_err(DataError::io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(DataError::io(path))
+}

@@ -1,0 +1,159 @@
+//! Task registry: build a task's environment and operators by name, and record one
+//! demonstration episode from seeds alone.
+
+use crate::block::{BlockConfig, BlockEnv, BlockOperator};
+use crate::chip::{ChipConfig, ChipEnv, ChipOperator};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+use valuerl_core::rng::{episode_seeds, stream_rng};
+use valuerl_core::runner::{rollout, RolloutMeta};
+use valuerl_core::{Env, EnvSpec, Episode, OperatorProfile};
+
+/// The simulated tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Precise single-arm chip insertion.
+    ChipInsertion,
+    /// Bimanual block disassembly and sorting.
+    BlockDisassembly,
+}
+
+/// Errors naming the bad value.
+#[derive(Debug, Error, PartialEq)]
+pub enum TaskError {
+    /// An unknown task name.
+    #[error("unknown task {0:?} (expected chip-insertion or block-disassembly)")]
+    UnknownTask(String),
+    /// An unsupported image size.
+    #[error("image size {0} is not supported (expected 64, 96 or 128)")]
+    ImageSize(u32),
+    /// A bad operator mix.
+    #[error("operator mix {0:?}: {1}")]
+    Mix(String, String),
+}
+
+impl std::str::FromStr for Task {
+    type Err = TaskError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "chip-insertion" | "chip" => Ok(Task::ChipInsertion),
+            "block-disassembly" | "block" => Ok(Task::BlockDisassembly),
+            other => Err(TaskError::UnknownTask(other.to_string())),
+        }
+    }
+}
+
+impl Task {
+    /// The name used on the command line and in datasets.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::ChipInsertion => "chip-insertion",
+            Task::BlockDisassembly => "block-disassembly",
+        }
+    }
+    /// All tasks.
+    pub const ALL: [Task; 2] = [Task::ChipInsertion, Task::BlockDisassembly];
+}
+
+/// Shared simulation options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimOptions {
+    /// Camera image size (64, 96 or 128).
+    pub image_size: u32,
+    /// Render camera views.
+    pub render: bool,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        SimOptions { image_size: 64, render: true }
+    }
+}
+
+impl SimOptions {
+    /// Check the options.
+    pub fn validate(&self) -> Result<(), TaskError> {
+        if ![64, 96, 128].contains(&self.image_size) {
+            return Err(TaskError::ImageSize(self.image_size));
+        }
+        Ok(())
+    }
+}
+
+/// Fractions of episodes per operator profile, e.g. `expert=0.2,average=0.5,novice=0.3`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OperatorMix(pub Vec<(OperatorProfile, f64)>);
+
+impl Default for OperatorMix {
+    fn default() -> Self {
+        OperatorMix(vec![(OperatorProfile::Expert, 0.2), (OperatorProfile::Average, 0.5), (OperatorProfile::Novice, 0.3)])
+    }
+}
+
+impl std::str::FromStr for OperatorMix {
+    type Err = TaskError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let mut out = Vec::new();
+        for part in s.split(',').filter(|p| !p.trim().is_empty()) {
+            let (name, frac) = part.split_once('=').ok_or_else(|| TaskError::Mix(s.into(), format!("{part:?} is not name=fraction")))?;
+            let p: OperatorProfile = name.trim().parse().map_err(|e: String| TaskError::Mix(s.into(), e))?;
+            let f: f64 = frac.trim().parse().map_err(|_| TaskError::Mix(s.into(), format!("{frac:?} is not a number")))?;
+            if !(f.is_finite() && f >= 0.0) {
+                return Err(TaskError::Mix(s.into(), format!("fraction {f} must be >= 0")));
+            }
+            out.push((p, f));
+        }
+        let total: f64 = out.iter().map(|x| x.1).sum();
+        if out.is_empty() || total <= 0.0 {
+            return Err(TaskError::Mix(s.into(), "fractions must sum to more than 0".into()));
+        }
+        Ok(OperatorMix(out.into_iter().map(|(p, f)| (p, f / total)).collect()))
+    }
+}
+
+impl OperatorMix {
+    /// The profile of an episode, drawn from its profile stream.
+    pub fn draw(&self, profile_seed: u64) -> OperatorProfile {
+        let u: f64 = stream_rng(profile_seed).gen();
+        let mut acc = 0.0;
+        for (p, f) in &self.0 {
+            acc += f;
+            if u < acc {
+                return *p;
+            }
+        }
+        self.0.last().map(|x| x.0).unwrap_or(OperatorProfile::Expert)
+    }
+}
+
+/// The environment spec of `task` under `opts`.
+pub fn spec(task: Task, opts: &SimOptions) -> EnvSpec {
+    match task {
+        Task::ChipInsertion => ChipEnv::new(chip_cfg(opts)).spec().clone(),
+        Task::BlockDisassembly => BlockEnv::new(block_cfg(opts)).spec().clone(),
+    }
+}
+
+fn chip_cfg(o: &SimOptions) -> ChipConfig {
+    ChipConfig { image_size: o.image_size, render: o.render, ..ChipConfig::default() }
+}
+
+fn block_cfg(o: &SimOptions) -> BlockConfig {
+    BlockConfig { image_size: o.image_size, render: o.render, ..BlockConfig::default() }
+}
+
+/// Record demonstration `index` of `task` in the run seeded `run_seed`: the operator profile
+/// comes from `mix` (or `profile` when given), layout and operator from their own streams.
+/// A pure function of its arguments.
+pub fn demonstration(task: Task, opts: &SimOptions, run_seed: u64, index: usize, mix: &OperatorMix, profile: Option<OperatorProfile>) -> Episode {
+    let seeds = episode_seeds(run_seed, task.name(), index as u64);
+    let profile = profile.unwrap_or_else(|| mix.draw(seeds.profile));
+    let meta = RolloutMeta { episode_index: index, operator: Some(profile.name().to_string()), seeds };
+    match task {
+        Task::ChipInsertion => rollout(&mut ChipEnv::new(chip_cfg(opts)), &mut ChipOperator::new(profile), meta),
+        Task::BlockDisassembly => rollout(&mut BlockEnv::new(block_cfg(opts)), &mut BlockOperator::new(profile), meta),
+    }
+}

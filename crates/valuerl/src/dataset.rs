@@ -1,0 +1,340 @@
+//! `valuerl dataset ...`
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use valuerl_core::run_indexed;
+use valuerl_data::{encode_episode, Dataset, DatasetWriter};
+use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
+
+#[derive(Subcommand, Debug)]
+pub enum DatasetCmd {
+    /// Record demonstrations of a simulated task by scripted operators into a LeRobot v3.0 dataset.
+    Generate(GenerateArgs),
+    /// Summarise a dataset: episodes, frames, hours, success, errors and interventions per profile.
+    Inspect(InspectArgs),
+    /// Draw a contact sheet of an episode's frames with stage and error flags.
+    Render(RenderArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct GenerateArgs {
+    /// Task: chip-insertion or block-disassembly.
+    #[arg(long, default_value = "chip-insertion")]
+    pub task: String,
+    /// Number of episodes (default 50 unless --hours is given).
+    #[arg(long, conflicts_with = "hours")]
+    pub episodes: Option<usize>,
+    /// Hours of demonstrations at the task's control rate (episodes are added until reached).
+    #[arg(long)]
+    pub hours: Option<f64>,
+    /// Operator profile fractions.
+    #[arg(long, default_value = "expert=0.2,average=0.5,novice=0.3")]
+    pub mix: String,
+    /// Run seed: every random draw derives from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output dataset directory.
+    #[arg(long, default_value = "runs/default/dataset")]
+    pub out: PathBuf,
+    /// Worker threads (0 = all cores); results do not depend on it.
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Camera image size: 64, 96 or 128.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: u32,
+    /// Replace an existing dataset at --out.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct RenderArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Episode index.
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Show every k-th frame (0 = choose so that about 24 frames are shown).
+    #[arg(long, default_value_t = 0)]
+    pub every: usize,
+}
+
+pub fn run(cmd: DatasetCmd) -> Result<()> {
+    match cmd {
+        DatasetCmd::Generate(a) => {
+            let root = generate(&a, true)?;
+            let ds = Dataset::open(&root)?;
+            print!("{}", summary_table(&ds));
+            Ok(())
+        }
+        DatasetCmd::Inspect(a) => {
+            let ds = Dataset::open(&a.dir)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&summary(&ds))?);
+            } else {
+                print!("{}", summary_table(&ds));
+            }
+            Ok(())
+        }
+        DatasetCmd::Render(a) => render(&a),
+    }
+}
+
+/// Generate a dataset; returns its root.
+pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
+    let task: Task = a.task.parse()?;
+    let mix: OperatorMix = a.mix.parse()?;
+    let opts = SimOptions { image_size: a.image_size, render: true };
+    opts.validate()?;
+    let spec = valuerl_sim::task::spec(task, &opts);
+    let target_frames = a.hours.map(|h| {
+        if !(h.is_finite() && h > 0.0) {
+            return Err(anyhow::anyhow!("--hours {h}: must be a positive number"));
+        }
+        Ok((h * 3600.0 * spec.fps as f64).ceil() as usize)
+    });
+    let target_frames = target_frames.transpose()?;
+    let n_episodes = match (a.episodes, target_frames) {
+        (Some(0), _) => bail!("--episodes 0: a dataset needs at least one episode"),
+        (Some(n), _) => Some(n),
+        (None, Some(_)) => None,
+        (None, None) => Some(50),
+    };
+    let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
+    let mut writer = DatasetWriter::create(&a.out, &spec, a.overwrite)?;
+    let bar = if progress {
+        let (len, unit) = match (n_episodes, target_frames) {
+            (Some(n), _) => (n as u64, "episodes"),
+            (None, Some(f)) => (f as u64, "frames"),
+            _ => (0, "episodes"),
+        };
+        let b = ProgressBar::new(len);
+        b.set_style(
+            ProgressStyle::with_template(&format!("{{spinner}} {} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, ETA {{eta}})", task.name()))
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let batch = (threads * 4).max(4);
+    let mut next = 0usize;
+    let mut frames = 0usize;
+    loop {
+        let remaining = match n_episodes {
+            Some(n) => n - next,
+            None => batch,
+        };
+        if remaining == 0 {
+            break;
+        }
+        let k = remaining.min(batch);
+        let start = next;
+        let by_episodes = n_episodes.is_some();
+        let encoded = run_indexed(
+            k,
+            threads,
+            |i| encode_episode(demonstration(task, &opts, a.seed, start + i, &mix, None)),
+            |_| {
+                if by_episodes {
+                    bar.inc(1)
+                }
+            },
+        );
+        let mut done = false;
+        for ep in encoded {
+            let ep = ep?;
+            frames += ep.frames.len();
+            writer.append(&ep).with_context(|| format!("writing episode {}", ep.meta.episode_index))?;
+            next += 1;
+            if !by_episodes {
+                bar.set_position(frames as u64);
+            }
+            if let Some(t) = target_frames {
+                if n_episodes.is_none() && frames >= t {
+                    done = true;
+                    break;
+                }
+            }
+        }
+        if done {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let s = writer.finish()?;
+    Ok(s.root)
+}
+
+#[derive(Debug, Default, serde::Serialize)]
+struct ProfileSummary {
+    episodes: usize,
+    frames: usize,
+    successes: usize,
+    success_rate: f64,
+    error_segments: usize,
+    errors_per_episode: f64,
+    intervention_episodes: usize,
+}
+
+#[derive(Debug, serde::Serialize)]
+struct Summary {
+    root: String,
+    codebase_version: String,
+    fps: u32,
+    tasks: Vec<String>,
+    episodes: usize,
+    frames: usize,
+    hours: f64,
+    success_rate: f64,
+    mean_length_frames: f64,
+    error_kinds: BTreeMap<String, usize>,
+    per_profile: BTreeMap<String, ProfileSummary>,
+}
+
+fn summary(ds: &Dataset) -> Summary {
+    let mut per: BTreeMap<String, ProfileSummary> = BTreeMap::new();
+    let mut kinds = BTreeMap::new();
+    for e in &ds.episodes {
+        let p = per.entry(e.operator.clone().unwrap_or_else(|| "unknown".into())).or_default();
+        p.episodes += 1;
+        p.frames += e.length;
+        p.successes += e.success as usize;
+        p.error_segments += e.error_segments.len();
+        p.intervention_episodes += (e.intervention_frames > 0) as usize;
+        for s in &e.error_segments {
+            *kinds.entry(s.kind.clone()).or_insert(0) += 1;
+        }
+    }
+    for p in per.values_mut() {
+        p.success_rate = p.successes as f64 / p.episodes.max(1) as f64;
+        p.errors_per_episode = p.error_segments as f64 / p.episodes.max(1) as f64;
+    }
+    let frames = ds.total_frames();
+    let n = ds.len().max(1) as f64;
+    Summary {
+        root: ds.root.display().to_string(),
+        codebase_version: ds.info.codebase_version.clone(),
+        fps: ds.info.fps,
+        tasks: ds.tasks.clone(),
+        episodes: ds.len(),
+        frames,
+        hours: frames as f64 / ds.info.fps.max(1) as f64 / 3600.0,
+        success_rate: ds.episodes.iter().filter(|e| e.success).count() as f64 / n,
+        mean_length_frames: frames as f64 / n,
+        error_kinds: kinds,
+        per_profile: per,
+    }
+}
+
+fn summary_table(ds: &Dataset) -> String {
+    let s = summary(ds);
+    let mut out = String::new();
+    out += &format!("dataset      {} (LeRobot {}, {} fps)\n", s.root, s.codebase_version, s.fps);
+    for t in &s.tasks {
+        out += &format!("task         {t}\n");
+    }
+    out += &format!(
+        "episodes     {}   frames {}   hours {:.3}   success {:.1}%   mean length {:.0} frames\n",
+        s.episodes,
+        s.frames,
+        s.hours,
+        100.0 * s.success_rate,
+        s.mean_length_frames
+    );
+    out += &format!("{:<10} {:>8} {:>9} {:>9} {:>12} {:>13}\n", "profile", "episodes", "frames", "success", "errors/ep", "intervened");
+    for (name, p) in &s.per_profile {
+        out += &format!(
+            "{:<10} {:>8} {:>9} {:>8.1}% {:>12.2} {:>13}\n",
+            name,
+            p.episodes,
+            p.frames,
+            100.0 * p.success_rate,
+            p.errors_per_episode,
+            p.intervention_episodes
+        );
+    }
+    if !s.error_kinds.is_empty() {
+        let kinds: Vec<String> = s.error_kinds.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        out += &format!("errors       {}\n", kinds.join(", "));
+    }
+    out
+}
+
+fn render(a: &RenderArgs) -> Result<()> {
+    let ds = Dataset::open(&a.dir)?;
+    let ep = ds.episode(a.episode, true)?;
+    let n = ep.frames.len();
+    if n == 0 {
+        bail!("episode {} has no frames", a.episode);
+    }
+    let every = if a.every == 0 { n.div_ceil(24).max(1) } else { a.every };
+    let names = &ep.meta.stage_names;
+    let mut tiles = Vec::new();
+    let mut idx: Vec<usize> = (0..n).step_by(every).collect();
+    if idx.last() != Some(&(n - 1)) {
+        idx.push(n - 1);
+    }
+    for t in idx {
+        let f = &ep.frames[t];
+        let stage = names.get(f.stage).cloned().unwrap_or_else(|| format!("stage {}", f.stage));
+        let mut caption = vec![format!("t={t} ({:.1}s)", t as f64 / ds.info.fps.max(1) as f64), stage];
+        if f.is_error {
+            let kind = ep.meta.error_segments.iter().find(|s| s.start <= t && t < s.end).map(|s| s.kind.clone()).unwrap_or_default();
+            caption.push(format!("ERROR {kind}"));
+        }
+        if f.intervention {
+            caption.push("HUMAN".into());
+        }
+        let highlight = if f.is_error {
+            Some(valuerl_plot::Rgb::RED)
+        } else if f.intervention {
+            Some(valuerl_plot::Rgb::ORANGE)
+        } else {
+            None
+        };
+        let images = f.images.iter().map(|im| valuerl_plot::FrameImage { width: im.width, height: im.height, rgb: im.rgb.clone() }).collect();
+        tiles.push(valuerl_plot::Tile { images, caption, highlight });
+    }
+    let outcome = if ep.meta.success { "success" } else { "failure" };
+    let title = format!(
+        "{} episode {} ({}, {}, {} frames)",
+        ep.meta.task,
+        a.episode,
+        ep.meta.operator.clone().unwrap_or_else(|| "unknown operator".into()),
+        outcome,
+        n
+    );
+    let mut sheet = valuerl_plot::ContactSheet::new(title, 4, tiles);
+    sheet.highlight_legend = vec![(valuerl_plot::Rgb::RED, "error segment".into()), (valuerl_plot::Rgb::ORANGE, "human intervention".into())];
+    valuerl_plot::contact_sheet_png(&a.out, &sheet)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// Ground-truth value target of appendix A: `v*_t = clip(1 - r*_t / T_max, 0, 1)` with
+/// `r*_t = T - t` (+ `C_fail` on failed episodes).
+pub fn ground_truth_values(len: usize, success: bool, t_max: f64, c_fail: f64) -> Vec<f64> {
+    (0..len)
+        .map(|t| {
+            let r = (len - t) as f64 + if success { 0.0 } else { c_fail };
+            (1.0 - r / t_max).clamp(0.0, 1.0)
+        })
+        .collect()
+}
+

@@ -1,0 +1,44 @@
+//! `valuerl`: the command-line tool. It parses arguments, drives the library crates and does
+//! the I/O; it knows nothing about model internals.
+
+mod bench;
+mod dataset;
+mod metrics;
+
+use clap::{Parser, Subcommand};
+
+/// Offline-to-online robot RL built around reliable value estimation (Robo-ValueRL).
+#[derive(Parser, Debug)]
+#[command(name = "valuerl", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Generate, inspect and render LeRobot datasets of the simulated tasks.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCmd),
+    /// Value-reliability metrics of per-episode value curves.
+    #[command(subcommand)]
+    Metrics(metrics::MetricsCmd),
+    /// Measure simulation, rendering and dataset-generation throughput.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Dataset(c) => dataset::run(c),
+        Command::Metrics(c) => metrics::run(c),
+        Command::Bench(a) => bench::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

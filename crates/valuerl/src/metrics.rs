@@ -1,0 +1,161 @@
+//! `valuerl metrics ...`
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use valuerl_data::Dataset;
+use valuerl_metrics::{compute, format_table, EpisodeValues, MetricParams, MetricsInput, Smoothing, VRef};
+
+#[derive(Subcommand, Debug)]
+pub enum MetricsCmd {
+    /// Compute the value-reliability metrics (MOR, bumps, error sensitivity / slope, VOC, ...).
+    Compute(ComputeArgs),
+    /// Plot one episode's value curve with subgoals, midpoints, error segments, v_ref and delta.
+    Plot(PlotArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    /// The JSON report.
+    Json,
+    /// The paper's Table 1 columns.
+    Table,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct Source {
+    /// Metrics input JSON: {"episodes": [{"values": [..], "subgoal_boundaries": [..], "error_segments": [[s, e], ..], "success": true}]}.
+    #[arg(long, conflicts_with = "dataset", required_unless_present = "dataset")]
+    pub input: Option<PathBuf>,
+    /// A LeRobot dataset with valuerl's ground-truth annotations.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Per-frame value column of --dataset; `ground-truth` uses the remaining-time target of
+    /// appendix A (v* = clip(1 - r*/T_max), C_fail added on failed episodes).
+    #[arg(long, default_value = "value")]
+    pub value_column: String,
+    /// Failure penalty C_fail (frames) for --value-column ground-truth.
+    #[arg(long, default_value_t = 2500.0)]
+    pub c_fail: f64,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct ParamArgs {
+    /// Bump tolerance eps_v in value units.
+    #[arg(long, default_value_t = 0.0002)]
+    pub eps_v: f64,
+    /// T_max in frames (frame-unit metrics are value-unit metrics times T_max).
+    #[arg(long, default_value_t = 5000)]
+    pub t_max: u32,
+    /// Smoothing before the error metrics: savgol:WINDOW:ORDER or none.
+    #[arg(long, default_value = "savgol:21:3")]
+    pub smooth: String,
+    /// Reference curve for error segments: nominal or extrapolate[:W].
+    #[arg(long, default_value = "nominal")]
+    pub vref: String,
+}
+
+impl ParamArgs {
+    fn params(&self) -> Result<MetricParams> {
+        let smoothing: Smoothing = self.smooth.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
+        let vref: VRef = self.vref.parse().map_err(|e| anyhow::anyhow!("--vref: {e}"))?;
+        let p = MetricParams { eps_v: self.eps_v, t_max: self.t_max, smoothing, vref };
+        p.validate()?;
+        Ok(p)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct ComputeArgs {
+    #[command(flatten)]
+    pub source: Source,
+    #[command(flatten)]
+    pub params: ParamArgs,
+    /// Write the JSON report here (atomically); printed to stdout when absent.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Output format on stdout.
+    #[arg(long, value_enum, default_value_t = Format::Json)]
+    pub format: Format,
+}
+
+#[derive(Args, Debug)]
+pub struct PlotArgs {
+    #[command(flatten)]
+    pub source: Source,
+    #[command(flatten)]
+    pub params: ParamArgs,
+    /// Episode: position in --input, or episode_index in --dataset.
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Build the metrics input from a JSON file or a dataset.
+pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
+    if let Some(p) = &source.input {
+        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+        return MetricsInput::from_json(&text).with_context(|| format!("{}", p.display()));
+    }
+    let Some(dir) = &source.dataset else { bail!("give --input FILE or --dataset DIR") };
+    let ds = Dataset::open(dir)?;
+    let mut episodes = Vec::new();
+    for m in &ds.episodes {
+        let values = if source.value_column == "ground-truth" {
+            crate::dataset::ground_truth_values(m.length, m.success, f64::from(t_max), source.c_fail)
+        } else {
+            ds.frame_column_f64(m.episode_index, &source.value_column)?
+        };
+        let mut ev = EpisodeValues::new(values, m.success);
+        ev.subgoal_boundaries = m.subgoal_boundaries.clone();
+        ev.subgoal_names = m.stage_names.iter().take(m.subgoal_boundaries.len()).cloned().collect();
+        ev.error_segments = m.error_segments.iter().map(|s| [s.start, s.end]).collect();
+        ev.episode_index = Some(m.episode_index as u64);
+        ev.id = m.operator.clone();
+        episodes.push(ev);
+    }
+    Ok(MetricsInput { episodes })
+}
+
+pub fn run(cmd: MetricsCmd) -> Result<()> {
+    match cmd {
+        MetricsCmd::Compute(a) => {
+            let params = a.params.params()?;
+            let input = load(&a.source, params.t_max)?;
+            let report = compute(&input, &params)?;
+            let json = serde_json::to_string_pretty(&report)?;
+            if let Some(out) = &a.out {
+                let tmp = out.with_extension("json.tmp");
+                std::fs::write(&tmp, &json).with_context(|| format!("{}", tmp.display()))?;
+                std::fs::rename(&tmp, out).with_context(|| format!("{}", out.display()))?;
+            }
+            match a.format {
+                Format::Table => {
+                    let name = a.source.dataset.as_ref().or(a.source.input.as_ref()).map(|p| p.display().to_string()).unwrap_or_default();
+                    print!("{}", format_table(&[(name.as_str(), &report)]));
+                }
+                Format::Json if a.out.is_none() => println!("{json}"),
+                Format::Json => {}
+            }
+            Ok(())
+        }
+        MetricsCmd::Plot(a) => {
+            let params = a.params.params()?;
+            let input = load(&a.source, params.t_max)?;
+            let pos = if a.source.dataset.is_some() {
+                input.episodes.iter().position(|e| e.episode_index == Some(a.episode as u64))
+            } else {
+                (a.episode < input.episodes.len()).then_some(a.episode)
+            };
+            let Some(pos) = pos else { bail!("no episode {} (the input has {})", a.episode, input.episodes.len()) };
+            let ep = &input.episodes[pos];
+            let title = format!("episode {} ({})", a.episode, if ep.success { "success" } else { "failure" });
+            let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, &params);
+            valuerl_plot::value_curve_png(&a.out, &fig)?;
+            println!("wrote {}", a.out.display());
+            Ok(())
+        }
+    }
+}
