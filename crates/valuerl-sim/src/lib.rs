@@ -9,6 +9,7 @@
 
 pub mod block;
 pub mod chip;
+pub mod intervener;
 pub mod math;
 pub mod profile;
 pub mod render;
