@@ -20,7 +20,11 @@ pub struct Image {
 impl Image {
     /// A black image.
     pub fn new(width: u32, height: u32) -> Self {
-        Image { width, height, rgb: vec![0; (width * height * 3) as usize] }
+        Image {
+            width,
+            height,
+            rgb: vec![0; (width * height * 3) as usize],
+        }
     }
 }
 

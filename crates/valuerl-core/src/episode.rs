@@ -25,8 +25,11 @@ pub enum OperatorProfile {
 
 impl OperatorProfile {
     /// All teleoperator profiles (not [`OperatorProfile::Policy`]).
-    pub const HUMAN: [OperatorProfile; 3] =
-        [OperatorProfile::Expert, OperatorProfile::Average, OperatorProfile::Novice];
+    pub const HUMAN: [OperatorProfile; 3] = [
+        OperatorProfile::Expert,
+        OperatorProfile::Average,
+        OperatorProfile::Novice,
+    ];
 
     /// The name used on the command line and in datasets.
     pub fn name(self) -> &'static str {
@@ -157,7 +160,11 @@ impl Episode {
         if m.length != self.frames.len() {
             return Err(err(
                 "length",
-                format!("says {} but the episode has {} frames", m.length, self.frames.len()),
+                format!(
+                    "says {} but the episode has {} frames",
+                    m.length,
+                    self.frames.len()
+                ),
             ));
         }
         validate_meta(m)?;
@@ -166,13 +173,20 @@ impl Episode {
             if in_seg != f.is_error {
                 return Err(err(
                     "is_error",
-                    format!("frame {t} is_error={} disagrees with the error segments", f.is_error),
+                    format!(
+                        "frame {t} is_error={} disagrees with the error segments",
+                        f.is_error
+                    ),
                 ));
             }
             if f.stage >= m.stage_names.len().max(1) {
                 return Err(err(
                     "subgoal_index",
-                    format!("frame {t} has stage {} but the plan has {}", f.stage, m.stage_names.len()),
+                    format!(
+                        "frame {t} has stage {} but the plan has {}",
+                        f.stage,
+                        m.stage_names.len()
+                    ),
                 ));
             }
         }
@@ -196,40 +210,83 @@ pub fn validate_meta(m: &EpisodeMeta) -> Result<(), AnnotationError> {
     let b = &m.subgoal_boundaries;
     if let Some(&first) = b.first() {
         if first != 0 {
-            return Err(err("subgoal_boundaries", format!("first boundary is {first}, expected 0")));
+            return Err(err(
+                "subgoal_boundaries",
+                format!("first boundary is {first}, expected 0"),
+            ));
         }
     }
     for w in b.windows(2) {
         if w[1] <= w[0] {
-            return Err(err("subgoal_boundaries", format!("not strictly increasing: {} then {}", w[0], w[1])));
+            return Err(err(
+                "subgoal_boundaries",
+                format!("not strictly increasing: {} then {}", w[0], w[1]),
+            ));
         }
     }
     if let Some(&last) = b.last() {
         if m.length > 0 && last >= m.length {
-            return Err(err("subgoal_boundaries", format!("boundary {last} is not inside the episode ({} frames)", m.length)));
+            return Err(err(
+                "subgoal_boundaries",
+                format!(
+                    "boundary {last} is not inside the episode ({} frames)",
+                    m.length
+                ),
+            ));
         }
     }
     if b.len() > m.stage_names.len().max(1) {
-        return Err(err("stage_names", format!("{} boundaries but only {} stage names", b.len(), m.stage_names.len())));
+        return Err(err(
+            "stage_names",
+            format!(
+                "{} boundaries but only {} stage names",
+                b.len(),
+                m.stage_names.len()
+            ),
+        ));
     }
     let mut prev_end = 0;
     for (i, s) in m.error_segments.iter().enumerate() {
         if s.start >= s.end || s.end > m.length {
             return Err(err(
                 "error_segments",
-                format!("segment {i} [{}, {}) is empty or outside the episode ({} frames)", s.start, s.end, m.length),
+                format!(
+                    "segment {i} [{}, {}) is empty or outside the episode ({} frames)",
+                    s.start, s.end, m.length
+                ),
             ));
         }
         if s.start < prev_end {
-            return Err(err("error_segments", format!("segment {i} starts at {} before the previous one ends ({prev_end})", s.start)));
+            return Err(err(
+                "error_segments",
+                format!(
+                    "segment {i} starts at {} before the previous one ends ({prev_end})",
+                    s.start
+                ),
+            ));
         }
         prev_end = s.end;
     }
     match (m.success, m.success_frame) {
         (true, Some(f)) if f < m.length => {}
-        (true, Some(f)) => return Err(err("success_frame", format!("{f} is outside the episode ({} frames)", m.length))),
-        (true, None) => return Err(err("success_frame", "missing for a successful episode".into())),
-        (false, Some(f)) => return Err(err("success_frame", format!("{f} given for a failed episode"))),
+        (true, Some(f)) => {
+            return Err(err(
+                "success_frame",
+                format!("{f} is outside the episode ({} frames)", m.length),
+            ))
+        }
+        (true, None) => {
+            return Err(err(
+                "success_frame",
+                "missing for a successful episode".into(),
+            ))
+        }
+        (false, Some(f)) => {
+            return Err(err(
+                "success_frame",
+                format!("{f} given for a failed episode"),
+            ))
+        }
         (false, None) => {}
     }
     Ok(())
@@ -257,18 +314,30 @@ pub fn segments_from_flags(flags: &[bool], kinds: &[Option<String>]) -> Vec<Erro
     for (t, &f) in flags.iter().enumerate() {
         match (&open, f) {
             (None, true) => {
-                let kind = kinds.get(t).cloned().flatten().unwrap_or_else(|| "error".to_string());
+                let kind = kinds
+                    .get(t)
+                    .cloned()
+                    .flatten()
+                    .unwrap_or_else(|| "error".to_string());
                 open = Some((t, kind));
             }
             (Some((s, k)), false) => {
-                out.push(ErrorSegment { start: *s, end: t, kind: k.clone() });
+                out.push(ErrorSegment {
+                    start: *s,
+                    end: t,
+                    kind: k.clone(),
+                });
                 open = None;
             }
             _ => {}
         }
     }
     if let Some((s, k)) = open {
-        out.push(ErrorSegment { start: s, end: flags.len(), kind: k });
+        out.push(ErrorSegment {
+            start: s,
+            end: flags.len(),
+            kind: k,
+        });
     }
     out
 }
@@ -279,20 +348,37 @@ mod tests {
 
     #[test]
     fn boundaries_follow_running_max() {
-        assert_eq!(boundaries_from_stages(&[0, 0, 1, 1, 0, 1, 2, 2, 3]), vec![0, 2, 6, 8]);
+        assert_eq!(
+            boundaries_from_stages(&[0, 0, 1, 1, 0, 1, 2, 2, 3]),
+            vec![0, 2, 6, 8]
+        );
         assert_eq!(boundaries_from_stages(&[]), Vec::<usize>::new());
     }
 
     #[test]
     fn segments_from_runs() {
         let flags = [false, true, true, false, true];
-        let kinds = [None, Some("jam".to_string()), None, None, Some("drop".to_string())];
+        let kinds = [
+            None,
+            Some("jam".to_string()),
+            None,
+            None,
+            Some("drop".to_string()),
+        ];
         let s = segments_from_flags(&flags, &kinds);
         assert_eq!(
             s,
             vec![
-                ErrorSegment { start: 1, end: 3, kind: "jam".into() },
-                ErrorSegment { start: 4, end: 5, kind: "drop".into() }
+                ErrorSegment {
+                    start: 1,
+                    end: 3,
+                    kind: "jam".into()
+                },
+                ErrorSegment {
+                    start: 4,
+                    end: 5,
+                    kind: "drop".into()
+                }
             ]
         );
     }
@@ -307,7 +393,11 @@ mod tests {
             success_frame: Some(9),
             subgoal_boundaries: vec![0, 3, 6],
             stage_names: vec!["a".into(), "b".into(), "c".into()],
-            error_segments: vec![ErrorSegment { start: 2, end: 4, kind: "x".into() }],
+            error_segments: vec![ErrorSegment {
+                start: 2,
+                end: 4,
+                kind: "x".into(),
+            }],
             seeds: None,
             length: 10,
             intervention_frames: 0,

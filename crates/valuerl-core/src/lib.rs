@@ -12,7 +12,9 @@ pub mod rng;
 pub mod runner;
 pub mod stats;
 
-pub use env::{ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, StepInfo, StepResult};
+pub use env::{
+    ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, StepInfo, StepResult,
+};
 pub use episode::{AnnotationError, Episode, EpisodeMeta, ErrorSegment, Frame, OperatorProfile};
 pub use rng::{episode_seeds, stream_rng, EpisodeSeeds, Stream};
 pub use runner::{rollout, run_indexed, RolloutMeta};

@@ -54,7 +54,11 @@ pub struct RolloutMeta {
 /// The episode ends when the env terminates (success) or truncates (time limit), or when the
 /// agent gives up (returns `None`); the last recorded frame is marked `done`. Action chunks
 /// are executed open-loop, one action per step, before the agent is asked again.
-pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: RolloutMeta) -> Episode {
+pub fn rollout<E: Env, A: Agent<E> + ?Sized>(
+    env: &mut E,
+    agent: &mut A,
+    meta: RolloutMeta,
+) -> Episode {
     let (mut obs, mut info) = env.reset(meta.seeds.layout);
     agent.reset(meta.seeds.operator);
     let spec = env.spec().clone();
@@ -75,10 +79,17 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: R
                 _ => break,
             }
         }
-        let Some(action) = queue.pop_front() else { break };
+        let Some(action) = queue.pop_front() else {
+            break;
+        };
         let res = env.step(&action);
         let kind = if info.in_error && !prev_in_error {
-            Some(pending_events.first().cloned().unwrap_or_else(|| "error".to_string()))
+            Some(
+                pending_events
+                    .first()
+                    .cloned()
+                    .unwrap_or_else(|| "error".to_string()),
+            )
         } else {
             None
         };
@@ -95,7 +106,12 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: R
             is_error: info.in_error,
             intervention: intervening,
         });
-        pending_events = res.info.error_events.iter().map(|e| e.kind.clone()).collect();
+        pending_events = res
+            .info
+            .error_events
+            .iter()
+            .map(|e| e.kind.clone())
+            .collect();
         obs = res.obs;
         info = res.info;
         if res.terminated {
@@ -118,7 +134,11 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: R
         instruction: spec.instruction.clone(),
         operator: meta.operator,
         success,
-        success_frame: if success && length > 0 { Some(length - 1) } else { None },
+        success_frame: if success && length > 0 {
+            Some(length - 1)
+        } else {
+            None
+        },
         subgoal_boundaries: boundaries_from_stages(&stages),
         stage_names: env.episode_stage_names(),
         error_segments: segments_from_flags(&flags, &kinds),
@@ -126,7 +146,10 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(env: &mut E, agent: &mut A, meta: R
         length,
         intervention_frames: frames.iter().filter(|f| f.intervention).count(),
     };
-    Episode { meta: episode_meta, frames }
+    Episode {
+        meta: episode_meta,
+        frames,
+    }
 }
 
 #[cfg(test)]

@@ -83,8 +83,18 @@ impl FeatureStats {
                 continue;
             }
             let val = |k: usize| k as f64 / 255.0;
-            let mean = h.iter().enumerate().map(|(k, &m)| val(k) * m as f64).sum::<f64>() / n as f64;
-            let var = h.iter().enumerate().map(|(k, &m)| (val(k) - mean).powi(2) * m as f64).sum::<f64>() / n as f64;
+            let mean = h
+                .iter()
+                .enumerate()
+                .map(|(k, &m)| val(k) * m as f64)
+                .sum::<f64>()
+                / n as f64;
+            let var = h
+                .iter()
+                .enumerate()
+                .map(|(k, &m)| (val(k) - mean).powi(2) * m as f64)
+                .sum::<f64>()
+                / n as f64;
             let min = h.iter().position(|&m| m > 0).unwrap_or(0);
             let max = h.iter().rposition(|&m| m > 0).unwrap_or(0);
             // k-th order statistic (0-based) from the cumulative histogram.
@@ -164,7 +174,13 @@ mod tests {
         }
         let a = FeatureStats::from_histograms(&[h]);
         let b = FeatureStats::from_columns(&[pixels.iter().map(|&p| p as f64 / 255.0).collect()]);
-        for (x, y) in [(a.mean[0], b.mean[0]), (a.std[0], b.std[0]), (a.q10[0], b.q10[0]), (a.q99[0], b.q99[0]), (a.min[0], b.min[0])] {
+        for (x, y) in [
+            (a.mean[0], b.mean[0]),
+            (a.std[0], b.std[0]),
+            (a.q10[0], b.q10[0]),
+            (a.q99[0], b.q99[0]),
+            (a.min[0], b.min[0]),
+        ] {
             assert!((x - y).abs() < 1e-9, "{x} vs {y}");
         }
     }

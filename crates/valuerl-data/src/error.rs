@@ -92,15 +92,33 @@ impl DataError {
         let path = path.into();
         move |source| DataError::Io { path, source }
     }
-    pub(crate) fn pq(path: impl Into<PathBuf>) -> impl FnOnce(parquet::errors::ParquetError) -> DataError {
+    pub(crate) fn pq(
+        path: impl Into<PathBuf>,
+    ) -> impl FnOnce(parquet::errors::ParquetError) -> DataError {
         let path = path.into();
-        move |e| DataError::Parquet { path, message: e.to_string() }
+        move |e| DataError::Parquet {
+            path,
+            message: e.to_string(),
+        }
     }
-    pub(crate) fn arrow(path: impl Into<PathBuf>) -> impl FnOnce(arrow_schema::ArrowError) -> DataError {
+    pub(crate) fn arrow(
+        path: impl Into<PathBuf>,
+    ) -> impl FnOnce(arrow_schema::ArrowError) -> DataError {
         let path = path.into();
-        move |e| DataError::Parquet { path, message: e.to_string() }
+        move |e| DataError::Parquet {
+            path,
+            message: e.to_string(),
+        }
     }
-    pub(crate) fn invalid(path: impl Into<PathBuf>, field: &str, message: impl Into<String>) -> DataError {
-        DataError::Invalid { path: path.into(), field: field.to_string(), message: message.into() }
+    pub(crate) fn invalid(
+        path: impl Into<PathBuf>,
+        field: &str,
+        message: impl Into<String>,
+    ) -> DataError {
+        DataError::Invalid {
+            path: path.into(),
+            field: field.to_string(),
+            message: message.into(),
+        }
     }
 }

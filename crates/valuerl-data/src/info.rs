@@ -75,16 +75,25 @@ impl Info {
             return Err(DataError::Missing { path });
         }
         let text = std::fs::read_to_string(&path).map_err(DataError::io(&path))?;
-        let info: Info =
-            serde_json::from_str(&text).map_err(|e| DataError::Json { path: path.clone(), message: e.to_string() })?;
+        let info: Info = serde_json::from_str(&text).map_err(|e| DataError::Json {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
         if info.codebase_version != "v3.0" && info.codebase_version != "v2.1" {
-            return Err(DataError::Version { path, version: info.codebase_version });
+            return Err(DataError::Version {
+                path,
+                version: info.codebase_version,
+            });
         }
         for (name, v) in &info.features {
-            let f: Feature = serde_json::from_value(v.clone())
-                .map_err(|e| DataError::invalid(&path, &format!("features.{name}"), e.to_string()))?;
+            let f: Feature = serde_json::from_value(v.clone()).map_err(|e| {
+                DataError::invalid(&path, &format!("features.{name}"), e.to_string())
+            })?;
             if f.dtype == "video" {
-                return Err(DataError::Video { path, feature: name.clone() });
+                return Err(DataError::Video {
+                    path,
+                    feature: name.clone(),
+                });
             }
         }
         Ok(info)
@@ -92,7 +101,9 @@ impl Info {
 
     /// Feature `name`, parsed.
     pub fn feature(&self, name: &str) -> Option<Feature> {
-        self.features.get(name).and_then(|v| serde_json::from_value(v.clone()).ok())
+        self.features
+            .get(name)
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
     }
 
     /// Names of image features (`observation.images.*` with dtype `image`), in order.

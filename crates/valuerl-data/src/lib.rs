@@ -7,11 +7,13 @@
 //! This crate must not know about models or specific tasks: it stores
 //! [`valuerl_core::Episode`]s described by an [`valuerl_core::EnvSpec`].
 
+mod columns;
 mod error;
 mod info;
 mod read;
 mod write;
 
+pub use columns::{add_frame_columns, ColumnValues};
 pub use error::DataError;
 pub use info::{Feature, Info};
 pub use read::{Dataset, FrameColumns};

@@ -23,7 +23,7 @@ pub struct Dataset {
     pub tasks: Vec<String>,
     /// Per-episode metadata (ground truth where the dataset has valuerl's columns).
     pub episodes: Vec<EpisodeMeta>,
-    files: Vec<PathBuf>,
+    pub(crate) files: Vec<PathBuf>,
 }
 
 /// Per-frame columns of one episode.
@@ -40,53 +40,120 @@ pub struct FrameColumns {
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
     let file = File::open(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
-            DataError::Missing { path: path.to_path_buf() }
+            DataError::Missing {
+                path: path.to_path_buf(),
+            }
         } else {
-            DataError::Io { path: path.to_path_buf(), source: e }
+            DataError::Io {
+                path: path.to_path_buf(),
+                source: e,
+            }
         }
     })?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file).map_err(DataError::pq(path))?.build().map_err(DataError::pq(path))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(DataError::pq(path))?
+        .build()
+        .map_err(DataError::pq(path))?;
     reader.map(|b| b.map_err(DataError::arrow(path))).collect()
 }
 
 fn column<'a>(b: &'a RecordBatch, path: &Path, name: &str) -> Result<&'a ArrayRef, DataError> {
-    b.column_by_name(name).ok_or_else(|| DataError::MissingField { path: path.to_path_buf(), field: name.to_string() })
+    b.column_by_name(name)
+        .ok_or_else(|| DataError::MissingField {
+            path: path.to_path_buf(),
+            field: name.to_string(),
+        })
 }
 
 fn ints(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<i64>, DataError> {
     match a.data_type() {
-        DataType::Int64 => Ok(a.as_primitive::<Int64Type>().iter().map(|v| v.unwrap_or(-1)).collect()),
-        DataType::UInt64 => Ok(a.as_primitive::<UInt64Type>().iter().map(|v| v.map(|x| x as i64).unwrap_or(-1)).collect()),
-        DataType::Int32 => Ok(a.as_primitive::<arrow_array::types::Int32Type>().iter().map(|v| v.map(i64::from).unwrap_or(-1)).collect()),
-        other => Err(DataError::invalid(path, name, format!("expected an integer column, found {other}"))),
+        DataType::Int64 => Ok(a
+            .as_primitive::<Int64Type>()
+            .iter()
+            .map(|v| v.unwrap_or(-1))
+            .collect()),
+        DataType::UInt64 => Ok(a
+            .as_primitive::<UInt64Type>()
+            .iter()
+            .map(|v| v.map(|x| x as i64).unwrap_or(-1))
+            .collect()),
+        DataType::Int32 => Ok(a
+            .as_primitive::<arrow_array::types::Int32Type>()
+            .iter()
+            .map(|v| v.map(i64::from).unwrap_or(-1))
+            .collect()),
+        other => Err(DataError::invalid(
+            path,
+            name,
+            format!("expected an integer column, found {other}"),
+        )),
     }
 }
 
 /// Rows of a float vector column (FixedSizeList or List of float32/float64).
-fn float_rows(a: &ArrayRef, path: &Path, name: &str, dim: usize) -> Result<Vec<Vec<f32>>, DataError> {
+fn float_rows(
+    a: &ArrayRef,
+    path: &Path,
+    name: &str,
+    dim: usize,
+) -> Result<Vec<Vec<f32>>, DataError> {
     let (values, offsets): (ArrayRef, Vec<(usize, usize)>) = match a.data_type() {
         DataType::FixedSizeList(_, n) => {
             let l = a.as_fixed_size_list();
             let n = *n as usize;
-            (l.values().clone(), (0..l.len()).map(|i| (i * n, n)).collect())
+            (
+                l.values().clone(),
+                (0..l.len()).map(|i| (i * n, n)).collect(),
+            )
         }
         DataType::List(_) => {
             let l = a.as_list::<i32>();
             let o = l.value_offsets();
-            (l.values().clone(), (0..l.len()).map(|i| (o[i] as usize, (o[i + 1] - o[i]) as usize)).collect())
+            (
+                l.values().clone(),
+                (0..l.len())
+                    .map(|i| (o[i] as usize, (o[i + 1] - o[i]) as usize))
+                    .collect(),
+            )
         }
-        DataType::Float32 | DataType::Float64 => (a.clone(), (0..a.len()).map(|i| (i, 1)).collect()),
-        other => return Err(DataError::invalid(path, name, format!("expected a list of floats, found {other}"))),
+        DataType::Float32 | DataType::Float64 => {
+            (a.clone(), (0..a.len()).map(|i| (i, 1)).collect())
+        }
+        other => {
+            return Err(DataError::invalid(
+                path,
+                name,
+                format!("expected a list of floats, found {other}"),
+            ))
+        }
     };
     let flat: Vec<f32> = match values.data_type() {
-        DataType::Float32 => values.as_primitive::<Float32Type>().iter().map(|v| v.unwrap_or(f32::NAN)).collect(),
-        DataType::Float64 => values.as_primitive::<Float64Type>().iter().map(|v| v.map(|x| x as f32).unwrap_or(f32::NAN)).collect(),
-        other => return Err(DataError::invalid(path, name, format!("expected float values, found {other}"))),
+        DataType::Float32 => values
+            .as_primitive::<Float32Type>()
+            .iter()
+            .map(|v| v.unwrap_or(f32::NAN))
+            .collect(),
+        DataType::Float64 => values
+            .as_primitive::<Float64Type>()
+            .iter()
+            .map(|v| v.map(|x| x as f32).unwrap_or(f32::NAN))
+            .collect(),
+        other => {
+            return Err(DataError::invalid(
+                path,
+                name,
+                format!("expected float values, found {other}"),
+            ))
+        }
     };
     let mut rows = Vec::with_capacity(offsets.len());
     for (row, (o, n)) in offsets.into_iter().enumerate() {
         if n != dim {
-            return Err(DataError::invalid(path, name, format!("row {row} has {n} values but info.json declares shape [{dim}]")));
+            return Err(DataError::invalid(
+                path,
+                name,
+                format!("row {row} has {n} values but info.json declares shape [{dim}]"),
+            ));
         }
         rows.push(flat[o..o + n].to_vec());
     }
@@ -96,10 +163,26 @@ fn float_rows(a: &ArrayRef, path: &Path, name: &str, dim: usize) -> Result<Vec<V
 /// A string column (utf8, large utf8 or utf8 view) as owned strings.
 fn strings(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<Option<String>>, DataError> {
     match a.data_type() {
-        DataType::Utf8 => Ok(a.as_string::<i32>().iter().map(|x| x.map(String::from)).collect()),
-        DataType::LargeUtf8 => Ok(a.as_string::<i64>().iter().map(|x| x.map(String::from)).collect()),
-        DataType::Utf8View => Ok(a.as_string_view().iter().map(|x| x.map(String::from)).collect()),
-        other => Err(DataError::invalid(path, name, format!("expected strings, found {other}"))),
+        DataType::Utf8 => Ok(a
+            .as_string::<i32>()
+            .iter()
+            .map(|x| x.map(String::from))
+            .collect()),
+        DataType::LargeUtf8 => Ok(a
+            .as_string::<i64>()
+            .iter()
+            .map(|x| x.map(String::from))
+            .collect()),
+        DataType::Utf8View => Ok(a
+            .as_string_view()
+            .iter()
+            .map(|x| x.map(String::from))
+            .collect()),
+        other => Err(DataError::invalid(
+            path,
+            name,
+            format!("expected strings, found {other}"),
+        )),
     }
 }
 
@@ -107,43 +190,83 @@ fn bools(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<bool>, DataError> 
     match a.data_type() {
         DataType::Boolean => Ok(a.as_boolean().iter().map(|v| v.unwrap_or(false)).collect()),
         DataType::Int64 => Ok(ints(a, path, name)?.into_iter().map(|v| v != 0).collect()),
-        other => Err(DataError::invalid(path, name, format!("expected a boolean column, found {other}"))),
+        other => Err(DataError::invalid(
+            path,
+            name,
+            format!("expected a boolean column, found {other}"),
+        )),
     }
 }
 
 fn str_lists(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<Vec<String>>, DataError> {
     let DataType::List(_) = a.data_type() else {
-        return Err(DataError::invalid(path, name, format!("expected list<string>, found {}", a.data_type())));
+        return Err(DataError::invalid(
+            path,
+            name,
+            format!("expected list<string>, found {}", a.data_type()),
+        ));
     };
     let l = a.as_list::<i32>();
     let mut out = Vec::new();
     for i in 0..l.len() {
-        out.push(strings(&l.value(i), path, name)?.into_iter().map(|x| x.unwrap_or_default()).collect());
+        out.push(
+            strings(&l.value(i), path, name)?
+                .into_iter()
+                .map(|x| x.unwrap_or_default())
+                .collect(),
+        );
     }
     Ok(out)
 }
 
 fn int_lists(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<Vec<i64>>, DataError> {
     let DataType::List(_) = a.data_type() else {
-        return Err(DataError::invalid(path, name, format!("expected list<int64>, found {}", a.data_type())));
+        return Err(DataError::invalid(
+            path,
+            name,
+            format!("expected list<int64>, found {}", a.data_type()),
+        ));
     };
     let l = a.as_list::<i32>();
-    (0..l.len()).map(|i| ints(&l.value(i), path, name)).collect()
+    (0..l.len())
+        .map(|i| ints(&l.value(i), path, name))
+        .collect()
 }
 
-fn decode_image(bytes: &[u8], path: &Path, name: &str, shape: &[usize]) -> Result<Image, DataError> {
-    let img = image::load_from_memory(bytes).map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
+fn decode_image(
+    bytes: &[u8],
+    path: &Path,
+    name: &str,
+    shape: &[usize],
+) -> Result<Image, DataError> {
+    let img = image::load_from_memory(bytes)
+        .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
     let rgb = img.to_rgb8();
     let (w, h) = rgb.dimensions();
     if shape.len() == 3 {
         // Channel-last (h, w, c) or channel-first (c, h, w) declared shapes.
-        let (eh, ew) = if shape[2] == 3 { (shape[0], shape[1]) } else { (shape[1], shape[2]) };
+        let (eh, ew) = if shape[2] == 3 {
+            (shape[0], shape[1])
+        } else {
+            (shape[1], shape[2])
+        };
         if eh != h as usize || ew != w as usize {
-            return Err(DataError::invalid(path, name, format!("image is {h}x{w} but info.json declares shape {shape:?}")));
+            return Err(DataError::invalid(
+                path,
+                name,
+                format!("image is {h}x{w} but info.json declares shape {shape:?}"),
+            ));
         }
     }
-    Ok(Image { width: w, height: h, rgb: rgb.into_raw() })
+    Ok(Image {
+        width: w,
+        height: h,
+        rgb: rgb.into_raw(),
+    })
 }
+
+/// Tasks, episode metadata and the data file of each episode.
+type Opened = (Vec<String>, Vec<EpisodeMeta>, Vec<PathBuf>);
 
 impl Dataset {
     /// Open the dataset at `root` (v3.0 or v2.1) and read its metadata.
@@ -162,18 +285,30 @@ impl Dataset {
         let info_path = root.join("meta/info.json");
         for name in ["observation.state", "action"] {
             if info.feature(name).is_none() {
-                return Err(DataError::MissingField { path: info_path.clone(), field: format!("features.{name}") });
+                return Err(DataError::MissingField {
+                    path: info_path.clone(),
+                    field: format!("features.{name}"),
+                });
             }
         }
-        Ok(Dataset { root: root.to_path_buf(), info, tasks, episodes, files })
+        Ok(Dataset {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+            files,
+        })
     }
 
-    fn open_v30(root: &Path, info: &Info) -> Result<(Vec<String>, Vec<EpisodeMeta>, Vec<PathBuf>), DataError> {
+    fn open_v30(root: &Path, info: &Info) -> Result<Opened, DataError> {
         let tpath = root.join("meta/tasks.parquet");
         let mut tasks: Vec<(i64, String)> = Vec::new();
         for b in read_parquet(&tpath)? {
             let idx = ints(column(&b, &tpath, "task_index")?, &tpath, "task_index")?;
-            let name = ["__index_level_0__", "task"].into_iter().find(|n| b.column_by_name(n).is_some()).unwrap_or("task");
+            let name = ["__index_level_0__", "task"]
+                .into_iter()
+                .find(|n| b.column_by_name(n).is_some())
+                .unwrap_or("task");
             let s = strings(column(&b, &tpath, name)?, &tpath, name)?;
             for (i, t) in idx.into_iter().zip(s) {
                 tasks.push((i, t.unwrap_or_default()));
@@ -195,7 +330,9 @@ impl Dataset {
         }
         efiles.sort();
         if efiles.is_empty() {
-            return Err(DataError::Missing { path: edir.join("chunk-000/file-000.parquet") });
+            return Err(DataError::Missing {
+                path: edir.join("chunk-000/file-000.parquet"),
+            });
         }
         let mut episodes = Vec::new();
         let mut files = Vec::new();
@@ -204,41 +341,96 @@ impl Dataset {
                 let idx = ints(column(&b, &path, "episode_index")?, &path, "episode_index")?;
                 let len = ints(column(&b, &path, "length")?, &path, "length")?;
                 let tl = str_lists(column(&b, &path, "tasks")?, &path, "tasks")?;
-                let ci = ints(column(&b, &path, "data/chunk_index")?, &path, "data/chunk_index")?;
-                let fi = ints(column(&b, &path, "data/file_index")?, &path, "data/file_index")?;
-                let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> { b.column_by_name(n).map(|c| ints(c, &path, n)).transpose() };
-                let opt_strs = |n: &str| -> Option<Vec<Option<String>>> { b.column_by_name(n).and_then(|c| strings(c, &path, n).ok()) };
-                let succ = b.column_by_name("valuerl/success").map(|c| bools(c, &path, "valuerl/success")).transpose()?;
+                let ci = ints(
+                    column(&b, &path, "data/chunk_index")?,
+                    &path,
+                    "data/chunk_index",
+                )?;
+                let fi = ints(
+                    column(&b, &path, "data/file_index")?,
+                    &path,
+                    "data/file_index",
+                )?;
+                let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> {
+                    b.column_by_name(n).map(|c| ints(c, &path, n)).transpose()
+                };
+                let opt_strs = |n: &str| -> Option<Vec<Option<String>>> {
+                    b.column_by_name(n).and_then(|c| strings(c, &path, n).ok())
+                };
+                let succ = b
+                    .column_by_name("valuerl/success")
+                    .map(|c| bools(c, &path, "valuerl/success"))
+                    .transpose()?;
                 let sf = opt_ints("valuerl/success_frame")?;
                 let iv = opt_ints("valuerl/intervention_frames")?;
-                let bnd = b.column_by_name("valuerl/subgoal_boundaries").map(|c| int_lists(c, &path, "valuerl/subgoal_boundaries")).transpose()?;
-                let names = b.column_by_name("valuerl/stage_names").map(|c| str_lists(c, &path, "valuerl/stage_names")).transpose()?;
-                let es = b.column_by_name("valuerl/error_starts").map(|c| int_lists(c, &path, "valuerl/error_starts")).transpose()?;
-                let ee = b.column_by_name("valuerl/error_ends").map(|c| int_lists(c, &path, "valuerl/error_ends")).transpose()?;
-                let ek = b.column_by_name("valuerl/error_kinds").map(|c| str_lists(c, &path, "valuerl/error_kinds")).transpose()?;
+                let bnd = b
+                    .column_by_name("valuerl/subgoal_boundaries")
+                    .map(|c| int_lists(c, &path, "valuerl/subgoal_boundaries"))
+                    .transpose()?;
+                let names = b
+                    .column_by_name("valuerl/stage_names")
+                    .map(|c| str_lists(c, &path, "valuerl/stage_names"))
+                    .transpose()?;
+                let es = b
+                    .column_by_name("valuerl/error_starts")
+                    .map(|c| int_lists(c, &path, "valuerl/error_starts"))
+                    .transpose()?;
+                let ee = b
+                    .column_by_name("valuerl/error_ends")
+                    .map(|c| int_lists(c, &path, "valuerl/error_ends"))
+                    .transpose()?;
+                let ek = b
+                    .column_by_name("valuerl/error_kinds")
+                    .map(|c| str_lists(c, &path, "valuerl/error_kinds"))
+                    .transpose()?;
                 let task = opt_strs("valuerl/task");
                 let op = opt_strs("valuerl/operator");
-                let seeds: Vec<Option<Vec<i64>>> = ["valuerl/seed_layout", "valuerl/seed_operator", "valuerl/seed_intervener", "valuerl/seed_profile"]
-                    .iter()
-                    .map(|n| opt_ints(n))
-                    .collect::<Result<_, _>>()?;
+                let seeds: Vec<Option<Vec<i64>>> = [
+                    "valuerl/seed_layout",
+                    "valuerl/seed_operator",
+                    "valuerl/seed_intervener",
+                    "valuerl/seed_profile",
+                ]
+                .iter()
+                .map(|n| opt_ints(n))
+                .collect::<Result<_, _>>()?;
                 for r in 0..b.num_rows() {
                     let instruction = tl[r].first().cloned().unwrap_or_default();
                     let starts = es.as_ref().map(|v| v[r].clone()).unwrap_or_default();
                     let ends = ee.as_ref().map(|v| v[r].clone()).unwrap_or_default();
                     let kinds = ek.as_ref().map(|v| v[r].clone()).unwrap_or_default();
                     if starts.len() != ends.len() {
-                        return Err(DataError::invalid(&path, "valuerl/error_ends", format!("episode {}: {} starts but {} ends", idx[r], starts.len(), ends.len())));
+                        return Err(DataError::invalid(
+                            &path,
+                            "valuerl/error_ends",
+                            format!(
+                                "episode {}: {} starts but {} ends",
+                                idx[r],
+                                starts.len(),
+                                ends.len()
+                            ),
+                        ));
                     }
                     let error_segments = starts
                         .iter()
                         .zip(&ends)
                         .enumerate()
-                        .map(|(k, (&s, &e))| ErrorSegment { start: s.max(0) as usize, end: e.max(0) as usize, kind: kinds.get(k).cloned().unwrap_or_else(|| "error".into()) })
+                        .map(|(k, (&s, &e))| ErrorSegment {
+                            start: s.max(0) as usize,
+                            end: e.max(0) as usize,
+                            kind: kinds.get(k).cloned().unwrap_or_else(|| "error".into()),
+                        })
                         .collect();
                     let seed_at = |k: usize| seeds[k].as_ref().map(|v| v[r] as u64);
                     let seeds = match (seed_at(0), seed_at(1), seed_at(2), seed_at(3)) {
-                        (Some(layout), Some(operator), Some(intervener), Some(profile)) => Some(EpisodeSeeds { layout, operator, intervener, profile }),
+                        (Some(layout), Some(operator), Some(intervener), Some(profile)) => {
+                            Some(EpisodeSeeds {
+                                layout,
+                                operator,
+                                intervener,
+                                profile,
+                            })
+                        }
                         _ => None,
                     };
                     let success = succ.as_ref().map(|v| v[r]).unwrap_or(false);
@@ -248,8 +440,17 @@ impl Dataset {
                         instruction,
                         operator: op.as_ref().and_then(|v| v[r].clone()),
                         success,
-                        success_frame: sf.as_ref().and_then(|v| if v[r] >= 0 { Some(v[r] as usize) } else { None }),
-                        subgoal_boundaries: bnd.as_ref().map(|v| v[r].iter().map(|&x| x.max(0) as usize).collect()).unwrap_or_default(),
+                        success_frame: sf.as_ref().and_then(|v| {
+                            if v[r] >= 0 {
+                                Some(v[r] as usize)
+                            } else {
+                                None
+                            }
+                        }),
+                        subgoal_boundaries: bnd
+                            .as_ref()
+                            .map(|v| v[r].iter().map(|&x| x.max(0) as usize).collect())
+                            .unwrap_or_default(),
                         stage_names: names.as_ref().map(|v| v[r].clone()).unwrap_or_default(),
                         error_segments,
                         seeds,
@@ -267,20 +468,39 @@ impl Dataset {
         Ok((tasks, episodes, files))
     }
 
-    fn open_v21(root: &Path, info: &Info) -> Result<(Vec<String>, Vec<EpisodeMeta>, Vec<PathBuf>), DataError> {
+    fn open_v21(root: &Path, info: &Info) -> Result<Opened, DataError> {
         let read_lines = |p: &Path| -> Result<Vec<serde_json::Value>, DataError> {
-            let text = std::fs::read_to_string(p).map_err(|_| DataError::Missing { path: p.to_path_buf() })?;
+            let text = std::fs::read_to_string(p).map_err(|_| DataError::Missing {
+                path: p.to_path_buf(),
+            })?;
             text.lines()
                 .filter(|l| !l.trim().is_empty())
                 .enumerate()
-                .map(|(i, l)| serde_json::from_str(l).map_err(|e| DataError::Json { path: p.to_path_buf(), message: format!("line {}: {e}", i + 1) }))
+                .map(|(i, l)| {
+                    serde_json::from_str(l).map_err(|e| DataError::Json {
+                        path: p.to_path_buf(),
+                        message: format!("line {}: {e}", i + 1),
+                    })
+                })
                 .collect()
         };
         let tpath = root.join("meta/tasks.jsonl");
         let mut tasks: Vec<(i64, String)> = Vec::new();
         for v in read_lines(&tpath)? {
-            let i = v.get("task_index").and_then(|x| x.as_i64()).ok_or_else(|| DataError::MissingField { path: tpath.clone(), field: "task_index".into() })?;
-            let t = v.get("task").and_then(|x| x.as_str()).ok_or_else(|| DataError::MissingField { path: tpath.clone(), field: "task".into() })?;
+            let i = v
+                .get("task_index")
+                .and_then(|x| x.as_i64())
+                .ok_or_else(|| DataError::MissingField {
+                    path: tpath.clone(),
+                    field: "task_index".into(),
+                })?;
+            let t =
+                v.get("task")
+                    .and_then(|x| x.as_str())
+                    .ok_or_else(|| DataError::MissingField {
+                        path: tpath.clone(),
+                        field: "task".into(),
+                    })?;
             tasks.push((i, t.to_string()));
         }
         tasks.sort_by_key(|t| t.0);
@@ -288,9 +508,26 @@ impl Dataset {
         let mut episodes = Vec::new();
         let mut files = Vec::new();
         for v in read_lines(&epath)? {
-            let i = v.get("episode_index").and_then(|x| x.as_u64()).ok_or_else(|| DataError::MissingField { path: epath.clone(), field: "episode_index".into() })? as usize;
-            let length = v.get("length").and_then(|x| x.as_u64()).ok_or_else(|| DataError::MissingField { path: epath.clone(), field: "length".into() })? as usize;
-            let instruction = v.get("tasks").and_then(|t| t.get(0)).and_then(|t| t.as_str()).unwrap_or("").to_string();
+            let i = v
+                .get("episode_index")
+                .and_then(|x| x.as_u64())
+                .ok_or_else(|| DataError::MissingField {
+                    path: epath.clone(),
+                    field: "episode_index".into(),
+                })? as usize;
+            let length =
+                v.get("length")
+                    .and_then(|x| x.as_u64())
+                    .ok_or_else(|| DataError::MissingField {
+                        path: epath.clone(),
+                        field: "length".into(),
+                    })? as usize;
+            let instruction = v
+                .get("tasks")
+                .and_then(|t| t.get(0))
+                .and_then(|t| t.as_str())
+                .unwrap_or("")
+                .to_string();
             episodes.push(EpisodeMeta {
                 episode_index: i,
                 task: String::new(),
@@ -336,11 +573,23 @@ impl Dataset {
             .episodes
             .iter()
             .position(|m| m.episode_index == e)
-            .ok_or(DataError::NoEpisode { path: self.root.clone(), episode: e, total: self.episodes.len() })?;
+            .ok_or(DataError::NoEpisode {
+                path: self.root.clone(),
+                episode: e,
+                total: self.episodes.len(),
+            })?;
         let meta = self.episodes[pos].clone();
         let path = &self.files[pos];
-        let sdim = self.info.feature("observation.state").and_then(|f| f.shape.first().copied()).unwrap_or(0);
-        let adim = self.info.feature("action").and_then(|f| f.shape.first().copied()).unwrap_or(0);
+        let sdim = self
+            .info
+            .feature("observation.state")
+            .and_then(|f| f.shape.first().copied())
+            .unwrap_or(0);
+        let adim = self
+            .info
+            .feature("action")
+            .and_then(|f| f.shape.first().copied())
+            .unwrap_or(0);
         let image_keys = self.info.image_keys();
         let mut frames = Vec::new();
         for b in read_parquet(path)? {
@@ -349,26 +598,59 @@ impl Dataset {
             if rows.is_empty() {
                 continue;
             }
-            let state = float_rows(column(&b, path, "observation.state")?, path, "observation.state", sdim)?;
+            let state = float_rows(
+                column(&b, path, "observation.state")?,
+                path,
+                "observation.state",
+                sdim,
+            )?;
             let action = float_rows(column(&b, path, "action")?, path, "action", adim)?;
-            let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> { b.column_by_name(n).map(|c| ints(c, path, n)).transpose() };
-            let opt_bools = |n: &str| -> Result<Option<Vec<bool>>, DataError> { b.column_by_name(n).map(|c| bools(c, path, n)).transpose() };
+            let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> {
+                b.column_by_name(n).map(|c| ints(c, path, n)).transpose()
+            };
+            let opt_bools = |n: &str| -> Result<Option<Vec<bool>>, DataError> {
+                b.column_by_name(n).map(|c| bools(c, path, n)).transpose()
+            };
             let stage = opt_ints("subgoal_index")?;
             let is_error = opt_bools("is_error")?;
             let interv = opt_bools("human_intervention")?;
             let done = opt_bools("next.done")?;
-            let reward = b.column_by_name("next.reward").map(|c| float_rows(c, path, "next.reward", 1)).transpose()?;
+            let reward = b
+                .column_by_name("next.reward")
+                .map(|c| float_rows(c, path, "next.reward", 1))
+                .transpose()?;
             let mut imgs: Vec<Vec<Image>> = vec![Vec::new(); rows.len()];
             if load_images {
+                // serde_json's map sorts the features by name, so take the cameras in the
+                // order of the data columns (the writer's camera order, as in lerobot).
+                let mut image_keys = image_keys.clone();
+                image_keys.sort_by_key(|k| b.schema().index_of(k).unwrap_or(usize::MAX));
                 for key in &image_keys {
                     let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
                     let col = column(&b, path, key)?;
-                    let s = col.as_struct_opt().ok_or_else(|| DataError::invalid(path, key, format!("expected struct<bytes, path>, found {}", col.data_type())))?;
-                    let bytes = s.column_by_name("bytes").ok_or_else(|| DataError::MissingField { path: path.clone(), field: format!("{key}.bytes") })?;
-                    let bin = bytes.as_binary_opt::<i32>().ok_or_else(|| DataError::invalid(path, key, "bytes is not binary"))?;
+                    let s = col.as_struct_opt().ok_or_else(|| {
+                        DataError::invalid(
+                            path,
+                            key,
+                            format!("expected struct<bytes, path>, found {}", col.data_type()),
+                        )
+                    })?;
+                    let bytes =
+                        s.column_by_name("bytes")
+                            .ok_or_else(|| DataError::MissingField {
+                                path: path.clone(),
+                                field: format!("{key}.bytes"),
+                            })?;
+                    let bin = bytes
+                        .as_binary_opt::<i32>()
+                        .ok_or_else(|| DataError::invalid(path, key, "bytes is not binary"))?;
                     for (k, &r) in rows.iter().enumerate() {
                         if bin.is_null(r) {
-                            return Err(DataError::invalid(path, key, format!("row {r} has no image bytes")));
+                            return Err(DataError::invalid(
+                                path,
+                                key,
+                                format!("row {r} has no image bytes"),
+                            ));
                         }
                         imgs[k].push(decode_image(bin.value(r), path, key, &shape)?);
                     }
@@ -388,7 +670,15 @@ impl Dataset {
             }
         }
         if frames.len() != meta.length {
-            return Err(DataError::invalid(path, "episode_index", format!("episode {e} has {} rows but its metadata says length {}", frames.len(), meta.length)));
+            return Err(DataError::invalid(
+                path,
+                "episode_index",
+                format!(
+                    "episode {e} has {} rows but its metadata says length {}",
+                    frames.len(),
+                    meta.length
+                ),
+            ));
         }
         Ok(Episode { meta, frames })
     }
@@ -401,22 +691,44 @@ impl Dataset {
             .episodes
             .iter()
             .position(|m| m.episode_index == e)
-            .ok_or(DataError::NoEpisode { path: self.root.clone(), episode: e, total: self.episodes.len() })?;
+            .ok_or(DataError::NoEpisode {
+                path: self.root.clone(),
+                episode: e,
+                total: self.episodes.len(),
+            })?;
         let path = &self.files[pos];
         let mut out = Vec::new();
         for b in read_parquet(path)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let col = column(&b, path, name)?;
             let vals: Vec<f64> = match col.data_type() {
-                DataType::Float32 => col.as_primitive::<Float32Type>().iter().map(|v| v.map(f64::from).unwrap_or(f64::NAN)).collect(),
-                DataType::Float64 => col.as_primitive::<Float64Type>().iter().map(|v| v.unwrap_or(f64::NAN)).collect(),
-                DataType::Int64 => ints(col, path, name)?.into_iter().map(|v| v as f64).collect(),
-                _ => float_rows(col, path, name, 1)?.into_iter().map(|r| f64::from(r[0])).collect(),
+                DataType::Float32 => col
+                    .as_primitive::<Float32Type>()
+                    .iter()
+                    .map(|v| v.map(f64::from).unwrap_or(f64::NAN))
+                    .collect(),
+                DataType::Float64 => col
+                    .as_primitive::<Float64Type>()
+                    .iter()
+                    .map(|v| v.unwrap_or(f64::NAN))
+                    .collect(),
+                DataType::Int64 => ints(col, path, name)?
+                    .into_iter()
+                    .map(|v| v as f64)
+                    .collect(),
+                _ => float_rows(col, path, name, 1)?
+                    .into_iter()
+                    .map(|r| f64::from(r[0]))
+                    .collect(),
             };
             for (r, v) in vals.into_iter().enumerate() {
                 if ep[r] == e as i64 {
                     if !v.is_finite() {
-                        return Err(DataError::invalid(path, name, format!("episode {e} frame {}: value is not finite", out.len())));
+                        return Err(DataError::invalid(
+                            path,
+                            name,
+                            format!("episode {e} frame {}: value is not finite", out.len()),
+                        ));
                     }
                     out.push(v);
                 }

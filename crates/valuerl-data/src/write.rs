@@ -5,10 +5,10 @@
 
 use crate::info::Info;
 use crate::DataError;
-use arrow_array::builder::{ListBuilder, StringBuilder, Int64Builder};
+use arrow_array::builder::{Int64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
-    StructArray, UInt64Array,
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+    StringArray, StructArray, UInt64Array,
 };
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
@@ -63,12 +63,19 @@ pub fn encode_episode(mut ep: valuerl_core::Episode) -> Result<EncodedEpisode, D
                     h[2][px[2] as usize] += 1;
                 }
             }
-            per.push(png_encode(img).map_err(|e| DataError::invalid("<memory>", "observation.images", e.to_string()))?);
+            per.push(png_encode(img).map_err(|e| {
+                DataError::invalid("<memory>", "observation.images", e.to_string())
+            })?);
         }
         f.images.clear();
         png.push(per);
     }
-    Ok(EncodedEpisode { meta: ep.meta, frames: ep.frames, png, hist })
+    Ok(EncodedEpisode {
+        meta: ep.meta,
+        frames: ep.frames,
+        png,
+        hist,
+    })
 }
 
 /// What was written.
@@ -82,6 +89,8 @@ pub struct WriteSummary {
     pub frames: usize,
 }
 
+type Written = (EpisodeMeta, usize, usize, usize);
+
 /// Streams episodes into a new LeRobotDataset v3.0.
 pub struct DatasetWriter {
     root: PathBuf,
@@ -92,7 +101,8 @@ pub struct DatasetWriter {
     file_index: usize,
     file_bytes: usize,
     max_file_bytes: usize,
-    episodes: Vec<(EpisodeMeta, usize, usize, usize)>,
+    /// Per episode: metadata, data file index, first and one-past-last global frame index.
+    episodes: Vec<Written>,
     tasks: Vec<String>,
     task_ids: HashMap<String, usize>,
     state_cols: Vec<Vec<f64>>,
@@ -107,11 +117,16 @@ fn list_field() -> Arc<Field> {
 }
 
 fn image_type() -> DataType {
-    DataType::Struct(Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]))
+    DataType::Struct(Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]))
 }
 
 fn props() -> WriterProperties {
-    WriterProperties::builder().set_compression(Compression::SNAPPY).build()
+    WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .build()
 }
 
 impl DatasetWriter {
@@ -119,7 +134,9 @@ impl DatasetWriter {
     /// `overwrite` (the old dataset is replaced only when the new one is complete).
     pub fn create(root: &Path, spec: &EnvSpec, overwrite: bool) -> Result<Self, DataError> {
         if root.exists() && !overwrite {
-            return Err(DataError::Exists { path: root.to_path_buf() });
+            return Err(DataError::Exists {
+                path: root.to_path_buf(),
+            });
         }
         let mut tmp = root.as_os_str().to_owned();
         tmp.push(".partial");
@@ -129,11 +146,23 @@ impl DatasetWriter {
         }
         std::fs::create_dir_all(tmp.join("meta")).map_err(DataError::io(&tmp))?;
         let mut fields = vec![
-            Field::new("observation.state", DataType::FixedSizeList(list_field(), spec.state_dim() as i32), true),
-            Field::new("action", DataType::FixedSizeList(list_field(), spec.action_dim() as i32), true),
+            Field::new(
+                "observation.state",
+                DataType::FixedSizeList(list_field(), spec.state_dim() as i32),
+                true,
+            ),
+            Field::new(
+                "action",
+                DataType::FixedSizeList(list_field(), spec.action_dim() as i32),
+                true,
+            ),
         ];
         for cam in &spec.cameras {
-            fields.push(Field::new(format!("observation.images.{cam}"), image_type(), true));
+            fields.push(Field::new(
+                format!("observation.images.{cam}"),
+                image_type(),
+                true,
+            ));
         }
         fields.extend([
             Field::new("timestamp", DataType::Float32, true),
@@ -168,7 +197,11 @@ impl DatasetWriter {
     }
 
     fn data_rel(file_index: usize) -> String {
-        format!("data/chunk-{:03}/file-{:03}.parquet", file_index / 1000, file_index % 1000)
+        format!(
+            "data/chunk-{:03}/file-{:03}.parquet",
+            file_index / 1000,
+            file_index % 1000
+        )
     }
 
     /// Append one episode (its index must equal the number of episodes written so far).
@@ -177,21 +210,40 @@ impl DatasetWriter {
         let ep_index = self.episodes.len();
         let where_ = self.tmp.join("meta/info.json");
         if ep.meta.episode_index != ep_index {
-            return Err(DataError::invalid(&where_, "episode_index", format!("got episode {} but expected {ep_index}", ep.meta.episode_index)));
+            return Err(DataError::invalid(
+                &where_,
+                "episode_index",
+                format!(
+                    "got episode {} but expected {ep_index}",
+                    ep.meta.episode_index
+                ),
+            ));
         }
         for (t, f) in ep.frames.iter().enumerate() {
             if f.state.len() != self.spec.state_dim() || f.action.len() != self.spec.action_dim() {
-                return Err(DataError::invalid(&where_, "observation.state", format!("episode {ep_index} frame {t}: state/action has the wrong length")));
+                return Err(DataError::invalid(
+                    &where_,
+                    "observation.state",
+                    format!("episode {ep_index} frame {t}: state/action has the wrong length"),
+                ));
             }
             if ep.png.get(t).map(|p| p.len()).unwrap_or(0) != self.spec.cameras.len() {
-                return Err(DataError::invalid(&where_, "observation.images", format!("episode {ep_index} frame {t}: expected {} camera images", self.spec.cameras.len())));
+                return Err(DataError::invalid(
+                    &where_,
+                    "observation.images",
+                    format!(
+                        "episode {ep_index} frame {t}: expected {} camera images",
+                        self.spec.cameras.len()
+                    ),
+                ));
             }
         }
         let task_index = match self.task_ids.get(&ep.meta.instruction) {
             Some(&i) => i,
             None => {
                 self.tasks.push(ep.meta.instruction.clone());
-                self.task_ids.insert(ep.meta.instruction.clone(), self.tasks.len() - 1);
+                self.task_ids
+                    .insert(ep.meta.instruction.clone(), self.tasks.len() - 1);
                 self.tasks.len() - 1
             }
         };
@@ -207,20 +259,38 @@ impl DatasetWriter {
                 std::fs::create_dir_all(parent).map_err(DataError::io(parent))?;
             }
             let file = File::create(&path).map_err(DataError::io(&path))?;
-            let w = ArrowWriter::try_new(file, self.schema.clone(), Some(props())).map_err(DataError::pq(&path))?;
+            let w = ArrowWriter::try_new(file, self.schema.clone(), Some(props()))
+                .map_err(DataError::pq(&path))?;
             self.writer = Some((w, path));
             self.file_bytes = 0;
         }
         let fps = self.spec.fps as f32;
         let start = self.frames;
         let fsl = |vals: Vec<f32>, d: usize| -> Result<ArrayRef, DataError> {
-            let a = FixedSizeListArray::try_new(list_field(), d as i32, Arc::new(Float32Array::from(vals)), None)
-                .map_err(DataError::arrow(&where_))?;
+            let a = FixedSizeListArray::try_new(
+                list_field(),
+                d as i32,
+                Arc::new(Float32Array::from(vals)),
+                None,
+            )
+            .map_err(DataError::arrow(&where_))?;
             Ok(Arc::new(a))
         };
         let mut cols: Vec<ArrayRef> = vec![
-            fsl(ep.frames.iter().flat_map(|f| f.state.iter().copied()).collect(), self.spec.state_dim())?,
-            fsl(ep.frames.iter().flat_map(|f| f.action.iter().copied()).collect(), self.spec.action_dim())?,
+            fsl(
+                ep.frames
+                    .iter()
+                    .flat_map(|f| f.state.iter().copied())
+                    .collect(),
+                self.spec.state_dim(),
+            )?,
+            fsl(
+                ep.frames
+                    .iter()
+                    .flat_map(|f| f.action.iter().copied())
+                    .collect(),
+                self.spec.action_dim(),
+            )?,
         ];
         for c in 0..self.spec.cameras.len() {
             let bytes = BinaryArray::from_iter_values(ep.png.iter().map(|p| p[c].as_slice()));
@@ -230,20 +300,42 @@ impl DatasetWriter {
                 DataType::Struct(f) => f,
                 _ => Fields::empty(),
             };
-            let s = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None).map_err(DataError::arrow(&where_))?;
+            let s = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None)
+                .map_err(DataError::arrow(&where_))?;
             cols.push(Arc::new(s));
         }
-        cols.push(Arc::new(Float32Array::from_iter_values((0..n).map(|t| t as f32 / fps))));
-        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|t| t as i64))));
-        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|_| ep_index as i64))));
-        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|t| (start + t) as i64))));
-        cols.push(Arc::new(Int64Array::from_iter_values((0..n).map(|_| task_index as i64))));
-        cols.push(Arc::new(Float32Array::from_iter_values(ep.frames.iter().map(|f| f.reward))));
-        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.done).collect::<Vec<_>>())));
-        cols.push(Arc::new(Int64Array::from_iter_values(ep.frames.iter().map(|f| f.stage as i64))));
-        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.is_error).collect::<Vec<_>>())));
-        cols.push(Arc::new(BooleanArray::from(ep.frames.iter().map(|f| f.intervention).collect::<Vec<_>>())));
-        let batch = RecordBatch::try_new(self.schema.clone(), cols).map_err(DataError::arrow(&where_))?;
+        cols.push(Arc::new(Float32Array::from_iter_values(
+            (0..n).map(|t| t as f32 / fps),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            (0..n).map(|t| t as i64),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            (0..n).map(|_| ep_index as i64),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            (0..n).map(|t| (start + t) as i64),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            (0..n).map(|_| task_index as i64),
+        )));
+        cols.push(Arc::new(Float32Array::from_iter_values(
+            ep.frames.iter().map(|f| f.reward),
+        )));
+        cols.push(Arc::new(BooleanArray::from(
+            ep.frames.iter().map(|f| f.done).collect::<Vec<_>>(),
+        )));
+        cols.push(Arc::new(Int64Array::from_iter_values(
+            ep.frames.iter().map(|f| f.stage as i64),
+        )));
+        cols.push(Arc::new(BooleanArray::from(
+            ep.frames.iter().map(|f| f.is_error).collect::<Vec<_>>(),
+        )));
+        cols.push(Arc::new(BooleanArray::from(
+            ep.frames.iter().map(|f| f.intervention).collect::<Vec<_>>(),
+        )));
+        let batch =
+            RecordBatch::try_new(self.schema.clone(), cols).map_err(DataError::arrow(&where_))?;
         if let Some((w, path)) = self.writer.as_mut() {
             w.write(&batch).map_err(DataError::pq(path.as_path()))?;
             w.flush().map_err(DataError::pq(path.as_path()))?; // one row group per episode
@@ -259,7 +351,9 @@ impl DatasetWriter {
         }
         for (t, f) in ep.frames.iter().enumerate() {
             let s = &mut self.scalars;
-            s.entry("timestamp").or_default().push(t as f64 / fps as f64);
+            s.entry("timestamp")
+                .or_default()
+                .push(t as f64 / fps as f64);
             s.entry("frame_index").or_default().push(t as f64);
             s.entry("episode_index").or_default().push(ep_index as f64);
             s.entry("index").or_default().push((start + t) as f64);
@@ -267,8 +361,12 @@ impl DatasetWriter {
             s.entry("next.reward").or_default().push(f.reward as f64);
             s.entry("next.done").or_default().push(f.done as u8 as f64);
             s.entry("subgoal_index").or_default().push(f.stage as f64);
-            s.entry("is_error").or_default().push(f.is_error as u8 as f64);
-            s.entry("human_intervention").or_default().push(f.intervention as u8 as f64);
+            s.entry("is_error")
+                .or_default()
+                .push(f.is_error as u8 as f64);
+            s.entry("human_intervention")
+                .or_default()
+                .push(f.intervention as u8 as f64);
         }
         for (c, h) in ep.hist.iter().enumerate() {
             if let Some(acc) = self.hist.get_mut(c) {
@@ -279,7 +377,8 @@ impl DatasetWriter {
                 }
             }
         }
-        self.episodes.push((ep.meta.clone(), self.file_index, start, start + n));
+        self.episodes
+            .push((ep.meta.clone(), self.file_index, start, start + n));
         self.frames += n;
         Ok(())
     }
@@ -294,8 +393,14 @@ impl DatasetWriter {
     fn info(&self) -> Info {
         let mut features = serde_json::Map::new();
         let s = &self.spec;
-        features.insert("observation.state".into(), json!({"dtype": "float32", "shape": [s.state_dim()], "names": s.state_names}));
-        features.insert("action".into(), json!({"dtype": "float32", "shape": [s.action_dim()], "names": s.action_names}));
+        features.insert(
+            "observation.state".into(),
+            json!({"dtype": "float32", "shape": [s.state_dim()], "names": s.state_names}),
+        );
+        features.insert(
+            "action".into(),
+            json!({"dtype": "float32", "shape": [s.action_dim()], "names": s.action_names}),
+        );
         for cam in &s.cameras {
             features.insert(
                 format!("observation.images.{cam}"),
@@ -341,7 +446,10 @@ impl DatasetWriter {
     pub fn finish(mut self) -> Result<WriteSummary, DataError> {
         self.close_file()?;
         let meta = self.tmp.join("meta");
-        write_json(&meta.join("info.json"), &serde_json::to_value(self.info()).unwrap_or_default())?;
+        write_json(
+            &meta.join("info.json"),
+            &serde_json::to_value(self.info()).unwrap_or_default(),
+        )?;
         self.write_tasks(&meta.join("tasks.parquet"))?;
         self.write_episodes()?;
         self.write_stats(&meta.join("stats.json"))?;
@@ -358,7 +466,11 @@ impl DatasetWriter {
         } else {
             std::fs::rename(&self.tmp, &self.root).map_err(DataError::io(&self.root))?;
         }
-        Ok(WriteSummary { root: self.root.clone(), episodes: self.episodes.len(), frames: self.frames })
+        Ok(WriteSummary {
+            root: self.root.clone(),
+            episodes: self.episodes.len(),
+            frames: self.frames,
+        })
     }
 
     fn write_tasks(&self, path: &Path) -> Result<(), DataError> {
@@ -377,13 +489,18 @@ impl DatasetWriter {
         let mut md = HashMap::new();
         md.insert("pandas".to_string(), pandas.to_string());
         let schema = Arc::new(Schema::new_with_metadata(
-            vec![Field::new("task_index", DataType::Int64, true), Field::new("__index_level_0__", DataType::Utf8, true)],
+            vec![
+                Field::new("task_index", DataType::Int64, true),
+                Field::new("__index_level_0__", DataType::Utf8, true),
+            ],
             md,
         ));
         let batch = RecordBatch::try_new(
             schema.clone(),
             vec![
-                Arc::new(Int64Array::from_iter_values((0..self.tasks.len()).map(|i| i as i64))),
+                Arc::new(Int64Array::from_iter_values(
+                    (0..self.tasks.len()).map(|i| i as i64),
+                )),
                 Arc::new(StringArray::from_iter_values(self.tasks.iter())),
             ],
         )
@@ -397,7 +514,7 @@ impl DatasetWriter {
             std::fs::create_dir_all(p).map_err(DataError::io(p))?;
         }
         let eps = &self.episodes;
-        let i64col = |f: &dyn Fn(&(EpisodeMeta, usize, usize, usize)) -> i64| -> ArrayRef {
+        let i64col = |f: &dyn Fn(&Written) -> i64| -> ArrayRef {
             Arc::new(Int64Array::from_iter_values(eps.iter().map(f)))
         };
         let strlist = |f: &dyn Fn(&EpisodeMeta) -> Vec<String>| -> ArrayRef {
@@ -445,36 +562,72 @@ impl DatasetWriter {
         ];
         // valuerl's ground truth, namespaced.
         let opt_str = |f: &dyn Fn(&EpisodeMeta) -> Option<String>| -> ArrayRef {
-            Arc::new(StringArray::from(eps.iter().map(|e| f(&e.0)).collect::<Vec<_>>()))
+            Arc::new(StringArray::from(
+                eps.iter().map(|e| f(&e.0)).collect::<Vec<_>>(),
+            ))
         };
         fields.push(Field::new("valuerl/task", DataType::Utf8, true));
         cols.push(opt_str(&|m| Some(m.task.clone())));
         fields.push(Field::new("valuerl/operator", DataType::Utf8, true));
         cols.push(opt_str(&|m| m.operator.clone()));
         fields.push(Field::new("valuerl/success", DataType::Boolean, true));
-        cols.push(Arc::new(BooleanArray::from(eps.iter().map(|e| e.0.success).collect::<Vec<_>>())));
+        cols.push(Arc::new(BooleanArray::from(
+            eps.iter().map(|e| e.0.success).collect::<Vec<_>>(),
+        )));
         fields.push(Field::new("valuerl/success_frame", DataType::Int64, true));
-        cols.push(Arc::new(Int64Array::from(eps.iter().map(|e| e.0.success_frame.map(|f| f as i64)).collect::<Vec<_>>())));
-        fields.push(Field::new("valuerl/intervention_frames", DataType::Int64, true));
+        cols.push(Arc::new(Int64Array::from(
+            eps.iter()
+                .map(|e| e.0.success_frame.map(|f| f as i64))
+                .collect::<Vec<_>>(),
+        )));
+        fields.push(Field::new(
+            "valuerl/intervention_frames",
+            DataType::Int64,
+            true,
+        ));
         cols.push(i64col(&|e| e.0.intervention_frames as i64));
-        fields.push(Field::new("valuerl/subgoal_boundaries", ls(DataType::Int64), true));
-        cols.push(intlist(&|m| m.subgoal_boundaries.iter().map(|&b| b as i64).collect()));
+        fields.push(Field::new(
+            "valuerl/subgoal_boundaries",
+            ls(DataType::Int64),
+            true,
+        ));
+        cols.push(intlist(&|m| {
+            m.subgoal_boundaries.iter().map(|&b| b as i64).collect()
+        }));
         fields.push(Field::new("valuerl/stage_names", ls(DataType::Utf8), true));
         cols.push(strlist(&|m| m.stage_names.clone()));
-        fields.push(Field::new("valuerl/error_starts", ls(DataType::Int64), true));
-        cols.push(intlist(&|m| m.error_segments.iter().map(|s| s.start as i64).collect()));
+        fields.push(Field::new(
+            "valuerl/error_starts",
+            ls(DataType::Int64),
+            true,
+        ));
+        cols.push(intlist(&|m| {
+            m.error_segments.iter().map(|s| s.start as i64).collect()
+        }));
         fields.push(Field::new("valuerl/error_ends", ls(DataType::Int64), true));
-        cols.push(intlist(&|m| m.error_segments.iter().map(|s| s.end as i64).collect()));
+        cols.push(intlist(&|m| {
+            m.error_segments.iter().map(|s| s.end as i64).collect()
+        }));
         fields.push(Field::new("valuerl/error_kinds", ls(DataType::Utf8), true));
-        cols.push(strlist(&|m| m.error_segments.iter().map(|s| s.kind.clone()).collect()));
+        cols.push(strlist(&|m| {
+            m.error_segments.iter().map(|s| s.kind.clone()).collect()
+        }));
         for (name, get) in [
-            ("valuerl/seed_layout", (|s: &valuerl_core::EpisodeSeeds| s.layout) as fn(&valuerl_core::EpisodeSeeds) -> u64),
+            (
+                "valuerl/seed_layout",
+                (|s: &valuerl_core::EpisodeSeeds| s.layout)
+                    as fn(&valuerl_core::EpisodeSeeds) -> u64,
+            ),
             ("valuerl/seed_operator", |s| s.operator),
             ("valuerl/seed_intervener", |s| s.intervener),
             ("valuerl/seed_profile", |s| s.profile),
         ] {
             fields.push(Field::new(name, DataType::UInt64, true));
-            cols.push(Arc::new(UInt64Array::from(eps.iter().map(|e| e.0.seeds.as_ref().map(get)).collect::<Vec<_>>())));
+            cols.push(Arc::new(UInt64Array::from(
+                eps.iter()
+                    .map(|e| e.0.seeds.as_ref().map(get))
+                    .collect::<Vec<_>>(),
+            )));
         }
         let schema = Arc::new(Schema::new(fields));
         let batch = RecordBatch::try_new(schema.clone(), cols).map_err(DataError::arrow(&path))?;
@@ -484,22 +637,32 @@ impl DatasetWriter {
     fn write_stats(&self, path: &Path) -> Result<(), DataError> {
         let mut out = serde_json::Map::new();
         let to = |s: FeatureStats| serde_json::to_value(s).unwrap_or_default();
-        out.insert("observation.state".into(), to(FeatureStats::from_columns(&self.state_cols)));
-        out.insert("action".into(), to(FeatureStats::from_columns(&self.action_cols)));
+        out.insert(
+            "observation.state".into(),
+            to(FeatureStats::from_columns(&self.state_cols)),
+        );
+        out.insert(
+            "action".into(),
+            to(FeatureStats::from_columns(&self.action_cols)),
+        );
         for (c, cam) in self.spec.cameras.iter().enumerate() {
             let s = FeatureStats::from_histograms(&self.hist[c]);
-            // Image statistics have shape (3, 1, 1).
+            // Image statistics have shape (3, 1, 1); like lerobot, count is the number of
+            // images (frames), not of pixels.
             let nest = |v: &Vec<f64>| json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>());
             out.insert(
                 format!("observation.images.{cam}"),
-                json!({"min": nest(&s.min), "max": nest(&s.max), "mean": nest(&s.mean), "std": nest(&s.std), "count": s.count,
+                json!({"min": nest(&s.min), "max": nest(&s.max), "mean": nest(&s.mean), "std": nest(&s.std), "count": [self.frames],
                        "q01": nest(&s.q01), "q10": nest(&s.q10), "q50": nest(&s.q50), "q90": nest(&s.q90), "q99": nest(&s.q99)}),
             );
         }
         let mut keys: Vec<_> = self.scalars.keys().copied().collect();
         keys.sort();
         for k in keys {
-            out.insert(k.into(), to(FeatureStats::from_columns(&[self.scalars[k].clone()])));
+            out.insert(
+                k.into(),
+                to(FeatureStats::from_columns(&[self.scalars[k].clone()])),
+            );
         }
         write_json(path, &serde_json::Value::Object(out))
     }
@@ -515,7 +678,10 @@ fn write_parquet(path: &Path, schema: Arc<Schema>, batch: &RecordBatch) -> Resul
 
 /// Write JSON atomically (temp file + rename).
 pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), DataError> {
-    let text = serde_json::to_string_pretty(v).map_err(|e| DataError::Json { path: path.to_path_buf(), message: e.to_string() })?;
+    let text = serde_json::to_string_pretty(v).map_err(|e| DataError::Json {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, text).map_err(DataError::io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(DataError::io(path))

@@ -23,7 +23,10 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use valuerl_core::rng::stream_rng;
-use valuerl_core::{ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, OperatorProfile, StepInfo, StepResult};
+use valuerl_core::{
+    ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, OperatorProfile, StepInfo,
+    StepResult,
+};
 
 /// Block edge length (mm).
 pub const BLOCK_MM: f32 = 30.0;
@@ -70,7 +73,15 @@ pub struct BlockConfig {
 
 impl Default for BlockConfig {
     fn default() -> Self {
-        BlockConfig { min_stacks: 2, max_stacks: 4, image_size: 64, render: true, fps: 10, max_steps: 1500, tumble_rate: 0.5 }
+        BlockConfig {
+            min_stacks: 2,
+            max_stacks: 4,
+            image_size: 64,
+            render: true,
+            fps: 10,
+            max_steps: 1500,
+            tumble_rate: 0.5,
+        }
     }
 }
 
@@ -180,12 +191,17 @@ impl BlockWorld {
     pub fn placed(&self, block: usize) -> bool {
         let (g, _) = self.group_of(block);
         let grp = &self.groups[g];
-        grp.blocks.len() == 1 && self.holders(g).is_empty() && self.on_plate(grp.base) == Some(self.colors[block])
+        grp.blocks.len() == 1
+            && self.holders(g).is_empty()
+            && self.on_plate(grp.base) == Some(self.colors[block])
     }
     /// Colour of the plate under `p`, if any.
     pub fn on_plate(&self, p: V3) -> Option<usize> {
         self.plates.iter().enumerate().find_map(|(c, pl)| {
-            pl.filter(|pl| (p[0] - pl[0]).abs() <= PLATE_HALF[0] && (p[1] - pl[1]).abs() <= PLATE_HALF[1]).map(|_| c)
+            pl.filter(|pl| {
+                (p[0] - pl[0]).abs() <= PLATE_HALF[0] && (p[1] - pl[1]).abs() <= PLATE_HALF[1]
+            })
+            .map(|_| c)
         })
     }
     /// Whether arm `a` can reach `p`.
@@ -238,23 +254,52 @@ impl BlockEnv {
         }
         let spec = EnvSpec {
             task: "block-disassembly".into(),
-            instruction: "Disassemble the blocks and sort them onto the plates of matching colour.".into(),
+            instruction: "Disassemble the blocks and sort them onto the plates of matching colour."
+                .into(),
             robot_type: "valuerl-sim-bimanual".into(),
             fps: cfg.fps,
-            action_names: ["left_dx_mm", "left_dy_mm", "left_dz_mm", "left_gripper", "right_dx_mm", "right_dy_mm", "right_dz_mm", "right_gripper"]
+            action_names: [
+                "left_dx_mm",
+                "left_dy_mm",
+                "left_dz_mm",
+                "left_gripper",
+                "right_dx_mm",
+                "right_dy_mm",
+                "right_dz_mm",
+                "right_gripper",
+            ]
+            .map(String::from)
+            .to_vec(),
+            state_names: [
+                "left_x_mm",
+                "left_y_mm",
+                "left_z_mm",
+                "left_gripper_opening",
+                "right_x_mm",
+                "right_y_mm",
+                "right_z_mm",
+                "right_gripper_opening",
+            ]
+            .map(String::from)
+            .to_vec(),
+            cameras: ["scene", "left_wrist", "right_wrist"]
                 .map(String::from)
                 .to_vec(),
-            state_names: ["left_x_mm", "left_y_mm", "left_z_mm", "left_gripper_opening", "right_x_mm", "right_y_mm", "right_z_mm", "right_gripper_opening"]
-                .map(String::from)
-                .to_vec(),
-            cameras: ["scene", "left_wrist", "right_wrist"].map(String::from).to_vec(),
             image_size: cfg.image_size,
-            stage_names: (0..cfg.max_stacks.max(1) * 3 * 3).map(|k| format!("subgoal {k}")).collect(),
+            stage_names: (0..cfg.max_stacks.max(1) * 3 * 3)
+                .map(|k| format!("subgoal {k}"))
+                .collect(),
             max_steps: cfg.max_steps,
         };
         let mut rng = stream_rng(0);
         let world = Self::layout(&cfg, &mut rng);
-        BlockEnv { cfg, spec, world, rng, raster: Rasterizer::default() }
+        BlockEnv {
+            cfg,
+            spec,
+            world,
+            rng,
+            raster: Rasterizer::default(),
+        }
     }
 
     /// The privileged world state.
@@ -263,10 +308,15 @@ impl BlockEnv {
     }
 
     fn layout(cfg: &BlockConfig, rng: &mut ChaCha8Rng) -> BlockWorld {
-        let n_stacks = rng.gen_range(cfg.min_stacks.max(1)..=cfg.max_stacks.max(cfg.min_stacks.max(1)));
+        let n_stacks =
+            rng.gen_range(cfg.min_stacks.max(1)..=cfg.max_stacks.max(cfg.min_stacks.max(1)));
         let mut homes: Vec<V3> = Vec::new();
         while homes.len() < n_stacks {
-            let p = [rng.gen_range(-45.0..45.0), rng.gen_range(-60.0..170.0), HALF];
+            let p = [
+                rng.gen_range(-45.0..45.0),
+                rng.gen_range(-60.0..170.0),
+                HALF,
+            ];
             if homes.iter().all(|h| dist_xy(*h, p) > 55.0) {
                 homes.push(p);
             }
@@ -285,7 +335,10 @@ impl BlockEnv {
                 s.push(colors.len());
                 colors.push(rng.gen_range(0..COLORS.len()));
             }
-            groups.push(Group { blocks: s.clone(), base: *h });
+            groups.push(Group {
+                blocks: s.clone(),
+                base: *h,
+            });
             stacks.push(s);
         }
         let mut used: Vec<usize> = colors.clone();
@@ -297,7 +350,11 @@ impl BlockEnv {
         for c in used {
             loop {
                 let side = if rng.gen::<bool>() { -1.0 } else { 1.0 };
-                let p = [side * rng.gen_range(120.0..250.0), rng.gen_range(-150.0..170.0), PLATE_HALF[2]];
+                let p = [
+                    side * rng.gen_range(120.0..250.0),
+                    rng.gen_range(-150.0..170.0),
+                    PLATE_HALF[2],
+                ];
                 if placed.iter().all(|q| dist_xy(*q, p) > 85.0) {
                     placed.push(p);
                     plates[c] = Some(p);
@@ -308,14 +365,25 @@ impl BlockEnv {
         let mut plan = Vec::new();
         for s in &stacks {
             for k in (1..s.len()).rev() {
-                plan.push(Sub::Grasp { block: s[k], below: Some(s[k - 1]) });
+                plan.push(Sub::Grasp {
+                    block: s[k],
+                    below: Some(s[k - 1]),
+                });
                 plan.push(Sub::Pull { block: s[k] });
                 plan.push(Sub::Place { block: s[k] });
             }
-            plan.push(Sub::Grasp { block: s[0], below: None });
+            plan.push(Sub::Grasp {
+                block: s[0],
+                below: None,
+            });
             plan.push(Sub::Place { block: s[0] });
         }
-        let arm = |x: f32| Arm { pos: [x, -150.0, 120.0], grip: 1.0, grip_cmd: 1.0, held: None };
+        let arm = |x: f32| Arm {
+            pos: [x, -150.0, 120.0],
+            grip: 1.0,
+            grip_cmd: 1.0,
+            held: None,
+        };
         BlockWorld {
             arms: [arm(-150.0), arm(150.0)],
             colors,
@@ -334,7 +402,11 @@ impl BlockEnv {
     /// The scene as boxes, for rendering.
     pub fn primitives(&self) -> Vec<BoxPrim> {
         let w = &self.world;
-        let mut p = vec![BoxPrim::aabb([0.0, 0.0, -5.0], [320.0, 260.0, 5.0], [150, 140, 125])];
+        let mut p = vec![BoxPrim::aabb(
+            [0.0, 0.0, -5.0],
+            [320.0, 260.0, 5.0],
+            [150, 140, 125],
+        )];
         for (c, pl) in w.plates.iter().enumerate() {
             if let Some(pl) = pl {
                 let col = COLORS[c].1.map(|v| ((v as u16 + 255) / 2) as u8);
@@ -344,14 +416,30 @@ impl BlockEnv {
         for g in &w.groups {
             for (l, &b) in g.blocks.iter().enumerate() {
                 let c = [g.base[0], g.base[1], g.base[2] + l as f32 * BLOCK_MM];
-                p.push(BoxPrim::aabb(c, [HALF - 0.5, HALF - 0.5, HALF - 0.5], COLORS[w.colors[b]].1));
+                p.push(BoxPrim::aabb(
+                    c,
+                    [HALF - 0.5, HALF - 0.5, HALF - 0.5],
+                    COLORS[w.colors[b]].1,
+                ));
             }
         }
         for arm in &w.arms {
             let open = 6.0 + 14.0 * arm.grip;
-            p.push(BoxPrim::aabb([arm.pos[0], arm.pos[1], arm.pos[2] + HALF + 12.0], [24.0, 9.0, 6.0], [200, 200, 205]));
+            p.push(BoxPrim::aabb(
+                [arm.pos[0], arm.pos[1], arm.pos[2] + HALF + 12.0],
+                [24.0, 9.0, 6.0],
+                [200, 200, 205],
+            ));
             for s in [-1.0f32, 1.0] {
-                p.push(BoxPrim::aabb([arm.pos[0] + s * (HALF - 6.0 + open * 0.5), arm.pos[1], arm.pos[2] + 6.0], [1.5, 7.0, 14.0], [170, 170, 180]));
+                p.push(BoxPrim::aabb(
+                    [
+                        arm.pos[0] + s * (HALF - 6.0 + open * 0.5),
+                        arm.pos[1],
+                        arm.pos[2] + 6.0,
+                    ],
+                    [1.5, 7.0, 14.0],
+                    [170, 170, 180],
+                ));
             }
         }
         p
@@ -361,17 +449,35 @@ impl BlockEnv {
     pub fn observe(&mut self) -> Observation {
         let w = &self.world;
         let state = vec![
-            w.arms[0].pos[0], w.arms[0].pos[1], w.arms[0].pos[2], w.arms[0].grip,
-            w.arms[1].pos[0], w.arms[1].pos[1], w.arms[1].pos[2], w.arms[1].grip,
+            w.arms[0].pos[0],
+            w.arms[0].pos[1],
+            w.arms[0].pos[2],
+            w.arms[0].grip,
+            w.arms[1].pos[0],
+            w.arms[1].pos[1],
+            w.arms[1].pos[2],
+            w.arms[1].grip,
         ];
         let mut images = Vec::new();
         if self.cfg.render {
             let prims = self.primitives();
             let (l, r) = (self.world.arms[0].pos, self.world.arms[1].pos);
             let cams = [
-                Camera { eye: [0.0, -480.0, 430.0], target: [0.0, 20.0, 0.0], fov_deg: 58.0 },
-                Camera { eye: [l[0] - 40.0, l[1] - 80.0, l[2] + 90.0], target: [l[0], l[1] + 20.0, l[2] - 30.0], fov_deg: 65.0 },
-                Camera { eye: [r[0] + 40.0, r[1] - 80.0, r[2] + 90.0], target: [r[0], r[1] + 20.0, r[2] - 30.0], fov_deg: 65.0 },
+                Camera {
+                    eye: [0.0, -480.0, 430.0],
+                    target: [0.0, 20.0, 0.0],
+                    fov_deg: 58.0,
+                },
+                Camera {
+                    eye: [l[0] - 40.0, l[1] - 80.0, l[2] + 90.0],
+                    target: [l[0], l[1] + 20.0, l[2] - 30.0],
+                    fov_deg: 65.0,
+                },
+                Camera {
+                    eye: [r[0] + 40.0, r[1] - 80.0, r[2] + 90.0],
+                    target: [r[0], r[1] + 20.0, r[2] - 30.0],
+                    fov_deg: 65.0,
+                },
             ];
             for cam in cams {
                 let mut img = Image::new(self.cfg.image_size, self.cfg.image_size);
@@ -391,7 +497,9 @@ impl BlockEnv {
     }
 
     fn open_error(&mut self, kind: ErrKind, events: &mut Vec<ErrorEvent>) {
-        events.push(ErrorEvent { kind: kind.name().into() });
+        events.push(ErrorEvent {
+            kind: kind.name().into(),
+        });
         if self.world.error.is_none() {
             self.world.error = Some((kind, self.world.stage));
         }
@@ -399,7 +507,11 @@ impl BlockEnv {
 
     fn tumble(&mut self, g: usize) {
         // A tumbling block lands at a random far place on the table.
-        let x = if self.rng.gen::<bool>() { self.rng.gen_range(-230.0..-80.0) } else { self.rng.gen_range(80.0..230.0) };
+        let x = if self.rng.gen::<bool>() {
+            self.rng.gen_range(-230.0..-80.0)
+        } else {
+            self.rng.gen_range(80.0..230.0)
+        };
         let y = self.rng.gen_range(-170.0..190.0);
         let z = self.surface(x, y) + HALF;
         self.world.groups[g].base = [x, y, z];
@@ -414,8 +526,16 @@ impl BlockEnv {
 
     fn move_arm(&mut self, a: usize, d: V3, events: &mut Vec<ErrorEvent>) {
         let w = &self.world;
-        let mut p = [w.arms[a].pos[0] + d[0], (w.arms[a].pos[1] + d[1]).clamp(-200.0, 220.0), (w.arms[a].pos[2] + d[2]).clamp(HALF * 0.5, 300.0)];
-        p[0] = if a == 0 { p[0].clamp(-280.0, REACH_MM) } else { p[0].clamp(-REACH_MM, 280.0) };
+        let mut p = [
+            w.arms[a].pos[0] + d[0],
+            (w.arms[a].pos[1] + d[1]).clamp(-200.0, 220.0),
+            (w.arms[a].pos[2] + d[2]).clamp(HALF * 0.5, 300.0),
+        ];
+        p[0] = if a == 0 {
+            p[0].clamp(-280.0, REACH_MM)
+        } else {
+            p[0].clamp(-REACH_MM, 280.0)
+        };
         let Some(b) = w.arms[a].held else {
             self.world.arms[a].pos = p;
             return;
@@ -429,7 +549,10 @@ impl BlockEnv {
                 let upper: Vec<usize> = self.world.groups[g].blocks.split_off(l);
                 let base = self.world.groups[g].base;
                 let nb = [base[0], base[1], base[2] + l as f32 * BLOCK_MM];
-                self.world.groups.push(Group { blocks: upper, base: nb });
+                self.world.groups.push(Group {
+                    blocks: upper,
+                    base: nb,
+                });
                 let ng = self.world.groups.len() - 1;
                 if d[2] > SAFE_PULL_MM && chance(&mut self.rng, self.cfg.tumble_rate) {
                     self.tumble(ng);
@@ -438,7 +561,8 @@ impl BlockEnv {
                     return;
                 }
                 self.world.groups[ng].base[2] += d[2];
-                self.world.arms[a].pos = [self.world.arms[a].pos[0], self.world.arms[a].pos[1], p[2]];
+                self.world.arms[a].pos =
+                    [self.world.arms[a].pos[0], self.world.arms[a].pos[1], p[2]];
             }
             // Otherwise the other hand holds the group still: this arm cannot move it.
             return;
@@ -446,7 +570,11 @@ impl BlockEnv {
         // Carry the whole group (press fit), not below the surface.
         let old = self.world.arms[a].pos;
         let grp = &self.world.groups[g];
-        let nb = [grp.base[0] + (p[0] - old[0]), grp.base[1] + (p[1] - old[1]), grp.base[2] + (p[2] - old[2])];
+        let nb = [
+            grp.base[0] + (p[0] - old[0]),
+            grp.base[1] + (p[1] - old[1]),
+            grp.base[2] + (p[2] - old[2]),
+        ];
         let floor = self.surface(nb[0], nb[1]) + HALF;
         let lift = (floor - nb[2]).max(0.0);
         self.world.groups[g].base = [nb[0], nb[1], nb[2] + lift];
@@ -546,17 +674,30 @@ impl Env for BlockEnv {
     }
 
     fn step(&mut self, action: &[f32]) -> StepResult {
-        let a = |i: usize| action.get(i).copied().filter(|v| v.is_finite()).unwrap_or(0.0);
+        let a = |i: usize| {
+            action
+                .get(i)
+                .copied()
+                .filter(|v| v.is_finite())
+                .unwrap_or(0.0)
+        };
         let mut events = Vec::new();
         for arm in 0..2 {
             let o = arm * 4;
             let d = [a(o), a(o + 1), a(o + 2)].map(|v| v.clamp(-MAX_STEP_MM, MAX_STEP_MM));
-            self.world.arms[arm].grip_cmd = action.get(o + 3).copied().filter(|v| v.is_finite()).unwrap_or(self.world.arms[arm].grip_cmd).clamp(0.0, 1.0);
+            self.world.arms[arm].grip_cmd = action
+                .get(o + 3)
+                .copied()
+                .filter(|v| v.is_finite())
+                .unwrap_or(self.world.arms[arm].grip_cmd)
+                .clamp(0.0, 1.0);
             self.move_arm(arm, d, &mut events);
             self.grip(arm, &mut events);
         }
         self.world.steps += 1;
-        while self.world.stage < self.world.plan.len() && self.sub_done(self.world.plan[self.world.stage]) {
+        while self.world.stage < self.world.plan.len()
+            && self.sub_done(self.world.plan[self.world.stage])
+        {
             self.world.stage += 1;
         }
         // At most one subgoal per step keeps boundaries strictly increasing.
@@ -578,7 +719,13 @@ impl Env for BlockEnv {
         }
         let truncated = !terminated && self.world.steps >= self.cfg.max_steps;
         let info = self.info(events);
-        StepResult { obs: self.observe(), reward: if terminated { 1.0 } else { 0.0 }, terminated, truncated, info }
+        StepResult {
+            obs: self.observe(),
+            reward: if terminated { 1.0 } else { 0.0 },
+            terminated,
+            truncated,
+            info,
+        }
     }
 
     fn episode_stage_names(&self) -> Vec<String> {
@@ -629,7 +776,15 @@ impl BlockOperator {
         let params = ProfileParams::of(profile);
         let mut rng = stream_rng(0);
         let noise = [Noise::new(params, &mut rng), Noise::new(params, &mut rng)];
-        BlockOperator { params, rng, noise, careless: false, wrong_plate: false, last_error_seen: false, reopen: [false; 2] }
+        BlockOperator {
+            params,
+            rng,
+            noise,
+            careless: false,
+            wrong_plate: false,
+            last_error_seen: false,
+            reopen: [false; 2],
+        }
     }
 
     fn goto(&self, arm: &Arm, t: V3, speed: f32, grip: f32) -> [f32; 4] {
@@ -648,8 +803,16 @@ impl BlockOperator {
         let tol = if self.careless { 9.0 } else { 1.5 };
         if lat > tol {
             let z = if lat > 30.0 { g[2] + 70.0 } else { g[2] + 35.0 };
-            let z = if arm.pos[2] < g[2] + 25.0 && lat > 10.0 { arm.pos[2] + 12.0 } else { z };
-            let sp = if lat < 20.0 { 5.0 } else { self.params.speed_mm };
+            let z = if arm.pos[2] < g[2] + 25.0 && lat > 10.0 {
+                arm.pos[2] + 12.0
+            } else {
+                z
+            };
+            let sp = if lat < 20.0 {
+                5.0
+            } else {
+                self.params.speed_mm
+            };
             return self.goto(arm, [g[0], g[1], z], sp, 1.0);
         }
         if (arm.pos[2] - g[2]).abs() > 1.0 {
@@ -667,13 +830,21 @@ impl BlockOperator {
         }
         let c = w.colors[b];
         let plate = if self.wrong_plate {
-            w.plates.iter().enumerate().find(|(k, p)| *k != c && p.is_some_and(|p| BlockWorld::reaches(a, p))).and_then(|(_, p)| *p)
+            w.plates
+                .iter()
+                .enumerate()
+                .find(|(k, p)| *k != c && p.is_some_and(|p| BlockWorld::reaches(a, p)))
+                .and_then(|(_, p)| *p)
         } else {
             None
         };
         match plate.or(w.plates[c]) {
             Some(p) if BlockWorld::reaches(a, p) => [p[0], p[1], PLATE_TOP + HALF],
-            _ => [HANDOVER[0] + if a == 0 { 20.0 } else { -20.0 }, HANDOVER[1], HALF],
+            _ => [
+                HANDOVER[0] + if a == 0 { 20.0 } else { -20.0 },
+                HANDOVER[1],
+                HALF,
+            ],
         }
     }
 
@@ -697,11 +868,17 @@ impl BlockOperator {
                 continue;
             }
             let plate_side = w.plates[w.colors[b]].map(|p| p[0]).unwrap_or(0.0);
-            let pref = if plate_side < 0.0 && grp.blocks.len() == 1 { 0 } else { 1 };
+            let pref = if plate_side < 0.0 && grp.blocks.len() == 1 {
+                0
+            } else {
+                1
+            };
             let plate = w.plates[w.colors[b]].unwrap_or([0.0; 3]);
             for a in [pref, 1 - pref] {
                 // Only move it if this arm can finish the job or the other arm cannot reach it.
-                let useful = grp.blocks.len() > 1 || BlockWorld::reaches(a, plate) || !BlockWorld::reaches(1 - a, grp.base);
+                let useful = grp.blocks.len() > 1
+                    || BlockWorld::reaches(a, plate)
+                    || !BlockWorld::reaches(1 - a, grp.base);
                 if jobs[a] == Job::Idle && useful && BlockWorld::reaches(a, grp.base) {
                     jobs[a] = Job::Pick(b);
                     break;
@@ -720,7 +897,11 @@ impl BlockOperator {
             }
             if grp.blocks.len() == 1 {
                 let b = grp.blocks[0];
-                let pref = if w.plates[w.colors[b]].map(|p| p[0]).unwrap_or(0.0) < 0.0 { 0 } else { 1 };
+                let pref = if w.plates[w.colors[b]].map(|p| p[0]).unwrap_or(0.0) < 0.0 {
+                    0
+                } else {
+                    1
+                };
                 jobs[pref] = Job::Pick(b);
             } else {
                 let n = grp.blocks.len();
@@ -766,11 +947,19 @@ impl BlockOperator {
                     Job::Hold(h) if h == b => [0.0, 0.0, 0.0, 0.0],
                     Job::Pick(p) if p == b && other && l > 0 => {
                         // Pull apart: lift while the other hand holds.
-                        let pull = if self.careless || self.params.speed_mm > 13.0 { 8.0 } else { 4.0 };
+                        let pull = if self.careless || self.params.speed_mm > 13.0 {
+                            8.0
+                        } else {
+                            4.0
+                        };
                         [0.0, 0.0, pull, 0.0]
                     }
-                    Job::Pick(p) if p == b && !other && l > 0 && !self.careless => [0.0, 0.0, 0.0, 0.0],
-                    Job::Carry(_) | Job::Pick(_) if Some(b) == jobs[a].block() => self.carry(w, a, b),
+                    Job::Pick(p) if p == b && !other && l > 0 && !self.careless => {
+                        [0.0, 0.0, 0.0, 0.0]
+                    }
+                    Job::Carry(_) | Job::Pick(_) if Some(b) == jobs[a].block() => {
+                        self.carry(w, a, b)
+                    }
                     // Holding something that is no longer the job: let go.
                     _ => [0.0, 0.0, 0.0, 1.0],
                 }
@@ -789,7 +978,11 @@ impl BlockOperator {
                     }
                     Job::Carry(_) | Job::Idle => {
                         // Out of the way, above the own side.
-                        let home = if a == 0 { [-150.0, -150.0, 120.0] } else { [150.0, -150.0, 120.0] };
+                        let home = if a == 0 {
+                            [-150.0, -150.0, 120.0]
+                        } else {
+                            [150.0, -150.0, 120.0]
+                        };
                         self.goto(arm, home, self.params.speed_mm, 1.0)
                     }
                 }
@@ -807,10 +1000,26 @@ impl BlockOperator {
         let base = w.groups[g].base;
         let lat = dist_xy(base, dest);
         if lat > 2.0 {
-            let z = if lat > 25.0 { dest[2] + 70.0 } else { dest[2] + 20.0 };
-            let z = if lat > 25.0 && base[2] < dest[2] + 40.0 { base[2] + 12.0 } else { z };
-            let sp = if lat < 25.0 { 5.0 } else { self.params.speed_mm };
-            let t = [arm.pos[0] + (dest[0] - base[0]), arm.pos[1] + (dest[1] - base[1]), arm.pos[2] + (z - base[2])];
+            let z = if lat > 25.0 {
+                dest[2] + 70.0
+            } else {
+                dest[2] + 20.0
+            };
+            let z = if lat > 25.0 && base[2] < dest[2] + 40.0 {
+                base[2] + 12.0
+            } else {
+                z
+            };
+            let sp = if lat < 25.0 {
+                5.0
+            } else {
+                self.params.speed_mm
+            };
+            let t = [
+                arm.pos[0] + (dest[0] - base[0]),
+                arm.pos[1] + (dest[1] - base[1]),
+                arm.pos[2] + (z - base[2]),
+            ];
             self.goto(arm, t, sp, 0.0)
         } else if base[2] > dest[2] + 1.5 {
             let t = [arm.pos[0], arm.pos[1], arm.pos[2] - (base[2] - dest[2])];
@@ -833,7 +1042,10 @@ impl Job {
 impl Agent<BlockEnv> for BlockOperator {
     fn reset(&mut self, seed: u64) {
         self.rng = stream_rng(seed);
-        self.noise = [Noise::new(self.params, &mut self.rng), Noise::new(self.params, &mut self.rng)];
+        self.noise = [
+            Noise::new(self.params, &mut self.rng),
+            Noise::new(self.params, &mut self.rng),
+        ];
         self.careless = false;
         self.wrong_plate = false;
         self.last_error_seen = false;
@@ -843,7 +1055,18 @@ impl Agent<BlockEnv> for BlockOperator {
     fn act(&mut self, env: &BlockEnv, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
         let w = env.world();
         if self.noise[0].paused(&mut self.rng) {
-            return Some(ActionChunk { actions: vec![vec![0.0, 0.0, 0.0, w.arms[0].grip_cmd, 0.0, 0.0, 0.0, w.arms[1].grip_cmd]] });
+            return Some(ActionChunk {
+                actions: vec![vec![
+                    0.0,
+                    0.0,
+                    0.0,
+                    w.arms[0].grip_cmd,
+                    0.0,
+                    0.0,
+                    0.0,
+                    w.arms[1].grip_cmd,
+                ]],
+            });
         }
         for n in self.noise.iter_mut() {
             n.advance(&mut self.rng);
@@ -864,7 +1087,10 @@ mod tests {
 
     #[test]
     fn layout_has_plates_for_every_colour_and_a_full_plan() {
-        let mut env = BlockEnv::new(BlockConfig { render: false, ..Default::default() });
+        let mut env = BlockEnv::new(BlockConfig {
+            render: false,
+            ..Default::default()
+        });
         for seed in 0..50 {
             env.reset(seed);
             let w = env.world();

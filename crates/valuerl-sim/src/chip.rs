@@ -22,7 +22,10 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use valuerl_core::rng::stream_rng;
-use valuerl_core::{ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, OperatorProfile, StepInfo, StepResult};
+use valuerl_core::{
+    ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, OperatorProfile, StepInfo,
+    StepResult,
+};
 
 /// Chip width along x (mm).
 pub const CHIP_W_MM: f32 = 12.0;
@@ -51,8 +54,15 @@ const RIM_Z: f32 = FIXTURE_TOP + 2.0 * PCB_HALF[2] + 2.0 * SOCKET_HALF[2];
 const FLOOR_Z: f32 = RIM_Z - SLOT_DEPTH_MM;
 
 /// Stage names of `chip-insertion`, in order.
-pub const STAGES: [&str; 7] =
-    ["grasp PCB", "adjust PCB pose", "grasp chip", "coarse align", "fine align", "insert", "release"];
+pub const STAGES: [&str; 7] = [
+    "grasp PCB",
+    "adjust PCB pose",
+    "grasp chip",
+    "coarse align",
+    "fine align",
+    "insert",
+    "release",
+];
 
 /// Configuration of the chip-insertion simulation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,7 +116,13 @@ pub enum InsertOutcome {
 /// - else if the tilted cross-section, projected on x, `W cos θ + L sin |θ|`, plus `2|dx|`
 ///   exceeds the slot width `W + c`: [`InsertOutcome::Wedged`] (about 2.3° at zero offset);
 /// - else [`InsertOutcome::Inserted`].
-pub fn insertion_outcome(dx: f32, dy: f32, tilt_deg: f32, yaw_deg: f32, clearance_mm: f32) -> InsertOutcome {
+pub fn insertion_outcome(
+    dx: f32,
+    dy: f32,
+    tilt_deg: f32,
+    yaw_deg: f32,
+    clearance_mm: f32,
+) -> InsertOutcome {
     let gap = clearance_mm / 2.0;
     if dx.abs() > gap || dy.abs() > gap || yaw_deg.abs() > 2.0 {
         return InsertOutcome::JamOnRim;
@@ -130,7 +146,10 @@ enum PcbState {
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum ChipState {
     Loose,
-    Held { off: [f32; 2], tilt_off: f32 },
+    Held {
+        off: [f32; 2],
+        tilt_off: f32,
+    },
     /// Released on the rim (not inserted).
     OnRim,
     /// Released in the slot (inserted).
@@ -214,7 +233,11 @@ impl ChipWorld {
     }
     /// The slot centre at rim height (mm).
     pub fn slot(&self) -> V3 {
-        [FIXTURE[0] + SOCKET_OFFSET[0], FIXTURE[1] + SOCKET_OFFSET[1], RIM_Z]
+        [
+            FIXTURE[0] + SOCKET_OFFSET[0],
+            FIXTURE[1] + SOCKET_OFFSET[1],
+            RIM_Z,
+        ]
     }
     /// Rim height (mm).
     pub fn rim_z(&self) -> f32 {
@@ -275,17 +298,39 @@ impl ChipEnv {
             instruction: "Insert the chip into the slot of the PCB.".into(),
             robot_type: "valuerl-sim-single-arm".into(),
             fps: cfg.fps,
-            action_names: ["dx_mm", "dy_mm", "dz_mm", "dyaw_deg", "dtilt_deg", "gripper"].map(String::from).to_vec(),
-            state_names: ["ee_x_mm", "ee_y_mm", "ee_z_mm", "ee_yaw_deg", "ee_tilt_deg", "gripper_opening"]
-                .map(String::from)
-                .to_vec(),
+            action_names: [
+                "dx_mm",
+                "dy_mm",
+                "dz_mm",
+                "dyaw_deg",
+                "dtilt_deg",
+                "gripper",
+            ]
+            .map(String::from)
+            .to_vec(),
+            state_names: [
+                "ee_x_mm",
+                "ee_y_mm",
+                "ee_z_mm",
+                "ee_yaw_deg",
+                "ee_tilt_deg",
+                "gripper_opening",
+            ]
+            .map(String::from)
+            .to_vec(),
             cameras: ["scene", "wrist", "closeup"].map(String::from).to_vec(),
             image_size: cfg.image_size,
             stage_names: STAGES.map(String::from).to_vec(),
             max_steps: cfg.max_steps,
         };
         let world = Self::layout(&mut stream_rng(0));
-        ChipEnv { cfg, spec, world, rng: stream_rng(0), raster: Rasterizer::default() }
+        ChipEnv {
+            cfg,
+            spec,
+            world,
+            rng: stream_rng(0),
+            raster: Rasterizer::default(),
+        }
     }
 
     /// The privileged world state.
@@ -299,10 +344,22 @@ impl ChipEnv {
     }
 
     fn layout(rng: &mut ChaCha8Rng) -> ChipWorld {
-        let pcb = [rng.gen_range(-200.0..-90.0), rng.gen_range(-110.0..60.0), PCB_HALF[2]];
-        let chip = [rng.gen_range(-40.0..30.0), rng.gen_range(90.0..150.0), CHIP_L_MM / 2.0];
+        let pcb = [
+            rng.gen_range(-200.0..-90.0),
+            rng.gen_range(-110.0..60.0),
+            PCB_HALF[2],
+        ];
+        let chip = [
+            rng.gen_range(-40.0..30.0),
+            rng.gen_range(90.0..150.0),
+            CHIP_L_MM / 2.0,
+        ];
         ChipWorld {
-            ee: [rng.gen_range(-30.0..30.0), rng.gen_range(-120.0..-80.0), 120.0],
+            ee: [
+                rng.gen_range(-30.0..30.0),
+                rng.gen_range(-120.0..-80.0),
+                120.0,
+            ],
             yaw: 0.0,
             tilt: 0.0,
             grip: 1.0,
@@ -332,9 +389,21 @@ impl ChipEnv {
             let prims = self.primitives();
             let ee = self.world.ee;
             let cams = [
-                Camera { eye: [-20.0, -420.0, 360.0], target: [-20.0, 10.0, 10.0], fov_deg: 52.0 },
-                Camera { eye: [ee[0], ee[1] - 70.0, ee[2] + 60.0], target: [ee[0], ee[1], ee[2] - 25.0], fov_deg: 60.0 },
-                Camera { eye: [95.0, -85.0, 75.0], target: [95.0, 0.0, 32.0], fov_deg: 34.0 },
+                Camera {
+                    eye: [-20.0, -420.0, 360.0],
+                    target: [-20.0, 10.0, 10.0],
+                    fov_deg: 52.0,
+                },
+                Camera {
+                    eye: [ee[0], ee[1] - 70.0, ee[2] + 60.0],
+                    target: [ee[0], ee[1], ee[2] - 25.0],
+                    fov_deg: 60.0,
+                },
+                Camera {
+                    eye: [95.0, -85.0, 75.0],
+                    target: [95.0, 0.0, 32.0],
+                    fov_deg: 34.0,
+                },
             ];
             for cam in cams {
                 let mut img = Image::new(self.cfg.image_size, self.cfg.image_size);
@@ -349,19 +418,41 @@ impl ChipEnv {
     pub fn primitives(&self) -> Vec<BoxPrim> {
         let w = &self.world;
         let mut p = Vec::with_capacity(12);
-        p.push(BoxPrim::aabb([0.0, 0.0, -5.0], [300.0, 240.0, 5.0], [150, 140, 125]));
+        p.push(BoxPrim::aabb(
+            [0.0, 0.0, -5.0],
+            [300.0, 240.0, 5.0],
+            [150, 140, 125],
+        ));
         p.push(BoxPrim::aabb(FIXTURE, FIXTURE_HALF, [40, 60, 120]));
-        p.push(BoxPrim { center: w.pcb, half: PCB_HALF, yaw_deg: w.pcb_yaw, tilt_deg: 0.0, color: [30, 130, 60] });
+        p.push(BoxPrim {
+            center: w.pcb,
+            half: PCB_HALF,
+            yaw_deg: w.pcb_yaw,
+            tilt_deg: 0.0,
+            color: [30, 130, 60],
+        });
         if w.pcb_mounted() {
             let s = w.slot();
-            p.push(BoxPrim::aabb([s[0], s[1], RIM_Z - SOCKET_HALF[2]], SOCKET_HALF, [70, 70, 75]));
+            p.push(BoxPrim::aabb(
+                [s[0], s[1], RIM_Z - SOCKET_HALF[2]],
+                SOCKET_HALF,
+                [70, 70, 75],
+            ));
             let open = (CHIP_W_MM + self.cfg.clearance_mm) / 2.0;
-            p.push(BoxPrim::aabb([s[0], s[1], RIM_Z + 0.05], [open, (CHIP_T_MM + self.cfg.clearance_mm) / 2.0, 0.05], [10, 10, 10]));
+            p.push(BoxPrim::aabb(
+                [s[0], s[1], RIM_Z + 0.05],
+                [open, (CHIP_T_MM + self.cfg.clearance_mm) / 2.0, 0.05],
+                [10, 10, 10],
+            ));
         } else {
             // The socket faces the table: only a silk-screen marking shows on the back.
             let c = rot_z([SOCKET_OFFSET[0], SOCKET_OFFSET[1], 0.0], w.pcb_yaw);
             p.push(BoxPrim {
-                center: [w.pcb[0] + c[0], w.pcb[1] + c[1], w.pcb[2] + PCB_HALF[2] + 0.1],
+                center: [
+                    w.pcb[0] + c[0],
+                    w.pcb[1] + c[1],
+                    w.pcb[2] + PCB_HALF[2] + 0.1,
+                ],
                 half: [6.0, 6.0, 0.1],
                 yaw_deg: w.pcb_yaw,
                 tilt_deg: 0.0,
@@ -378,7 +469,13 @@ impl ChipEnv {
         // Gripper: palm and two fingers opening along x of the end-effector frame.
         let open = 4.0 + 14.0 * w.grip;
         let palm = [w.ee[0], w.ee[1], w.ee[2] + 22.0];
-        p.push(BoxPrim { center: palm, half: [22.0, 8.0, 6.0], yaw_deg: w.yaw, tilt_deg: w.tilt, color: [200, 200, 205] });
+        p.push(BoxPrim {
+            center: palm,
+            half: [22.0, 8.0, 6.0],
+            yaw_deg: w.yaw,
+            tilt_deg: w.tilt,
+            color: [200, 200, 205],
+        });
         for s in [-1.0f32, 1.0] {
             let o = rot_z([s * open, 0.0, 0.0], w.yaw);
             p.push(BoxPrim {
@@ -412,13 +509,18 @@ impl ChipEnv {
     }
 
     fn open_error(&mut self, kind: ErrKind, events: &mut Vec<ErrorEvent>) {
-        events.push(ErrorEvent { kind: kind.name().into() });
+        events.push(ErrorEvent {
+            kind: kind.name().into(),
+        });
         let stage = self.world.max_stage;
         self.world.error = Some((kind, stage));
     }
 
     fn drop_chip(&mut self, tumble_mm: f32) {
-        let (dx, dy) = (gauss(&mut self.rng) * tumble_mm, gauss(&mut self.rng) * tumble_mm);
+        let (dx, dy) = (
+            gauss(&mut self.rng) * tumble_mm,
+            gauss(&mut self.rng) * tumble_mm,
+        );
         let x = (self.world.chip[0] + dx).clamp(-240.0, 240.0);
         let y = (self.world.chip[1] + dy).clamp(-190.0, 190.0);
         let z = self.surface_z(x, y);
@@ -428,11 +530,18 @@ impl ChipEnv {
         w.seated = false;
         w.blocked = None;
         let s = w.slot();
-        w.chip_state = if (z - RIM_Z).abs() < 1e-3 && dist_xy(w.chip, s) < 8.0 { ChipState::OnRim } else { ChipState::Loose };
+        w.chip_state = if (z - RIM_Z).abs() < 1e-3 && dist_xy(w.chip, s) < 8.0 {
+            ChipState::OnRim
+        } else {
+            ChipState::Loose
+        };
     }
 
     fn drop_pcb(&mut self, tumble_mm: f32) {
-        let (dx, dy) = (gauss(&mut self.rng) * tumble_mm, gauss(&mut self.rng) * tumble_mm);
+        let (dx, dy) = (
+            gauss(&mut self.rng) * tumble_mm,
+            gauss(&mut self.rng) * tumble_mm,
+        );
         let x = (self.world.pcb[0] + dx).clamp(-230.0, 230.0);
         let y = (self.world.pcb[1] + dy).clamp(-180.0, 180.0);
         let z = self.surface_z(x, y);
@@ -446,7 +555,11 @@ impl ChipEnv {
         let w = &self.world;
         let grasp_pt = [w.chip[0], w.chip[1], w.chip_top() - GRASP_BELOW_TOP_MM];
         let chip_free = !w.chip_held() && w.chip_state != ChipState::Inserted;
-        if chip_free && dist_xy(w.ee, grasp_pt) < 4.0 && (w.ee[2] - grasp_pt[2]).abs() < 5.0 && wrap_deg(w.yaw).abs() < 8.0 {
+        if chip_free
+            && dist_xy(w.ee, grasp_pt) < 4.0
+            && (w.ee[2] - grasp_pt[2]).abs() < 5.0
+            && wrap_deg(w.yaw).abs() < 8.0
+        {
             let off = [w.chip[0] - w.ee[0], w.chip[1] - w.ee[1]];
             let tilt_off = w.chip_tilt - w.tilt + gauss(&mut self.rng) * 0.8;
             let w = &mut self.world;
@@ -468,7 +581,9 @@ impl ChipEnv {
         }
         // Closing on nothing near an object is a missed grasp.
         let near_chip = chip_free && dist_xy(w.ee, grasp_pt) < 30.0 && w.ee[2] < grasp_pt[2] + 25.0;
-        let near_pcb = w.pcb_state == PcbState::Loose && dist_xy(w.ee, pcb_pt) < 40.0 && w.ee[2] < pcb_pt[2] + 25.0;
+        let near_pcb = w.pcb_state == PcbState::Loose
+            && dist_xy(w.ee, pcb_pt) < 40.0
+            && w.ee[2] < pcb_pt[2] + 25.0;
         if (near_chip || near_pcb) && self.world.error.is_none() {
             self.open_error(ErrKind::MissedGrasp, events);
         }
@@ -482,7 +597,9 @@ impl ChipEnv {
                     w.chip_state = ChipState::Inserted;
                     w.seated = false;
                     w.success = true;
-                } else if w.blocked.is_some() || (w.chip_bottom() - RIM_Z).abs() < 0.5 && dist_xy(w.chip, w.slot()) < 8.0 {
+                } else if w.blocked.is_some()
+                    || (w.chip_bottom() - RIM_Z).abs() < 0.5 && dist_xy(w.chip, w.slot()) < 8.0
+                {
                     w.chip_state = ChipState::OnRim;
                     w.blocked = None;
                     w.chip[2] = RIM_Z + CHIP_L_MM / 2.0;
@@ -528,7 +645,11 @@ impl ChipEnv {
             w.yaw = wrap_deg(w.yaw + dyaw);
             w.tilt = (w.tilt + dtilt).clamp(-15.0, 15.0);
         }
-        let mut ee = [(w.ee[0] + dx).clamp(-250.0, 250.0), (w.ee[1] + dy).clamp(-200.0, 200.0), (w.ee[2] + d[2]).clamp(2.0, 250.0)];
+        let mut ee = [
+            (w.ee[0] + dx).clamp(-250.0, 250.0),
+            (w.ee[1] + dy).clamp(-200.0, 200.0),
+            (w.ee[2] + d[2]).clamp(2.0, 250.0),
+        ];
         // Lowest allowed end-effector height given what it holds and what is below.
         let mut block_event = None;
         match w.chip_state {
@@ -590,7 +711,11 @@ impl ChipEnv {
         }
         if let Some(outcome) = block_event {
             self.world.blocked = Some(outcome);
-            let kind = if outcome == InsertOutcome::Wedged { ErrKind::Wedged } else { ErrKind::JamOnRim };
+            let kind = if outcome == InsertOutcome::Wedged {
+                ErrKind::Wedged
+            } else {
+                ErrKind::JamOnRim
+            };
             if self.world.error.is_none() {
                 self.open_error(kind, events);
             }
@@ -607,7 +732,8 @@ impl ChipEnv {
         let c3 = c2 && dist_xy(w.chip, s) < 5.0 && w.chip_bottom() <= RIM_Z + 25.0;
         let c4 = c3
             && (w.chip_seated()
-                || insertion_outcome(w.chip[0] - s[0], w.chip[1] - s[1], w.chip_tilt, w.yaw, cl) == InsertOutcome::Inserted
+                || insertion_outcome(w.chip[0] - s[0], w.chip[1] - s[1], w.chip_tilt, w.yaw, cl)
+                    == InsertOutcome::Inserted
                     && w.chip_bottom() <= RIM_Z + 10.0);
         let c5 = c4 && w.chip_seated();
         [c0, c1, c2, c3, c4, c5].iter().take_while(|&&c| c).count()
@@ -616,13 +742,19 @@ impl ChipEnv {
     fn error_resolved(&self, kind: ErrKind, stage_at_start: usize) -> bool {
         let w = &self.world;
         match kind {
-            ErrKind::MissedGrasp => w.chip_held() || w.pcb_held() || w.pcb_mounted() && stage_at_start < 2,
+            ErrKind::MissedGrasp => {
+                w.chip_held() || w.pcb_held() || w.pcb_mounted() && stage_at_start < 2
+            }
             ErrKind::MisplacedPcb => w.pcb_mounted(),
             ErrKind::JamOnRim | ErrKind::Wedged => {
-                (w.chip_held() && w.blocked.is_none() && w.chip_bottom() > RIM_Z + 3.0) || w.chip_seated()
+                (w.chip_held() && w.blocked.is_none() && w.chip_bottom() > RIM_Z + 3.0)
+                    || w.chip_seated()
             }
             ErrKind::Slip => w.stage >= 5 || !w.chip_held(),
-            ErrKind::Drop => w.chip_held() && (w.pcb_mounted() || w.pcb_held()) || w.pcb_held() && stage_at_start < 2,
+            ErrKind::Drop => {
+                w.chip_held() && (w.pcb_mounted() || w.pcb_held())
+                    || w.pcb_held() && stage_at_start < 2
+            }
         }
     }
 
@@ -643,7 +775,10 @@ fn self_surface(w: &ChipWorld, x: f32, y: f32) -> f32 {
     if (x - FIXTURE[0]).abs() <= FIXTURE_HALF[0] && (y - FIXTURE[1]).abs() <= FIXTURE_HALF[1] {
         z = FIXTURE_TOP;
     }
-    if w.pcb_mounted() && (x - FIXTURE[0]).abs() <= PCB_HALF[0] && (y - FIXTURE[1]).abs() <= PCB_HALF[1] {
+    if w.pcb_mounted()
+        && (x - FIXTURE[0]).abs() <= PCB_HALF[0]
+        && (y - FIXTURE[1]).abs() <= PCB_HALF[1]
+    {
         z = FIXTURE_TOP + 2.0 * PCB_HALF[2];
     }
     z
@@ -670,11 +805,22 @@ impl Env for ChipEnv {
     }
 
     fn step(&mut self, action: &[f32]) -> StepResult {
-        let a = |i: usize| action.get(i).copied().filter(|v| v.is_finite()).unwrap_or(0.0);
+        let a = |i: usize| {
+            action
+                .get(i)
+                .copied()
+                .filter(|v| v.is_finite())
+                .unwrap_or(0.0)
+        };
         let d = [a(0), a(1), a(2)].map(|v| v.clamp(-MAX_STEP_MM, MAX_STEP_MM));
         let dyaw = a(3).clamp(-MAX_YAW_DEG, MAX_YAW_DEG);
         let dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
-        let grip_cmd = action.get(5).copied().filter(|v| v.is_finite()).unwrap_or(self.world.grip_cmd).clamp(0.0, 1.0);
+        let grip_cmd = action
+            .get(5)
+            .copied()
+            .filter(|v| v.is_finite())
+            .unwrap_or(self.world.grip_cmd)
+            .clamp(0.0, 1.0);
         let mut events = Vec::new();
         let before = self.world.ee;
         self.world.grip_cmd = grip_cmd;
@@ -693,7 +839,10 @@ impl Env for ChipEnv {
         if self.world.chip_held() && !self.world.seated {
             if chance(&mut self.rng, self.cfg.slip_rate * (speed - 10.0).max(0.0)) {
                 if let ChipState::Held { off, tilt_off } = self.world.chip_state {
-                    let off = [off[0] + gauss(&mut self.rng) * 0.8, off[1] + gauss(&mut self.rng) * 0.8];
+                    let off = [
+                        off[0] + gauss(&mut self.rng) * 0.8,
+                        off[1] + gauss(&mut self.rng) * 0.8,
+                    ];
                     let tilt_off = tilt_off + gauss(&mut self.rng) * 1.5;
                     self.world.chip_state = ChipState::Held { off, tilt_off };
                     if self.world.error.is_none() {
@@ -705,13 +854,19 @@ impl Env for ChipEnv {
                 self.world.error = None;
                 self.open_error(ErrKind::Drop, &mut events);
             }
-        } else if self.world.pcb_held() && chance(&mut self.rng, self.cfg.drop_rate * (speed - 11.0).max(0.0)) {
+        } else if self.world.pcb_held()
+            && chance(&mut self.rng, self.cfg.drop_rate * (speed - 11.0).max(0.0))
+        {
             self.drop_pcb(30.0);
             self.world.error = None;
             self.open_error(ErrKind::Drop, &mut events);
         }
         self.world.steps += 1;
-        self.world.stage = if self.world.success { STAGES.len() - 1 } else { self.compute_stage() };
+        self.world.stage = if self.world.success {
+            STAGES.len() - 1
+        } else {
+            self.compute_stage()
+        };
         self.world.max_stage = self.world.max_stage.max(self.world.stage);
         if let Some((kind, s0)) = self.world.error {
             if self.error_resolved(kind, s0) {
@@ -765,11 +920,24 @@ impl ChipOperator {
     pub fn with_params(params: ProfileParams) -> Self {
         let mut rng = stream_rng(0);
         let noise = Noise::new(params, &mut rng);
-        ChipOperator { params, rng, noise, attempt: Attempt::Fresh, reopening: false, retreat: 0, last_error_seen: false, failures: 0 }
+        ChipOperator {
+            params,
+            rng,
+            noise,
+            attempt: Attempt::Fresh,
+            reopening: false,
+            retreat: 0,
+            last_error_seen: false,
+            failures: 0,
+        }
     }
 
     fn new_attempt(&mut self, rate: f32) {
-        self.attempt = if chance(&mut self.rng, rate) { Attempt::Careless } else { Attempt::Fresh };
+        self.attempt = if chance(&mut self.rng, rate) {
+            Attempt::Careless
+        } else {
+            Attempt::Fresh
+        };
     }
 
     /// Returns `false` when the operator gives up.
@@ -779,7 +947,15 @@ impl ChipOperator {
         !chance(&mut self.rng, self.params.give_up_rate)
     }
 
-    fn mv(&self, w: &ChipWorld, target: V3, speed: f32, yaw: f32, tilt: f32, grip: f32) -> Vec<f32> {
+    fn mv(
+        &self,
+        w: &ChipWorld,
+        target: V3,
+        speed: f32,
+        yaw: f32,
+        tilt: f32,
+        grip: f32,
+    ) -> Vec<f32> {
         let d = step_towards(w.ee, target, speed);
         let dyaw = wrap_deg(yaw - w.yaw).clamp(-MAX_YAW_DEG, MAX_YAW_DEG);
         let dtilt = (tilt - w.tilt).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
@@ -827,23 +1003,39 @@ impl ChipOperator {
             }
             // Carry to the fixture, turning it to the fixture's yaw.
             let off = w.pcb_offset().unwrap_or([0.0; 3]);
-            let mis = if self.attempt == Attempt::Careless { 7.0 } else { 0.0 };
+            let mis = if self.attempt == Attempt::Careless {
+                7.0
+            } else {
+                0.0
+            };
             let goal_c = [FIXTURE[0] + dr[0] * 3.0, FIXTURE[1] + dr[1] * 3.0];
             let yaw_err = wrap_deg(w.pcb_yaw - mis);
             let target_yaw = w.yaw - yaw_err;
             let tgt_xy = [goal_c[0] - off[0], goal_c[1] - off[1]];
             let xy_err = dist_xy(w.pcb, [goal_c[0], goal_c[1], 0.0]);
             let aligned = xy_err < 1.0 && yaw_err.abs() < 1.0;
-            let z_goal = if aligned { FIXTURE_TOP + PCB_HALF[2] + 1.0 - off[2] } else { 70.0 };
+            let z_goal = if aligned {
+                FIXTURE_TOP + PCB_HALF[2] + 1.0 - off[2]
+            } else {
+                70.0
+            };
             let lifted = w.ee[2] > 60.0 || xy_err < 15.0;
-            let target = if lifted { [tgt_xy[0], tgt_xy[1], z_goal] } else { [w.ee[0], w.ee[1], 70.0] };
+            let target = if lifted {
+                [tgt_xy[0], tgt_xy[1], z_goal]
+            } else {
+                [w.ee[0], w.ee[1], 70.0]
+            };
             let sp = if xy_err < 15.0 { speed.min(4.0) } else { speed };
             let low = w.pcb[2] - PCB_HALF[2] - FIXTURE_TOP < 2.0;
             let grip = if aligned && low { 1.0 } else { 0.0 };
             return Some(self.mv(w, target, sp, target_yaw, 0.0, grip));
         }
         if !w.chip_held() {
-            let g = [w.chip[0] + dr[0] * 2.0, w.chip[1] + dr[1] * 2.0, w.chip_top() - GRASP_BELOW_TOP_MM];
+            let g = [
+                w.chip[0] + dr[0] * 2.0,
+                w.chip[1] + dr[1] * 2.0,
+                w.chip_top() - GRASP_BELOW_TOP_MM,
+            ];
             return Some(self.grasp_motion(w, g, 0.0, 1.5, 2.0));
         }
         // Holding the chip over the mounted PCB.
@@ -851,7 +1043,13 @@ impl ChipOperator {
         let goal = [s[0] + dr[0], s[1] + dr[1]];
         let err = [goal[0] - w.chip[0], goal[1] - w.chip[1]];
         let careless = self.attempt == Attempt::Careless;
-        let tilt_goal = w.tilt - (w.chip_tilt - if careless { self.noise.tilt * 2.0 } else { self.noise.tilt });
+        let tilt_goal = w.tilt
+            - (w.chip_tilt
+                - if careless {
+                    self.noise.tilt * 2.0
+                } else {
+                    self.noise.tilt
+                });
         if w.blocked().is_some() {
             // Jammed or wedged: lift and retry with a fresh look.
             self.retreat = 3;
@@ -863,7 +1061,11 @@ impl ChipOperator {
         let hover = RIM_Z + 12.0 + (CHIP_L_MM - GRASP_BELOW_TOP_MM);
         if lat > 4.0 {
             // Coarse alignment at hover height (lifting first when low).
-            let z = if w.chip_bottom() < RIM_Z + 10.0 { w.ee[2] + 8.0 } else { hover };
+            let z = if w.chip_bottom() < RIM_Z + 10.0 {
+                w.ee[2] + 8.0
+            } else {
+                hover
+            };
             let t = [w.ee[0] + err[0], w.ee[1] + err[1], z];
             return Some(self.mv(w, t, speed, 0.0, tilt_goal, 0.0));
         }
@@ -875,14 +1077,29 @@ impl ChipOperator {
             return Some(self.mv(w, t, (lat * 0.8).clamp(0.2, 3.0), 0.0, tilt_goal, 0.0));
         }
         // Descend, still correcting laterally (blocked by the guides once inside the slot).
-        let dz = if w.chip_bottom() > RIM_Z + 3.0 { 3.0 } else { 2.0 };
-        let down = [w.ee[0] + err[0].clamp(-0.3, 0.3), w.ee[1] + err[1].clamp(-0.3, 0.3), w.ee[2] - dz];
+        let dz = if w.chip_bottom() > RIM_Z + 3.0 {
+            3.0
+        } else {
+            2.0
+        };
+        let down = [
+            w.ee[0] + err[0].clamp(-0.3, 0.3),
+            w.ee[1] + err[1].clamp(-0.3, 0.3),
+            w.ee[2] - dz,
+        ];
         Some(self.mv(w, down, dz + 0.5, 0.0, tilt_goal, 0.0))
     }
 
     /// Approach `g` from above at yaw `yaw`, descend when within `tol_mm` horizontally and
     /// `tol_deg` in yaw, close at the grasp height.
-    fn grasp_motion(&mut self, w: &ChipWorld, g: V3, yaw: f32, tol_mm: f32, tol_deg: f32) -> Vec<f32> {
+    fn grasp_motion(
+        &mut self,
+        w: &ChipWorld,
+        g: V3,
+        yaw: f32,
+        tol_mm: f32,
+        tol_deg: f32,
+    ) -> Vec<f32> {
         let careless = self.attempt == Attempt::Careless;
         let tol = if careless { 12.0 } else { tol_mm };
         let lat = dist_xy(w.ee, g);
@@ -893,8 +1110,16 @@ impl ChipOperator {
         }
         if lat > tol || !yaw_ok {
             let z = (g[2] + 30.0).max(if lat > 40.0 { 70.0 } else { 0.0 });
-            let z = if w.ee[2] < g[2] + 20.0 && lat > tol { w.ee[2] + 10.0 } else { z };
-            let sp = if lat < 20.0 { self.params.speed_mm.min(4.0) } else { self.params.speed_mm };
+            let z = if w.ee[2] < g[2] + 20.0 && lat > tol {
+                w.ee[2] + 10.0
+            } else {
+                z
+            };
+            let sp = if lat < 20.0 {
+                self.params.speed_mm.min(4.0)
+            } else {
+                self.params.speed_mm
+            };
             return self.mv(w, [g[0], g[1], z], sp, yaw, 0.0, 1.0);
         }
         if (w.ee[2] - g[2]).abs() > 1.0 {
@@ -921,11 +1146,17 @@ impl Agent<ChipEnv> for ChipOperator {
     fn act(&mut self, env: &ChipEnv, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
         let w = env.world();
         if self.noise.paused(&mut self.rng) {
-            return Some(ActionChunk { actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, w.grip_cmd]] });
+            return Some(ActionChunk {
+                actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, w.grip_cmd]],
+            });
         }
         self.noise.advance(&mut self.rng);
         let a = self.decide(w)?;
-        if w.pcb_held() && self.attempt == Attempt::Fresh && w.ee[2] > 60.0 && chance(&mut self.rng, self.params.misplace_rate / 20.0) {
+        if w.pcb_held()
+            && self.attempt == Attempt::Fresh
+            && w.ee[2] > 60.0
+            && chance(&mut self.rng, self.params.misplace_rate / 20.0)
+        {
             self.attempt = Attempt::Careless;
         }
         Some(ActionChunk { actions: vec![a] })
@@ -940,19 +1171,43 @@ mod tests {
     fn truth_table_cells() {
         let c = 0.8;
         // Centred and upright: fits.
-        assert_eq!(insertion_outcome(0.0, 0.0, 0.0, 0.0, c), InsertOutcome::Inserted);
+        assert_eq!(
+            insertion_outcome(0.0, 0.0, 0.0, 0.0, c),
+            InsertOutcome::Inserted
+        );
         // 0.3 mm off with 0.4 mm half-gap: fits.
-        assert_eq!(insertion_outcome(0.3, -0.3, 0.0, 0.0, c), InsertOutcome::Inserted);
+        assert_eq!(
+            insertion_outcome(0.3, -0.3, 0.0, 0.0, c),
+            InsertOutcome::Inserted
+        );
         // 0.5 mm off: the edge lands on the rim.
-        assert_eq!(insertion_outcome(0.5, 0.0, 0.0, 0.0, c), InsertOutcome::JamOnRim);
-        assert_eq!(insertion_outcome(0.0, 0.45, 0.0, 0.0, c), InsertOutcome::JamOnRim);
+        assert_eq!(
+            insertion_outcome(0.5, 0.0, 0.0, 0.0, c),
+            InsertOutcome::JamOnRim
+        );
+        assert_eq!(
+            insertion_outcome(0.0, 0.45, 0.0, 0.0, c),
+            InsertOutcome::JamOnRim
+        );
         // 1.5 deg: 12 cos + 20 sin = 11.9959 + 0.5236 = 12.5195 <= 12.8: fits.
-        assert_eq!(insertion_outcome(0.0, 0.0, 1.5, 0.0, c), InsertOutcome::Inserted);
+        assert_eq!(
+            insertion_outcome(0.0, 0.0, 1.5, 0.0, c),
+            InsertOutcome::Inserted
+        );
         // 3 deg: 11.9836 + 1.0467 = 13.030 > 12.8: wedges.
-        assert_eq!(insertion_outcome(0.0, 0.0, -3.0, 0.0, c), InsertOutcome::Wedged);
+        assert_eq!(
+            insertion_outcome(0.0, 0.0, -3.0, 0.0, c),
+            InsertOutcome::Wedged
+        );
         // 1.5 deg with 0.2 mm offset: 12.5195 + 0.4 = 12.92 > 12.8: wedges.
-        assert_eq!(insertion_outcome(0.2, 0.0, 1.5, 0.0, c), InsertOutcome::Wedged);
+        assert_eq!(
+            insertion_outcome(0.2, 0.0, 1.5, 0.0, c),
+            InsertOutcome::Wedged
+        );
         // Yaw error beyond 2 deg jams.
-        assert_eq!(insertion_outcome(0.0, 0.0, 0.0, 2.5, c), InsertOutcome::JamOnRim);
+        assert_eq!(
+            insertion_outcome(0.0, 0.0, 0.0, 2.5, c),
+            InsertOutcome::JamOnRim
+        );
     }
 }

@@ -28,7 +28,12 @@ pub struct InterveneParams {
 
 impl Default for InterveneParams {
     fn default() -> Self {
-        InterveneParams { stuck_steps: 40, reaction_min_steps: 3, reaction_max_steps: 10, react_to_error: 0.9 }
+        InterveneParams {
+            stuck_steps: 40,
+            reaction_min_steps: 3,
+            reaction_max_steps: 10,
+            react_to_error: 0.9,
+        }
     }
 }
 
@@ -112,7 +117,9 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
                 self.last_progress = self.t;
             }
         } else if self.countdown.is_none() {
-            let error_started = info.in_error && !self.was_error && chance(&mut self.rng, self.params.react_to_error);
+            let error_started = info.in_error
+                && !self.was_error
+                && chance(&mut self.rng, self.params.react_to_error);
             let stuck = self.t - self.last_progress > self.params.stuck_steps;
             if error_started || stuck {
                 let lo = self.params.reaction_min_steps;
@@ -135,7 +142,9 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
                 self.acting = true;
                 self.last_len = 1;
                 // The human acts one step at a time.
-                return Some(ActionChunk { actions: chunk.actions.into_iter().take(1).collect() });
+                return Some(ActionChunk {
+                    actions: chunk.actions.into_iter().take(1).collect(),
+                });
             }
             // The human gives up correcting: hand back.
             self.takeover_stage = None;
@@ -144,7 +153,11 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
         self.acting = false;
         let chunk = self.policy.act(env, obs, info)?;
         // Keep chunks short enough that a take-over can happen within the reaction delay.
-        let actions: Vec<Vec<f32>> = chunk.actions.into_iter().take(self.params.reaction_min_steps.max(1)).collect();
+        let actions: Vec<Vec<f32>> = chunk
+            .actions
+            .into_iter()
+            .take(self.params.reaction_min_steps.max(1))
+            .collect();
         self.last_len = actions.len();
         Some(ActionChunk { actions })
     }
@@ -166,37 +179,70 @@ mod tests {
     struct Idle;
     impl Agent<ChipEnv> for Idle {
         fn reset(&mut self, _seed: u64) {}
-        fn act(&mut self, _env: &ChipEnv, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
-            Some(ActionChunk { actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 8] })
+        fn act(
+            &mut self,
+            _env: &ChipEnv,
+            _obs: &Observation,
+            _info: &StepInfo,
+        ) -> Option<ActionChunk> {
+            Some(ActionChunk {
+                actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 8],
+            })
         }
     }
 
     #[test]
     fn intervener_takes_over_a_stuck_policy_and_hands_back() {
         let params = InterveneParams::default();
-        let mut env = ChipEnv::new(ChipConfig { render: false, ..Default::default() });
+        let mut env = ChipEnv::new(ChipConfig {
+            render: false,
+            ..Default::default()
+        });
         let mut agent = Intervener::new(Idle, ChipOperator::new(OperatorProfile::Average), params);
         let seeds = episode_seeds(5, "chip-insertion", 0);
-        let meta = RolloutMeta { episode_index: 0, operator: Some("policy".into()), seeds: valuerl_core::EpisodeSeeds { operator: seeds.intervener, ..seeds } };
+        let meta = RolloutMeta {
+            episode_index: 0,
+            operator: Some("policy".into()),
+            seeds: valuerl_core::EpisodeSeeds {
+                operator: seeds.intervener,
+                ..seeds
+            },
+        };
         let ep = rollout(&mut env, &mut agent, meta);
         ep.validate().unwrap();
         let flags: Vec<bool> = ep.frames.iter().map(|f| f.intervention).collect();
         let first = flags.iter().position(|&f| f).expect("the intervener acted");
         // Nothing happens before the robot has been stuck for stuck_steps plus the reaction delay.
-        assert!(first > params.stuck_steps + params.reaction_min_steps - 1, "first intervention at {first}");
-        assert!(first <= params.stuck_steps + params.reaction_max_steps + 10, "first intervention at {first}");
+        assert!(
+            first > params.stuck_steps + params.reaction_min_steps - 1,
+            "first intervention at {first}"
+        );
+        assert!(
+            first <= params.stuck_steps + params.reaction_max_steps + 10,
+            "first intervention at {first}"
+        );
         // Frames flagged as human carry the human's actions; the others the idle policy's.
         for (t, f) in ep.frames.iter().enumerate() {
             if !f.intervention {
                 assert_eq!(&f.action[..5], &[0.0; 5], "frame {t} is the policy's");
             }
         }
-        assert!(ep.frames.iter().filter(|f| f.intervention).any(|f| f.action[..3].iter().any(|v| *v != 0.0)));
+        assert!(ep
+            .frames
+            .iter()
+            .filter(|f| f.intervention)
+            .any(|f| f.action[..3].iter().any(|v| *v != 0.0)));
         // The human hands back after a subgoal: some policy frame follows an intervention.
         let handed_back = flags.windows(2).any(|w| w[0] && !w[1]);
         assert!(handed_back, "the intervener never handed back");
         // (The idle policy opens the gripper after the hand-back, so progress may be lost again.)
-        assert!(ep.frames.iter().any(|f| f.stage >= 1), "the human made progress");
-        assert_eq!(ep.meta.intervention_frames, flags.iter().filter(|&&f| f).count());
+        assert!(
+            ep.frames.iter().any(|f| f.stage >= 1),
+            "the human made progress"
+        );
+        assert_eq!(
+            ep.meta.intervention_frames,
+            flags.iter().filter(|&&f| f).count()
+        );
     }
 }

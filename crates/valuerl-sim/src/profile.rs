@@ -100,9 +100,18 @@ fn normal(rng: &mut ChaCha8Rng) -> f32 {
 impl Noise {
     /// Noise at its stationary distribution.
     pub fn new(p: ProfileParams, rng: &mut ChaCha8Rng) -> Self {
-        let drift = [normal(rng) * p.drift_mm, normal(rng) * p.drift_mm, normal(rng) * p.drift_mm * 0.5];
+        let drift = [
+            normal(rng) * p.drift_mm,
+            normal(rng) * p.drift_mm,
+            normal(rng) * p.drift_mm * 0.5,
+        ];
         let tilt = normal(rng) * p.tilt_drift_deg;
-        Noise { p, drift, tilt, pause_left: 0 }
+        Noise {
+            p,
+            drift,
+            tilt,
+            pause_left: 0,
+        }
     }
 
     /// Advance the drift one step: `x <- a x + sqrt(1 - a^2) sigma n`, `a = exp(-1/tau)`, which
@@ -111,7 +120,11 @@ impl Noise {
         let a = (-1.0 / self.p.drift_tau_steps.max(1.0)).exp();
         let b = (1.0 - a * a).sqrt();
         for (i, d) in self.drift.iter_mut().enumerate() {
-            let s = if i == 2 { self.p.drift_mm * 0.5 } else { self.p.drift_mm };
+            let s = if i == 2 {
+                self.p.drift_mm * 0.5
+            } else {
+                self.p.drift_mm
+            };
             *d = a * *d + b * s * normal(rng);
         }
         self.tilt = a * self.tilt + b * self.p.tilt_drift_deg * normal(rng);

@@ -25,7 +25,13 @@ pub struct BoxPrim {
 impl BoxPrim {
     /// An axis-aligned box.
     pub fn aabb(center: V3, half: V3, color: [u8; 3]) -> Self {
-        BoxPrim { center, half, yaw_deg: 0.0, tilt_deg: 0.0, color }
+        BoxPrim {
+            center,
+            half,
+            yaw_deg: 0.0,
+            tilt_deg: 0.0,
+            color,
+        }
     }
 }
 
@@ -60,7 +66,11 @@ impl Rasterizer {
         self.depth.clear();
         self.depth.resize(w * h, f32::INFINITY);
         let fwd = normalize(sub(cam.target, cam.eye));
-        let world_up = if fwd[2].abs() > 0.99 { [0.0, 1.0, 0.0] } else { [0.0, 0.0, 1.0] };
+        let world_up = if fwd[2].abs() > 0.99 {
+            [0.0, 1.0, 0.0]
+        } else {
+            [0.0, 0.0, 1.0]
+        };
         let right = normalize(cross(fwd, world_up));
         let up = cross(right, fwd);
         let f = (h as f32 / 2.0) / (cam.fov_deg.to_radians() / 2.0).tan();
@@ -76,16 +86,29 @@ impl Rasterizer {
                     if i & 4 == 0 { -p.half[2] } else { p.half[2] },
                 ];
                 let wv = rot_z(rot_y(local, p.tilt_deg), p.yaw_deg);
-                *wp = [wv[0] + p.center[0], wv[1] + p.center[1], wv[2] + p.center[2]];
+                *wp = [
+                    wv[0] + p.center[0],
+                    wv[1] + p.center[1],
+                    wv[2] + p.center[2],
+                ];
                 let d = sub(*wp, cam.eye);
                 *cp = [dot(d, right), dot(d, up), dot(d, fwd)];
             }
             // Faces as corner quads (counter-clockwise seen from outside).
-            const FACES: [[usize; 4]; 6] =
-                [[0, 2, 6, 4], [1, 5, 7, 3], [0, 4, 5, 1], [2, 3, 7, 6], [0, 1, 3, 2], [4, 6, 7, 5]];
+            const FACES: [[usize; 4]; 6] = [
+                [0, 2, 6, 4],
+                [1, 5, 7, 3],
+                [0, 4, 5, 1],
+                [2, 3, 7, 6],
+                [0, 1, 3, 2],
+                [4, 6, 7, 5],
+            ];
             for face in FACES {
                 let a = world_pts[face[0]];
-                let n = normalize(cross(sub(world_pts[face[1]], a), sub(world_pts[face[2]], a)));
+                let n = normalize(cross(
+                    sub(world_pts[face[1]], a),
+                    sub(world_pts[face[2]], a),
+                ));
                 if dot(n, sub(cam.eye, a)) <= 0.0 {
                     continue; // back face
                 }
@@ -99,7 +122,13 @@ impl Rasterizer {
                 if q.iter().any(|v| v[2] < NEAR_MM) {
                     continue;
                 }
-                let s = q.map(|v| [w as f32 / 2.0 + f * v[0] / v[2], h as f32 / 2.0 - f * v[1] / v[2], v[2]]);
+                let s = q.map(|v| {
+                    [
+                        w as f32 / 2.0 + f * v[0] / v[2],
+                        h as f32 / 2.0 - f * v[1] / v[2],
+                        v[2],
+                    ]
+                });
                 self.triangle(s[0], s[1], s[2], color, w, h, out);
                 self.triangle(s[0], s[2], s[3], color, w, h, out);
             }
@@ -107,7 +136,16 @@ impl Rasterizer {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn triangle(&mut self, a: V3, b: V3, c: V3, color: [u8; 3], w: usize, h: usize, out: &mut Image) {
+    fn triangle(
+        &mut self,
+        a: V3,
+        b: V3,
+        c: V3,
+        color: [u8; 3],
+        w: usize,
+        h: usize,
+        out: &mut Image,
+    ) {
         let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
         if area.abs() < 1e-9 {
             return;
@@ -149,7 +187,11 @@ mod tests {
 
     #[test]
     fn box_in_front_is_drawn_and_occludes() {
-        let cam = Camera { eye: [0.0, -300.0, 200.0], target: [0.0, 0.0, 0.0], fov_deg: 50.0 };
+        let cam = Camera {
+            eye: [0.0, -300.0, 200.0],
+            target: [0.0, 0.0, 0.0],
+            fov_deg: 50.0,
+        };
         let mut r = Rasterizer::default();
         let mut img = Image::new(32, 32);
         let red = BoxPrim::aabb([0.0, 0.0, 20.0], [30.0, 30.0, 20.0], [220, 30, 30]);

@@ -69,7 +69,10 @@ pub struct SimOptions {
 
 impl Default for SimOptions {
     fn default() -> Self {
-        SimOptions { image_size: 64, render: true }
+        SimOptions {
+            image_size: 64,
+            render: true,
+        }
     }
 }
 
@@ -89,7 +92,11 @@ pub struct OperatorMix(pub Vec<(OperatorProfile, f64)>);
 
 impl Default for OperatorMix {
     fn default() -> Self {
-        OperatorMix(vec![(OperatorProfile::Expert, 0.2), (OperatorProfile::Average, 0.5), (OperatorProfile::Novice, 0.3)])
+        OperatorMix(vec![
+            (OperatorProfile::Expert, 0.2),
+            (OperatorProfile::Average, 0.5),
+            (OperatorProfile::Novice, 0.3),
+        ])
     }
 }
 
@@ -98,19 +105,35 @@ impl std::str::FromStr for OperatorMix {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let mut out = Vec::new();
         for part in s.split(',').filter(|p| !p.trim().is_empty()) {
-            let (name, frac) = part.split_once('=').ok_or_else(|| TaskError::Mix(s.into(), format!("{part:?} is not name=fraction")))?;
-            let p: OperatorProfile = name.trim().parse().map_err(|e: String| TaskError::Mix(s.into(), e))?;
-            let f: f64 = frac.trim().parse().map_err(|_| TaskError::Mix(s.into(), format!("{frac:?} is not a number")))?;
+            let (name, frac) = part.split_once('=').ok_or_else(|| {
+                TaskError::Mix(s.into(), format!("{part:?} is not name=fraction"))
+            })?;
+            let p: OperatorProfile = name
+                .trim()
+                .parse()
+                .map_err(|e: String| TaskError::Mix(s.into(), e))?;
+            let f: f64 = frac
+                .trim()
+                .parse()
+                .map_err(|_| TaskError::Mix(s.into(), format!("{frac:?} is not a number")))?;
             if !(f.is_finite() && f >= 0.0) {
-                return Err(TaskError::Mix(s.into(), format!("fraction {f} must be >= 0")));
+                return Err(TaskError::Mix(
+                    s.into(),
+                    format!("fraction {f} must be >= 0"),
+                ));
             }
             out.push((p, f));
         }
         let total: f64 = out.iter().map(|x| x.1).sum();
         if out.is_empty() || total <= 0.0 {
-            return Err(TaskError::Mix(s.into(), "fractions must sum to more than 0".into()));
+            return Err(TaskError::Mix(
+                s.into(),
+                "fractions must sum to more than 0".into(),
+            ));
         }
-        Ok(OperatorMix(out.into_iter().map(|(p, f)| (p, f / total)).collect()))
+        Ok(OperatorMix(
+            out.into_iter().map(|(p, f)| (p, f / total)).collect(),
+        ))
     }
 }
 
@@ -125,7 +148,10 @@ impl OperatorMix {
                 return *p;
             }
         }
-        self.0.last().map(|x| x.0).unwrap_or(OperatorProfile::Expert)
+        self.0
+            .last()
+            .map(|x| x.0)
+            .unwrap_or(OperatorProfile::Expert)
     }
 }
 
@@ -138,22 +164,49 @@ pub fn spec(task: Task, opts: &SimOptions) -> EnvSpec {
 }
 
 fn chip_cfg(o: &SimOptions) -> ChipConfig {
-    ChipConfig { image_size: o.image_size, render: o.render, ..ChipConfig::default() }
+    ChipConfig {
+        image_size: o.image_size,
+        render: o.render,
+        ..ChipConfig::default()
+    }
 }
 
 fn block_cfg(o: &SimOptions) -> BlockConfig {
-    BlockConfig { image_size: o.image_size, render: o.render, ..BlockConfig::default() }
+    BlockConfig {
+        image_size: o.image_size,
+        render: o.render,
+        ..BlockConfig::default()
+    }
 }
 
 /// Record demonstration `index` of `task` in the run seeded `run_seed`: the operator profile
 /// comes from `mix` (or `profile` when given), layout and operator from their own streams.
 /// A pure function of its arguments.
-pub fn demonstration(task: Task, opts: &SimOptions, run_seed: u64, index: usize, mix: &OperatorMix, profile: Option<OperatorProfile>) -> Episode {
+pub fn demonstration(
+    task: Task,
+    opts: &SimOptions,
+    run_seed: u64,
+    index: usize,
+    mix: &OperatorMix,
+    profile: Option<OperatorProfile>,
+) -> Episode {
     let seeds = episode_seeds(run_seed, task.name(), index as u64);
     let profile = profile.unwrap_or_else(|| mix.draw(seeds.profile));
-    let meta = RolloutMeta { episode_index: index, operator: Some(profile.name().to_string()), seeds };
+    let meta = RolloutMeta {
+        episode_index: index,
+        operator: Some(profile.name().to_string()),
+        seeds,
+    };
     match task {
-        Task::ChipInsertion => rollout(&mut ChipEnv::new(chip_cfg(opts)), &mut ChipOperator::new(profile), meta),
-        Task::BlockDisassembly => rollout(&mut BlockEnv::new(block_cfg(opts)), &mut BlockOperator::new(profile), meta),
+        Task::ChipInsertion => rollout(
+            &mut ChipEnv::new(chip_cfg(opts)),
+            &mut ChipOperator::new(profile),
+            meta,
+        ),
+        Task::BlockDisassembly => rollout(
+            &mut BlockEnv::new(block_cfg(opts)),
+            &mut BlockOperator::new(profile),
+            meta,
+        ),
     }
 }

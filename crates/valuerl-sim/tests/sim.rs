@@ -6,7 +6,10 @@ use valuerl_core::OperatorProfile;
 use valuerl_sim::chip::{ChipConfig, ChipEnv, ChipOperator};
 
 fn chip_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
-    let cfg = ChipConfig { render: false, ..ChipConfig::default() };
+    let cfg = ChipConfig {
+        render: false,
+        ..ChipConfig::default()
+    };
     let mut env = ChipEnv::new(cfg);
     let mut op = ChipOperator::new(profile);
     let mut succ = 0;
@@ -14,13 +17,26 @@ fn chip_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
     let mut errs = 0;
     for i in 0..n {
         let seeds = episode_seeds(1, "chip-insertion", i as u64);
-        let ep = rollout(&mut env, &mut op, RolloutMeta { episode_index: i, operator: None, seeds });
+        let ep = rollout(
+            &mut env,
+            &mut op,
+            RolloutMeta {
+                episode_index: i,
+                operator: None,
+                seeds,
+            },
+        );
         ep.validate().unwrap();
         succ += ep.meta.success as usize;
         len += ep.meta.length;
         errs += ep.meta.error_segments.len();
         if std::env::var("VALUERL_DEBUG").is_ok() && !ep.meta.success {
-            eprintln!("ep {i} failed len {} stage {:?} errs {:?}", ep.meta.length, ep.frames.last().map(|f| f.stage), ep.meta.error_segments);
+            eprintln!(
+                "ep {i} failed len {} stage {:?} errs {:?}",
+                ep.meta.length,
+                ep.frames.last().map(|f| f.stage),
+                ep.meta.error_segments
+            );
         }
     }
     (succ, len as f64 / n as f64, errs)
@@ -38,18 +54,34 @@ fn chip_profiles_success_rates() {
 
 fn block_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
     use valuerl_sim::block::{BlockConfig, BlockEnv, BlockOperator};
-    let mut env = BlockEnv::new(BlockConfig { render: false, ..BlockConfig::default() });
+    let mut env = BlockEnv::new(BlockConfig {
+        render: false,
+        ..BlockConfig::default()
+    });
     let mut op = BlockOperator::new(profile);
     let (mut succ, mut len, mut errs) = (0, 0, 0);
     for i in 0..n {
         let seeds = episode_seeds(1, "block-disassembly", i as u64);
-        let ep = rollout(&mut env, &mut op, RolloutMeta { episode_index: i, operator: None, seeds });
+        let ep = rollout(
+            &mut env,
+            &mut op,
+            RolloutMeta {
+                episode_index: i,
+                operator: None,
+                seeds,
+            },
+        );
         ep.validate().unwrap();
         succ += ep.meta.success as usize;
         len += ep.meta.length;
         errs += ep.meta.error_segments.len();
         if std::env::var("VALUERL_DEBUG").is_ok() && !ep.meta.success {
-            eprintln!("block ep {i} failed len {} stage {:?} errs {:?}", ep.meta.length, ep.frames.last().map(|f| f.stage), ep.meta.error_segments);
+            eprintln!(
+                "block ep {i} failed len {} stage {:?} errs {:?}",
+                ep.meta.length,
+                ep.frames.last().map(|f| f.stage),
+                ep.meta.error_segments
+            );
         }
     }
     (succ, len as f64 / n as f64, errs)

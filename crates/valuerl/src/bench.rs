@@ -31,7 +31,9 @@ fn steps_per_s<E: Env>(env: &mut E, steps: usize) -> f64 {
     use rand::Rng;
     let mut rng = stream_rng(7);
     let dim = env.spec().action_dim();
-    let actions: Vec<Vec<f32>> = (0..1024).map(|_| (0..dim).map(|_| rng.gen_range(-5.0..5.0)).collect()).collect();
+    let actions: Vec<Vec<f32>> = (0..1024)
+        .map(|_| (0..dim).map(|_| rng.gen_range(-5.0..5.0)).collect())
+        .collect();
     env.reset(1);
     let t0 = Instant::now();
     let mut seed = 1;
@@ -48,28 +50,65 @@ fn steps_per_s<E: Env>(env: &mut E, steps: usize) -> f64 {
 pub fn run(a: BenchArgs) -> Result<()> {
     let mut rows: Vec<(String, f64, &str)> = Vec::new();
     let size = a.image_size;
-    let mut chip = ChipEnv::new(ChipConfig { render: false, image_size: size, ..Default::default() });
-    rows.push(("chip-insertion simulation (no render)".into(), steps_per_s(&mut chip, a.steps), "steps/s"));
-    let mut block = BlockEnv::new(BlockConfig { render: false, image_size: size, ..Default::default() });
-    rows.push(("block-disassembly simulation (no render)".into(), steps_per_s(&mut block, a.steps), "steps/s"));
-    let mut chip = ChipEnv::new(ChipConfig { render: true, image_size: size, ..Default::default() });
+    let mut chip = ChipEnv::new(ChipConfig {
+        render: false,
+        image_size: size,
+        ..Default::default()
+    });
+    rows.push((
+        "chip-insertion simulation (no render)".into(),
+        steps_per_s(&mut chip, a.steps),
+        "steps/s",
+    ));
+    let mut block = BlockEnv::new(BlockConfig {
+        render: false,
+        image_size: size,
+        ..Default::default()
+    });
+    rows.push((
+        "block-disassembly simulation (no render)".into(),
+        steps_per_s(&mut block, a.steps),
+        "steps/s",
+    ));
+    let mut chip = ChipEnv::new(ChipConfig {
+        render: true,
+        image_size: size,
+        ..Default::default()
+    });
     chip.reset(3);
     let t0 = Instant::now();
     for _ in 0..a.renders {
         std::hint::black_box(chip.observe());
     }
-    rows.push((format!("chip-insertion three-view {size}px render"), a.renders as f64 / t0.elapsed().as_secs_f64(), "obs/s"));
-    let mut block = BlockEnv::new(BlockConfig { render: true, image_size: size, ..Default::default() });
+    rows.push((
+        format!("chip-insertion three-view {size}px render"),
+        a.renders as f64 / t0.elapsed().as_secs_f64(),
+        "obs/s",
+    ));
+    let mut block = BlockEnv::new(BlockConfig {
+        render: true,
+        image_size: size,
+        ..Default::default()
+    });
     block.reset(3);
     let t0 = Instant::now();
     for _ in 0..a.renders {
         std::hint::black_box(block.observe());
     }
-    rows.push((format!("block-disassembly three-view {size}px render"), a.renders as f64 / t0.elapsed().as_secs_f64(), "obs/s"));
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    rows.push((
+        format!("block-disassembly three-view {size}px render"),
+        a.renders as f64 / t0.elapsed().as_secs_f64(),
+        "obs/s",
+    ));
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     for task in ["chip-insertion", "block-disassembly"] {
         for threads in [1, cores] {
-            let dir = std::env::temp_dir().join(format!("valuerl-bench-{}-{task}-{threads}", std::process::id()));
+            let dir = std::env::temp_dir().join(format!(
+                "valuerl-bench-{}-{task}-{threads}",
+                std::process::id()
+            ));
             let args = crate::dataset::GenerateArgs {
                 task: task.into(),
                 episodes: Some(a.episodes),
@@ -86,11 +125,18 @@ pub fn run(a: BenchArgs) -> Result<()> {
             let secs = t0.elapsed().as_secs_f64();
             let frames = valuerl_data::Dataset::open(&root)?.total_frames();
             let _ = std::fs::remove_dir_all(&root);
-            rows.push((format!("{task} dataset generation, {threads} thread(s)"), frames as f64 / secs, "frames/s"));
+            rows.push((
+                format!("{task} dataset generation, {threads} thread(s)"),
+                frames as f64 / secs,
+                "frames/s",
+            ));
         }
     }
     if a.json {
-        let v: Vec<_> = rows.iter().map(|(n, x, u)| serde_json::json!({"name": n, "value": x, "unit": u})).collect();
+        let v: Vec<_> = rows
+            .iter()
+            .map(|(n, x, u)| serde_json::json!({"name": n, "value": x, "unit": u}))
+            .collect();
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for (n, x, u) in &rows {

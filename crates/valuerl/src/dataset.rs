@@ -99,7 +99,10 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
 pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
     let task: Task = a.task.parse()?;
     let mix: OperatorMix = a.mix.parse()?;
-    let opts = SimOptions { image_size: a.image_size, render: true };
+    let opts = SimOptions {
+        image_size: a.image_size,
+        render: true,
+    };
     opts.validate()?;
     let spec = valuerl_sim::task::spec(task, &opts);
     let target_frames = a.hours.map(|h| {
@@ -115,7 +118,13 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
         (None, Some(_)) => None,
         (None, None) => Some(50),
     };
-    let threads = if a.threads == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { a.threads };
+    let threads = if a.threads == 0 {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    } else {
+        a.threads
+    };
     let mut writer = DatasetWriter::create(&a.out, &spec, a.overwrite)?;
     let bar = if progress {
         let (len, unit) = match (n_episodes, target_frames) {
@@ -125,8 +134,11 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
         };
         let b = ProgressBar::new(len);
         b.set_style(
-            ProgressStyle::with_template(&format!("{{spinner}} {} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, ETA {{eta}})", task.name()))
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            ProgressStyle::with_template(&format!(
+                "{{spinner}} {} [{{bar:30}}] {{pos}}/{{len}} {unit} ({{per_sec}}, ETA {{eta}})",
+                task.name()
+            ))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         b
     } else {
@@ -160,7 +172,9 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
         for ep in encoded {
             let ep = ep?;
             frames += ep.frames.len();
-            writer.append(&ep).with_context(|| format!("writing episode {}", ep.meta.episode_index))?;
+            writer
+                .append(&ep)
+                .with_context(|| format!("writing episode {}", ep.meta.episode_index))?;
             next += 1;
             if !by_episodes {
                 bar.set_position(frames as u64);
@@ -211,7 +225,9 @@ fn summary(ds: &Dataset) -> Summary {
     let mut per: BTreeMap<String, ProfileSummary> = BTreeMap::new();
     let mut kinds = BTreeMap::new();
     for e in &ds.episodes {
-        let p = per.entry(e.operator.clone().unwrap_or_else(|| "unknown".into())).or_default();
+        let p = per
+            .entry(e.operator.clone().unwrap_or_else(|| "unknown".into()))
+            .or_default();
         p.episodes += 1;
         p.frames += e.length;
         p.successes += e.success as usize;
@@ -245,7 +261,10 @@ fn summary(ds: &Dataset) -> Summary {
 fn summary_table(ds: &Dataset) -> String {
     let s = summary(ds);
     let mut out = String::new();
-    out += &format!("dataset      {} (LeRobot {}, {} fps)\n", s.root, s.codebase_version, s.fps);
+    out += &format!(
+        "dataset      {} (LeRobot {}, {} fps)\n",
+        s.root, s.codebase_version, s.fps
+    );
     for t in &s.tasks {
         out += &format!("task         {t}\n");
     }
@@ -257,7 +276,10 @@ fn summary_table(ds: &Dataset) -> String {
         100.0 * s.success_rate,
         s.mean_length_frames
     );
-    out += &format!("{:<10} {:>8} {:>9} {:>9} {:>12} {:>13}\n", "profile", "episodes", "frames", "success", "errors/ep", "intervened");
+    out += &format!(
+        "{:<10} {:>8} {:>9} {:>9} {:>12} {:>13}\n",
+        "profile", "episodes", "frames", "success", "errors/ep", "intervened"
+    );
     for (name, p) in &s.per_profile {
         out += &format!(
             "{:<10} {:>8} {:>9} {:>8.1}% {:>12.2} {:>13}\n",
@@ -270,7 +292,11 @@ fn summary_table(ds: &Dataset) -> String {
         );
     }
     if !s.error_kinds.is_empty() {
-        let kinds: Vec<String> = s.error_kinds.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let kinds: Vec<String> = s
+            .error_kinds
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
         out += &format!("errors       {}\n", kinds.join(", "));
     }
     out
@@ -283,7 +309,11 @@ fn render(a: &RenderArgs) -> Result<()> {
     if n == 0 {
         bail!("episode {} has no frames", a.episode);
     }
-    let every = if a.every == 0 { n.div_ceil(24).max(1) } else { a.every };
+    let every = if a.every == 0 {
+        n.div_ceil(24).max(1)
+    } else {
+        a.every
+    };
     let names = &ep.meta.stage_names;
     let mut tiles = Vec::new();
     let mut idx: Vec<usize> = (0..n).step_by(every).collect();
@@ -292,10 +322,22 @@ fn render(a: &RenderArgs) -> Result<()> {
     }
     for t in idx {
         let f = &ep.frames[t];
-        let stage = names.get(f.stage).cloned().unwrap_or_else(|| format!("stage {}", f.stage));
-        let mut caption = vec![format!("t={t} ({:.1}s)", t as f64 / ds.info.fps.max(1) as f64), stage];
+        let stage = names
+            .get(f.stage)
+            .cloned()
+            .unwrap_or_else(|| format!("stage {}", f.stage));
+        let mut caption = vec![
+            format!("t={t} ({:.1}s)", t as f64 / ds.info.fps.max(1) as f64),
+            stage,
+        ];
         if f.is_error {
-            let kind = ep.meta.error_segments.iter().find(|s| s.start <= t && t < s.end).map(|s| s.kind.clone()).unwrap_or_default();
+            let kind = ep
+                .meta
+                .error_segments
+                .iter()
+                .find(|s| s.start <= t && t < s.end)
+                .map(|s| s.kind.clone())
+                .unwrap_or_default();
             caption.push(format!("ERROR {kind}"));
         }
         if f.intervention {
@@ -308,20 +350,42 @@ fn render(a: &RenderArgs) -> Result<()> {
         } else {
             None
         };
-        let images = f.images.iter().map(|im| valuerl_plot::FrameImage { width: im.width, height: im.height, rgb: im.rgb.clone() }).collect();
-        tiles.push(valuerl_plot::Tile { images, caption, highlight });
+        let images = f
+            .images
+            .iter()
+            .map(|im| valuerl_plot::FrameImage {
+                width: im.width,
+                height: im.height,
+                rgb: im.rgb.clone(),
+            })
+            .collect();
+        tiles.push(valuerl_plot::Tile {
+            images,
+            caption,
+            highlight,
+        });
     }
-    let outcome = if ep.meta.success { "success" } else { "failure" };
+    let outcome = if ep.meta.success {
+        "success"
+    } else {
+        "failure"
+    };
     let title = format!(
         "{} episode {} ({}, {}, {} frames)",
         ep.meta.task,
         a.episode,
-        ep.meta.operator.clone().unwrap_or_else(|| "unknown operator".into()),
+        ep.meta
+            .operator
+            .clone()
+            .unwrap_or_else(|| "unknown operator".into()),
         outcome,
         n
     );
     let mut sheet = valuerl_plot::ContactSheet::new(title, 4, tiles);
-    sheet.highlight_legend = vec![(valuerl_plot::Rgb::RED, "error segment".into()), (valuerl_plot::Rgb::ORANGE, "human intervention".into())];
+    sheet.highlight_legend = vec![
+        (valuerl_plot::Rgb::RED, "error segment".into()),
+        (valuerl_plot::Rgb::ORANGE, "human intervention".into()),
+    ];
     valuerl_plot::contact_sheet_png(&a.out, &sheet)?;
     println!("wrote {}", a.out.display());
     Ok(())
@@ -337,4 +401,3 @@ pub fn ground_truth_values(len: usize, success: bool, t_max: f64, c_fail: f64) -
         })
         .collect()
 }
-

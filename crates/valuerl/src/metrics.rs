@@ -4,7 +4,9 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use valuerl_data::Dataset;
-use valuerl_metrics::{compute, format_table, EpisodeValues, MetricParams, MetricsInput, Smoothing, VRef};
+use valuerl_metrics::{
+    compute, format_table, EpisodeValues, MetricParams, MetricsInput, Smoothing, VRef,
+};
 
 #[derive(Subcommand, Debug)]
 pub enum MetricsCmd {
@@ -57,9 +59,20 @@ pub struct ParamArgs {
 
 impl ParamArgs {
     fn params(&self) -> Result<MetricParams> {
-        let smoothing: Smoothing = self.smooth.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
-        let vref: VRef = self.vref.parse().map_err(|e| anyhow::anyhow!("--vref: {e}"))?;
-        let p = MetricParams { eps_v: self.eps_v, t_max: self.t_max, smoothing, vref };
+        let smoothing: Smoothing = self
+            .smooth
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
+        let vref: VRef = self
+            .vref
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--vref: {e}"))?;
+        let p = MetricParams {
+            eps_v: self.eps_v,
+            t_max: self.t_max,
+            smoothing,
+            vref,
+        };
         p.validate()?;
         Ok(p)
     }
@@ -99,18 +112,30 @@ pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
         let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
         return MetricsInput::from_json(&text).with_context(|| format!("{}", p.display()));
     }
-    let Some(dir) = &source.dataset else { bail!("give --input FILE or --dataset DIR") };
+    let Some(dir) = &source.dataset else {
+        bail!("give --input FILE or --dataset DIR")
+    };
     let ds = Dataset::open(dir)?;
     let mut episodes = Vec::new();
     for m in &ds.episodes {
         let values = if source.value_column == "ground-truth" {
-            crate::dataset::ground_truth_values(m.length, m.success, f64::from(t_max), source.c_fail)
+            crate::dataset::ground_truth_values(
+                m.length,
+                m.success,
+                f64::from(t_max),
+                source.c_fail,
+            )
         } else {
             ds.frame_column_f64(m.episode_index, &source.value_column)?
         };
         let mut ev = EpisodeValues::new(values, m.success);
         ev.subgoal_boundaries = m.subgoal_boundaries.clone();
-        ev.subgoal_names = m.stage_names.iter().take(m.subgoal_boundaries.len()).cloned().collect();
+        ev.subgoal_names = m
+            .stage_names
+            .iter()
+            .take(m.subgoal_boundaries.len())
+            .cloned()
+            .collect();
         ev.error_segments = m.error_segments.iter().map(|s| [s.start, s.end]).collect();
         ev.episode_index = Some(m.episode_index as u64);
         ev.id = m.operator.clone();
@@ -133,7 +158,13 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
             }
             match a.format {
                 Format::Table => {
-                    let name = a.source.dataset.as_ref().or(a.source.input.as_ref()).map(|p| p.display().to_string()).unwrap_or_default();
+                    let name = a
+                        .source
+                        .dataset
+                        .as_ref()
+                        .or(a.source.input.as_ref())
+                        .map(|p| p.display().to_string())
+                        .unwrap_or_default();
                     print!("{}", format_table(&[(name.as_str(), &report)]));
                 }
                 Format::Json if a.out.is_none() => println!("{json}"),
@@ -145,13 +176,26 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
             let params = a.params.params()?;
             let input = load(&a.source, params.t_max)?;
             let pos = if a.source.dataset.is_some() {
-                input.episodes.iter().position(|e| e.episode_index == Some(a.episode as u64))
+                input
+                    .episodes
+                    .iter()
+                    .position(|e| e.episode_index == Some(a.episode as u64))
             } else {
                 (a.episode < input.episodes.len()).then_some(a.episode)
             };
-            let Some(pos) = pos else { bail!("no episode {} (the input has {})", a.episode, input.episodes.len()) };
+            let Some(pos) = pos else {
+                bail!(
+                    "no episode {} (the input has {})",
+                    a.episode,
+                    input.episodes.len()
+                )
+            };
             let ep = &input.episodes[pos];
-            let title = format!("episode {} ({})", a.episode, if ep.success { "success" } else { "failure" });
+            let title = format!(
+                "episode {} ({})",
+                a.episode,
+                if ep.success { "success" } else { "failure" }
+            );
             let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, &params);
             valuerl_plot::value_curve_png(&a.out, &fig)?;
             println!("wrote {}", a.out.display());

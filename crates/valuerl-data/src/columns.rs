@@ -1,0 +1,314 @@
+//! Adding per-frame columns (value estimates, quality labels, ...) to an existing v3.0
+//! dataset without losing any existing column.
+//!
+//! Every data file is rewritten to `<file>.tmp` with the new columns appended (or replaced,
+//! when a column of that name exists), keeping one row group per episode; only when all files
+//! are written are they renamed over the originals, then `info.json` declares the columns and
+//! `stats.json` gets their statistics.
+
+use crate::info::Info;
+use crate::write::write_json;
+use crate::{DataError, Dataset};
+use arrow_array::cast::AsArray;
+use arrow_array::types::Int64Type;
+use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch};
+use arrow_schema::{DataType, Field, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::PathBuf;
+use std::sync::Arc;
+use valuerl_core::FeatureStats;
+
+/// Values of one new per-frame column, per episode index.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ColumnValues {
+    /// A `float32` column.
+    F32(BTreeMap<usize, Vec<f32>>),
+    /// An `int64` column.
+    I64(BTreeMap<usize, Vec<i64>>),
+}
+
+impl ColumnValues {
+    fn len_of(&self, e: usize) -> Option<usize> {
+        match self {
+            ColumnValues::F32(m) => m.get(&e).map(Vec::len),
+            ColumnValues::I64(m) => m.get(&e).map(Vec::len),
+        }
+    }
+    fn dtype(&self) -> (&'static str, DataType) {
+        match self {
+            ColumnValues::F32(_) => ("float32", DataType::Float32),
+            ColumnValues::I64(_) => ("int64", DataType::Int64),
+        }
+    }
+    fn all_f64(&self) -> Vec<f64> {
+        match self {
+            ColumnValues::F32(m) => m.values().flatten().map(|v| f64::from(*v)).collect(),
+            ColumnValues::I64(m) => m.values().flatten().map(|v| *v as f64).collect(),
+        }
+    }
+}
+
+const RESERVED: [&str; 7] = [
+    "observation.state",
+    "action",
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
+
+/// Add (or replace) per-frame columns `(name, values)` in the v3.0 dataset at `ds.root`.
+/// Every episode of the dataset must have values of its exact length.
+pub fn add_frame_columns(
+    ds: &Dataset,
+    columns: &[(String, ColumnValues)],
+) -> Result<(), DataError> {
+    let info_path = ds.root.join("meta/info.json");
+    if ds.info.codebase_version != "v3.0" {
+        return Err(DataError::Version {
+            path: info_path,
+            version: ds.info.codebase_version.clone(),
+        });
+    }
+    for (name, vals) in columns {
+        if RESERVED.contains(&name.as_str()) || name.starts_with("observation.images.") {
+            return Err(DataError::invalid(
+                &info_path,
+                name,
+                "is a LeRobot standard column and cannot be replaced",
+            ));
+        }
+        for m in &ds.episodes {
+            match vals.len_of(m.episode_index) {
+                Some(n) if n == m.length => {}
+                Some(n) => {
+                    return Err(DataError::invalid(
+                        &info_path,
+                        name,
+                        format!(
+                            "episode {} has {} frames but {n} values were given",
+                            m.episode_index, m.length
+                        ),
+                    ))
+                }
+                None => {
+                    return Err(DataError::invalid(
+                        &info_path,
+                        name,
+                        format!("no values for episode {}", m.episode_index),
+                    ))
+                }
+            }
+        }
+        if let ColumnValues::F32(m) = vals {
+            if let Some((e, _)) = m.iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())) {
+                return Err(DataError::invalid(
+                    &info_path,
+                    name,
+                    format!("episode {e} has a non-finite value"),
+                ));
+            }
+        }
+    }
+    let mut files: Vec<PathBuf> = Vec::new();
+    for m in &ds.episodes {
+        let f = ds.data_file(m.episode_index)?;
+        if !files.contains(&f) {
+            files.push(f);
+        }
+    }
+    let mut written = Vec::new();
+    for path in &files {
+        let file = File::open(path).map_err(DataError::io(path))?;
+        let builder =
+            ParquetRecordBatchReaderBuilder::try_new(file).map_err(DataError::pq(path))?;
+        let old_schema = builder.schema().clone();
+        let reader = builder.build().map_err(DataError::pq(path))?;
+        let batches: Vec<RecordBatch> = reader
+            .map(|b| b.map_err(DataError::arrow(path)))
+            .collect::<Result<_, _>>()?;
+        let mut fields: Vec<Field> = old_schema
+            .fields()
+            .iter()
+            .filter(|f| !columns.iter().any(|(n, _)| n == f.name()))
+            .map(|f| f.as_ref().clone())
+            .collect();
+        for (name, vals) in columns {
+            fields.push(Field::new(name, vals.dtype().1, true));
+        }
+        let schema = Arc::new(Schema::new_with_metadata(
+            fields,
+            old_schema.metadata().clone(),
+        ));
+        let tmp = path.with_extension("parquet.tmp");
+        let out = File::create(&tmp).map_err(DataError::io(&tmp))?;
+        let props = WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .build();
+        let mut w =
+            ArrowWriter::try_new(out, schema.clone(), Some(props)).map_err(DataError::pq(&tmp))?;
+        for b in &batches {
+            let ep = b
+                .column_by_name("episode_index")
+                .ok_or_else(|| DataError::MissingField {
+                    path: path.clone(),
+                    field: "episode_index".into(),
+                })?;
+            let fr = b
+                .column_by_name("frame_index")
+                .ok_or_else(|| DataError::MissingField {
+                    path: path.clone(),
+                    field: "frame_index".into(),
+                })?;
+            let (Some(ep), Some(fr)) = (
+                ep.as_primitive_opt::<Int64Type>(),
+                fr.as_primitive_opt::<Int64Type>(),
+            ) else {
+                return Err(DataError::invalid(
+                    path,
+                    "episode_index",
+                    "expected int64 episode_index and frame_index",
+                ));
+            };
+            // Split the batch at episode changes so that each episode stays one row group.
+            let mut start = 0;
+            while start < b.num_rows() {
+                let e = ep.value(start);
+                let mut end = start;
+                while end < b.num_rows() && ep.value(end) == e {
+                    end += 1;
+                }
+                let slice = b.slice(start, end - start);
+                let mut cols: Vec<ArrayRef> = Vec::new();
+                for f in schema.fields() {
+                    if let Some((_, vals)) = columns.iter().find(|(n, _)| n == f.name()) {
+                        let idx = |r: usize| -> Result<usize, DataError> {
+                            let t = fr.value(start + r);
+                            usize::try_from(t).map_err(|_| {
+                                DataError::invalid(
+                                    path,
+                                    "frame_index",
+                                    format!("negative frame index {t}"),
+                                )
+                            })
+                        };
+                        let eu = e as usize;
+                        let arr: ArrayRef = match vals {
+                            ColumnValues::F32(m) => {
+                                let v = m.get(&eu).ok_or_else(|| {
+                                    DataError::invalid(
+                                        path,
+                                        f.name(),
+                                        format!("no values for episode {e}"),
+                                    )
+                                })?;
+                                let mut out = Vec::with_capacity(end - start);
+                                for r in 0..end - start {
+                                    out.push(*v.get(idx(r)?).ok_or_else(|| {
+                                        DataError::invalid(
+                                            path,
+                                            "frame_index",
+                                            "frame index beyond the episode",
+                                        )
+                                    })?);
+                                }
+                                Arc::new(Float32Array::from(out))
+                            }
+                            ColumnValues::I64(m) => {
+                                let v = m.get(&eu).ok_or_else(|| {
+                                    DataError::invalid(
+                                        path,
+                                        f.name(),
+                                        format!("no values for episode {e}"),
+                                    )
+                                })?;
+                                let mut out = Vec::with_capacity(end - start);
+                                for r in 0..end - start {
+                                    out.push(*v.get(idx(r)?).ok_or_else(|| {
+                                        DataError::invalid(
+                                            path,
+                                            "frame_index",
+                                            "frame index beyond the episode",
+                                        )
+                                    })?);
+                                }
+                                Arc::new(Int64Array::from(out))
+                            }
+                        };
+                        cols.push(arr);
+                    } else {
+                        let c = slice.column_by_name(f.name()).ok_or_else(|| {
+                            DataError::MissingField {
+                                path: path.clone(),
+                                field: f.name().clone(),
+                            }
+                        })?;
+                        cols.push(c.clone());
+                    }
+                }
+                let nb =
+                    RecordBatch::try_new(schema.clone(), cols).map_err(DataError::arrow(&tmp))?;
+                w.write(&nb).map_err(DataError::pq(&tmp))?;
+                w.flush().map_err(DataError::pq(&tmp))?;
+                start = end;
+            }
+        }
+        w.close().map_err(DataError::pq(&tmp))?;
+        written.push((tmp, path.clone()));
+    }
+    for (tmp, path) in written {
+        std::fs::rename(&tmp, &path).map_err(DataError::io(&path))?;
+    }
+    // Declare the columns and record their statistics.
+    let mut info: Info = ds.info.clone();
+    for (name, vals) in columns {
+        info.features.insert(
+            name.clone(),
+            json!({"dtype": vals.dtype().0, "shape": [1], "names": null}),
+        );
+    }
+    write_json(
+        &info_path,
+        &serde_json::to_value(&info).map_err(|e| DataError::Json {
+            path: info_path.clone(),
+            message: e.to_string(),
+        })?,
+    )?;
+    let stats_path = ds.root.join("meta/stats.json");
+    let mut stats: serde_json::Map<String, serde_json::Value> =
+        match std::fs::read_to_string(&stats_path) {
+            Ok(t) => serde_json::from_str(&t).map_err(|e| DataError::Json {
+                path: stats_path.clone(),
+                message: e.to_string(),
+            })?,
+            Err(_) => serde_json::Map::new(),
+        };
+    for (name, vals) in columns {
+        let s = FeatureStats::from_columns(&[vals.all_f64()]);
+        stats.insert(name.clone(), serde_json::to_value(s).unwrap_or_default());
+    }
+    write_json(&stats_path, &serde_json::Value::Object(stats))
+}
+
+impl Dataset {
+    /// The data file holding episode `e`.
+    pub fn data_file(&self, e: usize) -> Result<PathBuf, DataError> {
+        let pos = self
+            .episodes
+            .iter()
+            .position(|m| m.episode_index == e)
+            .ok_or(DataError::NoEpisode {
+                path: self.root.clone(),
+                episode: e,
+                total: self.episodes.len(),
+            })?;
+        Ok(self.files[pos].clone())
+    }
+}

@@ -1,0 +1,430 @@
+//! End-to-end tests of the `valuerl` binary: dataset generation (determinism across thread
+//! counts, `--hours`), `dataset inspect` / `render`, argument errors, and `metrics compute` /
+//! `plot`. Each test works in its own temporary directory.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// Run the binary with `args`; returns its output.
+fn valuerl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_valuerl"))
+        .args(args)
+        .output()
+        .expect("run valuerl")
+}
+
+/// Run the binary, which must succeed; returns stdout.
+fn ok(args: &[&str]) -> String {
+    let out = valuerl(args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "valuerl {args:?} failed: {stderr}");
+    assert!(!stderr.contains("panicked"), "valuerl {args:?}: {stderr}");
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// Run the binary, which must fail cleanly (non-zero exit, an `error:` line, no panic);
+/// returns stderr.
+fn fails(args: &[&str]) -> String {
+    let out = valuerl(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(!out.status.success(), "valuerl {args:?} succeeded");
+    assert!(
+        !stderr.contains("panicked"),
+        "valuerl {args:?} panicked: {stderr}"
+    );
+    assert!(stderr.contains("error"), "valuerl {args:?}: {stderr}");
+    stderr
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// `dataset generate` with the given task, episode-count/hours flags and threads.
+fn generate(out: &Path, task: &str, size: &[&str], threads: &str, extra: &[&str]) {
+    let mut args = vec![
+        "dataset",
+        "generate",
+        "--task",
+        task,
+        "--seed",
+        "3",
+        "--threads",
+        threads,
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(size);
+    args.extend_from_slice(extra);
+    ok(&args);
+}
+
+/// Every file under `root`, by relative path, with its bytes.
+fn tree(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.insert(
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(root, root, &mut out);
+    out
+}
+
+/// Two dataset trees have the same files with the same bytes.
+fn assert_same_tree(a: &Path, b: &Path) {
+    let (ta, tb) = (tree(a), tree(b));
+    assert_eq!(
+        ta.keys().collect::<Vec<_>>(),
+        tb.keys().collect::<Vec<_>>(),
+        "file lists differ"
+    );
+    for (p, bytes) in &ta {
+        assert!(
+            *bytes == tb[p],
+            "{} differs between {} and {}",
+            p.display(),
+            a.display(),
+            b.display()
+        );
+    }
+    assert!(ta.contains_key(Path::new("meta/info.json")));
+    assert!(ta.contains_key(Path::new("data/chunk-000/file-000.parquet")));
+}
+
+fn info(root: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(root.join("meta/info.json")).unwrap()).unwrap()
+}
+
+fn assert_png(path: &Path) {
+    let bytes = std::fs::read(path).unwrap();
+    assert!(
+        bytes.len() > 100,
+        "{}: {} bytes",
+        path.display(),
+        bytes.len()
+    );
+    assert_eq!(
+        &bytes[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{}: not a PNG",
+        path.display()
+    );
+}
+
+/// The same seed gives byte-identical datasets (every file, same relative paths) with 1 and 2
+/// worker threads, for chip-insertion (4 episodes) and block-disassembly (2 episodes).
+#[test]
+fn generate_is_deterministic_across_thread_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    for (task, n) in [("chip-insertion", "4"), ("block-disassembly", "2")] {
+        let a = dir.path().join(format!("{task}-t1"));
+        let b = dir.path().join(format!("{task}-t2"));
+        generate(&a, task, &["--episodes", n], "1", &[]);
+        generate(&b, task, &["--episodes", n], "2", &[]);
+        assert_same_tree(&a, &b);
+        assert_eq!(info(&a)["total_episodes"].as_u64().unwrap().to_string(), n);
+        assert!(!dir.path().join(format!("{task}-t1.partial")).exists());
+    }
+}
+
+/// `--hours 0.01` at 10 fps is a target of 0.01 * 3600 * 10 = 360 frames: generation stops at
+/// the first episode that reaches it (the frames before the last episode are < 360, all of
+/// them >= 360), the result does not depend on threads, and it equals `--episodes K` for the
+/// K episodes it wrote (episodes are a pure function of seed and index).
+#[test]
+fn hours_mode_stops_at_first_episode_crossing_target() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("hours-t2");
+    generate(&a, "chip-insertion", &["--hours", "0.01"], "2", &[]);
+    let out = ok(&["dataset", "inspect", s(&a), "--json"]);
+    let j: Value = serde_json::from_str(&out).unwrap();
+    let frames = j["frames"].as_u64().unwrap();
+    let k = j["episodes"].as_u64().unwrap();
+    assert!(frames >= 360, "{frames} frames < target 360");
+
+    // The same K episodes generated by count, single-threaded, are the same bytes.
+    let b = dir.path().join("episodes-t1");
+    generate(
+        &b,
+        "chip-insertion",
+        &["--episodes", &k.to_string()],
+        "1",
+        &[],
+    );
+    assert_same_tree(&a, &b);
+    if k > 1 {
+        let prefix = dir.path().join("prefix");
+        generate(
+            &prefix,
+            "chip-insertion",
+            &["--episodes", &(k - 1).to_string()],
+            "1",
+            &[],
+        );
+        let before = info(&prefix)["total_frames"].as_u64().unwrap();
+        assert!(
+            before < 360,
+            "the first {} episodes already had {before} >= 360 frames",
+            k - 1
+        );
+    }
+    let c = dir.path().join("hours-t1");
+    generate(&c, "chip-insertion", &["--hours", "0.01"], "1", &[]);
+    assert_same_tree(&a, &c);
+}
+
+/// `dataset inspect --json` parses and its totals agree with info.json and with its own
+/// per-profile breakdown; the table form names the episodes; `dataset render` writes a PNG.
+#[test]
+fn inspect_json_and_render() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(&ds, "chip-insertion", &["--episodes", "3"], "2", &[]);
+    let inf = info(&ds);
+    let j: Value = serde_json::from_str(&ok(&["dataset", "inspect", s(&ds), "--json"])).unwrap();
+    assert_eq!(j["episodes"], inf["total_episodes"]);
+    assert_eq!(j["episodes"], 3);
+    assert_eq!(j["frames"], inf["total_frames"]);
+    assert_eq!(j["fps"], 10);
+    assert_eq!(j["codebase_version"], "v3.0");
+    let frames = j["frames"].as_f64().unwrap();
+    assert!((j["hours"].as_f64().unwrap() - frames / 10.0 / 3600.0).abs() < 1e-12);
+    let per = j["per_profile"].as_object().unwrap();
+    assert_eq!(
+        per.values()
+            .map(|p| p["episodes"].as_u64().unwrap())
+            .sum::<u64>(),
+        3
+    );
+    assert_eq!(
+        per.values()
+            .map(|p| p["frames"].as_f64().unwrap())
+            .sum::<f64>(),
+        frames
+    );
+    assert_eq!(j["tasks"].as_array().unwrap().len(), 1);
+
+    let table = ok(&["dataset", "inspect", s(&ds)]);
+    assert!(table.contains("episodes     3"), "{table}");
+
+    let png = dir.path().join("sheet.png");
+    ok(&[
+        "dataset",
+        "render",
+        s(&ds),
+        "--episode",
+        "1",
+        "--out",
+        s(&png),
+    ]);
+    assert_png(&png);
+    let err = fails(&[
+        "dataset",
+        "render",
+        s(&ds),
+        "--episode",
+        "7",
+        "--out",
+        s(&dir.path().join("x.png")),
+    ]);
+    assert!(err.contains("no episode 7"), "{err}");
+}
+
+/// Bad arguments exit non-zero with a message naming the bad value and without a panic, and
+/// create no output: unknown task, malformed --mix, unsupported --image-size, --episodes 0,
+/// inspect of a directory that is not a dataset, and generating over an existing dataset.
+#[test]
+fn bad_arguments_fail_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let gen = |extra: &[&str]| {
+        let mut args = vec![
+            "dataset",
+            "generate",
+            "--episodes",
+            "1",
+            "--threads",
+            "1",
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        fails(&args)
+    };
+    let e = gen(&["--task", "nope"]);
+    assert!(e.contains("\"nope\""), "{e}");
+    let e = gen(&["--mix", "expert=abc"]);
+    assert!(e.contains("mix") && e.contains("abc"), "{e}");
+    let e = gen(&["--mix", "wizard=1"]);
+    assert!(e.contains("wizard"), "{e}");
+    let e = gen(&["--image-size", "50"]);
+    assert!(e.contains("50"), "{e}");
+    let e = fails(&["dataset", "generate", "--episodes", "0", "--out", s(&out)]);
+    assert!(e.contains("--episodes 0"), "{e}");
+    assert!(!out.exists(), "a failed generate left {}", out.display());
+    assert!(!dir.path().join("out.partial").exists());
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let e = fails(&["dataset", "inspect", s(&empty)]);
+    assert!(e.contains("info.json"), "{e}");
+
+    // An existing directory is not replaced without --overwrite.
+    let e = fails(&["dataset", "generate", "--episodes", "1", "--out", s(&empty)]);
+    assert!(e.contains("already exists"), "{e}");
+    assert!(
+        std::fs::read_dir(&empty).unwrap().next().is_none(),
+        "the directory was touched"
+    );
+}
+
+/// The ground-truth value target v*_t = clip(1 - (T - t) / T_max) of a successful episode is
+/// strictly increasing (T < T_max = 5000), so on an expert-only dataset (all episodes succeed)
+/// MOR is 1, the bump ratio 0 and the VOC Spearman correlation 1. `--value-column value` on a
+/// dataset without that column errors naming it. `metrics plot` writes a PNG.
+#[test]
+fn metrics_on_ground_truth_of_expert_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(
+        &ds,
+        "chip-insertion",
+        &["--episodes", "2"],
+        "2",
+        &["--mix", "expert=1"],
+    );
+    let j: Value = serde_json::from_str(&ok(&["dataset", "inspect", s(&ds), "--json"])).unwrap();
+    assert_eq!(
+        j["per_profile"]["expert"]["episodes"], 2,
+        "--mix expert=1 gives expert episodes only"
+    );
+    assert_eq!(j["success_rate"], 1.0, "the expert episodes succeed");
+
+    let report = dir.path().join("report.json");
+    let stdout = ok(&[
+        "metrics",
+        "compute",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "ground-truth",
+        "--out",
+        s(&report),
+    ]);
+    assert!(
+        stdout.trim().is_empty(),
+        "JSON goes to --out, not stdout: {stdout}"
+    );
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["n_episodes"], 2);
+    assert_eq!(r["n_successful"], 2);
+    assert_eq!(r["mor"], 1.0, "{r}");
+    assert_eq!(r["bump_ratio"], 0.0, "{r}");
+    assert!(
+        (r["voc_spearman"].as_f64().unwrap() - 1.0).abs() < 1e-12,
+        "{r}"
+    );
+    for e in r["per_episode"].as_array().unwrap() {
+        assert_eq!(e["mor"], 1.0, "{e}");
+    }
+
+    let e = fails(&[
+        "metrics",
+        "compute",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "value",
+    ]);
+    assert!(e.contains("\"value\""), "{e}");
+
+    let png = dir.path().join("curve.png");
+    ok(&[
+        "metrics",
+        "plot",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "ground-truth",
+        "--episode",
+        "0",
+        "--out",
+        s(&png),
+    ]);
+    assert_png(&png);
+    let e = fails(&[
+        "metrics",
+        "plot",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "ground-truth",
+        "--episode",
+        "5",
+        "--out",
+        s(&png),
+    ]);
+    assert!(e.contains("no episode 5"), "{e}");
+}
+
+/// `metrics compute --input` on a hand-written episode. Golden MOR, by hand: values
+/// [0.1, 0.6, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9], boundaries [0, 3, 6] give intervals [0,3),
+/// [3,6), [6,9) with midpoints at frames 1, 4, 7 -> 0.6, 0.5, 0.8; 0.5 > 0.6 no, 0.8 > 0.5 yes
+/// -> MOR 1/2. The table format prints a header with MOR and 50.0 (%) in the row. Invalid
+/// input (an empty values list) errors naming `values`; a missing input file is named.
+#[test]
+fn metrics_compute_from_input_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("in.json");
+    std::fs::write(
+        &input,
+        r#"{"episodes": [{"values": [0.1, 0.6, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9], "subgoal_boundaries": [0, 3, 6], "error_segments": [], "success": true}]}"#,
+    )
+    .unwrap();
+    let j: Value =
+        serde_json::from_str(&ok(&["metrics", "compute", "--input", s(&input)])).unwrap();
+    assert_eq!(j["mor"], 0.5, "{j}");
+    assert_eq!(j["n_episodes"], 1);
+
+    let table = ok(&[
+        "metrics",
+        "compute",
+        "--input",
+        s(&input),
+        "--format",
+        "table",
+    ]);
+    let header = table.lines().next().unwrap_or_default();
+    assert!(header.contains("MOR"), "{table}");
+    assert!(
+        table
+            .lines()
+            .any(|l| l.contains("in.json") && l.contains("50.0")),
+        "{table}"
+    );
+
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"episodes": [{"values": [], "success": true}]}"#).unwrap();
+    let e = fails(&["metrics", "compute", "--input", s(&bad)]);
+    assert!(e.contains("values"), "{e}");
+    let e = fails(&[
+        "metrics",
+        "compute",
+        "--input",
+        s(&dir.path().join("missing.json")),
+    ]);
+    assert!(e.contains("missing.json"), "{e}");
+}
