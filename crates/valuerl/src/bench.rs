@@ -25,6 +25,90 @@ pub struct BenchArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    /// Python with lerobot 0.4.4: also time `bench/lerobot_write.py` on the same data shape
+    /// and report the ratio (defaults to $VALUERL_LEROBOT_PYTHON).
+    #[arg(long, env = "VALUERL_LEROBOT_PYTHON")]
+    pub lerobot_python: Option<String>,
+}
+
+/// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
+/// cameras, 6-d state and action, one task.
+fn synthetic_episodes(episodes: usize, frames: usize) -> (valuerl_core::EnvSpec, Vec<valuerl_core::Episode>) {
+    use rand::Rng;
+    let size = 64u32;
+    let spec = valuerl_core::EnvSpec {
+        task: "bench".into(),
+        instruction: "Insert the chip into the slot of the PCB.".into(),
+        robot_type: "bench".into(),
+        fps: 10,
+        action_names: (0..6).map(|i| format!("a{i}")).collect(),
+        state_names: (0..6).map(|i| format!("s{i}")).collect(),
+        cameras: vec!["scene".into(), "wrist".into(), "closeup".into()],
+        image_size: size,
+        stage_names: vec!["all".into()],
+        max_steps: frames,
+    };
+    let mut rng = stream_rng(0);
+    let mut out = Vec::new();
+    for e in 0..episodes {
+        let mut fs = Vec::new();
+        for t in 0..frames {
+            let mut img = valuerl_core::Image::new(size, size);
+            for (i, px) in img.rgb.chunks_exact_mut(3).enumerate() {
+                let (y, x) = (i / size as usize, i % size as usize);
+                let xo = (t * 3 + e * 7) % (size as usize - 12);
+                let c: [u8; 3] = if (20..32).contains(&y) && (xo..xo + 12).contains(&x) {
+                    [210, 175, 40]
+                } else if y >= size as usize / 2 {
+                    [150, 140, 125]
+                } else {
+                    [52, 58, 70]
+                };
+                px.copy_from_slice(&c);
+            }
+            fs.push(valuerl_core::Frame {
+                state: (0..6).map(|_| rng.gen::<f32>()).collect(),
+                action: (0..6).map(|_| rng.gen::<f32>()).collect(),
+                images: vec![img.clone(), img.clone(), img],
+                reward: 0.0,
+                done: t + 1 == frames,
+                stage: 0,
+                is_error: false,
+                intervention: false,
+            });
+        }
+        let meta = valuerl_core::EpisodeMeta {
+            episode_index: e,
+            task: "bench".into(),
+            instruction: spec.instruction.clone(),
+            operator: None,
+            success: false,
+            success_frame: None,
+            subgoal_boundaries: vec![0],
+            stage_names: vec!["all".into()],
+            error_segments: vec![],
+            seeds: None,
+            length: frames,
+            intervention_frames: 0,
+        };
+        out.push(valuerl_core::Episode { meta, frames: fs });
+    }
+    (spec, out)
+}
+
+/// Frames/s of encoding and writing `eps` with valuerl's writer, on one thread.
+fn write_rate(spec: &valuerl_core::EnvSpec, eps: Vec<valuerl_core::Episode>) -> Result<f64> {
+    let dir = std::env::temp_dir().join(format!("valuerl-bench-write-{}", std::process::id()));
+    let n: usize = eps.iter().map(|e| e.frames.len()).sum();
+    let t0 = Instant::now();
+    let mut w = valuerl_data::DatasetWriter::create(&dir, spec, true)?;
+    for ep in eps {
+        w.append(&valuerl_data::encode_episode(ep)?)?;
+    }
+    w.finish()?;
+    let secs = t0.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(n as f64 / secs)
 }
 
 fn steps_per_s<E: Env>(env: &mut E, steps: usize) -> f64 {
@@ -132,6 +216,21 @@ pub fn run(a: BenchArgs) -> Result<()> {
             ));
         }
     }
+    let (spec, eps) = synthetic_episodes(10, 200);
+    let ours = write_rate(&spec, eps)?;
+    rows.push(("dataset write (encode PNG + parquet), 1 thread, valuerl".into(), ours, "frames/s"));
+    if let Some(py) = &a.lerobot_python {
+        let dir = std::env::temp_dir().join(format!("valuerl-bench-lerobot-{}", std::process::id()));
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/lerobot_write.py");
+        let o = std::process::Command::new(py).arg(&script).arg(&dir).args(["10", "200"]).env("HF_HUB_OFFLINE", "1").output()?;
+        let _ = std::fs::remove_dir_all(&dir);
+        let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_string();
+        let v: serde_json::Value = serde_json::from_str(&line)
+            .map_err(|e| anyhow::anyhow!("bench/lerobot_write.py printed no result ({e}): {}", String::from_utf8_lossy(&o.stderr)))?;
+        let theirs = v["frames_per_s"].as_f64().unwrap_or(f64::NAN);
+        rows.push(("dataset write, lerobot 0.4.4 (same data)".into(), theirs, "frames/s"));
+        rows.push(("dataset write speed-up, valuerl / lerobot".into(), ours / theirs, "x"));
+    }
     if a.json {
         let v: Vec<_> = rows
             .iter()
@@ -140,7 +239,11 @@ pub fn run(a: BenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for (n, x, u) in &rows {
-            println!("{n:<50} {x:>14.0} {u}");
+            if *u == "x" {
+                println!("{n:<56} {x:>14.1} {u}");
+            } else {
+                println!("{n:<56} {x:>14.0} {u}");
+            }
         }
     }
     Ok(())

@@ -428,3 +428,33 @@ fn metrics_compute_from_input_json() {
     ]);
     assert!(e.contains("missing.json"), "{e}");
 }
+
+/// A dataset written here loads in the real `lerobot` package (checked by
+/// `scripts/lerobot/check_load.py`). Needs Python with lerobot 0.4.4, so it is gated:
+/// set `VALUERL_LEROBOT_PYTHON=/path/to/python` to run it (see scripts/lerobot/README.md).
+#[test]
+fn written_dataset_loads_in_lerobot() {
+    let Ok(python) = std::env::var("VALUERL_LEROBOT_PYTHON") else {
+        eprintln!("written_dataset_loads_in_lerobot: not run; set VALUERL_LEROBOT_PYTHON to a python with lerobot==0.4.4");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    for (task, n) in [("chip-insertion", "3"), ("block-disassembly", "1")] {
+        let out = dir.path().join(task);
+        generate(&out, task, &["--episodes", n], "2", &[]);
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/lerobot/check_load.py");
+        let o = Command::new(&python)
+            .arg(&script)
+            .arg(&out)
+            .args(["--require-column", "subgoal_index", "--require-column", "is_error", "--require-column", "human_intervention"])
+            .env("HF_HUB_OFFLINE", "1")
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "lerobot could not load {task}:\n{}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+}
