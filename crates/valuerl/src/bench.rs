@@ -33,7 +33,10 @@ pub struct BenchArgs {
 
 /// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
 /// cameras, 6-d state and action, one task.
-fn synthetic_episodes(episodes: usize, frames: usize) -> (valuerl_core::EnvSpec, Vec<valuerl_core::Episode>) {
+fn synthetic_episodes(
+    episodes: usize,
+    frames: usize,
+) -> (valuerl_core::EnvSpec, Vec<valuerl_core::Episode>) {
     use rand::Rng;
     let size = 64u32;
     let spec = valuerl_core::EnvSpec {
@@ -218,18 +221,45 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     let (spec, eps) = synthetic_episodes(10, 200);
     let ours = write_rate(&spec, eps)?;
-    rows.push(("dataset write (encode PNG + parquet), 1 thread, valuerl".into(), ours, "frames/s"));
+    rows.push((
+        "dataset write (encode PNG + parquet), 1 thread, valuerl".into(),
+        ours,
+        "frames/s",
+    ));
     if let Some(py) = &a.lerobot_python {
-        let dir = std::env::temp_dir().join(format!("valuerl-bench-lerobot-{}", std::process::id()));
-        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/lerobot_write.py");
-        let o = std::process::Command::new(py).arg(&script).arg(&dir).args(["10", "200"]).env("HF_HUB_OFFLINE", "1").output()?;
+        let dir =
+            std::env::temp_dir().join(format!("valuerl-bench-lerobot-{}", std::process::id()));
+        let script =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/lerobot_write.py");
+        let o = std::process::Command::new(py)
+            .arg(&script)
+            .arg(&dir)
+            .args(["10", "200"])
+            .env("HF_HUB_OFFLINE", "1")
+            .output()?;
         let _ = std::fs::remove_dir_all(&dir);
-        let line = String::from_utf8_lossy(&o.stdout).lines().last().unwrap_or("").to_string();
-        let v: serde_json::Value = serde_json::from_str(&line)
-            .map_err(|e| anyhow::anyhow!("bench/lerobot_write.py printed no result ({e}): {}", String::from_utf8_lossy(&o.stderr)))?;
+        let line = String::from_utf8_lossy(&o.stdout)
+            .lines()
+            .last()
+            .unwrap_or("")
+            .to_string();
+        let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
+            anyhow::anyhow!(
+                "bench/lerobot_write.py printed no result ({e}): {}",
+                String::from_utf8_lossy(&o.stderr)
+            )
+        })?;
         let theirs = v["frames_per_s"].as_f64().unwrap_or(f64::NAN);
-        rows.push(("dataset write, lerobot 0.4.4 (same data)".into(), theirs, "frames/s"));
-        rows.push(("dataset write speed-up, valuerl / lerobot".into(), ours / theirs, "x"));
+        rows.push((
+            "dataset write, lerobot 0.4.4 (same data)".into(),
+            theirs,
+            "frames/s",
+        ));
+        rows.push((
+            "dataset write speed-up, valuerl / lerobot".into(),
+            ours / theirs,
+            "x",
+        ));
     }
     if a.json {
         let v: Vec<_> = rows

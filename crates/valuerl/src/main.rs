@@ -4,6 +4,7 @@
 mod bench;
 mod dataset;
 mod metrics;
+mod value;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +24,9 @@ enum Command {
     /// Value-reliability metrics of per-episode value curves.
     #[command(subcommand)]
     Metrics(metrics::MetricsCmd),
+    /// Stage 1: train the value estimator, annotate datasets, plot value curves.
+    #[command(subcommand)]
+    Value(value::ValueCmd),
     /// Measure simulation, rendering and dataset-generation throughput.
     Bench(bench::BenchArgs),
 }
@@ -32,6 +36,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
         Command::Metrics(c) => metrics::run(c),
+        Command::Value(c) => value::run(c),
         Command::Bench(a) => bench::run(a),
     };
     match result {

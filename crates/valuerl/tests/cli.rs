@@ -442,11 +442,19 @@ fn written_dataset_loads_in_lerobot() {
     for (task, n) in [("chip-insertion", "3"), ("block-disassembly", "1")] {
         let out = dir.path().join(task);
         generate(&out, task, &["--episodes", n], "2", &[]);
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/lerobot/check_load.py");
+        let script =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/lerobot/check_load.py");
         let o = Command::new(&python)
             .arg(&script)
             .arg(&out)
-            .args(["--require-column", "subgoal_index", "--require-column", "is_error", "--require-column", "human_intervention"])
+            .args([
+                "--require-column",
+                "subgoal_index",
+                "--require-column",
+                "is_error",
+                "--require-column",
+                "human_intervention",
+            ])
             .env("HF_HUB_OFFLINE", "1")
             .output()
             .unwrap();

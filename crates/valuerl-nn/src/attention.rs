@@ -1,0 +1,226 @@
+//! Multi-head attention and pre-norm transformer blocks.
+//!
+//! Parameter names follow SigLIP / HF CLIP: `self_attn.{q,k,v,out}_proj`, `layer_norm1`,
+//! `layer_norm2`, `mlp.fc1`, `mlp.fc2`.
+
+use candle_core::{Tensor, D};
+
+use crate::error::{NnError, Result};
+use crate::init::ParamBuilder;
+use crate::layers::{Activation, LayerNorm, Linear, Mlp};
+use crate::ops;
+
+/// Scaled dot-product multi-head attention with projections `q_proj`, `k_proj`,
+/// `v_proj`, `out_proj` (each `[dim, dim]` plus bias).
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    heads: usize,
+    dim: usize,
+}
+
+impl MultiHeadAttention {
+    /// Attention of width `dim` split into `heads` heads (`dim % heads == 0`).
+    pub fn new(mut pb: ParamBuilder<'_>, dim: usize, heads: usize) -> Result<Self> {
+        if heads == 0 || dim % heads != 0 {
+            return Err(NnError::Config(format!(
+                "attention dim {dim} must be a positive multiple of heads {heads}"
+            )));
+        }
+        Ok(Self {
+            q_proj: Linear::new(pb.pp("q_proj"), dim, dim)?,
+            k_proj: Linear::new(pb.pp("k_proj"), dim, dim)?,
+            v_proj: Linear::new(pb.pp("v_proj"), dim, dim)?,
+            out_proj: Linear::new(pb.pp("out_proj"), dim, dim)?,
+            heads,
+            dim,
+        })
+    }
+
+    /// Number of heads.
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+
+    /// Model width.
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        Ok(x.reshape((b, t, self.heads, self.dim / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()?)
+    }
+
+    /// Shapes: `q_in: [b, tq, dim]`, `kv_in: [b, tk, dim]`, `mask: [b, tk]` (1 = attend,
+    /// 0 = padding; any numeric dtype) -> `[b, tq, dim]`.
+    pub fn forward(&self, q_in: &Tensor, kv_in: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let (b, tq, d) = q_in.dims3()?;
+        let (bk, tk, dk) = kv_in.dims3()?;
+        if d != self.dim || dk != self.dim || b != bk {
+            return Err(NnError::Config(format!(
+                "attention of width {} got q {:?}, kv {:?}",
+                self.dim,
+                q_in.dims(),
+                kv_in.dims()
+            )));
+        }
+        let q = self.split_heads(&self.q_proj.forward(q_in)?)?; // [b, h, tq, hd]
+        let k = self.split_heads(&self.k_proj.forward(kv_in)?)?; // [b, h, tk, hd]
+        let v = self.split_heads(&self.v_proj.forward(kv_in)?)?; // [b, h, tk, hd]
+        let scale = 1.0 / ((self.dim / self.heads) as f64).sqrt();
+        let kt = k.transpose(2, 3)?.contiguous()?; // [b, h, hd, tk]
+        let mut scores = (q.matmul(&kt)? * scale)?; // [b, h, tq, tk]
+        if let Some(m) = mask {
+            if m.dims() != [b, tk] {
+                return Err(NnError::Config(format!(
+                    "attention mask must be [{b}, {tk}], got {:?}",
+                    m.dims()
+                )));
+            }
+            scores = scores.broadcast_add(&ops::mask_to_bias(m, scores.dtype())?)?;
+        }
+        let attn = ops::softmax(&scores, D::Minus1)?;
+        let out = attn.matmul(&v)?; // [b, h, tq, hd]
+        let out = out.transpose(1, 2)?.reshape((b, tq, self.dim))?;
+        self.out_proj.forward(&out)
+    }
+}
+
+/// A pre-norm transformer block:
+/// `x = x + self_attn(layer_norm1(x)); x = x + mlp(layer_norm2(x))`.
+#[derive(Debug, Clone)]
+pub struct TransformerBlock {
+    layer_norm1: LayerNorm,
+    self_attn: MultiHeadAttention,
+    layer_norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl TransformerBlock {
+    /// A block of width `dim`, `heads` heads and MLP hidden width `mlp_hidden`.
+    pub fn new(
+        mut pb: ParamBuilder<'_>,
+        dim: usize,
+        heads: usize,
+        mlp_hidden: usize,
+        act: Activation,
+    ) -> Result<Self> {
+        Ok(Self {
+            layer_norm1: LayerNorm::new(pb.pp("layer_norm1"), dim)?,
+            self_attn: MultiHeadAttention::new(pb.pp("self_attn"), dim, heads)?,
+            layer_norm2: LayerNorm::new(pb.pp("layer_norm2"), dim)?,
+            mlp: Mlp::new(pb.pp("mlp"), dim, mlp_hidden, act)?,
+        })
+    }
+
+    /// Shapes: `x: [b, t, dim]`, `mask: [b, t]` (1 = keep) -> `[b, t, dim]`.
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let h = self.layer_norm1.forward(x)?;
+        let x = (x + self.self_attn.forward(&h, &h, mask)?)?;
+        let h = self.layer_norm2.forward(&x)?;
+        Ok((&x + self.mlp.forward(&h)?)?)
+    }
+}
+
+/// A pre-norm block with cross-attention to a context:
+/// `x = x + self_attn(layer_norm1(x));
+///  x = x + cross_attn(layer_norm_cross(x), context);
+///  x = x + mlp(layer_norm2(x))`.
+/// The context is used as given (normalise it upstream if needed).
+#[derive(Debug, Clone)]
+pub struct CrossBlock {
+    layer_norm1: LayerNorm,
+    self_attn: MultiHeadAttention,
+    layer_norm_cross: LayerNorm,
+    cross_attn: MultiHeadAttention,
+    layer_norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl CrossBlock {
+    /// A cross block of width `dim` (the context must have width `dim` too).
+    pub fn new(
+        mut pb: ParamBuilder<'_>,
+        dim: usize,
+        heads: usize,
+        mlp_hidden: usize,
+        act: Activation,
+    ) -> Result<Self> {
+        Ok(Self {
+            layer_norm1: LayerNorm::new(pb.pp("layer_norm1"), dim)?,
+            self_attn: MultiHeadAttention::new(pb.pp("self_attn"), dim, heads)?,
+            layer_norm_cross: LayerNorm::new(pb.pp("layer_norm_cross"), dim)?,
+            cross_attn: MultiHeadAttention::new(pb.pp("cross_attn"), dim, heads)?,
+            layer_norm2: LayerNorm::new(pb.pp("layer_norm2"), dim)?,
+            mlp: Mlp::new(pb.pp("mlp"), dim, mlp_hidden, act)?,
+        })
+    }
+
+    /// Shapes: `x: [b, t, dim]`, `context: [b, tc, dim]`, `x_mask: [b, t]`,
+    /// `context_mask: [b, tc]` (1 = keep) -> `[b, t, dim]`.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        context: &Tensor,
+        x_mask: Option<&Tensor>,
+        context_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let h = self.layer_norm1.forward(x)?;
+        let x = (x + self.self_attn.forward(&h, &h, x_mask)?)?;
+        let h = self.layer_norm_cross.forward(&x)?;
+        let x = (&x + self.cross_attn.forward(&h, context, context_mask)?)?;
+        let h = self.layer_norm2.forward(&x)?;
+        Ok((&x + self.mlp.forward(&h)?)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::ParamStore;
+    use candle_core::{DType, Device, IndexOp};
+
+    #[test]
+    fn shapes_and_mask_effect() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(3, &dev);
+        let att = MultiHeadAttention::new(s.pp("a"), 8, 2).unwrap();
+        let q = Tensor::randn(0f32, 1.0, (2, 3, 8), &dev).unwrap();
+        let kv = Tensor::randn(0f32, 1.0, (2, 5, 8), &dev).unwrap();
+        let y = att.forward(&q, &kv, None).unwrap();
+        assert_eq!(y.dims(), &[2, 3, 8]);
+        // Masked keys don't influence the output: changing them leaves it unchanged.
+        let mask = Tensor::new(&[[1f32, 1., 1., 0., 0.], [1., 1., 1., 1., 1.]], &dev).unwrap();
+        let y1 = att.forward(&q, &kv, Some(&mask)).unwrap();
+        let kv2 = kv
+            .slice_assign(
+                &[0..1, 3..5, 0..8],
+                &Tensor::ones((1, 2, 8), DType::F32, &dev).unwrap(),
+            )
+            .unwrap();
+        let y2 = att.forward(&q, &kv2, Some(&mask)).unwrap();
+        let d: f32 = (y1.i(0).unwrap() - y2.i(0).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
+        assert!(MultiHeadAttention::new(s.pp("bad"), 8, 3).is_err());
+        let blk = TransformerBlock::new(s.pp("b"), 8, 2, 16, Activation::GeluTanh).unwrap();
+        assert_eq!(blk.forward(&kv, None).unwrap().dims(), &[2, 5, 8]);
+        let cb = CrossBlock::new(s.pp("c"), 8, 2, 16, Activation::GeluTanh).unwrap();
+        assert_eq!(
+            cb.forward(&q, &kv, None, Some(&mask)).unwrap().dims(),
+            &[2, 3, 8]
+        );
+    }
+}

@@ -1,0 +1,300 @@
+//! Safetensors checkpoints of a [`ParamStore`].
+//!
+//! [`save`] writes every parameter under its name (atomically: `<path>.tmp`, then
+//! rename). [`load`] fills an existing store by name, failing with the key and file when
+//! a key is missing or has the wrong shape. [`load_into`] does the same with a key map
+//! (store name -> file key), for external weights under upstream names (e.g. a SigLIP
+//! checkpoint: `|n| format!("vision_model.{n}")`); [`load_frozen`] loads the parameters
+//! under one prefix and freezes them.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use std::borrow::Cow;
+
+use candle_core::{DType, Device, Tensor};
+use safetensors::tensor::{Dtype as StDtype, TensorView, View};
+use safetensors::SafeTensors;
+
+use crate::error::{NnError, Result};
+use crate::init::{under_prefix, ParamStore};
+
+/// Metadata `format` value written by [`save`].
+pub const FORMAT: &str = "valuerl-nn/params/1";
+
+/// What a load did.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LoadReport {
+    /// Store names that were filled.
+    pub loaded: Vec<String>,
+    /// File keys that no store parameter asked for.
+    pub unused_keys: Vec<String>,
+}
+
+fn st_err(path: &Path) -> impl FnOnce(safetensors::SafeTensorError) -> NnError + '_ {
+    move |source| NnError::SafeTensors {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> NnError + '_ {
+    move |source| NnError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".tmp");
+    PathBuf::from(s)
+}
+
+/// A tensor's bytes in safetensors form (little-endian, row-major).
+struct RawTensor {
+    dtype: StDtype,
+    shape: Vec<usize>,
+    data: Vec<u8>,
+}
+
+impl View for &RawTensor {
+    fn dtype(&self) -> StDtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Little-endian bytes of a tensor. f32, f64, u8, u32 and i64 are kept; any other
+/// dtype (f16, bf16, ...) is written as f32.
+fn to_raw(t: &Tensor) -> Result<RawTensor> {
+    let shape = t.dims().to_vec();
+    let flat = t.to_device(&Device::Cpu)?.flatten_all()?;
+    let (dtype, data) = match t.dtype() {
+        DType::F64 => (
+            StDtype::F64,
+            le_bytes(flat.to_vec1::<f64>()?, f64::to_le_bytes),
+        ),
+        DType::U8 => (StDtype::U8, flat.to_vec1::<u8>()?),
+        DType::U32 => (
+            StDtype::U32,
+            le_bytes(flat.to_vec1::<u32>()?, u32::to_le_bytes),
+        ),
+        DType::I64 => (
+            StDtype::I64,
+            le_bytes(flat.to_vec1::<i64>()?, i64::to_le_bytes),
+        ),
+        DType::F32 => (
+            StDtype::F32,
+            le_bytes(flat.to_vec1::<f32>()?, f32::to_le_bytes),
+        ),
+        _ => (
+            StDtype::F32,
+            le_bytes(
+                flat.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+                f32::to_le_bytes,
+            ),
+        ),
+    };
+    Ok(RawTensor { dtype, shape, data })
+}
+
+fn le_bytes<T: Copy, const N: usize>(v: Vec<T>, f: fn(T) -> [u8; N]) -> Vec<u8> {
+    v.into_iter().flat_map(f).collect()
+}
+
+/// A candle tensor from a safetensors view (f32, f64, f16, bf16, u8, u32, i16, i32, i64).
+fn from_view(view: &TensorView<'_>, device: &Device, path: &Path) -> Result<Tensor> {
+    let dtype = match view.dtype() {
+        StDtype::F32 => DType::F32,
+        StDtype::F64 => DType::F64,
+        StDtype::F16 => DType::F16,
+        StDtype::BF16 => DType::BF16,
+        StDtype::U8 => DType::U8,
+        StDtype::U32 => DType::U32,
+        StDtype::I16 => DType::I16,
+        StDtype::I32 => DType::I32,
+        StDtype::I64 => DType::I64,
+        other => {
+            return Err(NnError::Config(format!(
+                "{}: unsupported safetensors dtype {other:?}",
+                path.display()
+            )))
+        }
+    };
+    Ok(Tensor::from_raw_buffer(
+        view.data(),
+        dtype,
+        view.shape(),
+        device,
+    )?)
+}
+
+/// Writes named tensors and string metadata to a safetensors file atomically
+/// (`<path>.tmp`, then rename). f32, f64, u8, u32 and i64 are stored as they are; other
+/// dtypes as f32.
+pub fn write_tensors(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let raw: Vec<(String, RawTensor)> = tensors
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), to_raw(t)?)))
+        .collect::<Result<_>>()?;
+    let bytes = safetensors::serialize(raw.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
+        .map_err(st_err(path))?;
+    if let Some(dir) = path.parent() {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        }
+    }
+    let tmp = tmp_path(path);
+    std::fs::write(&tmp, &bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(())
+}
+
+/// Named tensors plus string metadata, as read by [`read_tensors`].
+pub type TensorsAndMetadata = (Vec<(String, Tensor)>, HashMap<String, String>);
+
+/// Reads every tensor (on the CPU, in file order) and the metadata of a safetensors file.
+pub fn read_tensors(path: &Path) -> Result<TensorsAndMetadata> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(st_err(path))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let st = SafeTensors::deserialize(&bytes).map_err(st_err(path))?;
+    let mut out = Vec::new();
+    for (name, view) in st.tensors() {
+        out.push((name, from_view(&view, &Device::Cpu, path)?));
+    }
+    Ok((out, metadata))
+}
+
+/// Saves every parameter of `store` under its name.
+pub fn save(store: &ParamStore, path: &Path) -> Result<()> {
+    let tensors: Vec<(String, Tensor)> = store
+        .named()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_detached_tensor()))
+        .collect();
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), FORMAT.to_string());
+    meta.insert("seed".to_string(), store.seed().to_string());
+    write_tensors(path, &tensors, meta)
+}
+
+/// Fills every parameter of `store` from the file, by name. Extra keys in the file are
+/// reported, not an error.
+pub fn load(store: &mut ParamStore, path: &Path) -> Result<LoadReport> {
+    load_into(store, path, |n| n.to_string())
+}
+
+/// Fills every parameter of `store` from key `key_map(name)` of the file (converting the
+/// dtype to the store's). Fails on the first missing key or shape mismatch, naming key
+/// and file, before changing any parameter.
+pub fn load_into(
+    store: &mut ParamStore,
+    path: &Path,
+    key_map: impl Fn(&str) -> String,
+) -> Result<LoadReport> {
+    load_filtered(store, path, |_| true, key_map)
+}
+
+/// Loads the parameters of `store` under `prefix` from the file, with key
+/// `key_map(name)`, then freezes `prefix`. Parameters outside the prefix are untouched.
+/// For an upstream checkpoint, strip or replace the prefix in `key_map`, e.g.
+/// `|n| n.replacen("vision", "vision_model", 1)`.
+pub fn load_frozen(
+    store: &mut ParamStore,
+    path: &Path,
+    prefix: &str,
+    key_map: impl Fn(&str) -> String,
+) -> Result<LoadReport> {
+    let report = load_filtered(store, path, |n| under_prefix(n, prefix), key_map)?;
+    store.freeze(prefix);
+    Ok(report)
+}
+
+fn load_filtered(
+    store: &mut ParamStore,
+    path: &Path,
+    keep: impl Fn(&str) -> bool,
+    key_map: impl Fn(&str) -> String,
+) -> Result<LoadReport> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(st_err(path))?;
+    let mut staged = Vec::new();
+    let mut used = std::collections::HashSet::new();
+    for (name, var) in store.named() {
+        if !keep(&name) {
+            continue;
+        }
+        let key = key_map(&name);
+        let view = st.tensor(&key).map_err(|_| NnError::MissingKey {
+            key: key.clone(),
+            file: path.to_path_buf(),
+        })?;
+        if view.shape() != var.dims() {
+            return Err(NnError::ShapeMismatch {
+                key,
+                file: path.to_path_buf(),
+                expected: var.dims().to_vec(),
+                found: view.shape().to_vec(),
+            });
+        }
+        let t = from_view(&view, store.device(), path)?.to_dtype(store.dtype())?;
+        used.insert(key);
+        staged.push((name, var, t));
+    }
+    let mut report = LoadReport::default();
+    for (name, var, t) in staged {
+        var.set(&t)?;
+        report.loaded.push(name);
+    }
+    let mut unused: Vec<String> = st
+        .names()
+        .into_iter()
+        .filter(|k| !used.contains(*k))
+        .map(str::to_string)
+        .collect();
+    unused.sort();
+    report.unused_keys = unused;
+    Ok(report)
+}
+
+/// A conv patch-embedding weight `[dim, c, p, p]` (SigLIP `patch_embedding.weight`)
+/// reshaped into the `[dim, c * p * p]` linear weight of [`crate::VisionEncoder`].
+pub fn conv_patch_weight_to_linear(w: &Tensor) -> Result<Tensor> {
+    let (d, c, p1, p2) = w.dims4()?;
+    Ok(w.contiguous()?.reshape((d, c * p1 * p2))?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::Init;
+
+    #[test]
+    fn atomic_write_leaves_no_tmp() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub").join("p.safetensors");
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(1, &dev);
+        s.var("a", &[2, 2], Init::Normal { std: 1.0 }).unwrap();
+        save(&s, &path).unwrap();
+        assert!(path.exists());
+        assert!(!tmp_path(&path).exists());
+        let (t, meta) = read_tensors(&path).unwrap();
+        assert_eq!(t.len(), 1);
+        assert_eq!(meta.get("format").map(String::as_str), Some(FORMAT));
+    }
+}

@@ -1,0 +1,59 @@
+//! The crate's error type.
+
+use std::path::PathBuf;
+
+/// Errors raised by `valuerl-nn`.
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    /// An error from the tensor backend.
+    #[error("tensor backend: {0}")]
+    Backend(#[from] candle_core::Error),
+    /// The safetensors file could not be parsed or written.
+    #[error("safetensors file {path}: {source}")]
+    SafeTensors {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: safetensors::SafeTensorError,
+    },
+    /// An I/O error on a file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// A key the store needs is absent from a checkpoint.
+    #[error("checkpoint {file}: missing key `{key}`")]
+    MissingKey {
+        /// The key looked up in the file (after key mapping).
+        key: String,
+        /// The file.
+        file: PathBuf,
+    },
+    /// A checkpoint tensor does not have the shape of the parameter it would fill.
+    #[error("checkpoint {file}: key `{key}` has shape {found:?}, expected {expected:?}")]
+    ShapeMismatch {
+        /// The key in the file.
+        key: String,
+        /// The file.
+        file: PathBuf,
+        /// The parameter's shape.
+        expected: Vec<usize>,
+        /// The shape found in the file.
+        found: Vec<usize>,
+    },
+    /// A parameter name was registered twice.
+    #[error("parameter `{0}` is already registered")]
+    DuplicateParam(String),
+    /// A parameter name is not in the store.
+    #[error("no parameter named `{0}`")]
+    UnknownParam(String),
+    /// A configuration or argument is invalid.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+/// Result with [`NnError`].
+pub type Result<T> = std::result::Result<T, NnError>;

@@ -1,0 +1,48 @@
+//! Shared neural-network building blocks for valuerl: seeded parameter initialisation
+//! ([`ParamStore`]), safetensors checkpoints (including loading external weights under
+//! upstream key names), layers composed from differentiable primitives (linear, layer
+//! norm, MLP, embeddings, multi-head attention, transformer blocks), a SigLIP-style vision
+//! encoder, a byte-level text encoder, a Perceiver resampler, and a resumable AdamW with
+//! gradient clipping and a warm-up/cosine learning-rate schedule.
+//!
+//! This is the only crate of the project that names the tensor backend (candle); the
+//! types stage crates need are re-exported here ([`Tensor`], [`Var`], [`Device`],
+//! [`DType`], [`D`], [`GradStore`]) so they can be written against `valuerl-nn` alone.
+//! It must not know about datasets, the CLI, file layouts of episodes, or any specific
+//! task, loss or robot: those belong to the stage crates that use it.
+//!
+//! Two rules hold throughout:
+//! * every trainable computation is composed from primitive ops that have a backward
+//!   pass in candle (candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim`
+//!   silently drop gradients, so they are never used; see [`ops`]);
+//! * every random number (initial weights, noise) comes from a ChaCha8 stream seeded by
+//!   a `u64`, never from candle's unseedable RNG, so the same seed gives bit-identical
+//!   weights and outputs.
+
+pub mod attention;
+pub mod checkpoint;
+pub mod error;
+pub mod init;
+pub mod layers;
+pub mod ops;
+pub mod optim;
+pub mod perceiver;
+pub mod text;
+pub mod vit;
+
+pub use candle_core::backprop::GradStore;
+pub use candle_core::{DType, Device, IndexOp, Module, Shape, Tensor, Var, D};
+
+/// The tensor backend itself, for the rare operation not wrapped here.
+pub use candle_core as backend;
+
+pub use attention::{CrossBlock, MultiHeadAttention, TransformerBlock};
+pub use checkpoint::{load, load_frozen, load_into, save, LoadReport};
+pub use error::{NnError, Result};
+pub use init::{named_rng, normal_tensor, uniform_tensor, Init, ParamBuilder, ParamStore};
+pub use layers::{Activation, Embedding, LayerNorm, Linear, Mlp};
+pub use optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+pub use perceiver::{PerceiverConfig, PerceiverResampler, PerceiverVariant};
+pub use rand_chacha::ChaCha8Rng;
+pub use text::{ByteTokenizer, TextConfig, TextEncoder};
+pub use vit::{VisionEncoder, VitConfig};

@@ -1,0 +1,371 @@
+//! Optimisation: a resumable [`AdamW`], [`clip_grad_norm`] and a warm-up + cosine
+//! [`LrSchedule`].
+//!
+//! candle's own `AdamW` keeps its moments private, so they could not be checkpointed;
+//! this implementation stores `m`, `v` and the step count per named parameter and can
+//! save/load them for an exact resume.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{read_tensors, write_tensors};
+use crate::error::{NnError, Result};
+use crate::init::ParamStore;
+
+/// AdamW hyper-parameters (PyTorch semantics: decoupled weight decay `p -= lr * wd * p`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamWConfig {
+    /// Learning rate.
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon (added after the square root).
+    pub eps: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+        }
+    }
+}
+
+#[derive(Debug)]
+struct Slot {
+    name: String,
+    var: Var,
+    m: Tensor,
+    v: Tensor,
+}
+
+/// AdamW over a fixed list of named parameters.
+///
+/// Per step `t` (starting at 1), for each parameter with a gradient `g`:
+/// `p -= lr * wd * p; m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2;
+///  p -= lr * (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps)`.
+/// Parameters without a gradient are left untouched (as PyTorch does).
+#[derive(Debug)]
+pub struct AdamW {
+    cfg: AdamWConfig,
+    step: u64,
+    slots: Vec<Slot>,
+}
+
+impl AdamW {
+    /// An optimiser over the store's trainable (non-frozen) parameters.
+    pub fn new(store: &ParamStore, cfg: AdamWConfig) -> Result<Self> {
+        Self::from_named(store.named_trainable(), cfg)
+    }
+
+    /// An optimiser over the given named parameters.
+    pub fn from_named(vars: Vec<(String, Var)>, cfg: AdamWConfig) -> Result<Self> {
+        let slots = vars
+            .into_iter()
+            .map(|(name, var)| {
+                let m = var.as_tensor().zeros_like()?.detach();
+                let v = m.clone();
+                Ok(Slot { name, var, m, v })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            cfg,
+            step: 0,
+            slots,
+        })
+    }
+
+    /// The hyper-parameters.
+    pub fn config(&self) -> &AdamWConfig {
+        &self.cfg
+    }
+
+    /// Current learning rate.
+    pub fn lr(&self) -> f64 {
+        self.cfg.lr
+    }
+
+    /// Sets the learning rate (e.g. from an [`LrSchedule`] before each step).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
+    /// Number of steps taken.
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    /// The parameters this optimiser updates.
+    pub fn vars(&self) -> Vec<Var> {
+        self.slots.iter().map(|s| s.var.clone()).collect()
+    }
+
+    /// One update from `grads`.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let AdamWConfig {
+            lr,
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = self.cfg;
+        let bc1 = 1.0 - beta1.powi(t);
+        let bc2 = 1.0 - beta2.powi(t);
+        for slot in &mut self.slots {
+            let Some(g) = grads.get(slot.var.as_tensor()) else {
+                continue;
+            };
+            let g = g.detach();
+            let p = slot.var.as_detached_tensor();
+            let m = ((&slot.m * beta1)? + (&g * (1.0 - beta1))?)?;
+            let v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+            let denom = ((&v / bc2)?.sqrt()? + eps)?;
+            let upd = ((&m / bc1)? / denom)?;
+            let p_new = ((p * (1.0 - lr * weight_decay))? - (upd * lr)?)?;
+            slot.var.set(&p_new)?;
+            slot.m = m;
+            slot.v = v;
+        }
+        Ok(())
+    }
+
+    /// Back-propagates `loss` and takes one step.
+    pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
+        let grads = loss.backward()?;
+        self.step(&grads)
+    }
+
+    /// Saves `m`, `v` (keys `m.<name>`, `v.<name>`), the step count and the
+    /// hyper-parameters (metadata) to a safetensors file, atomically.
+    pub fn save_state(&self, path: &Path) -> Result<()> {
+        let mut tensors = Vec::with_capacity(2 * self.slots.len());
+        for s in &self.slots {
+            tensors.push((format!("m.{}", s.name), s.m.clone()));
+            tensors.push((format!("v.{}", s.name), s.v.clone()));
+        }
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), "valuerl-nn/adamw/1".to_string());
+        meta.insert("step".to_string(), self.step.to_string());
+        let cfg = serde_json::to_string(&self.cfg)
+            .map_err(|e| NnError::Config(format!("serialising AdamW config: {e}")))?;
+        meta.insert("config".to_string(), cfg);
+        write_tensors(path, &tensors, meta)
+    }
+
+    /// Restores state written by [`AdamW::save_state`]: every parameter's moments must be
+    /// present with the right shape; the step count and hyper-parameters are restored.
+    pub fn load_state(&mut self, path: &Path) -> Result<()> {
+        let (tensors, meta) = read_tensors(path)?;
+        let map: HashMap<String, Tensor> = tensors.into_iter().collect();
+        let mut new = Vec::with_capacity(self.slots.len());
+        for s in &self.slots {
+            let mut pair = Vec::with_capacity(2);
+            for key in [format!("m.{}", s.name), format!("v.{}", s.name)] {
+                let t = map.get(&key).ok_or_else(|| NnError::MissingKey {
+                    key: key.clone(),
+                    file: path.to_path_buf(),
+                })?;
+                if t.dims() != s.var.dims() {
+                    return Err(NnError::ShapeMismatch {
+                        key,
+                        file: path.to_path_buf(),
+                        expected: s.var.dims().to_vec(),
+                        found: t.dims().to_vec(),
+                    });
+                }
+                pair.push(t.to_dtype(s.var.dtype())?.to_device(s.var.device())?);
+            }
+            new.push(pair);
+        }
+        let step = meta
+            .get("step")
+            .and_then(|s| s.parse::<u64>().ok())
+            .ok_or_else(|| NnError::Config(format!("{}: no step in metadata", path.display())))?;
+        if let Some(c) = meta.get("config") {
+            self.cfg = serde_json::from_str(c).map_err(|e| {
+                NnError::Config(format!("{}: bad AdamW config: {e}", path.display()))
+            })?;
+        }
+        for (s, mut pair) in self.slots.iter_mut().zip(new) {
+            s.v = pair.pop().unwrap_or_else(|| s.v.clone());
+            s.m = pair.pop().unwrap_or_else(|| s.m.clone());
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+/// Scales the gradients of `vars` in place so that their global L2 norm is at most
+/// `max_norm` (PyTorch `clip_grad_norm_`, factor `max_norm / (norm + 1e-6)` applied only
+/// when `norm > max_norm`). Returns the norm before clipping. Vars without a gradient
+/// are skipped.
+pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f32) -> Result<f32> {
+    let mut total = 0.0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            let s: f64 = g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar()?;
+            total += s;
+        }
+    }
+    let norm = total.sqrt();
+    let max_norm = f64::from(max_norm);
+    if norm > max_norm {
+        let scale = max_norm / (norm + 1e-6);
+        for v in vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                let scaled = (g * scale)?;
+                grads.insert(v.as_tensor(), scaled);
+            }
+        }
+    }
+    Ok(norm as f32)
+}
+
+/// Linear warm-up then cosine decay to a floor (the optax/openpi
+/// `warmup_cosine_decay_schedule`).
+///
+/// For `step < warmup_steps`: `lr = init + (peak - init) * step / warmup_steps` with
+/// `init = peak / (warmup_steps + 1)`. After: with
+/// `p = min(1, (step - warmup_steps) / (decay_steps - warmup_steps))`,
+/// `lr = floor + (peak - floor) * 0.5 * (1 + cos(pi * p))`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LrSchedule {
+    /// Peak learning rate, reached at the end of warm-up.
+    pub peak_lr: f64,
+    /// Warm-up steps.
+    pub warmup_steps: u64,
+    /// Step at which the cosine reaches the floor (counted from step 0, warm-up included).
+    pub decay_steps: u64,
+    /// Final learning rate.
+    pub final_lr: f64,
+}
+
+impl Default for LrSchedule {
+    fn default() -> Self {
+        // The reference release: peak 2e-4, 500 warm-up steps, cosine to 2e-6.
+        Self {
+            peak_lr: 2e-4,
+            warmup_steps: 500,
+            decay_steps: 30_000,
+            final_lr: 2e-6,
+        }
+    }
+}
+
+impl LrSchedule {
+    /// The learning rate at `step` (0-based).
+    pub fn lr(&self, step: u64) -> f64 {
+        if step < self.warmup_steps {
+            let init = self.peak_lr / (self.warmup_steps as f64 + 1.0);
+            return init + (self.peak_lr - init) * step as f64 / self.warmup_steps as f64;
+        }
+        let span = self.decay_steps.saturating_sub(self.warmup_steps);
+        let p = if span == 0 {
+            1.0
+        } else {
+            ((step - self.warmup_steps) as f64 / span as f64).min(1.0)
+        };
+        self.final_lr
+            + (self.peak_lr - self.final_lr) * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::Init;
+    use candle_core::Device;
+
+    #[test]
+    fn schedule_hand_values() {
+        let s = LrSchedule {
+            peak_lr: 1.0,
+            warmup_steps: 4,
+            decay_steps: 8,
+            final_lr: 0.1,
+        };
+        assert!((s.lr(0) - 0.2).abs() < 1e-12);
+        assert!((s.lr(2) - (0.2 + 0.8 * 0.5)).abs() < 1e-12);
+        assert!((s.lr(4) - 1.0).abs() < 1e-12);
+        assert!((s.lr(6) - 0.55).abs() < 1e-12);
+        assert!((s.lr(8) - 0.1).abs() < 1e-12);
+        assert!((s.lr(100) - 0.1).abs() < 1e-12);
+        // 1/4 of the decay: 0.1 + 0.9 * 0.5 * (1 + cos(pi/4)).
+        let want = 0.1 + 0.9 * 0.5 * (1.0 + std::f64::consts::FRAC_1_SQRT_2);
+        assert!((s.lr(5) - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn adamw_one_step_by_hand() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::with_dtype(0, &dev, candle_core::DType::F64).unwrap();
+        let w = store.var("w", &[2], Init::Const(1.0)).unwrap();
+        let cfg = AdamWConfig {
+            lr: 0.1,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: 1e-8,
+            weight_decay: 0.5,
+        };
+        let mut opt = AdamW::new(&store, cfg).unwrap();
+        // loss = sum(c * w) with c = [2, -3] -> grad = c.
+        let c = Tensor::new(&[2.0f64, -3.0], &dev).unwrap();
+        opt.backward_step(&(w.clone() * &c).unwrap().sum_all().unwrap())
+            .unwrap();
+        let got: Vec<f64> = store.get("w").unwrap().as_tensor().to_vec1().unwrap();
+        for (k, g) in [2.0f64, -3.0].iter().enumerate() {
+            let m = 0.1 * g;
+            let v = 0.01 * g * g;
+            let mhat = m / 0.1;
+            let vhat = v / (1.0 - 0.99);
+            let want = 1.0 * (1.0 - 0.1 * 0.5) - 0.1 * mhat / (vhat.sqrt() + 1e-8);
+            assert!((got[k] - want).abs() < 1e-12, "{} vs {want}", got[k]);
+        }
+        assert_eq!(opt.step_count(), 1);
+    }
+
+    #[test]
+    fn clipping_scales_to_max_norm() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new(0, &dev);
+        let a = store.var("a", &[2], Init::Const(1.0)).unwrap();
+        let b = store.var("b", &[1], Init::Const(1.0)).unwrap();
+        let c1 = Tensor::new(&[3.0f32, 0.0], &dev).unwrap();
+        let c2 = Tensor::new(&[4.0f32], &dev).unwrap();
+        let loss = ((a.clone() * &c1).unwrap().sum_all().unwrap()
+            + (b.clone() * &c2).unwrap().sum_all().unwrap())
+        .unwrap();
+        let mut g = loss.backward().unwrap();
+        let vars = store.all_vars();
+        let n = clip_grad_norm(&mut g, &vars, 1.0).unwrap();
+        assert!((n - 5.0).abs() < 1e-6);
+        let ga: Vec<f32> = g.get(&a).unwrap().to_vec1().unwrap();
+        let gb: Vec<f32> = g.get(&b).unwrap().to_vec1().unwrap();
+        assert!((ga[0] - 0.6).abs() < 1e-5 && (gb[0] - 0.8).abs() < 1e-5);
+        // Under the limit: unchanged.
+        let n2 = clip_grad_norm(&mut g, &vars, 10.0).unwrap();
+        assert!((n2 - 1.0).abs() < 1e-5);
+        let gb2: Vec<f32> = g.get(&b).unwrap().to_vec1().unwrap();
+        assert_eq!(gb, gb2);
+    }
+}

@@ -1,0 +1,421 @@
+//! Configuration of the value stage. Defaults are the paper's values where it gives them
+//! (appendix A); the released code's choices are the `reference-code` preset.
+
+use crate::error::ValueError;
+use crate::targets::Sigma;
+use serde::{Deserialize, Serialize};
+use valuerl_metrics::Smoothing;
+use valuerl_nn::{PerceiverConfig, PerceiverVariant, TextConfig, VitConfig};
+
+/// Which past frames of the history camera the estimator sees.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HistoryMode {
+    /// No history.
+    None,
+    /// One past frame `k` frames back (the released code).
+    Offset(usize),
+    /// The last `k` frames before the current one.
+    Stack(usize),
+}
+
+impl HistoryMode {
+    /// Frame offsets (frames back from `t`) of the history frames, oldest first.
+    pub fn offsets(self) -> Vec<usize> {
+        match self {
+            HistoryMode::None => Vec::new(),
+            HistoryMode::Offset(k) => vec![k],
+            HistoryMode::Stack(k) => (1..=k).rev().collect(),
+        }
+    }
+    /// Number of history frames.
+    pub fn len(self) -> usize {
+        self.offsets().len()
+    }
+    /// Whether there is no history.
+    pub fn is_empty(self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl std::fmt::Display for HistoryMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HistoryMode::None => write!(f, "none"),
+            HistoryMode::Offset(k) => write!(f, "offset:{k}"),
+            HistoryMode::Stack(k) => write!(f, "stack:{k}"),
+        }
+    }
+}
+
+impl std::str::FromStr for HistoryMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || format!("history {s:?}: expected none, offset:K or stack:K with K >= 1");
+        if s == "none" {
+            return Ok(HistoryMode::None);
+        }
+        let (kind, k) = s.split_once(':').ok_or_else(bad)?;
+        let k: usize = k.parse().map_err(|_| bad())?;
+        if k == 0 {
+            return Err(bad());
+        }
+        match kind {
+            "offset" => Ok(HistoryMode::Offset(k)),
+            "stack" => Ok(HistoryMode::Stack(k)),
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl Serialize for HistoryMode {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.to_string())
+    }
+}
+
+impl<'de> Deserialize<'de> for HistoryMode {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// The estimator's architecture.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Cameras forming the current observation (empty: all cameras of the dataset).
+    pub cameras: Vec<String>,
+    /// Camera whose past frames form the history (empty: the first camera; the release uses
+    /// the head camera).
+    pub history_camera: String,
+    /// History mode (paper section 4.1: none / short = 5 frames / long = 30 frames).
+    pub history: HistoryMode,
+    /// Image encoder (small SigLIP-style ViT trained from scratch).
+    pub vit: VitConfig,
+    /// Text encoder of the instruction.
+    pub text: TextConfig,
+    /// Perceiver resampler summarising the history into `num_queries` tokens.
+    pub perceiver: PerceiverConfig,
+    /// Transformer layers of the value head.
+    pub head_depth: usize,
+    /// Attention heads of the value head.
+    pub head_heads: usize,
+    /// Number of value bins `K` (appendix A: 256).
+    pub bins: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            cameras: Vec::new(),
+            history_camera: String::new(),
+            history: HistoryMode::Stack(5),
+            vit: VitConfig::default(),
+            text: TextConfig::default(),
+            perceiver: PerceiverConfig::default(),
+            head_depth: 2,
+            head_heads: 4,
+            bins: 256,
+        }
+    }
+}
+
+/// Targets (appendix A).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TargetConfig {
+    /// Failure penalty `C_fail` in frames (the paper gives none; the release uses 2500).
+    pub c_fail: f64,
+    /// `T_max` in frames (appendix A: 5000).
+    pub t_max: f64,
+    /// HL-Gauss sigma (appendix A: one bin width, `1 / (K - 1)`).
+    pub sigma: Sigma,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        TargetConfig {
+            c_fail: 2500.0,
+            t_max: 5000.0,
+            sigma: Sigma::Value(1.0 / 255.0),
+        }
+    }
+}
+
+/// Training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Seed of every random draw (initial weights, split, batches).
+    pub seed: u64,
+    /// Gradient steps.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (appendix A: 1e-4).
+    pub lr: f64,
+    /// Final learning rate of the cosine decay (appendix A: 5e-6).
+    pub final_lr: f64,
+    /// Linear warm-up steps (the release: 500).
+    pub warmup_steps: u64,
+    /// AdamW beta1 (the release: 0.9).
+    pub beta1: f64,
+    /// AdamW beta2 (the release: 0.95).
+    pub beta2: f64,
+    /// AdamW decoupled weight decay (the release: 0.1).
+    pub weight_decay: f64,
+    /// Gradient-norm clipping (the release: 3.0).
+    pub grad_clip: f32,
+    /// Fraction of episodes held out for validation (split by episode).
+    pub val_fraction: f64,
+    /// Validate every this many steps (and at the end).
+    pub val_every: u64,
+    /// Validation: frames per episode scored for VOC (evenly spaced).
+    pub val_frames_per_episode: usize,
+    /// Write a checkpoint every this many steps (and at the end).
+    pub checkpoint_every: u64,
+    /// Log the training loss every this many steps.
+    pub log_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            seed: 0,
+            steps: 2000,
+            batch_size: 16,
+            lr: 1e-4,
+            final_lr: 5e-6,
+            warmup_steps: 100,
+            beta1: 0.9,
+            beta2: 0.95,
+            weight_decay: 0.1,
+            grad_clip: 3.0,
+            val_fraction: 0.1,
+            val_every: 250,
+            val_frames_per_episode: 16,
+            checkpoint_every: 250,
+            log_every: 10,
+        }
+    }
+}
+
+/// Annotation of datasets with the trained estimator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AnnotateConfig {
+    /// Predict on every n-th frame (plus the last) and fill in by cubic spline (the release: 10).
+    pub every: usize,
+    /// Smoothing of the filled-in curve (the release: Savitzky-Golay, window 21, order 3).
+    pub smoothing: Smoothing,
+    /// Frames per forward pass.
+    pub batch_size: usize,
+}
+
+impl Default for AnnotateConfig {
+    fn default() -> Self {
+        AnnotateConfig {
+            every: 10,
+            smoothing: Smoothing::SavGol {
+                window: 21,
+                order: 3,
+            },
+            batch_size: 32,
+        }
+    }
+}
+
+/// The whole value stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValueConfig {
+    /// Architecture.
+    pub model: ModelConfig,
+    /// Targets.
+    pub target: TargetConfig,
+    /// Training.
+    pub train: TrainConfig,
+    /// Annotation.
+    pub annotate: AnnotateConfig,
+}
+
+/// Names of the built-in presets.
+pub const PRESETS: [&str; 5] = [
+    "no-history",
+    "short-history",
+    "long-history",
+    "reference-code",
+    "tiny",
+];
+
+impl ValueConfig {
+    /// A named preset: `no-history`, `short-history` (5 frames, the default), `long-history`
+    /// (30 frames), `reference-code` (the release: one frame 5 back, bare single-head
+    /// Perceiver, sigma 3 frames, peak lr 2e-4 with 500 warm-up steps and a 2e-6 floor), or
+    /// `tiny` (a very small model for tests and smoke runs).
+    pub fn preset(name: &str) -> Result<Self, ValueError> {
+        let mut c = ValueConfig::default();
+        match name {
+            "no-history" => c.model.history = HistoryMode::None,
+            "short-history" => c.model.history = HistoryMode::Stack(5),
+            "long-history" => c.model.history = HistoryMode::Stack(30),
+            "reference-code" => {
+                c.model.history = HistoryMode::Offset(5);
+                c.model.perceiver.variant = PerceiverVariant::Bare;
+                c.target.sigma = Sigma::Frames(3.0);
+                c.train.lr = 2e-4;
+                c.train.final_lr = 2e-6;
+                c.train.warmup_steps = 500;
+            }
+            "tiny" => {
+                let d = 32;
+                c.model.vit = VitConfig {
+                    patch: 16,
+                    dim: d,
+                    depth: 1,
+                    heads: 2,
+                    ..VitConfig::default()
+                };
+                c.model.text = TextConfig {
+                    dim: d,
+                    depth: 1,
+                    heads: 2,
+                    max_len: 48,
+                    ..TextConfig::default()
+                };
+                c.model.perceiver = PerceiverConfig {
+                    dim: d,
+                    heads: 2,
+                    num_queries: 4,
+                    ..PerceiverConfig::default()
+                };
+                c.model.head_depth = 1;
+                c.model.head_heads = 2;
+                c.model.history = HistoryMode::Offset(5);
+                c.train.batch_size = 8;
+                c.train.steps = 200;
+                c.train.warmup_steps = 10;
+                c.train.lr = 1e-3;
+                c.train.final_lr = 1e-4;
+                c.train.val_every = 100;
+                c.train.checkpoint_every = 100;
+            }
+            other => {
+                return Err(ValueError::config(
+                    "preset",
+                    format!("unknown preset {other:?} (expected one of {PRESETS:?})"),
+                ))
+            }
+        }
+        Ok(c)
+    }
+
+    /// Check every field's domain, naming the field and value rejected.
+    pub fn validate(&self) -> Result<(), ValueError> {
+        let m = &self.model;
+        if m.bins < 2 {
+            return Err(ValueError::config(
+                "model.bins",
+                format!("{} (need at least 2)", m.bins),
+            ));
+        }
+        m.vit
+            .validate()
+            .map_err(|e| ValueError::config("model.vit", e.to_string()))?;
+        if m.text.dim != m.vit.dim || m.perceiver.dim != m.vit.dim {
+            return Err(ValueError::config(
+                "model.text.dim",
+                format!(
+                    "text ({}) and perceiver ({}) widths must equal the image encoder's ({})",
+                    m.text.dim, m.perceiver.dim, m.vit.dim
+                ),
+            ));
+        }
+        if m.head_heads == 0 || m.vit.dim % m.head_heads != 0 {
+            return Err(ValueError::config(
+                "model.head_heads",
+                format!("{} must divide the width {}", m.head_heads, m.vit.dim),
+            ));
+        }
+        let t = &self.target;
+        if !(t.t_max > 0.0 && t.t_max.is_finite()) {
+            return Err(ValueError::config(
+                "target.t_max",
+                format!("{} (must be > 0)", t.t_max),
+            ));
+        }
+        if !(t.c_fail >= 0.0 && t.c_fail.is_finite()) {
+            return Err(ValueError::config(
+                "target.c_fail",
+                format!("{} (must be >= 0)", t.c_fail),
+            ));
+        }
+        let s = t.sigma.in_value_units(m.bins, t.t_max);
+        if !(s > 0.0 && s.is_finite()) {
+            return Err(ValueError::config(
+                "target.sigma",
+                format!("{s} in value units (must be > 0)"),
+            ));
+        }
+        let tr = &self.train;
+        if tr.batch_size == 0 {
+            return Err(ValueError::config("train.batch_size", "0 (must be >= 1)"));
+        }
+        if !(0.0..1.0).contains(&tr.val_fraction) {
+            return Err(ValueError::config(
+                "train.val_fraction",
+                format!("{} (must be in [0, 1))", tr.val_fraction),
+            ));
+        }
+        if tr.lr.is_nan() || tr.lr <= 0.0 || tr.final_lr.is_nan() || tr.final_lr < 0.0 {
+            return Err(ValueError::config(
+                "train.lr",
+                format!("lr {} / final_lr {} (must be positive)", tr.lr, tr.final_lr),
+            ));
+        }
+        if self.annotate.every == 0 {
+            return Err(ValueError::config("annotate.every", "0 (must be >= 1)"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn history_modes_parse_and_offsets() {
+        assert_eq!("none".parse::<HistoryMode>().unwrap(), HistoryMode::None);
+        assert_eq!(
+            "offset:5".parse::<HistoryMode>().unwrap().offsets(),
+            vec![5]
+        );
+        assert_eq!(
+            "stack:3".parse::<HistoryMode>().unwrap().offsets(),
+            vec![3, 2, 1]
+        );
+        assert!("stack:0".parse::<HistoryMode>().is_err());
+        assert!("window:3".parse::<HistoryMode>().is_err());
+    }
+
+    #[test]
+    fn presets_validate_and_round_trip() {
+        for p in PRESETS {
+            let c = ValueConfig::preset(p).unwrap();
+            c.validate().unwrap();
+            let s = serde_json::to_string(&c).unwrap();
+            let back: ValueConfig = serde_json::from_str(&s).unwrap();
+            assert_eq!(c, back);
+        }
+        assert!(ValueConfig::preset("huge").is_err());
+        let mut c = ValueConfig::default();
+        c.train.batch_size = 0;
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("train.batch_size"));
+    }
+}

@@ -1,0 +1,379 @@
+//! Episodes in memory for training and scoring, and batch assembly.
+//!
+//! Handling of awkward input (documented behaviour, never a panic):
+//! - a dataset without image features, or without a configured camera: an error naming the
+//!   dataset and the camera;
+//! - an empty episode: skipped (counted in [`LoadedDataset::skipped`]); no usable episode at all
+//!   is an error;
+//! - a history reaching before the episode start: the first frame is repeated;
+//! - `observation.state` is not an input of the estimator (as in the paper and the released
+//!   code), so NaN there does not affect it.
+
+use crate::config::ValueConfig;
+use crate::error::ValueError;
+use crate::model::Inputs;
+use crate::targets::{hl_gauss, remaining_time, value_target};
+use rand::Rng;
+use std::path::{Path, PathBuf};
+use valuerl_core::EpisodeMeta;
+use valuerl_data::Dataset;
+use valuerl_nn::{Device, Tensor};
+
+/// One episode's frames (RGB8, height x width x 3, one buffer per camera) and targets.
+#[derive(Debug, Clone)]
+pub struct LoadedEpisode {
+    /// Ground truth.
+    pub meta: EpisodeMeta,
+    /// `views[t][c]`: camera `c` of frame `t`.
+    pub views: Vec<Vec<Vec<u8>>>,
+    /// Value target `v*_t` (appendix A).
+    pub targets: Vec<f32>,
+}
+
+/// A dataset in memory.
+#[derive(Debug, Clone)]
+pub struct LoadedDataset {
+    /// Where it came from.
+    pub root: PathBuf,
+    /// Camera names in model order.
+    pub cameras: Vec<String>,
+    /// Index in `cameras` of the history camera.
+    pub history_view: usize,
+    /// Image side in pixels.
+    pub image_size: usize,
+    /// Usable episodes.
+    pub episodes: Vec<LoadedEpisode>,
+    /// Episodes skipped because they were empty.
+    pub skipped: usize,
+}
+
+/// Camera names of a dataset's image features (`observation.images.<cam>`), in column order.
+pub fn dataset_cameras(ds: &Dataset) -> Vec<String> {
+    ds.info
+        .image_keys()
+        .iter()
+        .map(|k| k.trim_start_matches("observation.images.").to_string())
+        .collect()
+}
+
+/// Resolve `cfg.model.cameras` / `history_camera` against a dataset (empty = all / first).
+pub fn resolve_cameras(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueError> {
+    let have = dataset_cameras(ds);
+    if have.is_empty() {
+        return Err(ValueError::Data {
+            path: ds.root.clone(),
+            message: "the dataset has no image features (observation.images.*)".into(),
+        });
+    }
+    if cfg.model.cameras.is_empty() {
+        cfg.model.cameras = have.clone();
+    }
+    for c in &cfg.model.cameras {
+        if !have.contains(c) {
+            return Err(ValueError::Data {
+                path: ds.root.clone(),
+                message: format!("camera {c:?} is not in the dataset (it has {have:?})"),
+            });
+        }
+    }
+    if cfg.model.history_camera.is_empty() {
+        cfg.model.history_camera = cfg.model.cameras[0].clone();
+    }
+    if !cfg.model.cameras.contains(&cfg.model.history_camera) {
+        return Err(ValueError::config(
+            "model.history_camera",
+            format!(
+                "{:?} is not one of the cameras {:?}",
+                cfg.model.history_camera, cfg.model.cameras
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Positions in the dataset's image features of the cameras of `cfg` (already resolved).
+pub fn camera_indices(ds: &Dataset, cfg: &ValueConfig) -> Result<Vec<usize>, ValueError> {
+    let have = dataset_cameras(ds);
+    cfg.model
+        .cameras
+        .iter()
+        .map(|c| {
+            have.iter()
+                .position(|h| h == c)
+                .ok_or_else(|| ValueError::Data {
+                    path: ds.root.clone(),
+                    message: format!("camera {c:?} is not in the dataset (it has {have:?})"),
+                })
+        })
+        .collect()
+}
+
+/// Load one episode (`None` when it is empty).
+pub fn load_episode(
+    ds: &Dataset,
+    m: &EpisodeMeta,
+    idx: &[usize],
+    cfg: &ValueConfig,
+) -> Result<Option<LoadedEpisode>, ValueError> {
+    if m.length == 0 {
+        return Ok(None);
+    }
+    let root = &ds.root;
+    let size = cfg.model.vit.image_size;
+    let ep = ds.episode(m.episode_index, true)?;
+    let mut views = Vec::with_capacity(ep.frames.len());
+    for (t, f) in ep.frames.into_iter().enumerate() {
+        let mut per = Vec::with_capacity(idx.len());
+        let mut images: Vec<Option<valuerl_core::Image>> = f.images.into_iter().map(Some).collect();
+        for &i in idx {
+            let img = images
+                .get_mut(i)
+                .and_then(Option::take)
+                .ok_or_else(|| ValueError::Data {
+                    path: root.clone(),
+                    message: format!("episode {} frame {t}: camera {i} missing", m.episode_index),
+                })?;
+            if img.width as usize != size || img.height as usize != size {
+                return Err(ValueError::Data {
+                    path: root.clone(),
+                    message: format!(
+                        "episode {} frame {t}: image is {}x{} but model.vit.image_size is {size}",
+                        m.episode_index, img.height, img.width
+                    ),
+                });
+            }
+            per.push(img.rgb);
+        }
+        views.push(per);
+    }
+    let targets = remaining_time(m.length, m.success, cfg.target.c_fail)
+        .into_iter()
+        .map(|r| value_target(r, cfg.target.t_max) as f32)
+        .collect();
+    Ok(Some(LoadedEpisode {
+        meta: m.clone(),
+        views,
+        targets,
+    }))
+}
+
+/// Index in the model's cameras of the history camera.
+pub fn history_view(cfg: &ValueConfig) -> usize {
+    cfg.model
+        .cameras
+        .iter()
+        .position(|c| *c == cfg.model.history_camera)
+        .unwrap_or(0)
+}
+
+/// Load every episode of the dataset at `root` with the cameras of `cfg` (already resolved).
+pub fn load_dataset(root: &Path, cfg: &ValueConfig) -> Result<LoadedDataset, ValueError> {
+    let ds = Dataset::open(root)?;
+    let idx = camera_indices(&ds, cfg)?;
+    let mut episodes = Vec::new();
+    let mut skipped = 0;
+    for m in &ds.episodes {
+        match load_episode(&ds, m, &idx, cfg)? {
+            Some(e) => episodes.push(e),
+            None => skipped += 1,
+        }
+    }
+    if episodes.is_empty() {
+        return Err(ValueError::Data {
+            path: root.to_path_buf(),
+            message: "no non-empty episodes".into(),
+        });
+    }
+    Ok(LoadedDataset {
+        root: root.to_path_buf(),
+        cameras: cfg.model.cameras.clone(),
+        history_view: history_view(cfg),
+        image_size: cfg.model.vit.image_size,
+        episodes,
+        skipped,
+    })
+}
+
+/// Episode-level train / validation split: episode `e` of dataset `d` is held out when a
+/// hash of `(seed, d, e)` falls below `val_fraction`; with at least two episodes and a positive
+/// fraction, at least one episode is held out and one kept.
+pub fn split(
+    n_episodes: usize,
+    dataset: usize,
+    seed: u64,
+    val_fraction: f64,
+) -> (Vec<usize>, Vec<usize>) {
+    let mut train = Vec::new();
+    let mut val = Vec::new();
+    for e in 0..n_episodes {
+        let h = valuerl_core::rng::mix64(
+            valuerl_core::rng::mix64(seed ^ 0x5641_4c49_4400 ^ dataset as u64) ^ e as u64,
+        );
+        if (h as f64 / u64::MAX as f64) < val_fraction {
+            val.push(e);
+        } else {
+            train.push(e);
+        }
+    }
+    if val_fraction > 0.0 && n_episodes >= 2 {
+        if val.is_empty() {
+            if let Some(e) = train.pop() {
+                val.push(e);
+            }
+        }
+        if train.is_empty() {
+            if let Some(e) = val.pop() {
+                train.push(e);
+            }
+        }
+    }
+    (train, val)
+}
+
+/// A frame to score: dataset, episode position, frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sample {
+    /// Dataset index.
+    pub dataset: usize,
+    /// Episode position in the loaded dataset.
+    pub episode: usize,
+    /// Frame.
+    pub frame: usize,
+}
+
+/// Draw `n` training samples: a dataset by `ratios`, then a frame uniformly among that
+/// dataset's training frames.
+pub fn draw_samples(
+    rng: &mut impl Rng,
+    data: &[LoadedDataset],
+    train: &[Vec<usize>],
+    ratios: &[f64],
+    n: usize,
+) -> Vec<Sample> {
+    let total: f64 = ratios.iter().sum();
+    let frames: Vec<usize> = train
+        .iter()
+        .zip(data)
+        .map(|(eps, d)| eps.iter().map(|&e| d.episodes[e].views.len()).sum())
+        .collect();
+    (0..n)
+        .map(|_| {
+            let u: f64 = rng.gen::<f64>() * total;
+            let mut acc = 0.0;
+            let mut di = ratios.len() - 1;
+            for (i, r) in ratios.iter().enumerate() {
+                acc += r;
+                if u < acc && frames[i] > 0 {
+                    di = i;
+                    break;
+                }
+            }
+            let mut k = rng.gen_range(0..frames[di].max(1));
+            for &e in &train[di] {
+                let len = data[di].episodes[e].views.len();
+                if k < len {
+                    return Sample {
+                        dataset: di,
+                        episode: e,
+                        frame: k,
+                    };
+                }
+                k -= len;
+            }
+            Sample {
+                dataset: di,
+                episode: train[di][0],
+                frame: 0,
+            }
+        })
+        .collect()
+}
+
+fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
+    // HWC u8 -> CHW, SigLIP normalisation to [-1, 1].
+    for c in 0..3 {
+        for i in 0..size * size {
+            out.push(f32::from(rgb[i * 3 + c]) / 127.5 - 1.0);
+        }
+    }
+}
+
+/// Turns instructions into `(ids, mask)` tensors.
+pub type Tokenize<'a> = dyn Fn(&[&str]) -> Result<(Tensor, Tensor), ValueError> + 'a;
+
+/// Model inputs for `samples`, plus their soft targets `[b, K]` and scalar targets.
+pub fn batch(
+    data: &[LoadedDataset],
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    tokenize: &Tokenize<'_>,
+    device: &Device,
+) -> Result<(Inputs, Tensor, Vec<f32>), ValueError> {
+    let b = samples.len();
+    let v = cfg.model.cameras.len();
+    let size = cfg.model.vit.image_size;
+    let offsets = cfg.model.history.offsets();
+    let mut img = Vec::with_capacity(b * v * 3 * size * size);
+    let mut hist = Vec::with_capacity(b * offsets.len() * 3 * size * size);
+    let mut texts = Vec::with_capacity(b);
+    let mut soft = Vec::with_capacity(b * cfg.model.bins);
+    let mut scalar = Vec::with_capacity(b);
+    let sigma = cfg
+        .target
+        .sigma
+        .in_value_units(cfg.model.bins, cfg.target.t_max);
+    for s in samples {
+        let d = &data[s.dataset];
+        let ep = &d.episodes[s.episode];
+        for c in 0..v {
+            push_image(&mut img, &ep.views[s.frame][c], size);
+        }
+        for &o in &offsets {
+            let t = s.frame.saturating_sub(o);
+            push_image(&mut hist, &ep.views[t][d.history_view], size);
+        }
+        texts.push(ep.meta.instruction.as_str());
+        let y = ep.targets[s.frame];
+        soft.extend(hl_gauss(f64::from(y), cfg.model.bins, sigma));
+        scalar.push(y);
+    }
+    let images = Tensor::from_vec(img, (b, v, 3, size, size), device)?;
+    let history = if offsets.is_empty() {
+        None
+    } else {
+        Some(Tensor::from_vec(
+            hist,
+            (b, offsets.len(), 3, size, size),
+            device,
+        )?)
+    };
+    let (text_ids, text_mask) = tokenize(&texts)?;
+    let targets = Tensor::from_vec(soft, (b, cfg.model.bins), device)?;
+    Ok((
+        Inputs {
+            images,
+            history,
+            text_ids,
+            text_mask,
+        },
+        targets,
+        scalar,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_deterministic_and_nonempty() {
+        let (t, v) = split(20, 0, 3, 0.2);
+        assert_eq!(split(20, 0, 3, 0.2), (t.clone(), v.clone()));
+        assert_eq!(t.len() + v.len(), 20);
+        assert!(!v.is_empty() && !t.is_empty());
+        let (t, v) = split(2, 0, 3, 0.01);
+        assert_eq!((t.len(), v.len()), (1, 1));
+        let (t, v) = split(5, 0, 3, 0.0);
+        assert_eq!((t.len(), v.len()), (5, 0));
+    }
+}

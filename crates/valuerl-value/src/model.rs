@@ -1,0 +1,194 @@
+//! `ValueEstimator`: the history-conditioned distributional value estimator (section 3.1).
+
+use crate::config::ModelConfig;
+use crate::error::ValueError;
+use valuerl_nn::{
+    CrossBlock, Init, LayerNorm, Linear, ParamBuilder, PerceiverResampler, Tensor, TextEncoder,
+    VisionEncoder, D,
+};
+
+/// The estimator. Parameter names: `vision.*`, `text.*`, `view_embedding`,
+/// `history_time_embedding`, `perceiver.*`, `value_query`, `head.layers.{i}.*`,
+/// `head.norm.*`, `head.out.*`.
+#[derive(Debug, Clone)]
+pub struct ValueEstimator {
+    cfg: ModelConfig,
+    n_views: usize,
+    vision: VisionEncoder,
+    text: TextEncoder,
+    view_embedding: Tensor,
+    history_time_embedding: Option<Tensor>,
+    perceiver: Option<PerceiverResampler>,
+    value_query: Tensor,
+    head: Vec<CrossBlock>,
+    head_norm: LayerNorm,
+    head_out: Linear,
+}
+
+/// One batch of model inputs.
+#[derive(Debug, Clone)]
+pub struct Inputs {
+    /// Current views `[b, V, 3, H, W]`, SigLIP-normalised to `[-1, 1]`.
+    pub images: Tensor,
+    /// History frames of the history camera `[b, k, 3, H, W]` (absent when `k = 0`).
+    pub history: Option<Tensor>,
+    /// Instruction tokens `[b, T]` (u32).
+    pub text_ids: Tensor,
+    /// Instruction mask `[b, T]` (1 = token, 0 = padding).
+    pub text_mask: Tensor,
+}
+
+impl ValueEstimator {
+    /// Build the estimator for `n_views` cameras, its parameters created in `pb`.
+    pub fn new(
+        mut pb: ParamBuilder<'_>,
+        cfg: &ModelConfig,
+        n_views: usize,
+    ) -> Result<Self, ValueError> {
+        let d = cfg.vit.dim;
+        let vision = VisionEncoder::new(pb.pp("vision"), &cfg.vit)?;
+        let text = TextEncoder::new(pb.pp("text"), &cfg.text)?;
+        let view_embedding = pb.var(
+            "view_embedding",
+            &[n_views.max(1), 1, d],
+            Init::Normal { std: 0.02 },
+        )?;
+        let k = cfg.history.len();
+        let (history_time_embedding, perceiver) = if k > 0 {
+            (
+                Some(pb.var(
+                    "history_time_embedding",
+                    &[k, 1, d],
+                    Init::Normal { std: 0.02 },
+                )?),
+                Some(PerceiverResampler::new(pb.pp("perceiver"), &cfg.perceiver)?),
+            )
+        } else {
+            (None, None)
+        };
+        let value_query = pb.var("value_query", &[1, 1, d], Init::Normal { std: 0.02 })?;
+        let mut head = Vec::new();
+        let hidden = (d as f64 * cfg.vit.mlp_ratio).round() as usize;
+        for i in 0..cfg.head_depth {
+            head.push(CrossBlock::new(
+                pb.pp(&format!("head.layers.{i}")),
+                d,
+                cfg.head_heads,
+                hidden.max(1),
+                cfg.vit.activation,
+            )?);
+        }
+        let head_norm = LayerNorm::new(pb.pp("head.norm"), d)?;
+        let head_out = Linear::new(pb.pp("head.out"), d, cfg.bins)?;
+        Ok(ValueEstimator {
+            cfg: cfg.clone(),
+            n_views,
+            vision,
+            text,
+            view_embedding,
+            history_time_embedding,
+            perceiver,
+            value_query,
+            head,
+            head_norm,
+            head_out,
+        })
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The instruction tokenizer's output for `texts`: `(ids [b, T] u32, mask [b, T] f32)`.
+    pub fn tokenize(&self, texts: &[&str]) -> Result<(Tensor, Tensor), ValueError> {
+        Ok(self.text.tokenize(texts)?)
+    }
+
+    /// Logits over the `K` value bins.
+    ///
+    /// Shapes: `images [b, V, 3, H, W]`, `history [b, k, 3, H, W]`, `text_ids / text_mask [b, T]`
+    /// -> `[b, K]`.
+    ///
+    /// 1. Context: every view is encoded by the ViT (`[b, V*P, d]`, plus a learned view
+    ///    embedding) and concatenated with the encoded instruction (`[b, T, d]`).
+    /// 2. History: the past frames are encoded by the same ViT (plus a learned embedding per
+    ///    history slot) and resampled by the Perceiver into `n_q` tokens.
+    /// 3. Head: `[history tokens, value query]` pass through cross-attention blocks over the
+    ///    context; the value query's output, normalised, maps to `K` logits.
+    pub fn forward(&self, x: &Inputs) -> Result<Tensor, ValueError> {
+        let (b, v, c, h, w) = x.images.dims5()?;
+        if v != self.n_views {
+            return Err(ValueError::config(
+                "model.cameras",
+                format!("the model has {} views but the batch has {v}", self.n_views),
+            ));
+        }
+        let d = self.cfg.vit.dim;
+        let vis = self.vision.forward(&x.images.reshape((b * v, c, h, w))?)?; // [b*V, P, d]
+        let p = vis.dim(1)?;
+        let vis = vis
+            .reshape((b, v, p, d))?
+            .broadcast_add(&self.view_embedding.unsqueeze(0)?)?
+            .reshape((b, v * p, d))?;
+        let txt = self.text.forward(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
+        let context = Tensor::cat(&[&vis, &txt], 1)?;
+        let vis_mask = Tensor::ones((b, v * p), x.text_mask.dtype(), x.text_mask.device())?;
+        let context_mask = Tensor::cat(&[&vis_mask, &x.text_mask], 1)?;
+        let query = self.value_query.broadcast_as((b, 1, d))?;
+        let mut suffix = match (&x.history, &self.perceiver, &self.history_time_embedding) {
+            (Some(hist), Some(perc), Some(time)) => {
+                let (_, k, _, _, _) = hist.dims5()?;
+                let hv = self.vision.forward(&hist.reshape((b * k, c, h, w))?)?;
+                let hv = hv
+                    .reshape((b, k, p, d))?
+                    .broadcast_add(&time.unsqueeze(0)?)?
+                    .reshape((b, k * p, d))?;
+                let tokens = perc.forward(&hv, None)?; // [b, n_q, d]
+                Tensor::cat(&[&tokens, &query], 1)?
+            }
+            (None, None, None) => query,
+            _ => {
+                return Err(ValueError::config(
+                    "model.history",
+                    "history frames given to a model without history, or missing",
+                ))
+            }
+        };
+        for block in &self.head {
+            suffix = block.forward(&suffix, &context, None, Some(&context_mask))?;
+        }
+        let last = suffix.dim(1)? - 1;
+        let q = suffix.narrow(1, last, 1)?.squeeze(1)?; // [b, d]
+        Ok(self.head_out.forward(&self.head_norm.forward(&q)?)?)
+    }
+}
+
+/// `log_softmax` over the last dimension, composed from primitive ops so it has a backward
+/// pass: `z - log(sum(exp(z)))` with `z = x - max(x)` (the max is a constant shift).
+pub fn log_softmax(x: &Tensor) -> Result<Tensor, ValueError> {
+    let m = x.max_keepdim(D::Minus1)?.detach();
+    let z = x.broadcast_sub(&m)?;
+    let lse = z.exp()?.sum_keepdim(D::Minus1)?.log()?;
+    Ok(z.broadcast_sub(&lse)?)
+}
+
+/// Cross-entropy against soft targets (appendix A): `mean_b(-sum_k p_k log q_k)`.
+///
+/// Shapes: `logits [b, K]`, `targets [b, K]` -> scalar.
+pub fn soft_cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor, ValueError> {
+    let lp = log_softmax(logits)?;
+    Ok((targets * lp)?.sum(D::Minus1)?.neg()?.mean_all()?)
+}
+
+/// Decoded values `sum_k softmax(logits)_k c_k` with `c_k = k / (K - 1)`.
+///
+/// Shape: `logits [b, K]` -> `[b]` values in `[0, 1]`.
+pub fn decode(logits: &Tensor) -> Result<Vec<f64>, ValueError> {
+    let p = log_softmax(logits)?.exp()?;
+    let rows: Vec<Vec<f32>> = p.to_vec2()?;
+    Ok(rows
+        .iter()
+        .map(|r| crate::targets::decode_expectation(r))
+        .collect())
+}

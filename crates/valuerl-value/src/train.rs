@@ -1,0 +1,390 @@
+//! Training (appendix A): AdamW, linear warm-up then cosine decay, gradient-norm clipping,
+//! several datasets mixed at given ratios, an episode-level validation split, validation loss
+//! and VOC logged as JSON lines, atomic checkpoints and exact resume.
+//!
+//! Run directory:
+//! - `config.json`: the resolved [`ValueConfig`] (cameras filled in) and the datasets used;
+//! - `metrics.jsonl`: one JSON object per line with `step` and namespaced keys
+//!   (`loss/value`, `lr`, `grad_norm`, `samples_per_s`, `val/loss`, `val/voc`);
+//! - `checkpoint/`: `model.safetensors`, `optimizer.safetensors`, `state.json` (`step`);
+//! - `model.safetensors`: the final weights.
+//!
+//! Batches at step `s` are drawn from a generator seeded by `(seed, s)`, so a resumed run
+//! draws exactly the batches the uninterrupted run would have.
+
+use crate::config::ValueConfig;
+use crate::data::{batch, draw_samples, split, LoadedDataset, Sample};
+use crate::error::ValueError;
+use crate::model::{decode, soft_cross_entropy, ValueEstimator};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use valuerl_core::rng::{mix64, stream_rng};
+use valuerl_nn::{clip_grad_norm, AdamW, AdamWConfig, Device, LrSchedule, ParamStore};
+
+/// What the trainer reports as it goes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub enum Event {
+    /// A training step finished.
+    Step {
+        /// Steps done.
+        step: u64,
+        /// Training loss of the step.
+        loss: f64,
+        /// Learning rate used.
+        lr: f64,
+    },
+    /// A validation finished.
+    Val(ValMetrics),
+}
+
+/// Validation results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValMetrics {
+    /// Steps done.
+    pub step: u64,
+    /// Cross-entropy on the validation frames.
+    pub loss: Option<f64>,
+    /// Mean Spearman correlation of value with time over successful validation episodes.
+    pub voc: Option<f64>,
+}
+
+/// Whether to go on after an event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    /// Continue.
+    Continue,
+    /// Stop now (as if interrupted); a later `resume` continues from the last checkpoint.
+    Stop,
+}
+
+/// The outcome of [`train`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainOutcome {
+    /// Steps done in total.
+    pub steps: u64,
+    /// Whether all configured steps are done.
+    pub finished: bool,
+    /// Last validation.
+    pub val: Option<ValMetrics>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    step: u64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct RunConfig {
+    value: ValueConfig,
+    datasets: Vec<PathBuf>,
+    ratios: Vec<f64>,
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ValueError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(ValueError::io(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(ValueError::io(path))
+}
+
+/// Build the estimator and its parameters for `cfg` (cameras resolved).
+pub fn build(
+    cfg: &ValueConfig,
+    device: &Device,
+) -> Result<(ValueEstimator, ParamStore), ValueError> {
+    let mut store = ParamStore::new(cfg.train.seed, device);
+    let model = ValueEstimator::new(store.root(), &cfg.model, cfg.model.cameras.len())?;
+    Ok((model, store))
+}
+
+/// Load a trained estimator from a run directory (its `config.json` and `model.safetensors`,
+/// or the latest checkpoint when the run has not finished).
+pub fn load_model(
+    dir: &Path,
+    device: &Device,
+) -> Result<(ValueEstimator, ParamStore, ValueConfig), ValueError> {
+    let cpath = dir.join("config.json");
+    let text = std::fs::read_to_string(&cpath).map_err(ValueError::io(&cpath))?;
+    let rc: RunConfig = serde_json::from_str(&text).map_err(|e| ValueError::Data {
+        path: cpath.clone(),
+        message: e.to_string(),
+    })?;
+    let (model, mut store) = build(&rc.value, device)?;
+    let final_path = dir.join("model.safetensors");
+    let path = if final_path.exists() {
+        final_path
+    } else {
+        dir.join("checkpoint/model.safetensors")
+    };
+    valuerl_nn::load(&mut store, &path)?;
+    Ok((model, store, rc.value))
+}
+
+/// Score `samples` with the model: decoded values.
+pub fn predict(
+    model: &ValueEstimator,
+    data: &[LoadedDataset],
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    device: &Device,
+) -> Result<Vec<f64>, ValueError> {
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(cfg.annotate.batch_size.max(1)) {
+        let (x, _, _) = batch(data, chunk, cfg, &|t| model.tokenize(t), device)?;
+        out.extend(decode(&model.forward(&x)?)?);
+    }
+    Ok(out)
+}
+
+fn validate(
+    model: &ValueEstimator,
+    data: &[LoadedDataset],
+    val: &[Vec<usize>],
+    cfg: &ValueConfig,
+    device: &Device,
+    step: u64,
+) -> Result<ValMetrics, ValueError> {
+    let mut losses = Vec::new();
+    let mut vocs = Vec::new();
+    for (d, eps) in val.iter().enumerate() {
+        for &e in eps {
+            let ep = &data[d].episodes[e];
+            let n = ep.views.len();
+            let k = cfg.train.val_frames_per_episode.max(2).min(n);
+            let frames: Vec<usize> = (0..k)
+                .map(|i| if k == 1 { 0 } else { i * (n - 1) / (k - 1) })
+                .collect();
+            let samples: Vec<Sample> = frames
+                .iter()
+                .map(|&t| Sample {
+                    dataset: d,
+                    episode: e,
+                    frame: t,
+                })
+                .collect();
+            let (x, targets, _) = batch(data, &samples, cfg, &|t| model.tokenize(t), device)?;
+            let logits = model.forward(&x)?;
+            losses.push(soft_cross_entropy(&logits, &targets)?.to_scalar::<f32>()? as f64);
+            if ep.meta.success {
+                let v = decode(&logits)?;
+                let t: Vec<f64> = frames.iter().map(|&f| f as f64).collect();
+                if let Some(r) = valuerl_metrics::spearman(&v, &t) {
+                    vocs.push(r);
+                }
+            }
+        }
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            None
+        } else {
+            Some(v.iter().sum::<f64>() / v.len() as f64)
+        }
+    };
+    Ok(ValMetrics {
+        step,
+        loss: mean(&losses),
+        voc: mean(&vocs),
+    })
+}
+
+fn save_checkpoint(
+    out: &Path,
+    store: &ParamStore,
+    opt: &AdamW,
+    step: u64,
+) -> Result<(), ValueError> {
+    let tmp = out.join("checkpoint.tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
+    valuerl_nn::save(store, &tmp.join("model.safetensors"))?;
+    opt.save_state(&tmp.join("optimizer.safetensors"))?;
+    let state = serde_json::to_vec(&State { step }).map_err(|e| ValueError::Data {
+        path: tmp.clone(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(tmp.join("state.json"), state).map_err(ValueError::io(&tmp))?;
+    let dst = out.join("checkpoint");
+    let old = out.join("checkpoint.old");
+    if dst.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(ValueError::io(&old))?;
+        }
+        std::fs::rename(&dst, &old).map_err(ValueError::io(&dst))?;
+    }
+    std::fs::rename(&tmp, &dst).map_err(ValueError::io(&dst))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(ValueError::io(&old))?;
+    }
+    Ok(())
+}
+
+/// Train on `data` mixed at `ratios` into the run directory `out`. With `resume`, continue
+/// from `out/checkpoint` (the metrics log is cut back to the checkpoint's step).
+pub fn train(
+    cfg: &ValueConfig,
+    data: &[LoadedDataset],
+    ratios: &[f64],
+    out: &Path,
+    resume: bool,
+    on_event: &mut dyn FnMut(&Event) -> Control,
+) -> Result<TrainOutcome, ValueError> {
+    cfg.validate()?;
+    if data.is_empty()
+        || ratios.len() != data.len()
+        || ratios.iter().any(|r| !(r.is_finite() && *r >= 0.0))
+        || ratios.iter().sum::<f64>() <= 0.0
+    {
+        return Err(ValueError::config(
+            "ratios",
+            format!(
+                "{ratios:?} for {} datasets (one non-negative ratio per dataset, not all zero)",
+                data.len()
+            ),
+        ));
+    }
+    std::fs::create_dir_all(out).map_err(ValueError::io(out))?;
+    let device = Device::Cpu;
+    let (model, mut store) = build(cfg, &device)?;
+    let tr = &cfg.train;
+    let mut opt = AdamW::new(
+        &store,
+        AdamWConfig {
+            lr: tr.lr,
+            beta1: tr.beta1,
+            beta2: tr.beta2,
+            eps: 1e-8,
+            weight_decay: tr.weight_decay,
+        },
+    )?;
+    let sched = LrSchedule {
+        peak_lr: tr.lr,
+        warmup_steps: tr.warmup_steps,
+        decay_steps: tr.steps,
+        final_lr: tr.final_lr,
+    };
+    let splits: Vec<(Vec<usize>, Vec<usize>)> = data
+        .iter()
+        .enumerate()
+        .map(|(d, ds)| split(ds.episodes.len(), d, tr.seed, tr.val_fraction))
+        .collect();
+    let train_eps: Vec<Vec<usize>> = splits.iter().map(|s| s.0.clone()).collect();
+    let val_eps: Vec<Vec<usize>> = splits.iter().map(|s| s.1.clone()).collect();
+    if train_eps.iter().all(|t| t.is_empty()) {
+        return Err(ValueError::Data {
+            path: out.to_path_buf(),
+            message: "no training episodes after the validation split".into(),
+        });
+    }
+    let log_path = out.join("metrics.jsonl");
+    let mut start = 0u64;
+    if resume && out.join("checkpoint/state.json").exists() {
+        let sp = out.join("checkpoint/state.json");
+        let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(ValueError::io(&sp))?)
+            .map_err(|e| ValueError::Data {
+            path: sp.clone(),
+            message: e.to_string(),
+        })?;
+        valuerl_nn::load(&mut store, &out.join("checkpoint/model.safetensors"))?;
+        opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
+        start = st.step;
+        // Keep the log lines up to the checkpoint.
+        if let Ok(text) = std::fs::read_to_string(&log_path) {
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v["step"].as_u64())
+                        .is_some_and(|s| s <= start)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            write_atomic(&log_path, kept.as_bytes())?;
+        }
+    } else {
+        let _ = std::fs::remove_file(&log_path);
+    }
+    let rc = RunConfig {
+        value: cfg.clone(),
+        datasets: data.iter().map(|d| d.root.clone()).collect(),
+        ratios: ratios.to_vec(),
+    };
+    write_atomic(
+        &out.join("config.json"),
+        &serde_json::to_vec_pretty(&rc).map_err(|e| ValueError::Data {
+            path: out.to_path_buf(),
+            message: e.to_string(),
+        })?,
+    )?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .map_err(ValueError::io(&log_path))?;
+    let mut log_line = |v: serde_json::Value| -> Result<(), ValueError> {
+        writeln!(log, "{v}").map_err(ValueError::io(&log_path))
+    };
+    let vars = store.trainable_vars();
+    let mut last_val = None;
+    let t0 = Instant::now();
+    let mut step = start;
+    while step < tr.steps {
+        let mut rng = stream_rng(mix64(tr.seed ^ 0x7472_6169_6e00) ^ step);
+        let samples = draw_samples(&mut rng, data, &train_eps, ratios, tr.batch_size);
+        let (x, targets, _) = batch(data, &samples, cfg, &|t| model.tokenize(t), &device)?;
+        let loss = soft_cross_entropy(&model.forward(&x)?, &targets)?;
+        let mut grads = loss.backward()?;
+        let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
+        let lr = sched.lr(step);
+        opt.set_lr(lr);
+        opt.step(&grads)?;
+        step += 1;
+        let loss_v = f64::from(loss.to_scalar::<f32>()?);
+        if !loss_v.is_finite() {
+            return Err(ValueError::Data {
+                path: out.to_path_buf(),
+                message: format!("training loss became {loss_v} at step {step}"),
+            });
+        }
+        if step % tr.log_every.max(1) == 0 || step == tr.steps {
+            let sps = ((step - start) as f64 * tr.batch_size as f64)
+                / t0.elapsed().as_secs_f64().max(1e-9);
+            log_line(
+                serde_json::json!({"step": step, "loss/value": loss_v, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
+            )?;
+        }
+        let mut control = on_event(&Event::Step {
+            step,
+            loss: loss_v,
+            lr,
+        });
+        if step % tr.val_every.max(1) == 0 || step == tr.steps {
+            let v = validate(&model, data, &val_eps, cfg, &device, step)?;
+            log_line(serde_json::json!({"step": step, "val/loss": v.loss, "val/voc": v.voc}))?;
+            if on_event(&Event::Val(v.clone())) == Control::Stop {
+                control = Control::Stop;
+            }
+            last_val = Some(v);
+        }
+        if step % tr.checkpoint_every.max(1) == 0 || step == tr.steps {
+            save_checkpoint(out, &store, &opt, step)?;
+        }
+        if control == Control::Stop && step < tr.steps {
+            return Ok(TrainOutcome {
+                steps: step,
+                finished: false,
+                val: last_val,
+            });
+        }
+    }
+    valuerl_nn::save(&store, &out.join("model.safetensors"))?;
+    Ok(TrainOutcome {
+        steps: step,
+        finished: true,
+        val: last_val,
+    })
+}

@@ -1,0 +1,288 @@
+//! `valuerl value ...`: train the value estimator, annotate datasets, plot value curves.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use valuerl_value::config::PRESETS;
+use valuerl_value::train::{Control, Event};
+use valuerl_value::{HistoryMode, ValueConfig};
+
+#[derive(Subcommand, Debug)]
+pub enum ValueCmd {
+    /// Train a value estimator on one or more datasets.
+    Train(TrainArgs),
+    /// Write per-frame `value` and `remaining_time_frames` into a dataset.
+    Annotate(AnnotateArgs),
+    /// Plot an annotated episode's value curve with subgoals and error segments.
+    Plot(PlotArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset directory (repeat to mix several).
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
+    /// Mixing ratio of the datasets, e.g. 3:1 (default: equal).
+    #[arg(long)]
+    pub ratio: Option<String>,
+    /// Preset: no-history, short-history, long-history, reference-code, tiny.
+    #[arg(long, default_value = "short-history")]
+    pub preset: String,
+    /// A JSON config overriding the preset (any subset of fields).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override the history mode: none, offset:K, stack:K.
+    #[arg(long)]
+    pub history: Option<String>,
+    /// Override the number of training steps.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Override the seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Run directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue an interrupted run from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct AnnotateArgs {
+    /// Run directory of a trained estimator.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Dataset to annotate in place.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Score every n-th frame (default from the model's config: 10).
+    #[arg(long)]
+    pub every: Option<usize>,
+    /// Smoothing: savgol:WINDOW:ORDER or none.
+    #[arg(long)]
+    pub smooth: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct PlotArgs {
+    /// Annotated dataset.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Episode index.
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Value column.
+    #[arg(long, default_value = "value")]
+    pub value_column: String,
+}
+
+fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (b, o) => *b = o.clone(),
+    }
+}
+
+fn parse_ratio(s: Option<&str>, n: usize) -> Result<Vec<f64>> {
+    let Some(s) = s else { return Ok(vec![1.0; n]) };
+    let r: Vec<f64> = s
+        .split(':')
+        .map(|x| {
+            x.trim()
+                .parse::<f64>()
+                .with_context(|| format!("--ratio {s}: {x:?} is not a number"))
+        })
+        .collect::<Result<_>>()?;
+    if r.len() != n {
+        bail!("--ratio {s}: {} parts for {n} datasets", r.len());
+    }
+    if r.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || r.iter().sum::<f64>() <= 0.0 {
+        bail!("--ratio {s}: parts must be non-negative and not all zero");
+    }
+    Ok(r)
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} ({{per_sec}}, ETA {{eta}}) {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+pub fn run(cmd: ValueCmd) -> Result<()> {
+    match cmd {
+        ValueCmd::Train(a) => train(a),
+        ValueCmd::Annotate(a) => annotate(a),
+        ValueCmd::Plot(a) => plot(a),
+    }
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let mut cfg =
+        ValueConfig::preset(&a.preset).with_context(|| format!("presets: {PRESETS:?}"))?;
+    if let Some(p) = &a.config {
+        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+        let over: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
+        let mut base = serde_json::to_value(&cfg)?;
+        merge(&mut base, &over);
+        cfg = serde_json::from_value(base).with_context(|| format!("{}", p.display()))?;
+    }
+    if let Some(h) = &a.history {
+        cfg.model.history = h.parse::<HistoryMode>().map_err(anyhow::Error::msg)?;
+    }
+    if let Some(s) = a.steps {
+        cfg.train.steps = s;
+    }
+    if let Some(s) = a.seed {
+        cfg.train.seed = s;
+    }
+    let ratios = parse_ratio(a.ratio.as_deref(), a.dataset.len())?;
+    if a.resume {
+        // The run's own resolved config wins, so the resumed run is the same run.
+        let p = a.out.join("config.json");
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("--resume: {}", p.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
+        cfg = serde_json::from_value(v["value"].clone())
+            .with_context(|| format!("{}", p.display()))?;
+    } else {
+        let first = valuerl_data::Dataset::open(&a.dataset[0])?;
+        valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
+    }
+    cfg.validate()?;
+    let load = bar(a.dataset.len() as u64, "loading");
+    let mut data = Vec::new();
+    for d in &a.dataset {
+        data.push(valuerl_value::data::load_dataset(d, &cfg)?);
+        load.inc(1);
+    }
+    load.finish_and_clear();
+    let frames: usize = data
+        .iter()
+        .map(|d| d.episodes.iter().map(|e| e.views.len()).sum::<usize>())
+        .sum();
+    eprintln!(
+        "training {} ({} history) on {} episodes / {frames} frames, {} steps of {}",
+        a.preset,
+        cfg.model.history,
+        data.iter().map(|d| d.episodes.len()).sum::<usize>(),
+        cfg.train.steps,
+        cfg.train.batch_size
+    );
+    let pb = bar(cfg.train.steps, "train");
+    pb.set_message("samples/s");
+    let batch = cfg.train.batch_size as u64;
+    let mut on_event = |e: &Event| {
+        match e {
+            Event::Step { step, loss, .. } => {
+                pb.set_position(*step);
+                pb.set_message(format!("loss {loss:.3}, {} samples/step", batch));
+            }
+            Event::Val(v) => pb.println(format!(
+                "step {}: val/loss {} val/voc {}",
+                v.step,
+                v.loss
+                    .map(|x| format!("{x:.4}"))
+                    .unwrap_or_else(|| "n/a".into()),
+                v.voc
+                    .map(|x| format!("{x:.3}"))
+                    .unwrap_or_else(|| "n/a".into())
+            )),
+        }
+        Control::Continue
+    };
+    let outcome =
+        valuerl_value::train::train(&cfg, &data, &ratios, &a.out, a.resume, &mut on_event)?;
+    pb.finish_and_clear();
+    println!(
+        "trained {} steps into {}; last validation: loss {}, VOC {}",
+        outcome.steps,
+        a.out.display(),
+        outcome
+            .val
+            .as_ref()
+            .and_then(|v| v.loss)
+            .map(|x| format!("{x:.4}"))
+            .unwrap_or_else(|| "n/a".into()),
+        outcome
+            .val
+            .as_ref()
+            .and_then(|v| v.voc)
+            .map(|x| format!("{x:.3}"))
+            .unwrap_or_else(|| "n/a".into())
+    );
+    Ok(())
+}
+
+fn annotate(a: AnnotateArgs) -> Result<()> {
+    let (model, _store, mut cfg) =
+        valuerl_value::train::load_model(&a.model, &valuerl_nn::Device::Cpu)?;
+    if let Some(n) = a.every {
+        if n == 0 {
+            bail!("--every 0: must be at least 1");
+        }
+        cfg.annotate.every = n;
+    }
+    if let Some(s) = &a.smooth {
+        cfg.annotate.smoothing = s.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
+    }
+    let ds = valuerl_data::Dataset::open(&a.dataset)?;
+    let pb = bar(ds.len() as u64, "annotate");
+    let t0 = std::time::Instant::now();
+    let s = valuerl_value::annotate::annotate_dataset(&model, &cfg, &a.dataset, &mut |k, _| {
+        pb.set_position(k as u64)
+    })?;
+    pb.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    println!(
+        "annotated {} episodes / {} frames of {} ({} frames scored, {:.0} frames/s)",
+        s.episodes,
+        s.frames,
+        a.dataset.display(),
+        s.scored,
+        s.frames as f64 / secs.max(1e-9)
+    );
+    Ok(())
+}
+
+fn plot(a: PlotArgs) -> Result<()> {
+    let source = crate::metrics::Source {
+        input: None,
+        dataset: Some(a.dataset.clone()),
+        value_column: a.value_column.clone(),
+        c_fail: 2500.0,
+    };
+    let params = valuerl_metrics::MetricParams::default();
+    let input = crate::metrics::load(&source, params.t_max)?;
+    let Some(ep) = input
+        .episodes
+        .iter()
+        .find(|e| e.episode_index == Some(a.episode as u64))
+    else {
+        bail!("no episode {} in {}", a.episode, a.dataset.display());
+    };
+    let title = format!(
+        "episode {} value ({})",
+        a.episode,
+        if ep.success { "success" } else { "failure" }
+    );
+    let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, &params);
+    valuerl_plot::value_curve_png(&a.out, &fig)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
