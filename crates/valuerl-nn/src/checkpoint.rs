@@ -150,6 +150,12 @@ pub fn write_tensors(
         .iter()
         .map(|(n, t)| Ok((n.clone(), to_raw(t)?)))
         .collect::<Result<_>>()?;
+    // safetensors writes its metadata map in hash order; keep files byte-identical across
+    // runs by storing all entries as one JSON object with sorted keys.
+    let sorted: std::collections::BTreeMap<String, String> = metadata.into_iter().collect();
+    let packed = serde_json::to_string(&sorted)
+        .map_err(|e| NnError::Config(format!("serialising checkpoint metadata: {e}")))?;
+    let metadata = HashMap::from([(PACKED_METADATA.to_string(), packed)]);
     let bytes = safetensors::serialize(raw.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
         .map_err(st_err(path))?;
     if let Some(dir) = path.parent() {
@@ -163,19 +169,33 @@ pub fn write_tensors(
     Ok(())
 }
 
+/// The single metadata key under which [`write_tensors`] stores its (sorted) metadata.
+const PACKED_METADATA: &str = "valuerl";
+
 /// Named tensors plus string metadata, as read by [`read_tensors`].
 pub type TensorsAndMetadata = (Vec<(String, Tensor)>, HashMap<String, String>);
 
-/// Reads every tensor (on the CPU, in file order) and the metadata of a safetensors file.
+/// Reads every tensor (on the CPU, sorted by name) and the metadata of a safetensors file.
 pub fn read_tensors(path: &Path) -> Result<TensorsAndMetadata> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(st_err(path))?;
-    let metadata = meta.metadata().clone().unwrap_or_default();
+    let mut metadata = meta.metadata().clone().unwrap_or_default();
+    if let Some(packed) = metadata.remove(PACKED_METADATA) {
+        let unpacked: HashMap<String, String> = serde_json::from_str(&packed).map_err(|e| {
+            NnError::Config(format!(
+                "{}: metadata {PACKED_METADATA:?}: {e}",
+                path.display()
+            ))
+        })?;
+        metadata.extend(unpacked);
+    }
     let st = SafeTensors::deserialize(&bytes).map_err(st_err(path))?;
     let mut out = Vec::new();
     for (name, view) in st.tensors() {
         out.push((name, from_view(&view, &Device::Cpu, path)?));
     }
+    // Name order, so callers see the same order on every run.
+    out.sort_by(|a, b| a.0.cmp(&b.0));
     Ok((out, metadata))
 }
 

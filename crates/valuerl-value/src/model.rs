@@ -192,3 +192,126 @@ pub fn decode(logits: &Tensor) -> Result<Vec<f64>, ValueError> {
         .map(|r| crate::targets::decode_expectation(r))
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{HistoryMode, ValueConfig};
+    use valuerl_nn::{Device, ParamStore};
+
+    fn inputs(model: &ValueEstimator, b: usize, v: usize, k: usize, seed: u64) -> Inputs {
+        let dev = Device::Cpu;
+        let mut rng = valuerl_nn::named_rng(seed, "inputs");
+        let images = valuerl_nn::uniform_tensor(
+            &mut rng,
+            &[b, v, 3, 64, 64],
+            -1.0,
+            1.0,
+            &dev,
+            valuerl_nn::DType::F32,
+        )
+        .unwrap();
+        let history = (k > 0).then(|| {
+            valuerl_nn::uniform_tensor(
+                &mut rng,
+                &[b, k, 3, 64, 64],
+                -1.0,
+                1.0,
+                &dev,
+                valuerl_nn::DType::F32,
+            )
+            .unwrap()
+        });
+        let texts: Vec<&str> = (0..b)
+            .map(|i| {
+                if i % 2 == 0 {
+                    "insert the chip"
+                } else {
+                    "sort the blocks"
+                }
+            })
+            .collect();
+        let (text_ids, text_mask) = model.tokenize(&texts).unwrap();
+        Inputs {
+            images,
+            history,
+            text_ids,
+            text_mask,
+        }
+    }
+
+    fn tiny(history: HistoryMode) -> ValueConfig {
+        let mut c = ValueConfig::preset("tiny").unwrap();
+        c.model.history = history;
+        c
+    }
+
+    #[test]
+    fn forward_shapes_for_every_history_mode() {
+        for h in [
+            HistoryMode::None,
+            HistoryMode::Offset(5),
+            HistoryMode::Stack(3),
+        ] {
+            let cfg = tiny(h);
+            let mut store = ParamStore::new(1, &Device::Cpu);
+            let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
+            let x = inputs(&m, 3, 2, h.len(), 2);
+            let logits = m.forward(&x).unwrap();
+            assert_eq!(logits.dims(), &[3, 256]);
+            let v = decode(&logits).unwrap();
+            assert_eq!(v.len(), 3);
+            assert!(v.iter().all(|x| (0.0..=1.0).contains(x)));
+        }
+    }
+
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        let cfg = tiny(HistoryMode::Stack(2));
+        let mut store = ParamStore::new(3, &Device::Cpu);
+        let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
+        let x = inputs(&m, 2, 2, 2, 4);
+        let logits = m.forward(&x).unwrap();
+        let t: Vec<f32> = crate::targets::hl_gauss(0.3, 256, 0.02)
+            .into_iter()
+            .chain(crate::targets::hl_gauss(0.8, 256, 0.02))
+            .collect();
+        let targets = Tensor::from_vec(t, (2, 256), &Device::Cpu).unwrap();
+        let loss = soft_cross_entropy(&logits, &targets).unwrap();
+        let grads = loss.backward().unwrap();
+        let mut zero = Vec::new();
+        for (name, var) in store.named() {
+            let g = grads
+                .get(var.as_tensor())
+                .map(|g| {
+                    g.abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                })
+                .unwrap_or(0.0);
+            // Softmax is invariant to a constant added to every key, so key biases get none.
+            if g == 0.0 && !name.ends_with("k_proj.bias") {
+                zero.push(name);
+            }
+        }
+        assert!(zero.is_empty(), "parameters without gradient: {zero:?}");
+    }
+
+    #[test]
+    fn soft_cross_entropy_matches_hand_computation() {
+        // logits [0, ln 3] -> softmax [1/4, 3/4]; target [0.5, 0.5]:
+        // CE = -(0.5 ln 0.25 + 0.5 ln 0.75) = 0.5 (1.386294 + 0.287682) = 0.836988.
+        let logits = Tensor::new(&[[0.0f32, 3f32.ln()]], &Device::Cpu).unwrap();
+        let t = Tensor::new(&[[0.5f32, 0.5]], &Device::Cpu).unwrap();
+        let ce = soft_cross_entropy(&logits, &t)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((ce - 0.836988).abs() < 1e-5, "{ce}");
+        // Decoding [1/4, 3/4] over centres [0, 1] gives 0.75.
+        assert!((decode(&logits).unwrap()[0] - 0.75).abs() < 1e-6);
+    }
+}

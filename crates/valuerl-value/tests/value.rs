@@ -1,0 +1,266 @@
+//! Integration tests of the value stage: training on generated data, exact resume,
+//! annotation in place, and bad input.
+
+use std::path::{Path, PathBuf};
+use valuerl_data::{encode_episode, Dataset, DatasetWriter};
+use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
+use valuerl_value::config::ValueConfig;
+use valuerl_value::data::{load_dataset, resolve_cameras};
+use valuerl_value::train::{load_model, predict, train, Control, Event};
+
+/// Write `n` chip-insertion demonstrations (profile mix `mix`) to `dir`.
+fn dataset(dir: &Path, n: usize, mix: &str, seed: u64) -> PathBuf {
+    let opts = SimOptions::default();
+    let spec = valuerl_sim::task::spec(Task::ChipInsertion, &opts);
+    let mix: OperatorMix = mix.parse().unwrap();
+    let mut w = DatasetWriter::create(dir, &spec, false).unwrap();
+    for i in 0..n {
+        let ep = demonstration(Task::ChipInsertion, &opts, seed, i, &mix, None);
+        w.append(&encode_episode(ep).unwrap()).unwrap();
+    }
+    w.finish().unwrap().root
+}
+
+/// The tiny preset with targets scaled to the simulator's episode lengths (a few hundred
+/// frames at 10 Hz instead of the paper's thousands at 30 Hz).
+fn tiny_cfg(ds: &Dataset) -> ValueConfig {
+    let mut cfg = ValueConfig::preset("tiny").unwrap();
+    cfg.target.t_max = 1000.0;
+    cfg.target.c_fail = 500.0;
+    cfg.model.cameras = vec!["scene".into(), "closeup".into()];
+    resolve_cameras(&mut cfg, ds).unwrap();
+    cfg
+}
+
+fn go(_: &Event) -> Control {
+    Control::Continue
+}
+
+/// Trains the tiny estimator on 40 generated episodes and checks validation VOC > 0.8 on
+/// successful episodes, and that failed episodes get lower values than successful ones at
+/// the same stage.
+#[test]
+fn trains_to_a_progress_estimate() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        40,
+        "expert=0.3,average=0.3,novice=0.4",
+        11,
+    );
+    let ds = Dataset::open(&root).unwrap();
+    let mut cfg = tiny_cfg(&ds);
+    cfg.train.steps = 1200;
+    cfg.train.val_every = 600;
+    cfg.train.checkpoint_every = 600;
+    cfg.train.val_fraction = 0.25;
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let out = dir.path().join("run");
+    let outcome = train(&cfg, &data, &[1.0], &out, false, &mut go).unwrap();
+    assert!(outcome.finished);
+    let voc = outcome
+        .val
+        .as_ref()
+        .and_then(|v| v.voc)
+        .expect("validation VOC");
+    eprintln!("validation VOC {voc:.3}");
+    assert!(voc > 0.8, "validation VOC {voc}");
+    for f in [
+        "config.json",
+        "metrics.jsonl",
+        "model.safetensors",
+        "checkpoint/model.safetensors",
+        "checkpoint/optimizer.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let log = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert!(log.lines().any(|l| l.contains("\"val/voc\"")));
+    // Failed episodes score lower than successful ones at the same stage (mean over frames of
+    // each stage the failed episode reached).
+    let (model, _store, cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    let eps = &data[0].episodes;
+    let mean_at = |succ: bool, stage: usize| -> Option<f64> {
+        let mut samples = Vec::new();
+        for (e, ep) in eps.iter().enumerate() {
+            if ep.meta.success != succ {
+                continue;
+            }
+            let b = &ep.meta.subgoal_boundaries;
+            if stage + 1 >= b.len() {
+                continue;
+            }
+            let mid = (b[stage] + b[stage + 1]) / 2;
+            samples.push(valuerl_value::data::Sample {
+                dataset: 0,
+                episode: e,
+                frame: mid,
+            });
+        }
+        if samples.is_empty() {
+            return None;
+        }
+        let v = predict(&model, &data, &samples, &cfg, &valuerl_nn::Device::Cpu).unwrap();
+        Some(v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let mut compared = 0;
+    let (mut sum_s, mut sum_f) = (0.0, 0.0);
+    for stage in 0..4 {
+        if let (Some(s), Some(f)) = (mean_at(true, stage), mean_at(false, stage)) {
+            eprintln!("stage {stage}: success {s:.4} failure {f:.4}");
+            sum_s += s;
+            sum_f += f;
+            compared += 1;
+        }
+    }
+    assert!(sum_f < sum_s, "failed episodes ({sum_f}) not below successful ones ({sum_s}) summed over {compared} stages");
+    assert!(
+        compared >= 1,
+        "no stage had both successful and failed episodes"
+    );
+}
+
+/// A run stopped at step 3 and resumed gives bit-identical weights to an uninterrupted run.
+#[test]
+fn resume_is_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(&dir.path().join("ds"), 4, "expert=1", 3);
+    let ds = Dataset::open(&root).unwrap();
+    let mut cfg = tiny_cfg(&ds);
+    cfg.train.steps = 6;
+    cfg.train.batch_size = 4;
+    cfg.train.checkpoint_every = 3;
+    cfg.train.val_every = 3;
+    cfg.train.log_every = 1;
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let a = dir.path().join("a");
+    train(&cfg, &data, &[1.0], &a, false, &mut go).unwrap();
+    let b = dir.path().join("b");
+    let mut stop_at_3 = |e: &Event| {
+        if matches!(e, Event::Step { step: 3, .. }) {
+            Control::Stop
+        } else {
+            Control::Continue
+        }
+    };
+    let part = train(&cfg, &data, &[1.0], &b, false, &mut stop_at_3).unwrap();
+    assert_eq!((part.steps, part.finished), (3, false));
+    assert!(!b.join("model.safetensors").exists());
+    let rest = train(&cfg, &data, &[1.0], &b, true, &mut go).unwrap();
+    assert!(rest.finished);
+    let wa = std::fs::read(a.join("model.safetensors")).unwrap();
+    let wb = std::fs::read(b.join("model.safetensors")).unwrap();
+    assert!(
+        wa == wb,
+        "resumed weights differ from the uninterrupted run"
+    );
+    // The log has each step once.
+    let log = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
+    let steps: Vec<u64> = log
+        .lines()
+        .filter(|l| l.contains("loss/value"))
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(steps, vec![1, 2, 3, 4, 5, 6]);
+    // A checkpoint round-trips bit-exactly.
+    let (_m, store, _c) = load_model(&a, &valuerl_nn::Device::Cpu).unwrap();
+    let again = dir.path().join("again.safetensors");
+    valuerl_nn::save(&store, &again).unwrap();
+    let tensors_a = valuerl_nn::checkpoint::read_tensors(&a.join("model.safetensors"))
+        .unwrap()
+        .0;
+    let tensors_b = valuerl_nn::checkpoint::read_tensors(&again).unwrap().0;
+    assert_eq!(tensors_a.len(), tensors_b.len());
+    for ((na, ta), (nb, tb)) in tensors_a.iter().zip(&tensors_b) {
+        assert_eq!(na, nb);
+        let (x, y): (Vec<f32>, Vec<f32>) = (
+            ta.flatten_all().unwrap().to_vec1().unwrap(),
+            tb.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+            "{na}"
+        );
+    }
+}
+
+/// Annotation writes `value` and `remaining_time_frames` for every frame, keeps every
+/// existing column, and the dataset still reads; history longer than an episode is padded.
+#[test]
+fn annotate_in_place() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(&dir.path().join("ds"), 3, "expert=1", 5);
+    let before = Dataset::open(&root).unwrap();
+    let mut cfg = tiny_cfg(&before);
+    // Frame 0 (always scored) has a 3-frame history reaching before the episode: padded.
+    cfg.model.history = valuerl_value::HistoryMode::Stack(3);
+    cfg.train.steps = 2;
+    cfg.train.batch_size = 2;
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let out = dir.path().join("run");
+    train(&cfg, &data, &[1.0], &out, false, &mut go).unwrap();
+    let (model, _s, mut cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    cfg.annotate.every = 25;
+    let ep0_before = before.episode(0, true).unwrap();
+    let s = valuerl_value::annotate::annotate_dataset(&model, &cfg, &root, &mut |_, _| {}).unwrap();
+    assert_eq!(s.episodes, 3);
+    let after = Dataset::open(&root).unwrap();
+    assert!(after.info.features.contains_key("value"));
+    assert!(after.info.features.contains_key("remaining_time_frames"));
+    for m in &after.episodes {
+        let v = after.frame_column_f64(m.episode_index, "value").unwrap();
+        let r = after
+            .frame_column_f64(m.episode_index, "remaining_time_frames")
+            .unwrap();
+        assert_eq!(v.len(), m.length);
+        assert!(v.iter().all(|x| (0.0..=1.0).contains(x)));
+        for (vi, ri) in v.iter().zip(&r) {
+            assert!(((1.0 - vi) * 1000.0 - ri).abs() < 1e-2);
+        }
+    }
+    // Every existing column survives unchanged.
+    assert_eq!(after.episode(0, true).unwrap().frames, ep0_before.frames);
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/stats.json")).unwrap())
+            .unwrap();
+    assert!(stats.get("value").is_some());
+}
+
+/// Bad input gives errors naming the problem: an unknown camera, images of the wrong size.
+#[test]
+fn bad_input_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(&dir.path().join("ds"), 1, "expert=1", 1);
+    let ds = Dataset::open(&root).unwrap();
+    let mut cfg = ValueConfig::preset("tiny").unwrap();
+    cfg.model.cameras = vec!["nope".into()];
+    let e = resolve_cameras(&mut cfg, &ds).unwrap_err().to_string();
+    assert!(e.contains("nope"), "{e}");
+    // The lerobot fixture has 16x16 images: the 64 px model refuses them, naming the size.
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../valuerl-data/tests/fixtures/lerobot_v30_images");
+    let fds = Dataset::open(&fixture).unwrap();
+    let mut cfg = ValueConfig::preset("tiny").unwrap();
+    resolve_cameras(&mut cfg, &fds).unwrap();
+    let e = load_dataset(&fixture, &cfg).unwrap_err().to_string();
+    assert!(e.contains("16x16") && e.contains("image_size"), "{e}");
+    // Mismatched ratios.
+    let mut cfg = tiny_cfg(&ds);
+    cfg.train.steps = 1;
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let e = train(
+        &cfg,
+        &data,
+        &[1.0, 2.0],
+        &dir.path().join("r"),
+        false,
+        &mut go,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("ratios"), "{e}");
+}
