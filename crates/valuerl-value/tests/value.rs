@@ -1,6 +1,8 @@
 //! Integration tests of the value stage: training on generated data, exact resume,
 //! annotation in place, and bad input.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic: a panic is a test failure
+
 use std::path::{Path, PathBuf};
 use valuerl_data::{encode_episode, Dataset, DatasetWriter};
 use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};

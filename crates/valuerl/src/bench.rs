@@ -29,6 +29,13 @@ pub struct BenchArgs {
     /// and report the ratio (defaults to $VALUERL_LEROBOT_PYTHON).
     #[arg(long, env = "VALUERL_LEROBOT_PYTHON")]
     pub lerobot_python: Option<String>,
+    /// Value-estimator preset to time (training samples/s, annotation frames/s), against
+    /// `bench/value_torch.py` when a Python is given.
+    #[arg(long, default_value = "short-history")]
+    pub value_preset: String,
+    /// Timed steps of the value-estimator benchmark (0 skips it).
+    #[arg(long, default_value_t = 5)]
+    pub value_steps: usize,
 }
 
 /// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
@@ -260,6 +267,13 @@ pub fn run(a: BenchArgs) -> Result<()> {
             ours / theirs,
             "x",
         ));
+    }
+    if a.value_steps > 0 {
+        rows.extend(crate::bench_value::run(
+            &a.value_preset,
+            a.value_steps,
+            a.lerobot_python.as_deref(),
+        )?);
     }
     if a.json {
         let v: Vec<_> = rows

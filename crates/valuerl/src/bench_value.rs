@@ -38,7 +38,11 @@ fn random_inputs(
     let history = if k == 0 {
         None
     } else {
-        Some(Tensor::from_vec(px(b * k * 3 * s * s), (b, k, 3, s, s), &dev)?)
+        Some(Tensor::from_vec(
+            px(b * k * 3 * s * s),
+            (b, k, 3, s, s),
+            &dev,
+        )?)
     };
     let texts = vec![INSTRUCTION; b];
     let (text_ids, text_mask) = model.tokenize(&texts)?;
@@ -55,7 +59,11 @@ fn random_inputs(
 /// `python` (an interpreter with torch), also runs `bench/value_torch.py` on the same
 /// architecture, shapes, steps and thread count, and adds its rows and the ratios
 /// valuerl / PyTorch. Rows are `(name, value, unit)`; ratios have unit `"x"`.
-pub fn run(preset: &str, steps: usize, python: Option<&str>) -> Result<Vec<(String, f64, &'static str)>> {
+pub fn run(
+    preset: &str,
+    steps: usize,
+    python: Option<&str>,
+) -> Result<Vec<(String, f64, &'static str)>> {
     let steps = steps.max(1);
     let mut cfg = ValueConfig::preset(preset)?;
     cfg.model.cameras = vec!["scene".into(), "wrist".into(), "closeup".into()];
@@ -116,7 +124,11 @@ pub fn run(preset: &str, steps: usize, python: Option<&str>) -> Result<Vec<(Stri
 
     let what = format!("value estimator ({preset}, {params} params, {threads} threads)");
     let mut rows: Vec<(String, f64, &'static str)> = vec![
-        (format!("{what} parameters, valuerl"), params as f64, "params"),
+        (
+            format!("{what} parameters, valuerl"),
+            params as f64,
+            "params",
+        ),
         (
             format!("{what} training, batch {TRAIN_BATCH}, valuerl"),
             train_rate,

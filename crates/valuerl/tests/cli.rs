@@ -466,3 +466,97 @@ fn written_dataset_loads_in_lerobot() {
         );
     }
 }
+
+/// `value train` (tiny preset, a few steps), `value annotate` and `value plot` work end to
+/// end from the command line, and `metrics compute --dataset` then reads the `value` column.
+#[test]
+fn value_train_annotate_plot_and_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(&ds, "chip-insertion", &["--episodes", "3"], "2", &[]);
+    let run = dir.path().join("run");
+    ok(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&run),
+    ]);
+    for f in ["config.json", "metrics.jsonl", "model.safetensors"] {
+        assert!(run.join(f).exists(), "{f}");
+    }
+    // A resumed finished run is a no-op that keeps the weights.
+    let before = std::fs::read(run.join("model.safetensors")).unwrap();
+    ok(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&run),
+        "--resume",
+    ]);
+    assert_eq!(
+        before,
+        std::fs::read(run.join("model.safetensors")).unwrap()
+    );
+    let out = ok(&[
+        "value",
+        "annotate",
+        "--model",
+        s(&run),
+        "--dataset",
+        s(&ds),
+        "--every",
+        "20",
+    ]);
+    assert!(out.contains("annotated 3 episodes"), "{out}");
+    let png = dir.path().join("v.png");
+    ok(&[
+        "value",
+        "plot",
+        "--dataset",
+        s(&ds),
+        "--episode",
+        "1",
+        "--out",
+        s(&png),
+    ]);
+    assert_png(&png);
+    let report: Value =
+        serde_json::from_str(&ok(&["metrics", "compute", "--dataset", s(&ds)])).unwrap();
+    assert_eq!(report["n_episodes"].as_u64(), Some(3));
+    assert!(report["mor"].is_number() || report["mor"].is_null());
+    // Bad input: an unknown preset and a ratio for the wrong number of datasets.
+    let e = fails(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "huge",
+        "--out",
+        s(&run),
+    ]);
+    assert!(e.contains("huge"), "{e}");
+    let e = fails(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--ratio",
+        "3:1",
+        "--out",
+        s(&run),
+    ]);
+    assert!(e.contains("3:1"), "{e}");
+}
