@@ -248,10 +248,6 @@ fn stage_names_of(plan: &[Sub], w: &BlockWorld) -> Vec<String> {
 impl BlockEnv {
     /// A new environment (call [`Env::reset`] before stepping).
     pub fn new(cfg: BlockConfig) -> Self {
-        let mut names = Vec::new();
-        for k in 0..(cfg.max_stacks.max(1) * 3) {
-            names.push(format!("subgoal {k}"));
-        }
         let spec = EnvSpec {
             task: "block-disassembly".into(),
             instruction: "Disassemble the blocks and sort them onto the plates of matching colour."
@@ -286,7 +282,9 @@ impl BlockEnv {
                 .map(String::from)
                 .to_vec(),
             image_size: cfg.image_size,
-            stage_names: (0..cfg.max_stacks.max(1) * 3 * 3)
+            // The plan depends on the layout (see `Env::episode_stage_names`); the spec lists
+            // generic names for the longest plan: 3 + 3 + 2 subgoals per stack of 3.
+            stage_names: (0..cfg.max_stacks.max(1) * 8)
                 .map(|k| format!("subgoal {k}"))
                 .collect(),
             max_steps: cfg.max_steps,

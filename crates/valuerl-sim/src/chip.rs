@@ -489,23 +489,17 @@ impl ChipEnv {
         p
     }
 
-    /// Height of the highest resting surface under `(x, y)`.
+    /// Height of the highest resting surface under `(x, y)`, the socket's rim included.
     fn surface_z(&self, x: f32, y: f32) -> f32 {
         let w = &self.world;
-        let mut z = 0.0f32;
-        if (x - FIXTURE[0]).abs() <= FIXTURE_HALF[0] && (y - FIXTURE[1]).abs() <= FIXTURE_HALF[1] {
-            z = FIXTURE_TOP;
+        let s = w.slot();
+        if w.pcb_mounted()
+            && (x - s[0]).abs() <= SOCKET_HALF[0]
+            && (y - s[1]).abs() <= SOCKET_HALF[1]
+        {
+            return RIM_Z;
         }
-        if w.pcb_mounted() {
-            if (x - FIXTURE[0]).abs() <= PCB_HALF[0] && (y - FIXTURE[1]).abs() <= PCB_HALF[1] {
-                z = FIXTURE_TOP + 2.0 * PCB_HALF[2];
-            }
-            let s = w.slot();
-            if (x - s[0]).abs() <= SOCKET_HALF[0] && (y - s[1]).abs() <= SOCKET_HALF[1] {
-                z = RIM_Z;
-            }
-        }
-        z
+        self_surface(w, x, y)
     }
 
     fn open_error(&mut self, kind: ErrKind, events: &mut Vec<ErrorEvent>) {
@@ -770,6 +764,8 @@ impl ChipEnv {
     }
 }
 
+/// Height of the table, fixture or mounted PCB under `(x, y)` (the socket is handled by the
+/// insertion contact).
 fn self_surface(w: &ChipWorld, x: f32, y: f32) -> f32 {
     let mut z = 0.0f32;
     if (x - FIXTURE[0]).abs() <= FIXTURE_HALF[0] && (y - FIXTURE[1]).abs() <= FIXTURE_HALF[1] {
