@@ -633,15 +633,24 @@ impl BlockEnv {
         }
     }
 
+    /// Whether subgoal `s` is achieved, or made moot by later progress (an operator may
+    /// work in another order than the plan: a block already separated needs no pull, a
+    /// block already on its plate needs nothing).
     fn sub_done(&self, s: Sub) -> bool {
         let w = &self.world;
         let held = |b: usize| w.arms.iter().any(|a| a.held == Some(b));
+        let separated = |b: usize| {
+            let (g, l) = w.group_of(b);
+            let home = w.homes.iter().any(|h| dist_xy(*h, w.groups[g].base) < 3.0);
+            l == 0 && (w.groups[g].base[2] > HALF + 5.0 || !home)
+        };
         match s {
-            Sub::Grasp { block, below } => held(block) && below.is_none_or(held),
-            Sub::Pull { block } => {
-                let (g, l) = w.group_of(block);
-                l == 0 && held(block) && w.groups[g].base[2] > HALF + 5.0
+            Sub::Grasp { block, below } => {
+                w.placed(block)
+                    || (held(block) && below.is_none_or(held))
+                    || (below.is_some() && separated(block))
             }
+            Sub::Pull { block } => w.placed(block) || separated(block),
             Sub::Place { block } => w.placed(block),
         }
     }
@@ -693,12 +702,12 @@ impl Env for BlockEnv {
             self.grip(arm, &mut events);
         }
         self.world.steps += 1;
-        while self.world.stage < self.world.plan.len()
+        // At most one subgoal per step, so that stage j starts at subgoal boundary j.
+        if self.world.stage < self.world.plan.len()
             && self.sub_done(self.world.plan[self.world.stage])
         {
             self.world.stage += 1;
         }
-        // At most one subgoal per step keeps boundaries strictly increasing.
         let all_placed = (0..self.world.colors.len()).all(|b| self.world.placed(b));
         if all_placed {
             self.world.success = true;
@@ -1071,8 +1080,8 @@ impl Agent<BlockEnv> for BlockOperator {
         }
         // Mistakes are decided when a new subgoal starts.
         if w.arms.iter().all(|a| a.held.is_none()) && w.arms.iter().all(|a| a.grip > 0.95) {
-            self.careless = chance(&mut self.rng, self.params.rush_rate / 15.0);
-            self.wrong_plate = chance(&mut self.rng, self.params.misplace_rate / 15.0);
+            self.careless = chance(&mut self.rng, self.params.rush_rate / 6.0);
+            self.wrong_plate = chance(&mut self.rng, self.params.misplace_rate / 6.0);
         }
         let a = self.decide(w)?;
         Some(ActionChunk { actions: vec![a] })
