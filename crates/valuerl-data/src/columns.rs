@@ -300,15 +300,7 @@ pub fn add_frame_columns(
 impl Dataset {
     /// The data file holding episode `e`.
     pub fn data_file(&self, e: usize) -> Result<PathBuf, DataError> {
-        let pos = self
-            .episodes
-            .iter()
-            .position(|m| m.episode_index == e)
-            .ok_or(DataError::NoEpisode {
-                path: self.root.clone(),
-                episode: e,
-                total: self.episodes.len(),
-            })?;
+        let pos = self.position(e)?;
         Ok(self.files[pos].clone())
     }
 }

@@ -562,6 +562,18 @@ impl Dataset {
         self.episodes.is_empty()
     }
 
+    /// Position in [`Dataset::episodes`] of the episode with index `e`.
+    pub(crate) fn position(&self, e: usize) -> Result<usize, DataError> {
+        self.episodes
+            .iter()
+            .position(|m| m.episode_index == e)
+            .ok_or(DataError::NoEpisode {
+                path: self.root.clone(),
+                episode: e,
+                total: self.episodes.len(),
+            })
+    }
+
     /// Total frames over all episodes.
     pub fn total_frames(&self) -> usize {
         self.episodes.iter().map(|e| e.length).sum()
@@ -569,15 +581,7 @@ impl Dataset {
 
     /// Read episode `e` with all its frames (images decoded when `load_images`).
     pub fn episode(&self, e: usize, load_images: bool) -> Result<Episode, DataError> {
-        let pos = self
-            .episodes
-            .iter()
-            .position(|m| m.episode_index == e)
-            .ok_or(DataError::NoEpisode {
-                path: self.root.clone(),
-                episode: e,
-                total: self.episodes.len(),
-            })?;
+        let pos = self.position(e)?;
         let meta = self.episodes[pos].clone();
         let path = &self.files[pos];
         let sdim = self
@@ -687,15 +691,7 @@ impl Dataset {
 impl Dataset {
     /// One numeric per-frame column (e.g. `value`) of episode `e`, as `f64`.
     pub fn frame_column_f64(&self, e: usize, name: &str) -> Result<Vec<f64>, DataError> {
-        let pos = self
-            .episodes
-            .iter()
-            .position(|m| m.episode_index == e)
-            .ok_or(DataError::NoEpisode {
-                path: self.root.clone(),
-                episode: e,
-                total: self.episodes.len(),
-            })?;
+        let pos = self.position(e)?;
         let path = &self.files[pos];
         let mut out = Vec::new();
         for b in read_parquet(path)? {
