@@ -284,7 +284,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     } else {
         for (n, x, u) in &rows {
             if *u == "x" {
-                println!("{n:<56} {x:>14.1} {u}");
+                println!("{n:<56} {x:>14.2} {u}");
             } else {
                 println!("{n:<56} {x:>14.0} {u}");
             }
