@@ -540,8 +540,7 @@ impl BlockEnv {
         };
         let (g, l) = w.group_of(b);
         let holders = w.holders(g);
-        if let Some(&(other, lo)) = holders.iter().find(|(o, _)| *o != a) {
-            let _ = other;
+        if let Some(&(_, lo)) = holders.iter().find(|(o, _)| *o != a) {
             if l > lo && d[2] > 0.5 {
                 // Pull apart: the part from `l` up leaves with this arm.
                 let upper: Vec<usize> = self.world.groups[g].blocks.split_off(l);
