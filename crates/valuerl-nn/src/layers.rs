@@ -97,6 +97,15 @@ impl LayerNorm {
     /// Shape: `x: [.., dim]` -> `[.., dim]`; `(x - mean) / sqrt(var + eps) * weight + bias`
     /// with the biased variance.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if crate::mode::in_inference() {
+            let x = x.contiguous()?;
+            return Ok(candle_nn::ops::layer_norm(
+                &x,
+                &self.weight,
+                &self.bias,
+                self.eps as f32,
+            )?);
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;

@@ -12,6 +12,9 @@ use crate::error::Result;
 ///
 /// Shape: `x: [..]` -> `[..]` (same shape).
 pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
+    if crate::mode::in_inference() && matches!(dim, D::Minus1) {
+        return Ok(candle_nn::ops::softmax_last_dim(&x.contiguous()?)?);
+    }
     let max = x.max_keepdim(dim)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
     let s = e.sum_keepdim(dim)?;

@@ -301,6 +301,26 @@ mod tests {
     }
 
     #[test]
+    fn inference_mode_gives_the_same_values() {
+        // Fused kernels (inference) and composed ops (training) agree to float rounding.
+        let cfg = tiny(HistoryMode::Stack(2));
+        let mut store = ParamStore::new(5, &Device::Cpu);
+        let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
+        let x = inputs(&m, 3, 2, 2, 6);
+        let a: Vec<Vec<f32>> = m.forward(&x).unwrap().to_vec2().unwrap();
+        let b: Vec<Vec<f32>> = valuerl_nn::inference(|| m.forward(&x))
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        assert!(!valuerl_nn::in_inference());
+        for (ra, rb) in a.iter().zip(&b) {
+            for (p, q) in ra.iter().zip(rb) {
+                assert!((p - q).abs() < 1e-4, "{p} vs {q}");
+            }
+        }
+    }
+
+    #[test]
     fn soft_cross_entropy_matches_hand_computation() {
         // logits [0, ln 3] -> softmax [1/4, 3/4]; target [0.5, 0.5]:
         // CE = -(0.5 ln 0.25 + 0.5 ln 0.75) = 0.5 (1.386294 + 0.287682) = 0.836988.

@@ -132,7 +132,8 @@ pub fn predict(
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(cfg.annotate.batch_size.max(1)) {
         let (x, _, _) = batch(data, chunk, cfg, &|t| model.tokenize(t), device)?;
-        out.extend(decode(&model.forward(&x)?)?);
+        // No gradients needed: fused kernels.
+        out.extend(valuerl_nn::inference(|| decode(&model.forward(&x)?))?);
     }
     Ok(out)
 }
@@ -164,7 +165,7 @@ fn validate(
                 })
                 .collect();
             let (x, targets, _) = batch(data, &samples, cfg, &|t| model.tokenize(t), device)?;
-            let logits = model.forward(&x)?;
+            let logits = valuerl_nn::inference(|| model.forward(&x))?;
             losses.push(soft_cross_entropy(&logits, &targets)?.to_scalar::<f32>()? as f64);
             if ep.meta.success {
                 let v = decode(&logits)?;

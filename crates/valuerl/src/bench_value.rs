@@ -113,10 +113,10 @@ pub fn run(
         return Err(anyhow!("training loss became {loss}"));
     }
     let xi = random_inputs(&model, &cfg, INFER_BATCH, &mut rng)?;
-    std::hint::black_box(decode(&model.forward(&xi)?)?);
+    std::hint::black_box(valuerl_nn::inference(|| decode(&model.forward(&xi)?))?);
     let t0 = Instant::now();
     for _ in 0..steps {
-        let v = decode(&model.forward(&xi)?)?;
+        let v = valuerl_nn::inference(|| decode(&model.forward(&xi)?))?;
         debug_assert_eq!(v.len(), INFER_BATCH);
         std::hint::black_box(v);
     }
