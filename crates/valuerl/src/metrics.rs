@@ -174,32 +174,41 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
         }
         MetricsCmd::Plot(a) => {
             let params = a.params.params()?;
-            let input = load(&a.source, params.t_max)?;
-            let pos = if a.source.dataset.is_some() {
-                input
-                    .episodes
-                    .iter()
-                    .position(|e| e.episode_index == Some(a.episode as u64))
-            } else {
-                (a.episode < input.episodes.len()).then_some(a.episode)
-            };
-            let Some(pos) = pos else {
-                bail!(
-                    "no episode {} (the input has {})",
-                    a.episode,
-                    input.episodes.len()
-                )
-            };
-            let ep = &input.episodes[pos];
-            let title = format!(
-                "episode {} ({})",
-                a.episode,
-                if ep.success { "success" } else { "failure" }
-            );
-            let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, &params);
-            valuerl_plot::value_curve_png(&a.out, &fig)?;
-            println!("wrote {}", a.out.display());
-            Ok(())
+            plot_episode(&a.source, &params, a.episode, &a.out)
         }
     }
+}
+
+/// Draw one episode's value curve (paper Figure 3 style) to `out`. `episode` is the position
+/// in `--input`, or the `episode_index` in `--dataset`.
+pub fn plot_episode(
+    source: &Source,
+    params: &MetricParams,
+    episode: usize,
+    out: &std::path::Path,
+) -> Result<()> {
+    let input = load(source, params.t_max)?;
+    let pos = if source.dataset.is_some() {
+        input
+            .episodes
+            .iter()
+            .position(|e| e.episode_index == Some(episode as u64))
+    } else {
+        (episode < input.episodes.len()).then_some(episode)
+    };
+    let Some(pos) = pos else {
+        bail!(
+            "no episode {episode} (the input has {})",
+            input.episodes.len()
+        )
+    };
+    let ep = &input.episodes[pos];
+    let title = format!(
+        "episode {episode} value ({})",
+        if ep.success { "success" } else { "failure" }
+    );
+    let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, params);
+    valuerl_plot::value_curve_png(out, &fig)?;
+    println!("wrote {}", out.display());
+    Ok(())
 }

@@ -267,22 +267,10 @@ fn plot(a: PlotArgs) -> Result<()> {
         value_column: a.value_column.clone(),
         c_fail: 2500.0,
     };
-    let params = valuerl_metrics::MetricParams::default();
-    let input = crate::metrics::load(&source, params.t_max)?;
-    let Some(ep) = input
-        .episodes
-        .iter()
-        .find(|e| e.episode_index == Some(a.episode as u64))
-    else {
-        bail!("no episode {} in {}", a.episode, a.dataset.display());
-    };
-    let title = format!(
-        "episode {} value ({})",
+    crate::metrics::plot_episode(
+        &source,
+        &valuerl_metrics::MetricParams::default(),
         a.episode,
-        if ep.success { "success" } else { "failure" }
-    );
-    let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, &params);
-    valuerl_plot::value_curve_png(&a.out, &fig)?;
-    println!("wrote {}", a.out.display());
-    Ok(())
+        &a.out,
+    )
 }
