@@ -1,25 +1,23 @@
-//! Integration tests of the simulated tasks and scripted operators.
+//! Integration tests of the simulated tasks and scripted operators: success rates per
+//! operator profile over 200 episodes, and consistent ground truth on every episode.
 
 use valuerl_core::rng::episode_seeds;
 use valuerl_core::runner::{rollout, RolloutMeta};
-use valuerl_core::OperatorProfile;
+use valuerl_core::{Agent, Env, OperatorProfile};
+use valuerl_sim::block::{BlockConfig, BlockEnv, BlockOperator};
 use valuerl_sim::chip::{ChipConfig, ChipEnv, ChipOperator};
 
-fn chip_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
-    let cfg = ChipConfig {
-        render: false,
-        ..ChipConfig::default()
-    };
-    let mut env = ChipEnv::new(cfg);
-    let mut op = ChipOperator::new(profile);
-    let mut succ = 0;
-    let mut len = 0;
-    let mut errs = 0;
+/// Successes, mean length and error segments of `n` episodes of `op` in `env`; every episode's
+/// annotations must validate, and a successful episode must end near its last subgoal with one
+/// boundary per subgoal reached.
+fn stats<E: Env, A: Agent<E>>(env: &mut E, op: &mut A, n: usize) -> (usize, f64, usize) {
+    let task = env.spec().task.clone();
+    let (mut succ, mut len, mut errs) = (0, 0, 0);
     for i in 0..n {
-        let seeds = episode_seeds(1, "chip-insertion", i as u64);
+        let seeds = episode_seeds(1, &task, i as u64);
         let ep = rollout(
-            &mut env,
-            &mut op,
+            env,
+            op,
             RolloutMeta {
                 episode_index: i,
                 operator: None,
@@ -30,12 +28,27 @@ fn chip_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
         succ += ep.meta.success as usize;
         len += ep.meta.length;
         errs += ep.meta.error_segments.len();
+        if ep.meta.success {
+            // The plan pointer advances one subgoal per step, so each boundary starts the
+            // subgoal of its index; after out-of-order progress (both arms placing at once,
+            // a block placed before its turn) it may still be catching up when the task
+            // completes, by a few subgoals at most.
+            let last = ep.frames.last().unwrap().stage;
+            let n_sub = ep.meta.stage_names.len();
+            assert!(
+                last + 4 >= n_sub,
+                "{task} episode {i}: ends at stage {last} of {n_sub}"
+            );
+            assert_eq!(
+                ep.meta.subgoal_boundaries.len(),
+                last + 1,
+                "{task} episode {i}"
+            );
+        }
         if std::env::var("VALUERL_DEBUG").is_ok() && !ep.meta.success {
             eprintln!(
-                "ep {i} failed len {} stage {:?} errs {:?}",
-                ep.meta.length,
-                ep.frames.last().map(|f| f.stage),
-                ep.meta.error_segments
+                "{task} episode {i} failed: length {}, errors {:?}",
+                ep.meta.length, ep.meta.error_segments
             );
         }
     }
@@ -44,54 +57,29 @@ fn chip_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
 
 #[test]
 fn chip_profiles_success_rates() {
-    let (se, le, ee) = chip_stats(OperatorProfile::Expert, 200);
-    let (sa, la, ea) = chip_stats(OperatorProfile::Average, 200);
-    let (sn, ln, en) = chip_stats(OperatorProfile::Novice, 200);
-    eprintln!("expert {se}/200 len {le:.0} errs {ee}; average {sa} len {la:.0} errs {ea}; novice {sn} len {ln:.0} errs {en}");
+    let mut env = ChipEnv::new(ChipConfig {
+        render: false,
+        ..ChipConfig::default()
+    });
+    let mut run = |p| stats(&mut env, &mut ChipOperator::new(p), 200);
+    let (se, le, ee) = run(OperatorProfile::Expert);
+    let (sa, la, ea) = run(OperatorProfile::Average);
+    let (sn, ln, en) = run(OperatorProfile::Novice);
+    eprintln!("chip expert {se}/200 len {le:.0} errs {ee}; average {sa} len {la:.0} errs {ea}; novice {sn} len {ln:.0} errs {en}");
     assert!(se >= 198, "expert succeeded in {se}/200");
     assert!(sn <= 180, "novice succeeded in {sn}/200");
 }
 
-fn block_stats(profile: OperatorProfile, n: usize) -> (usize, f64, usize) {
-    use valuerl_sim::block::{BlockConfig, BlockEnv, BlockOperator};
+#[test]
+fn block_profiles_success_rates() {
     let mut env = BlockEnv::new(BlockConfig {
         render: false,
         ..BlockConfig::default()
     });
-    let mut op = BlockOperator::new(profile);
-    let (mut succ, mut len, mut errs) = (0, 0, 0);
-    for i in 0..n {
-        let seeds = episode_seeds(1, "block-disassembly", i as u64);
-        let ep = rollout(
-            &mut env,
-            &mut op,
-            RolloutMeta {
-                episode_index: i,
-                operator: None,
-                seeds,
-            },
-        );
-        ep.validate().unwrap();
-        succ += ep.meta.success as usize;
-        len += ep.meta.length;
-        errs += ep.meta.error_segments.len();
-        if std::env::var("VALUERL_DEBUG").is_ok() && !ep.meta.success {
-            eprintln!(
-                "block ep {i} failed len {} stage {:?} errs {:?}",
-                ep.meta.length,
-                ep.frames.last().map(|f| f.stage),
-                ep.meta.error_segments
-            );
-        }
-    }
-    (succ, len as f64 / n as f64, errs)
-}
-
-#[test]
-fn block_profiles_success_rates() {
-    let (se, le, ee) = block_stats(OperatorProfile::Expert, 200);
-    let (sa, la, ea) = block_stats(OperatorProfile::Average, 200);
-    let (sn, ln, en) = block_stats(OperatorProfile::Novice, 200);
+    let mut run = |p| stats(&mut env, &mut BlockOperator::new(p), 200);
+    let (se, le, ee) = run(OperatorProfile::Expert);
+    let (sa, la, ea) = run(OperatorProfile::Average);
+    let (sn, ln, en) = run(OperatorProfile::Novice);
     eprintln!("block expert {se}/200 len {le:.0} errs {ee}; average {sa} len {la:.0} errs {ea}; novice {sn} len {ln:.0} errs {en}");
     assert!(se >= 198, "expert succeeded in {se}/200");
     assert!(sn <= 180, "novice succeeded in {sn}/200");
