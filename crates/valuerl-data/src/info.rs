@@ -115,3 +115,50 @@ impl Info {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_info(dir: &Path, v: serde_json::Value) {
+        std::fs::create_dir_all(dir.join("meta")).unwrap();
+        std::fs::write(dir.join("meta/info.json"), v.to_string()).unwrap();
+    }
+
+    fn info_json(version: &str, cam_dtype: &str) -> serde_json::Value {
+        serde_json::json!({
+            "codebase_version": version, "total_episodes": 0, "total_frames": 0, "total_tasks": 0, "fps": 10,
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "features": {
+                "observation.state": {"dtype": "float32", "shape": [2], "names": null},
+                "observation.images.top": {"dtype": cam_dtype, "shape": [8, 8, 3], "names": ["height", "width", "channels"]},
+                "observation.images.side": {"dtype": "image", "shape": [8, 8, 3], "names": ["height", "width", "channels"]}
+            }
+        })
+    }
+
+    #[test]
+    fn reads_features_in_order_and_rejects_bad_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        // Missing file: names info.json.
+        let e = Info::read(root).unwrap_err().to_string();
+        assert!(e.contains("info.json"), "{e}");
+        // Image keys keep the declared order (serde_json preserve_order).
+        write_info(root, info_json("v3.0", "image"));
+        let info = Info::read(root).unwrap();
+        assert_eq!(
+            info.image_keys(),
+            vec!["observation.images.top", "observation.images.side"]
+        );
+        assert_eq!(info.feature("observation.state").unwrap().shape, vec![2]);
+        // Unsupported version and video features: errors naming the version / feature.
+        write_info(root, info_json("v1.6", "image"));
+        assert!(Info::read(root).unwrap_err().to_string().contains("v1.6"));
+        write_info(root, info_json("v3.0", "video"));
+        assert!(Info::read(root)
+            .unwrap_err()
+            .to_string()
+            .contains("observation.images.top"));
+    }
+}

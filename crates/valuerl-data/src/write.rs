@@ -686,3 +686,57 @@ pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), DataE
     std::fs::write(&tmp, text).map_err(DataError::io(&tmp))?;
     std::fs::rename(&tmp, path).map_err(DataError::io(path))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use valuerl_core::{Episode, Image};
+
+    #[test]
+    fn encoding_histograms_every_pixel_and_round_trips_png() {
+        let mut img = Image::new(4, 2);
+        for (i, px) in img.rgb.chunks_exact_mut(3).enumerate() {
+            px.copy_from_slice(&[i as u8, 10, 200]);
+        }
+        let meta = EpisodeMeta {
+            episode_index: 0,
+            task: "t".into(),
+            instruction: "do".into(),
+            operator: None,
+            success: false,
+            success_frame: None,
+            subgoal_boundaries: vec![0],
+            stage_names: vec!["a".into()],
+            error_segments: vec![],
+            seeds: None,
+            length: 1,
+            intervention_frames: 0,
+        };
+        let frame = Frame {
+            state: vec![0.0],
+            action: vec![0.0],
+            images: vec![img.clone()],
+            reward: 0.0,
+            done: true,
+            stage: 0,
+            is_error: false,
+            intervention: false,
+        };
+        let enc = encode_episode(Episode {
+            meta,
+            frames: vec![frame],
+        })
+        .unwrap();
+        // 8 pixels: red values 0..7 once each; green all 10; blue all 200.
+        let h = &enc.hist[0];
+        assert_eq!((0..8).map(|v| h[0][v]).sum::<u64>(), 8);
+        assert_eq!(h[1][10], 8);
+        assert_eq!(h[2][200], 8);
+        assert!(
+            enc.frames[0].images.is_empty(),
+            "raw images are dropped after encoding"
+        );
+        let back = image::load_from_memory(&enc.png[0][0]).unwrap().to_rgb8();
+        assert_eq!(back.into_raw(), img.rgb);
+    }
+}
