@@ -189,57 +189,30 @@ pub fn add_frame_columns(
                 let mut cols: Vec<ArrayRef> = Vec::new();
                 for f in schema.fields() {
                     if let Some((_, vals)) = columns.iter().find(|(n, _)| n == f.name()) {
-                        let idx = |r: usize| -> Result<usize, DataError> {
-                            let t = fr.value(start + r);
-                            usize::try_from(t).map_err(|_| {
-                                DataError::invalid(
-                                    path,
-                                    "frame_index",
-                                    format!("negative frame index {t}"),
-                                )
+                        // Frame index of each row of this slice.
+                        let frames: Vec<usize> = (0..end - start)
+                            .map(|r| {
+                                let t = fr.value(start + r);
+                                usize::try_from(t).map_err(|_| {
+                                    DataError::invalid(
+                                        path,
+                                        "frame_index",
+                                        format!("negative frame index {t}"),
+                                    )
+                                })
                             })
-                        };
+                            .collect::<Result<_, _>>()?;
                         let eu = e as usize;
                         let arr: ArrayRef = match vals {
-                            ColumnValues::F32(m) => {
-                                let v = m.get(&eu).ok_or_else(|| {
-                                    DataError::invalid(
-                                        path,
-                                        f.name(),
-                                        format!("no values for episode {e}"),
-                                    )
-                                })?;
-                                let mut out = Vec::with_capacity(end - start);
-                                for r in 0..end - start {
-                                    out.push(*v.get(idx(r)?).ok_or_else(|| {
-                                        DataError::invalid(
-                                            path,
-                                            "frame_index",
-                                            "frame index beyond the episode",
-                                        )
-                                    })?);
-                                }
-                                Arc::new(Float32Array::from(out))
-                            }
+                            ColumnValues::F32(m) => Arc::new(Float32Array::from(gather(
+                                m,
+                                eu,
+                                &frames,
+                                path,
+                                f.name(),
+                            )?)),
                             ColumnValues::I64(m) => {
-                                let v = m.get(&eu).ok_or_else(|| {
-                                    DataError::invalid(
-                                        path,
-                                        f.name(),
-                                        format!("no values for episode {e}"),
-                                    )
-                                })?;
-                                let mut out = Vec::with_capacity(end - start);
-                                for r in 0..end - start {
-                                    out.push(*v.get(idx(r)?).ok_or_else(|| {
-                                        DataError::invalid(
-                                            path,
-                                            "frame_index",
-                                            "frame index beyond the episode",
-                                        )
-                                    })?);
-                                }
-                                Arc::new(Int64Array::from(out))
+                                Arc::new(Int64Array::from(gather(m, eu, &frames, path, f.name())?))
                             }
                         };
                         cols.push(arr);
@@ -295,6 +268,32 @@ pub fn add_frame_columns(
         stats.insert(name.clone(), serde_json::to_value(s).unwrap_or_default());
     }
     write_json(&stats_path, &serde_json::Value::Object(stats))
+}
+
+/// The values of episode `e` at `frames`, naming the column when the episode or a frame
+/// is missing.
+fn gather<T: Copy>(
+    m: &BTreeMap<usize, Vec<T>>,
+    e: usize,
+    frames: &[usize],
+    path: &std::path::Path,
+    column: &str,
+) -> Result<Vec<T>, DataError> {
+    let v = m
+        .get(&e)
+        .ok_or_else(|| DataError::invalid(path, column, format!("no values for episode {e}")))?;
+    frames
+        .iter()
+        .map(|&t| {
+            v.get(t).copied().ok_or_else(|| {
+                DataError::invalid(
+                    path,
+                    "frame_index",
+                    format!("frame {t} is beyond episode {e}"),
+                )
+            })
+        })
+        .collect()
 }
 
 impl Dataset {
