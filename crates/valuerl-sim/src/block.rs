@@ -24,7 +24,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use valuerl_core::rng::stream_rng;
 use valuerl_core::{
-    ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, OperatorProfile, StepInfo,
+    ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Observation, OperatorProfile, StepInfo,
     StepResult,
 };
 
@@ -477,11 +477,7 @@ impl BlockEnv {
                     fov_deg: 65.0,
                 },
             ];
-            for cam in cams {
-                let mut img = Image::new(self.cfg.image_size, self.cfg.image_size);
-                self.raster.render(&cam, &prims, &mut img);
-                images.push(img);
-            }
+            images = self.raster.render_views(&cams, &prims, self.cfg.image_size);
         }
         Observation { state, images }
     }

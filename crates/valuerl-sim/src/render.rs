@@ -135,6 +135,17 @@ impl Rasterizer {
         }
     }
 
+    /// Render `prims` from each camera into a new `size` x `size` image.
+    pub fn render_views(&mut self, cams: &[Camera], prims: &[BoxPrim], size: u32) -> Vec<Image> {
+        cams.iter()
+            .map(|cam| {
+                let mut img = Image::new(size, size);
+                self.render(cam, prims, &mut img);
+                img
+            })
+            .collect()
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn triangle(
         &mut self,
