@@ -201,6 +201,19 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// The AdamW settings of this config (peak learning rate; the schedule sets it per step).
+    pub fn adamw(&self) -> valuerl_nn::AdamWConfig {
+        valuerl_nn::AdamWConfig {
+            lr: self.lr,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            eps: 1e-8,
+            weight_decay: self.weight_decay,
+        }
+    }
+}
+
 /// Annotation of datasets with the trained estimator.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

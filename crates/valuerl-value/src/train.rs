@@ -21,7 +21,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use valuerl_core::rng::{mix64, stream_rng};
-use valuerl_nn::{clip_grad_norm, AdamW, AdamWConfig, Device, LrSchedule, ParamStore};
+use valuerl_nn::{clip_grad_norm, AdamW, Device, LrSchedule, ParamStore};
 
 /// What the trainer reports as it goes.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -251,16 +251,7 @@ pub fn train(
     let device = Device::Cpu;
     let (model, mut store) = build(cfg, &device)?;
     let tr = &cfg.train;
-    let mut opt = AdamW::new(
-        &store,
-        AdamWConfig {
-            lr: tr.lr,
-            beta1: tr.beta1,
-            beta2: tr.beta2,
-            eps: 1e-8,
-            weight_decay: tr.weight_decay,
-        },
-    )?;
+    let mut opt = AdamW::new(&store, tr.adamw())?;
     let sched = LrSchedule {
         peak_lr: tr.lr,
         warmup_steps: tr.warmup_steps,

@@ -13,7 +13,7 @@ use anyhow::{anyhow, Context, Result};
 use rand::Rng;
 use std::time::Instant;
 use valuerl_core::rng::stream_rng;
-use valuerl_nn::{clip_grad_norm, AdamW, AdamWConfig, Device, Tensor};
+use valuerl_nn::{clip_grad_norm, AdamW, Device, Tensor};
 use valuerl_value::config::ValueConfig;
 use valuerl_value::model::{decode, soft_cross_entropy, Inputs, ValueEstimator};
 
@@ -73,16 +73,7 @@ pub fn run(
     let (model, store) = valuerl_value::train::build(&cfg, &Device::Cpu)?;
     let params = store.num_params();
     let tr = &cfg.train;
-    let mut opt = AdamW::new(
-        &store,
-        AdamWConfig {
-            lr: tr.lr,
-            beta1: tr.beta1,
-            beta2: tr.beta2,
-            eps: 1e-8,
-            weight_decay: tr.weight_decay,
-        },
-    )?;
+    let mut opt = AdamW::new(&store, tr.adamw())?;
     let vars = store.trainable_vars();
     let mut rng = stream_rng(0x0062_656e_6368);
     let x = random_inputs(&model, &cfg, TRAIN_BATCH, &mut rng)?;
