@@ -33,6 +33,11 @@ impl Image {
 pub struct Observation {
     /// Proprioceptive state, layout documented per task in its [`EnvSpec::state_names`].
     pub state: Vec<f32>,
+    /// Low-dimensional object state (LeRobot's `observation.environment_state`, as in PushT's
+    /// keypoints), layout per task in [`EnvSpec::environment_state_names`]; empty when the task
+    /// has none. It is what robomimic calls the `low_dim` observation: a policy may use it in
+    /// place of, or beside, the camera views.
+    pub environment_state: Vec<f32>,
     /// One image per camera in [`EnvSpec::cameras`] order; empty when rendering is off.
     pub images: Vec<Image>,
 }
@@ -91,6 +96,9 @@ pub struct EnvSpec {
     pub action_names: Vec<String>,
     /// Names of the state dimensions (units in the name).
     pub state_names: Vec<String>,
+    /// Names of the `observation.environment_state` dimensions (empty: the task has none).
+    #[serde(default)]
+    pub environment_state_names: Vec<String>,
     /// Camera names, used as `observation.images.<camera>`.
     pub cameras: Vec<String>,
     /// Image size (square) in pixels.
@@ -109,6 +117,10 @@ impl EnvSpec {
     /// Number of state dimensions.
     pub fn state_dim(&self) -> usize {
         self.state_names.len()
+    }
+    /// Number of `observation.environment_state` dimensions (0 when the task has none).
+    pub fn environment_state_dim(&self) -> usize {
+        self.environment_state_names.len()
     }
 }
 

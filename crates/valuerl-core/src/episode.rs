@@ -68,6 +68,8 @@ impl std::str::FromStr for OperatorProfile {
 pub struct Frame {
     /// `observation.state`.
     pub state: Vec<f32>,
+    /// `observation.environment_state` (empty when the task has none).
+    pub environment_state: Vec<f32>,
     /// `action`: the executed action.
     pub action: Vec<f32>,
     /// `observation.images.<camera>` in camera order (may be empty when not rendered).

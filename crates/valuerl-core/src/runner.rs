@@ -98,6 +98,7 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(
         let done = res.terminated || res.truncated;
         frames.push(Frame {
             state: std::mem::take(&mut obs.state),
+            environment_state: std::mem::take(&mut obs.environment_state),
             action,
             images: std::mem::take(&mut obs.images),
             reward: res.reward,

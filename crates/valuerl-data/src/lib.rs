@@ -19,5 +19,8 @@ pub use info::{Feature, Info};
 pub use read::{Dataset, FrameColumns};
 pub use write::{encode_episode, DatasetWriter, EncodedEpisode, WriteSummary};
 
+/// LeRobot's name for the low-dimensional object state (PushT's keypoints use it too).
+pub const ENV_STATE: &str = "observation.environment_state";
+
 /// Columns valuerl adds to every frame.
 pub const EXTRA_FRAME_COLUMNS: [&str; 3] = ["subgoal_index", "is_error", "human_intervention"];

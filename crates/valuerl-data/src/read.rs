@@ -1,7 +1,7 @@
 //! Reading LeRobotDataset v3.0 and v2.1.
 
 use crate::info::Info;
-use crate::DataError;
+use crate::{DataError, ENV_STATE};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int64Type, UInt64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
@@ -594,6 +594,11 @@ impl Dataset {
             .feature("action")
             .and_then(|f| f.shape.first().copied())
             .unwrap_or(0);
+        let edim = self
+            .info
+            .feature(ENV_STATE)
+            .and_then(|f| f.shape.first().copied())
+            .unwrap_or(0);
         let image_keys = self.info.image_keys();
         let mut frames = Vec::new();
         for b in read_parquet(path)? {
@@ -609,6 +614,10 @@ impl Dataset {
                 sdim,
             )?;
             let action = float_rows(column(&b, path, "action")?, path, "action", adim)?;
+            let env_state = match (b.column_by_name(ENV_STATE), edim) {
+                (Some(c), d) if d > 0 => Some(float_rows(c, path, ENV_STATE, d)?),
+                _ => None,
+            };
             let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> {
                 b.column_by_name(n).map(|c| ints(c, path, n)).transpose()
             };
@@ -663,6 +672,7 @@ impl Dataset {
             for (k, &r) in rows.iter().enumerate() {
                 frames.push(Frame {
                     state: state[r].clone(),
+                    environment_state: env_state.as_ref().map(|v| v[r].clone()).unwrap_or_default(),
                     action: action[r].clone(),
                     images: std::mem::take(&mut imgs[k]),
                     reward: reward.as_ref().map(|v| v[r][0]).unwrap_or(0.0),

@@ -4,7 +4,7 @@
 //! succeeds, so an interrupted run never leaves a half-written dataset under the final name.
 
 use crate::info::Info;
-use crate::DataError;
+use crate::{DataError, ENV_STATE};
 use arrow_array::builder::{Int64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
     ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
@@ -106,6 +106,7 @@ pub struct DatasetWriter {
     tasks: Vec<String>,
     task_ids: HashMap<String, usize>,
     state_cols: Vec<Vec<f64>>,
+    env_cols: Vec<Vec<f64>>,
     action_cols: Vec<Vec<f64>>,
     scalars: HashMap<&'static str, Vec<f64>>,
     hist: Vec<[[u64; 256]; 3]>,
@@ -145,18 +146,23 @@ impl DatasetWriter {
             std::fs::remove_dir_all(&tmp).map_err(DataError::io(&tmp))?;
         }
         std::fs::create_dir_all(tmp.join("meta")).map_err(DataError::io(&tmp))?;
-        let mut fields = vec![
-            Field::new(
-                "observation.state",
-                DataType::FixedSizeList(list_field(), spec.state_dim() as i32),
+        let mut fields = vec![Field::new(
+            "observation.state",
+            DataType::FixedSizeList(list_field(), spec.state_dim() as i32),
+            true,
+        )];
+        if spec.environment_state_dim() > 0 {
+            fields.push(Field::new(
+                ENV_STATE,
+                DataType::FixedSizeList(list_field(), spec.environment_state_dim() as i32),
                 true,
-            ),
-            Field::new(
-                "action",
-                DataType::FixedSizeList(list_field(), spec.action_dim() as i32),
-                true,
-            ),
-        ];
+            ));
+        }
+        fields.extend([Field::new(
+            "action",
+            DataType::FixedSizeList(list_field(), spec.action_dim() as i32),
+            true,
+        )]);
         for cam in &spec.cameras {
             fields.push(Field::new(
                 format!("observation.images.{cam}"),
@@ -189,6 +195,7 @@ impl DatasetWriter {
             tasks: Vec::new(),
             task_ids: HashMap::new(),
             state_cols: vec![Vec::new(); spec.state_dim()],
+            env_cols: vec![Vec::new(); spec.environment_state_dim()],
             action_cols: vec![Vec::new(); spec.action_dim()],
             scalars: HashMap::new(),
             hist: vec![[[0; 256]; 3]; spec.cameras.len()],
@@ -220,11 +227,16 @@ impl DatasetWriter {
             ));
         }
         for (t, f) in ep.frames.iter().enumerate() {
-            if f.state.len() != self.spec.state_dim() || f.action.len() != self.spec.action_dim() {
+            if f.state.len() != self.spec.state_dim()
+                || f.action.len() != self.spec.action_dim()
+                || f.environment_state.len() != self.spec.environment_state_dim()
+            {
                 return Err(DataError::invalid(
                     &where_,
                     "observation.state",
-                    format!("episode {ep_index} frame {t}: state/action has the wrong length"),
+                    format!(
+                        "episode {ep_index} frame {t}: state/environment_state/action has the wrong length"
+                    ),
                 ));
             }
             if ep.png.get(t).map(|p| p.len()).unwrap_or(0) != self.spec.cameras.len() {
@@ -276,22 +288,29 @@ impl DatasetWriter {
             .map_err(DataError::arrow(&where_))?;
             Ok(Arc::new(a))
         };
-        let mut cols: Vec<ArrayRef> = vec![
-            fsl(
+        let mut cols: Vec<ArrayRef> = vec![fsl(
+            ep.frames
+                .iter()
+                .flat_map(|f| f.state.iter().copied())
+                .collect(),
+            self.spec.state_dim(),
+        )?];
+        if self.spec.environment_state_dim() > 0 {
+            cols.push(fsl(
                 ep.frames
                     .iter()
-                    .flat_map(|f| f.state.iter().copied())
+                    .flat_map(|f| f.environment_state.iter().copied())
                     .collect(),
-                self.spec.state_dim(),
-            )?,
-            fsl(
-                ep.frames
-                    .iter()
-                    .flat_map(|f| f.action.iter().copied())
-                    .collect(),
-                self.spec.action_dim(),
-            )?,
-        ];
+                self.spec.environment_state_dim(),
+            )?);
+        }
+        cols.extend([fsl(
+            ep.frames
+                .iter()
+                .flat_map(|f| f.action.iter().copied())
+                .collect(),
+            self.spec.action_dim(),
+        )?]);
         for c in 0..self.spec.cameras.len() {
             let bytes = BinaryArray::from_iter_values(ep.png.iter().map(|p| p[c].as_slice()));
             self.file_bytes += ep.png.iter().map(|p| p[c].len()).sum::<usize>();
@@ -348,6 +367,9 @@ impl DatasetWriter {
             for (d, v) in f.action.iter().enumerate() {
                 self.action_cols[d].push(*v as f64);
             }
+            for (d, v) in f.environment_state.iter().enumerate() {
+                self.env_cols[d].push(*v as f64);
+            }
         }
         for (t, f) in ep.frames.iter().enumerate() {
             let s = &mut self.scalars;
@@ -397,6 +419,12 @@ impl DatasetWriter {
             "observation.state".into(),
             json!({"dtype": "float32", "shape": [s.state_dim()], "names": s.state_names}),
         );
+        if s.environment_state_dim() > 0 {
+            features.insert(
+                ENV_STATE.into(),
+                json!({"dtype": "float32", "shape": [s.environment_state_dim()], "names": s.environment_state_names}),
+            );
+        }
         features.insert(
             "action".into(),
             json!({"dtype": "float32", "shape": [s.action_dim()], "names": s.action_names}),
@@ -641,6 +669,12 @@ impl DatasetWriter {
             "observation.state".into(),
             to(FeatureStats::from_columns(&self.state_cols)),
         );
+        if !self.env_cols.is_empty() {
+            out.insert(
+                ENV_STATE.into(),
+                to(FeatureStats::from_columns(&self.env_cols)),
+            );
+        }
         out.insert(
             "action".into(),
             to(FeatureStats::from_columns(&self.action_cols)),
@@ -714,6 +748,7 @@ mod tests {
         };
         let frame = Frame {
             state: vec![0.0],
+            environment_state: Vec::new(),
             action: vec![0.0],
             images: vec![img.clone()],
             reward: 0.0,

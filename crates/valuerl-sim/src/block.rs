@@ -158,7 +158,65 @@ pub struct BlockWorld {
     success: bool,
 }
 
+/// Most blocks per stack (the layout draws 2 or 3).
+pub const MAX_STACK_HEIGHT: usize = 3;
+
+/// Per-block fields of block-disassembly's `observation.environment_state`.
+pub const ENV_STATE_BLOCK_FIELDS: [&str; 8] = [
+    "present",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "plate_x_mm",
+    "plate_y_mm",
+    "held_left",
+    "held_right",
+];
+
+/// Names of the `observation.environment_state` dimensions for `slots` block slots:
+/// [`ENV_STATE_BLOCK_FIELDS`] per slot, slots in stack order (bottom first), unused slots zero.
+pub fn env_state_names(slots: usize) -> Vec<String> {
+    (0..slots)
+        .flat_map(|k| {
+            ENV_STATE_BLOCK_FIELDS
+                .iter()
+                .map(move |f| format!("block{k}_{f}"))
+        })
+        .collect()
+}
+
 impl BlockWorld {
+    /// The object state a low-dimensional policy observes, laid out as
+    /// [`env_state_names`]`(slots)`: blocks in the order of the original stacks, bottom first.
+    pub fn environment_state(&self, slots: usize) -> Vec<f32> {
+        let n = ENV_STATE_BLOCK_FIELDS.len();
+        let mut out = vec![0.0; slots * n];
+        let order = self.stacks.iter().flat_map(|s| s.iter().copied());
+        for (k, b) in order.enumerate().take(slots) {
+            let p = self.block_pos(b);
+            let plate = self.plates.get(self.colors[b]).copied().flatten();
+            let [px, py] = plate.map(|q| [q[0], q[1]]).unwrap_or([0.0, 0.0]);
+            let held = |a: usize| {
+                if self.arms[a].held == Some(b) {
+                    1.0
+                } else {
+                    0.0
+                }
+            };
+            out[k * n..(k + 1) * n].copy_from_slice(&[
+                1.0,
+                p[0],
+                p[1],
+                p[2],
+                px,
+                py,
+                held(0),
+                held(1),
+            ]);
+        }
+        out
+    }
+
     /// Index of the group holding `block` and its level in it.
     pub fn group_of(&self, block: usize) -> (usize, usize) {
         for (g, grp) in self.groups.iter().enumerate() {
@@ -278,6 +336,7 @@ impl BlockEnv {
             ]
             .map(String::from)
             .to_vec(),
+            environment_state_names: env_state_names(cfg.max_stacks.max(1) * MAX_STACK_HEIGHT),
             cameras: ["scene", "left_wrist", "right_wrist"]
                 .map(String::from)
                 .to_vec(),
@@ -456,6 +515,7 @@ impl BlockEnv {
             w.arms[1].pos[2],
             w.arms[1].grip,
         ];
+        let environment_state = w.environment_state(self.cfg.max_stacks.max(1) * MAX_STACK_HEIGHT);
         let mut images = Vec::new();
         if self.cfg.render {
             let prims = self.primitives();
@@ -479,7 +539,11 @@ impl BlockEnv {
             ];
             images = self.raster.render_views(&cams, &prims, self.cfg.image_size);
         }
-        Observation { state, images }
+        Observation {
+            state,
+            environment_state,
+            images,
+        }
     }
 
     fn surface(&self, x: f32, y: f32) -> f32 {

@@ -278,7 +278,42 @@ impl ChipWorld {
     pub fn in_error(&self) -> bool {
         self.error.is_some()
     }
+    /// The object state a low-dimensional policy observes, laid out as [`ENV_STATE_NAMES`].
+    pub fn environment_state(&self) -> Vec<f32> {
+        let flag = |b: bool| if b { 1.0 } else { 0.0 };
+        vec![
+            self.pcb[0],
+            self.pcb[1],
+            self.pcb[2],
+            self.pcb_yaw,
+            flag(self.pcb_held()),
+            flag(self.pcb_mounted()),
+            self.chip[0],
+            self.chip[1],
+            self.chip[2],
+            self.chip_tilt,
+            flag(self.chip_held()),
+            flag(self.chip_seated()),
+        ]
+    }
 }
+
+/// Layout of chip-insertion's `observation.environment_state`: object poses and contact flags
+/// (the slot is fixed relative to the fixture, so it needs no entry).
+pub const ENV_STATE_NAMES: [&str; 12] = [
+    "pcb_x_mm",
+    "pcb_y_mm",
+    "pcb_z_mm",
+    "pcb_yaw_deg",
+    "pcb_held",
+    "pcb_mounted",
+    "chip_x_mm",
+    "chip_y_mm",
+    "chip_z_mm",
+    "chip_tilt_deg",
+    "chip_held",
+    "chip_seated",
+];
 
 /// The chip-insertion environment.
 #[derive(Debug, Clone)]
@@ -318,6 +353,7 @@ impl ChipEnv {
             ]
             .map(String::from)
             .to_vec(),
+            environment_state_names: ENV_STATE_NAMES.map(String::from).to_vec(),
             cameras: ["scene", "wrist", "closeup"].map(String::from).to_vec(),
             image_size: cfg.image_size,
             stage_names: STAGES.map(String::from).to_vec(),
@@ -384,6 +420,7 @@ impl ChipEnv {
     pub fn observe(&mut self) -> Observation {
         let w = &self.world;
         let state = vec![w.ee[0], w.ee[1], w.ee[2], w.yaw, w.tilt, w.grip];
+        let environment_state = w.environment_state();
         let mut images = Vec::new();
         if self.cfg.render {
             let prims = self.primitives();
@@ -407,7 +444,11 @@ impl ChipEnv {
             ];
             images = self.raster.render_views(&cams, &prims, self.cfg.image_size);
         }
-        Observation { state, images }
+        Observation {
+            state,
+            environment_state,
+            images,
+        }
     }
 
     /// The scene as boxes, for rendering.

@@ -53,6 +53,7 @@ fn synthetic_episodes(
         fps: 10,
         action_names: (0..6).map(|i| format!("a{i}")).collect(),
         state_names: (0..6).map(|i| format!("s{i}")).collect(),
+        environment_state_names: Vec::new(),
         cameras: vec!["scene".into(), "wrist".into(), "closeup".into()],
         image_size: size,
         stage_names: vec!["all".into()],
@@ -78,6 +79,7 @@ fn synthetic_episodes(
             }
             fs.push(valuerl_core::Frame {
                 state: (0..6).map(|_| rng.gen::<f32>()).collect(),
+                environment_state: Vec::new(),
                 action: (0..6).map(|_| rng.gen::<f32>()).collect(),
                 images: vec![img.clone(), img.clone(), img],
                 reward: 0.0,
