@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 use valuerl_core::rng::{episode_seeds, stream_rng};
 use valuerl_core::runner::{rollout, RolloutMeta};
-use valuerl_core::{Env, EnvSpec, Episode, OperatorProfile};
+use valuerl_core::{Agent, Env, EnvSpec, Episode, OperatorProfile};
 
 /// The simulated tasks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -163,6 +163,27 @@ pub fn spec(task: Task, opts: &SimOptions) -> EnvSpec {
     }
 }
 
+/// Per-dimension `(low, high)` bounds of `task`'s actions (the env clips to them), e.g. for a
+/// random-action baseline.
+pub fn action_bounds(task: Task) -> Vec<(f32, f32)> {
+    use crate::{block, chip};
+    match task {
+        Task::ChipInsertion => vec![
+            (-chip::MAX_STEP_MM, chip::MAX_STEP_MM),
+            (-chip::MAX_STEP_MM, chip::MAX_STEP_MM),
+            (-chip::MAX_STEP_MM, chip::MAX_STEP_MM),
+            (-chip::MAX_YAW_DEG, chip::MAX_YAW_DEG),
+            (-chip::MAX_TILT_DEG, chip::MAX_TILT_DEG),
+            (0.0, 1.0),
+        ],
+        Task::BlockDisassembly => {
+            let m = block::MAX_STEP_MM;
+            let arm = [(-m, m), (-m, m), (-m, m), (0.0, 1.0)];
+            arm.iter().chain(arm.iter()).copied().collect()
+        }
+    }
+}
+
 fn chip_cfg(o: &SimOptions) -> ChipConfig {
     ChipConfig {
         image_size: o.image_size,
@@ -176,6 +197,19 @@ fn block_cfg(o: &SimOptions) -> BlockConfig {
         image_size: o.image_size,
         render: o.render,
         ..BlockConfig::default()
+    }
+}
+
+/// Roll out any agent that can act in both tasks (a learned policy, a random baseline) in
+/// `task` for one episode: the layout comes from `meta.seeds.layout`, the agent is reset with
+/// `meta.seeds.operator`.
+pub fn rollout_with<A>(task: Task, opts: &SimOptions, meta: RolloutMeta, agent: &mut A) -> Episode
+where
+    A: Agent<ChipEnv> + Agent<BlockEnv>,
+{
+    match task {
+        Task::ChipInsertion => rollout(&mut ChipEnv::new(chip_cfg(opts)), agent, meta),
+        Task::BlockDisassembly => rollout(&mut BlockEnv::new(block_cfg(opts)), agent, meta),
     }
 }
 

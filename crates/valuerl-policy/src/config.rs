@@ -1,0 +1,423 @@
+//! Policy configuration: serde structs whose defaults are the paper's values (§3.2,
+//! appendix B), with the released code's settings as the `reference-code` preset.
+
+use crate::error::PolicyError;
+use serde::{Deserialize, Serialize};
+use valuerl_nn::{Activation, TextConfig, VitConfig};
+
+/// The policy variants of the paper's offline study (§4.2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Variant {
+    /// Quality-agnostic behaviour cloning: the same network, no quality prompt, every sample equal.
+    Bc,
+    /// Value-guided, soft labels (D = 60, top 50% High).
+    VgSoft,
+    /// Value-guided, strict labels (D = 20, top 30% High).
+    VgStrict,
+    /// Value-guided, strict labels from the no-history value estimator.
+    VgNh,
+}
+
+impl Variant {
+    /// Every variant, in the paper's table order.
+    pub const ALL: [Variant; 4] = [
+        Variant::Bc,
+        Variant::VgSoft,
+        Variant::VgStrict,
+        Variant::VgNh,
+    ];
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Bc => "bc",
+            Variant::VgSoft => "vg-soft",
+            Variant::VgStrict => "vg-strict",
+            Variant::VgNh => "vg-nh",
+        }
+    }
+    /// Whether the variant conditions on the quality prompt.
+    pub fn quality_conditioned(self) -> bool {
+        self != Variant::Bc
+    }
+}
+
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Variant {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Variant::ALL
+            .into_iter()
+            .find(|v| v.name() == s)
+            .ok_or_else(|| {
+                PolicyError::config(
+                    "variant",
+                    format!("unknown variant {s:?} (expected bc, vg-soft, vg-strict or vg-nh)"),
+                )
+            })
+    }
+}
+
+/// How the network output becomes the clean action chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Parameterization {
+    /// The network predicts `x0` directly from the unscaled noisy chunk (the released code).
+    RawX0,
+    /// Consistency Policy's boundary-condition preconditioning (Prasad et al. 2024):
+    /// `x0 = c_skip(s) x + c_out(s) F(c_in(s) x, s)`, exact identity at `s = sigma_min`.
+    Preconditioned,
+}
+
+/// The network (§3.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyModelConfig {
+    /// Action-chunk horizon H (steps; 16 at 10 Hz).
+    pub horizon: usize,
+    /// Actions of each chunk executed before the policy is asked again (receding horizon).
+    pub n_action_steps: usize,
+    /// Encode the camera views (a SigLIP-style ViT shared across views).
+    pub use_images: bool,
+    /// Cameras to use, in model order; empty = every camera of the dataset.
+    pub cameras: Vec<String>,
+    /// The image encoder.
+    pub vit: VitConfig,
+    /// Use `observation.environment_state` (object poses) as a context token.
+    pub use_environment_state: bool,
+    /// The text encoder of the instruction and quality prompt.
+    pub text: TextConfig,
+    /// Width of the context and the action head.
+    pub width: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Self-attention blocks over the context tokens.
+    pub context_layers: usize,
+    /// Cross-attention blocks of the action head.
+    pub head_layers: usize,
+    /// MLP hidden width as a multiple of `width`.
+    pub mlp_ratio: f64,
+    /// Sinusoidal features of the noise level.
+    pub sigma_features: usize,
+}
+
+impl Default for PolicyModelConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 16,
+            n_action_steps: 8,
+            use_images: true,
+            cameras: Vec::new(),
+            vit: VitConfig::default(),
+            use_environment_state: false,
+            text: TextConfig {
+                max_len: 96,
+                dim: 128,
+                depth: 1,
+                heads: 4,
+                mlp_ratio: 2.0,
+                activation: Activation::GeluTanh,
+            },
+            width: 128,
+            heads: 4,
+            context_layers: 1,
+            head_layers: 3,
+            mlp_ratio: 2.0,
+            sigma_features: 32,
+        }
+    }
+}
+
+/// Consistency training (§3.2, appendix B; the release's recipe in the notes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsistencyConfig {
+    /// Smallest noise level of the Karras grid.
+    pub sigma_min: f64,
+    /// Largest noise level; inference starts from `N(0, sigma_max^2 I)`.
+    pub sigma_max: f64,
+    /// Karras grid exponent rho.
+    pub rho: f64,
+    /// Discretisation points at step 0 of the curriculum.
+    pub n_start: usize,
+    /// Discretisation points at the end of the curriculum.
+    pub n_end: usize,
+    /// Steps over which N grows linearly from `n_start` to `n_end`.
+    pub curriculum_steps: u64,
+    /// EMA decay of the target network.
+    pub ema_decay: f64,
+    /// Weight of the self-consistency loss, lambda_cons.
+    pub lambda_cons: f64,
+    /// Output parameterisation.
+    pub parameterization: Parameterization,
+    /// sigma_data of the preconditioning (actions are z-scored, Consistency Policy uses 0.5).
+    pub sigma_data: f64,
+    /// Probability of replacing the quality prompt by "Medium" during training.
+    pub quality_dropout: f64,
+}
+
+impl Default for ConsistencyConfig {
+    fn default() -> Self {
+        Self {
+            sigma_min: 0.002,
+            sigma_max: 80.0,
+            rho: 7.0,
+            n_start: 2,
+            n_end: 80,
+            curriculum_steps: 10_000,
+            ema_decay: 0.95,
+            lambda_cons: 0.1,
+            parameterization: Parameterization::Preconditioned,
+            sigma_data: 0.5,
+            quality_dropout: 0.1,
+        }
+    }
+}
+
+/// Optimisation and bookkeeping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyTrainConfig {
+    /// Gradient steps (the paper: 50 000 on 32 GPUs).
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (appendix B: 2e-4).
+    pub lr: f64,
+    /// Final learning rate of the cosine (appendix B: 5e-6).
+    pub final_lr: f64,
+    /// Linear warm-up steps.
+    pub warmup_steps: u64,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f64,
+    /// AdamW beta2.
+    pub beta2: f64,
+    /// Gradient-norm clip.
+    pub grad_clip: f32,
+    /// Seed of initial weights, batches, noise and dropout.
+    pub seed: u64,
+    /// Fraction of episodes held out for validation.
+    pub val_fraction: f64,
+    /// Log every this many steps.
+    pub log_every: u64,
+    /// Validate every this many steps.
+    pub val_every: u64,
+    /// Checkpoint every this many steps.
+    pub checkpoint_every: u64,
+}
+
+impl Default for PolicyTrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 50_000,
+            batch_size: 64,
+            lr: 2e-4,
+            final_lr: 5e-6,
+            warmup_steps: 500,
+            weight_decay: 1e-4,
+            beta2: 0.95,
+            grad_clip: 1.0,
+            seed: 0,
+            val_fraction: 0.1,
+            log_every: 50,
+            val_every: 1000,
+            checkpoint_every: 500,
+        }
+    }
+}
+
+/// Everything that defines a policy run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Which variant (BC or value-guided).
+    pub variant: Variant,
+    /// Per-frame label column (0 Low, 1 Medium, 2 High) read for value-guided variants.
+    pub quality_column: String,
+    /// The network.
+    pub model: PolicyModelConfig,
+    /// The consistency objective.
+    pub consistency: ConsistencyConfig,
+    /// Optimisation.
+    pub train: PolicyTrainConfig,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            variant: Variant::VgStrict,
+            quality_column: "quality".into(),
+            model: PolicyModelConfig::default(),
+            consistency: ConsistencyConfig::default(),
+            train: PolicyTrainConfig::default(),
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// Named presets: `paper` (the defaults), `reference-code` (raw x0, 30% quality dropout,
+    /// as released), `low-dim` (object state instead of images, a size that trains on a
+    /// laptop CPU in minutes), `tiny` (for tests).
+    pub fn preset(name: &str) -> Result<Self, PolicyError> {
+        let mut c = PolicyConfig::default();
+        match name {
+            "paper" => {}
+            "reference-code" => {
+                c.consistency.parameterization = Parameterization::RawX0;
+                c.consistency.quality_dropout = 0.3;
+            }
+            "low-dim" => {
+                c.model.use_images = false;
+                c.model.use_environment_state = true;
+                c.model.text.depth = 1;
+                c.model.text.dim = 64;
+                c.model.text.heads = 2;
+                c.train.steps = 3000;
+                c.train.batch_size = 64;
+                c.train.lr = 1e-3;
+                c.train.final_lr = 1e-5;
+                c.train.warmup_steps = 100;
+                c.train.val_every = 500;
+                c.consistency.curriculum_steps = 1500;
+            }
+            "tiny" => {
+                c.model.use_images = false;
+                c.model.use_environment_state = true;
+                c.model.width = 64;
+                c.model.heads = 2;
+                c.model.head_layers = 2;
+                c.model.text.dim = 32;
+                c.model.text.heads = 2;
+                c.model.text.depth = 1;
+                c.train.steps = 600;
+                c.train.batch_size = 32;
+                c.train.lr = 2e-3;
+                c.train.final_lr = 1e-5;
+                c.train.warmup_steps = 50;
+                c.train.val_every = 200;
+                c.train.checkpoint_every = 100;
+                c.consistency.curriculum_steps = 300;
+            }
+            other => {
+                return Err(PolicyError::config(
+                    "preset",
+                    format!(
+                        "unknown preset {other:?} (expected paper, reference-code, low-dim or tiny)"
+                    ),
+                ))
+            }
+        }
+        Ok(c)
+    }
+
+    /// Checks every field that could make training meaningless or panic.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let m = &self.model;
+        let k = &self.consistency;
+        let t = &self.train;
+        let check = |ok: bool, field: &str, msg: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(PolicyError::config(field, msg))
+            }
+        };
+        check(m.horizon >= 1, "model.horizon", "must be at least 1")?;
+        check(
+            (1..=m.horizon).contains(&m.n_action_steps),
+            "model.n_action_steps",
+            "must be in 1..=horizon",
+        )?;
+        check(
+            m.width > 0 && m.heads > 0 && m.width % m.heads == 0,
+            "model.heads",
+            "must divide model.width",
+        )?;
+        check(
+            m.sigma_features >= 2 && m.sigma_features % 2 == 0,
+            "model.sigma_features",
+            "must be even and at least 2",
+        )?;
+        check(
+            k.sigma_min > 0.0 && k.sigma_max > k.sigma_min,
+            "consistency.sigma_max",
+            "need 0 < sigma_min < sigma_max",
+        )?;
+        check(k.rho > 0.0, "consistency.rho", "must be positive")?;
+        check(
+            k.n_start >= 2 && k.n_end >= k.n_start,
+            "consistency.n_end",
+            "need 2 <= n_start <= n_end",
+        )?;
+        check(
+            (0.0..=1.0).contains(&k.ema_decay),
+            "consistency.ema_decay",
+            "must be in [0, 1]",
+        )?;
+        check(
+            k.lambda_cons >= 0.0 && k.lambda_cons.is_finite(),
+            "consistency.lambda_cons",
+            "must be a finite non-negative number",
+        )?;
+        check(
+            (0.0..=1.0).contains(&k.quality_dropout),
+            "consistency.quality_dropout",
+            "must be in [0, 1]",
+        )?;
+        check(
+            k.sigma_data > 0.0,
+            "consistency.sigma_data",
+            "must be positive",
+        )?;
+        check(t.batch_size >= 1, "train.batch_size", "must be at least 1")?;
+        check(
+            t.lr > 0.0 && t.lr.is_finite(),
+            "train.lr",
+            "must be a positive number",
+        )?;
+        check(
+            (0.0..1.0).contains(&t.val_fraction),
+            "train.val_fraction",
+            "must be in [0, 1)",
+        )?;
+        Ok(())
+    }
+
+    /// AdamW settings of the run.
+    pub fn adamw(&self) -> valuerl_nn::AdamWConfig {
+        valuerl_nn::AdamWConfig {
+            lr: self.train.lr,
+            beta1: 0.9,
+            beta2: self.train.beta2,
+            eps: 1e-8,
+            weight_decay: self.train.weight_decay,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip() {
+        for p in ["paper", "reference-code", "low-dim", "tiny"] {
+            let c = PolicyConfig::preset(p).unwrap();
+            c.validate().unwrap();
+            let back: PolicyConfig =
+                serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+            assert_eq!(back, c);
+        }
+        assert!(PolicyConfig::preset("nope").is_err());
+        assert_eq!("vg-nh".parse::<Variant>().unwrap(), Variant::VgNh);
+        assert!("vg".parse::<Variant>().is_err());
+        let mut c = PolicyConfig::default();
+        c.model.n_action_steps = 17;
+        assert!(c.validate().is_err());
+    }
+}

@@ -1,0 +1,320 @@
+//! Evaluation in simulation (§4.2): roll a subject out for `episodes` seeded layouts in
+//! parallel and report the success rate with a 95% Wilson interval, episode lengths and the
+//! failure breakdown by stage (for chip insertion also grouped as the paper's Figure 5b: grasp,
+//! adjust and insert errors). Layouts derive from `(seed, task, episode)` only, so every
+//! subject meets the same layouts, and results do not depend on the thread count.
+
+use crate::error::PolicyError;
+use crate::policy::{Policy, PolicyAgent, Quality, Sampler};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use valuerl_core::rng::{episode_seeds, stream_rng};
+use valuerl_core::runner::{run_indexed, RolloutMeta};
+use valuerl_core::{ActionChunk, Agent, Env, Episode, Observation, OperatorProfile, StepInfo};
+use valuerl_sim::task::{action_bounds, rollout_with};
+use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
+
+/// What is evaluated.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EvalSubject {
+    /// A trained policy (run directory).
+    Policy(PathBuf),
+    /// A scripted operator (the data's teleoperators, as references).
+    Scripted(OperatorProfile),
+    /// Uniformly random actions within the task's bounds.
+    Random,
+}
+
+impl EvalSubject {
+    /// A short name for reports.
+    pub fn name(&self) -> String {
+        match self {
+            EvalSubject::Policy(p) => p.display().to_string(),
+            EvalSubject::Scripted(p) => format!("scripted-{}", p.name()),
+            EvalSubject::Random => "random".into(),
+        }
+    }
+}
+
+/// Evaluation settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// The task.
+    pub task: Task,
+    /// Episodes (layouts).
+    pub episodes: usize,
+    /// Seed of the layouts and of the policy's noise.
+    pub seed: u64,
+    /// Worker threads (0 = all cores).
+    pub threads: usize,
+    /// Sampler of a learned policy.
+    pub sampler: Sampler,
+    /// Quality prompt of a value-guided policy (the paper deploys High).
+    pub quality: Quality,
+    /// Keep the frames (with images) of the first `record` episodes.
+    pub record: usize,
+    /// Camera image size.
+    pub image_size: u32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            task: Task::ChipInsertion,
+            episodes: 50,
+            seed: 0,
+            threads: 0,
+            sampler: Sampler::default(),
+            quality: Quality::High,
+            record: 0,
+            image_size: 64,
+        }
+    }
+}
+
+/// One evaluated episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Episode (layout) index.
+    pub index: usize,
+    /// Whether the task was completed.
+    pub success: bool,
+    /// Steps.
+    pub length: usize,
+    /// Stage being worked on at the end.
+    pub final_stage: usize,
+    /// Its name.
+    pub final_stage_name: String,
+    /// An error that stopped the policy (an observation it could not use).
+    pub error: Option<String>,
+}
+
+/// The evaluation summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// What was evaluated.
+    pub subject: String,
+    /// Task name.
+    pub task: String,
+    /// Sampler (learned policies).
+    pub sampler: Option<String>,
+    /// Episodes.
+    pub episodes: usize,
+    /// Successful episodes.
+    pub successes: usize,
+    /// `successes / episodes`.
+    pub success_rate: f64,
+    /// 95% Wilson interval of the success rate.
+    pub success_ci95: (f64, f64),
+    /// Mean episode length (steps).
+    pub mean_length: f64,
+    /// Mean length of successful episodes.
+    pub mean_success_length: Option<f64>,
+    /// Failed episodes by the stage they ended in.
+    pub failures_by_stage: BTreeMap<String, usize>,
+    /// Failed episodes by error group (chip insertion: grasp / adjust / insert error, as the
+    /// paper's Figure 5b; block disassembly: the kind of subgoal: grasp / pull / place).
+    pub failure_groups: BTreeMap<String, usize>,
+    /// Seed of the layouts.
+    pub seed: u64,
+    /// Per-episode results.
+    pub per_episode: Vec<EpisodeResult>,
+}
+
+/// Uniform random actions within bounds; chunks of one action.
+#[derive(Debug, Clone)]
+pub struct RandomAgent {
+    bounds: Vec<(f32, f32)>,
+    rng: rand_chacha::ChaCha8Rng,
+}
+
+impl RandomAgent {
+    /// An agent for `task`.
+    pub fn new(task: Task) -> Self {
+        RandomAgent {
+            bounds: action_bounds(task),
+            rng: stream_rng(0),
+        }
+    }
+}
+
+impl<E: Env> Agent<E> for RandomAgent {
+    fn reset(&mut self, seed: u64) {
+        self.rng = stream_rng(seed);
+    }
+    fn act(&mut self, _env: &E, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
+        let a = self
+            .bounds
+            .iter()
+            .map(|&(lo, hi)| self.rng.gen_range(lo..=hi))
+            .collect();
+        Some(ActionChunk { actions: vec![a] })
+    }
+}
+
+/// The failure group of a stage name (see [`EvalReport::failure_groups`]).
+pub fn failure_group(task: Task, stage: usize, stage_name: &str) -> String {
+    match task {
+        Task::ChipInsertion => match stage {
+            0 | 2 => "grasp error".into(),
+            1 => "adjust error".into(),
+            _ => "insert error".into(),
+        },
+        Task::BlockDisassembly => stage_name
+            .split_whitespace()
+            .next()
+            .unwrap_or("unknown")
+            .to_string(),
+    }
+}
+
+/// Evaluate `subject`; returns the report and the recorded episodes (the first
+/// `cfg.record`, with images). `on_done` is called once per finished episode (progress).
+pub fn evaluate(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    on_done: &(dyn Fn(bool) + Sync),
+) -> Result<(EvalReport, Vec<Episode>), PolicyError> {
+    if cfg.episodes == 0 {
+        return Err(PolicyError::config("episodes", "must be at least 1"));
+    }
+    enum Loaded {
+        Policy(Box<Policy>),
+        Scripted(OperatorProfile),
+        Random,
+    }
+    let loaded = match subject {
+        EvalSubject::Policy(dir) => {
+            let mut p = Policy::load(dir)?;
+            p.sampler = cfg.sampler;
+            p.quality = cfg.quality;
+            Loaded::Policy(Box::new(p))
+        }
+        EvalSubject::Scripted(p) => Loaded::Scripted(*p),
+        EvalSubject::Random => Loaded::Random,
+    };
+    let uses_images = matches!(&loaded, Loaded::Policy(p) if p.meta().config.model.use_images);
+    let is_policy = matches!(&loaded, Loaded::Policy(_));
+    let task = cfg.task;
+    let run = |i: usize| -> (Episode, Option<String>) {
+        let opts = SimOptions {
+            image_size: cfg.image_size,
+            render: uses_images || i < cfg.record,
+        };
+        let seeds = episode_seeds(cfg.seed, task.name(), i as u64);
+        let meta = |op: &str| RolloutMeta {
+            episode_index: i,
+            operator: Some(op.to_string()),
+            seeds,
+        };
+        match &loaded {
+            Loaded::Scripted(profile) => (
+                demonstration(
+                    task,
+                    &opts,
+                    cfg.seed,
+                    i,
+                    &OperatorMix::default(),
+                    Some(*profile),
+                ),
+                None,
+            ),
+            Loaded::Random => {
+                let mut a = RandomAgent::new(task);
+                (rollout_with(task, &opts, meta("random"), &mut a), None)
+            }
+            Loaded::Policy(p) => {
+                let mut a = PolicyAgent::new((**p).clone());
+                let ep = rollout_with(task, &opts, meta("policy"), &mut a);
+                (ep, a.last_error)
+            }
+        }
+    };
+    let results = run_indexed(cfg.episodes, cfg.threads, run, |(ep, _)| {
+        on_done(ep.meta.success)
+    });
+    let mut per_episode = Vec::with_capacity(results.len());
+    let mut failures_by_stage = BTreeMap::new();
+    let mut failure_groups = BTreeMap::new();
+    let mut recorded = Vec::new();
+    for (i, (ep, error)) in results.into_iter().enumerate() {
+        let stage = ep.frames.last().map(|f| f.stage).unwrap_or(0);
+        let name = ep
+            .meta
+            .stage_names
+            .get(stage)
+            .cloned()
+            .unwrap_or_else(|| format!("stage {stage}"));
+        if !ep.meta.success {
+            *failures_by_stage.entry(name.clone()).or_insert(0) += 1;
+            *failure_groups
+                .entry(failure_group(task, stage, &name))
+                .or_insert(0) += 1;
+        }
+        per_episode.push(EpisodeResult {
+            index: i,
+            success: ep.meta.success,
+            length: ep.frames.len(),
+            final_stage: stage,
+            final_stage_name: name,
+            error,
+        });
+        if i < cfg.record {
+            recorded.push(ep);
+        }
+    }
+    let n = per_episode.len();
+    let successes = per_episode.iter().filter(|e| e.success).count();
+    let ci = valuerl_metrics::wilson_interval(successes as u64, n as u64, 1.959_963_984_540_054)?;
+    let lens: Vec<f64> = per_episode
+        .iter()
+        .filter(|e| e.success)
+        .map(|e| e.length as f64)
+        .collect();
+    let report = EvalReport {
+        subject: subject.name(),
+        task: task.name().to_string(),
+        sampler: is_policy.then(|| cfg.sampler.to_string()),
+        episodes: n,
+        successes,
+        success_rate: successes as f64 / n as f64,
+        success_ci95: ci,
+        mean_length: per_episode.iter().map(|e| e.length as f64).sum::<f64>() / n as f64,
+        mean_success_length: (!lens.is_empty())
+            .then(|| lens.iter().sum::<f64>() / lens.len() as f64),
+        failures_by_stage,
+        failure_groups,
+        seed: cfg.seed,
+        per_episode,
+    };
+    Ok((report, recorded))
+}
+
+/// A text table of reports (one row each).
+pub fn format_table(reports: &[EvalReport]) -> String {
+    let mut s = format!(
+        "{:<40} {:>8} {:>10} {:>17} {:>9}  failures\n",
+        "subject", "episodes", "success", "95% CI", "mean len"
+    );
+    for r in reports {
+        let groups: Vec<String> = r
+            .failure_groups
+            .iter()
+            .map(|(k, v)| format!("{k}: {v}"))
+            .collect();
+        s.push_str(&format!(
+            "{:<40} {:>8} {:>9.1}% {:>7.1}%-{:>6.1}% {:>9.1}  {}\n",
+            r.subject,
+            r.episodes,
+            100.0 * r.success_rate,
+            100.0 * r.success_ci95.0,
+            100.0 * r.success_ci95.1,
+            r.mean_length,
+            groups.join(", ")
+        ));
+    }
+    s
+}

@@ -1,0 +1,290 @@
+//! The quality-conditioned consistency policy network (§3.2).
+//!
+//! Context `c^a_t` (one token sequence): the instruction with its quality prompt through a
+//! text encoder, one token of robot state, one token of object state (when used) and the
+//! patch tokens of every camera view through a shared ViT (when used), then
+//! `context_layers` self-attention blocks. The action head embeds the noisy chunk
+//! `x_sigma [b, H, A]` (one token per step, plus a step position and the noise-level
+//! embedding), runs `head_layers` blocks that cross-attend to the context and reads one action
+//! per token: `x0_hat = f(x_sigma, sigma, s_t, c^a_t)` (eq. for `L_act`).
+
+use crate::config::{Parameterization, PolicyConfig};
+use crate::error::PolicyError;
+use crate::karras::precondition;
+use valuerl_nn::vit::siglip_normalize;
+use valuerl_nn::{
+    Activation, CrossBlock, DType, Device, Init, LayerNorm, Linear, Mlp, ParamBuilder, Tensor,
+    TextEncoder, TransformerBlock, VisionEncoder,
+};
+
+/// Inputs of [`ConsistencyNet::context`] for a batch of `b` observations.
+#[derive(Debug, Clone)]
+pub struct ContextInputs {
+    /// Normalised robot state `[b, S]`.
+    pub state: Tensor,
+    /// Normalised object state `[b, E]` (when the model uses it).
+    pub environment_state: Option<Tensor>,
+    /// Camera views `[b, V, 3, size, size]` in `[0, 1]` (when the model uses them).
+    pub images: Option<Tensor>,
+    /// Token ids of the `u` distinct prompts of the batch `[u, L]` (u32).
+    pub prompt_ids: Tensor,
+    /// Their mask `[u, L]` (1 = token).
+    pub prompt_mask: Tensor,
+    /// Which prompt each sample uses `[b]` (u32 indices into the `u` prompts).
+    pub prompt_index: Tensor,
+}
+
+/// The policy network; see the module documentation.
+#[derive(Debug, Clone)]
+pub struct ConsistencyNet {
+    cfg: PolicyConfig,
+    action_dim: usize,
+    state_proj: Linear,
+    env_proj: Option<Linear>,
+    vit: Option<VisionEncoder>,
+    vit_proj: Option<Linear>,
+    view_embed: Option<Tensor>,
+    text: TextEncoder,
+    text_proj: Linear,
+    context_blocks: Vec<TransformerBlock>,
+    context_norm: LayerNorm,
+    action_in: Linear,
+    step_pos: Tensor,
+    sigma_mlp: Mlp,
+    head: Vec<CrossBlock>,
+    head_norm: LayerNorm,
+    action_out: Linear,
+}
+
+impl ConsistencyNet {
+    /// Registers the parameters under `pb` for `action_dim`-d actions, `state_dim`-d state,
+    /// `env_dim`-d object state and `views` cameras.
+    pub fn new(
+        mut pb: ParamBuilder<'_>,
+        cfg: &PolicyConfig,
+        action_dim: usize,
+        state_dim: usize,
+        env_dim: usize,
+        views: usize,
+    ) -> Result<Self, PolicyError> {
+        cfg.validate()?;
+        let m = &cfg.model;
+        let w = m.width;
+        let hidden = ((w as f64) * m.mlp_ratio).round().max(1.0) as usize;
+        let act = Activation::GeluTanh;
+        let env_proj = if m.use_environment_state {
+            if env_dim == 0 {
+                return Err(PolicyError::config(
+                    "model.use_environment_state",
+                    "the data has no observation.environment_state",
+                ));
+            }
+            Some(Linear::new(pb.pp("env_proj"), env_dim, w)?)
+        } else {
+            None
+        };
+        let (vit, vit_proj, view_embed) = if m.use_images {
+            if views == 0 {
+                return Err(PolicyError::config(
+                    "model.use_images",
+                    "the data has no camera views",
+                ));
+            }
+            let vit = VisionEncoder::new(pb.pp("vision"), &m.vit)?;
+            let proj = Linear::new(pb.pp("vision_proj"), m.vit.dim, w)?;
+            let ve = pb.var("view_embed", &[views, w], Init::Normal { std: 0.02 })?;
+            (Some(vit), Some(proj), Some(ve))
+        } else {
+            (None, None, None)
+        };
+        let text = TextEncoder::new(pb.pp("text"), &m.text)?;
+        let text_proj = Linear::new(pb.pp("text_proj"), m.text.dim, w)?;
+        let context_blocks = (0..m.context_layers)
+            .map(|i| TransformerBlock::new(pb.pp(&format!("context.{i}")), w, m.heads, hidden, act))
+            .collect::<Result<Vec<_>, _>>()?;
+        let head = (0..m.head_layers)
+            .map(|i| CrossBlock::new(pb.pp(&format!("head.{i}")), w, m.heads, hidden, act))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            action_dim,
+            state_proj: Linear::new(pb.pp("state_proj"), state_dim, w)?,
+            env_proj,
+            vit,
+            vit_proj,
+            view_embed,
+            text,
+            text_proj,
+            context_blocks,
+            context_norm: LayerNorm::new(pb.pp("context_norm"), w)?,
+            action_in: Linear::new(pb.pp("action_in"), action_dim, w)?,
+            step_pos: pb.var("step_pos", &[m.horizon, w], Init::Normal { std: 0.02 })?,
+            sigma_mlp: Mlp::with_out(
+                pb.pp("sigma_mlp"),
+                m.sigma_features,
+                w,
+                w,
+                Activation::GeluTanh,
+            )?,
+            head,
+            head_norm: LayerNorm::new(pb.pp("head_norm"), w)?,
+            action_out: Linear::new(pb.pp("action_out"), w, action_dim)?,
+        })
+    }
+
+    /// The configuration the network was built with.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.cfg
+    }
+
+    /// Action dimensions.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Tokenizes prompts for [`ContextInputs::prompt_ids`]: `(ids [u, L], mask [u, L])`.
+    pub fn tokenize(&self, prompts: &[&str]) -> Result<(Tensor, Tensor), PolicyError> {
+        Ok(self.text.tokenize(prompts)?)
+    }
+
+    /// The vision-language-state context. Shapes: see [`ContextInputs`] ->
+    /// `(context [b, T, width], mask [b, T])` with
+    /// `T = L + 1 + [1 if object state] + [V * patches if images]`.
+    pub fn context(&self, x: &ContextInputs) -> Result<(Tensor, Tensor), PolicyError> {
+        let b = x.state.dims2()?.0;
+        let dtype = x.state.dtype();
+        let device = x.state.device().clone();
+        // Each distinct prompt is encoded once, then gathered per sample.
+        let text = self.text.forward(&x.prompt_ids, Some(&x.prompt_mask))?;
+        let text = self
+            .text_proj
+            .forward(&text)?
+            .index_select(&x.prompt_index, 0)?;
+        let text_mask = x.prompt_mask.index_select(&x.prompt_index, 0)?;
+        let mut tokens = vec![text, self.state_proj.forward(&x.state)?.unsqueeze(1)?];
+        let mut masks = vec![text_mask];
+        let mut extra = 1usize;
+        if let Some(proj) = &self.env_proj {
+            let e = x.environment_state.as_ref().ok_or_else(|| {
+                PolicyError::Observation("the model needs observation.environment_state".into())
+            })?;
+            tokens.push(proj.forward(e)?.unsqueeze(1)?);
+            extra += 1;
+        }
+        if let (Some(vit), Some(proj), Some(ve)) = (&self.vit, &self.vit_proj, &self.view_embed) {
+            let img = x
+                .images
+                .as_ref()
+                .ok_or_else(|| PolicyError::Observation("the model needs camera images".into()))?;
+            let (_, v, c, h, wd) = img.dims5()?;
+            let flat = siglip_normalize(&img.reshape((b * v, c, h, wd))?)?;
+            let patches = proj.forward(&vit.forward(&flat)?)?; // [b*v, P, w]
+            let p = patches.dims3()?.1;
+            let w = self.cfg.model.width;
+            let patches = patches
+                .reshape((b, v, p, w))?
+                .broadcast_add(&ve.reshape((1, v, 1, w))?)?
+                .reshape((b, v * p, w))?;
+            tokens.push(patches);
+            extra += v * p;
+        }
+        masks.push(Tensor::ones((b, extra), dtype, &device)?);
+        let refs: Vec<&Tensor> = tokens.iter().collect();
+        let mut ctx = Tensor::cat(&refs, 1)?;
+        let mrefs: Vec<&Tensor> = masks.iter().collect();
+        let mask = Tensor::cat(&mrefs, 1)?;
+        for blk in &self.context_blocks {
+            ctx = blk.forward(&ctx, Some(&mask))?;
+        }
+        Ok((self.context_norm.forward(&ctx)?, mask))
+    }
+
+    /// Sinusoidal features of `c_noise = ln(sigma) / 4` (EDM's noise conditioning).
+    /// Shape: `[b]` sigmas -> `[b, sigma_features]`.
+    fn sigma_features(
+        &self,
+        sigmas: &[f64],
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Tensor, PolicyError> {
+        let half = self.cfg.model.sigma_features / 2;
+        let mut v = Vec::with_capacity(sigmas.len() * 2 * half);
+        for &s in sigmas {
+            let c = 0.25 * s.max(1e-12).ln();
+            for k in 0..half {
+                // Frequencies from 1 to 100, log-spaced.
+                let f = (k as f64 / (half.max(2) - 1) as f64 * 100f64.ln()).exp();
+                v.push((c * f).sin() as f32);
+            }
+            for k in 0..half {
+                let f = (k as f64 / (half.max(2) - 1) as f64 * 100f64.ln()).exp();
+                v.push((c * f).cos() as f32);
+            }
+        }
+        Ok(Tensor::from_vec(v, (sigmas.len(), 2 * half), device)?.to_dtype(dtype)?)
+    }
+
+    /// The raw network output `F`. Shapes: `x: [b, H, A]`, `sigmas: b` values,
+    /// `context: [b, T, width]`, `mask: [b, T]` -> `[b, H, A]`.
+    fn raw(
+        &self,
+        x: &Tensor,
+        sigmas: &[f64],
+        context: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor, PolicyError> {
+        let (b, h, _) = x.dims3()?;
+        let emb = self
+            .sigma_mlp
+            .forward(&self.sigma_features(sigmas, x.device(), x.dtype())?)?;
+        let pos = self.step_pos.narrow(0, 0, h)?.unsqueeze(0)?;
+        let mut t = self
+            .action_in
+            .forward(x)?
+            .broadcast_add(&pos)?
+            .broadcast_add(&emb.reshape((b, 1, self.cfg.model.width))?)?;
+        for blk in &self.head {
+            t = blk.forward(&t, context, None, Some(mask))?;
+        }
+        Ok(self.action_out.forward(&self.head_norm.forward(&t)?)?)
+    }
+
+    /// The clean-chunk estimate `x0_hat = f(x_sigma, sigma, s_t, c^a_t)` under the configured
+    /// parameterisation. Shapes: `x: [b, H, A]` (normalised actions plus noise), `sigmas: b`
+    /// values, `context [b, T, width]`, `mask [b, T]` -> `[b, H, A]`.
+    pub fn denoise(
+        &self,
+        x: &Tensor,
+        sigmas: &[f64],
+        context: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Tensor, PolicyError> {
+        let (b, _, _) = x.dims3()?;
+        if sigmas.len() != b {
+            return Err(PolicyError::config(
+                "sigmas",
+                format!("{} sigmas for a batch of {b}", sigmas.len()),
+            ));
+        }
+        let k = &self.cfg.consistency;
+        match k.parameterization {
+            Parameterization::RawX0 => self.raw(x, sigmas, context, mask),
+            Parameterization::Preconditioned => {
+                let mut skip = Vec::with_capacity(b);
+                let mut out = Vec::with_capacity(b);
+                let mut cin = Vec::with_capacity(b);
+                for &s in sigmas {
+                    let (a, o, i) = precondition(s, k.sigma_min, k.sigma_data);
+                    skip.push(a as f32);
+                    out.push(o as f32);
+                    cin.push(i as f32);
+                }
+                let col = |v: Vec<f32>| -> Result<Tensor, PolicyError> {
+                    Ok(Tensor::from_vec(v, (b, 1, 1), x.device())?.to_dtype(x.dtype())?)
+                };
+                let f = self.raw(&x.broadcast_mul(&col(cin)?)?, sigmas, context, mask)?;
+                Ok((x.broadcast_mul(&col(skip)?)? + f.broadcast_mul(&col(out)?)?)?)
+            }
+        }
+    }
+}

@@ -1,0 +1,527 @@
+//! Using a trained policy: LeRobot-style `reset()`, `select_action(obs)` with an action
+//! queue (receding horizon) and `predict_action_chunk(obs)`; one-step consistency sampling
+//! (§3.2: `x ~ N(0, sigma_max^2 I)`, one network call), optional k-step chaining, and DDIM
+//! over the same network for the comparison.
+
+use crate::config::PolicyConfig;
+use crate::data::{push_chw, Normalizer, ZScore};
+use crate::error::PolicyError;
+use crate::karras::{euler_step, karras_sigmas};
+use crate::model::{ConsistencyNet, ContextInputs};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use valuerl_core::{ActionChunk, Agent, Env, Observation, StepInfo};
+use valuerl_nn::{normal_tensor, ChaCha8Rng, DType, Device, Init, ParamStore, Tensor};
+
+/// The action-quality indicator `q^act_t` (§3.1) and its prompt (appendix B).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Quality {
+    /// 0: the action lowered the estimated progress.
+    Low,
+    /// 1: neutral.
+    Medium,
+    /// 2: the action raised the estimated progress.
+    High,
+}
+
+impl Quality {
+    /// From a stored label (0, 1 or 2).
+    pub fn from_label(v: f64) -> Option<Quality> {
+        match v {
+            x if x == 0.0 => Some(Quality::Low),
+            x if x == 1.0 => Some(Quality::Medium),
+            x if x == 2.0 => Some(Quality::High),
+            _ => None,
+        }
+    }
+    /// The prompt word.
+    pub fn word(self) -> &'static str {
+        match self {
+            Quality::Low => "Low",
+            Quality::Medium => "Medium",
+            Quality::High => "High",
+        }
+    }
+}
+
+impl std::str::FromStr for Quality {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "low" => Ok(Quality::Low),
+            "medium" => Ok(Quality::Medium),
+            "high" => Ok(Quality::High),
+            _ => Err(PolicyError::config(
+                "quality",
+                format!("{s:?} (expected low, medium or high)"),
+            )),
+        }
+    }
+}
+
+/// `l^qc_t = [l; l^act_t]`: the instruction with "Quality: Low|Medium|High" appended
+/// (appendix B); `None` leaves the instruction alone (BC).
+pub fn prompt(instruction: &str, quality: Option<Quality>) -> String {
+    match quality {
+        Some(q) => format!("{instruction} Quality: {}", q.word()),
+        None => instruction.to_string(),
+    }
+}
+
+/// How a chunk is sampled from the network.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "kind")]
+pub enum Sampler {
+    /// Consistency sampling: one call at `sigma_max`; `steps > 1` chains further calls at
+    /// decreasing noise levels of the Karras grid, re-noising the estimate each time.
+    Consistency {
+        /// Network calls (1 = the paper's one-step generation).
+        steps: usize,
+    },
+    /// Deterministic DDIM (Euler steps of the probability-flow ODE) on a Karras grid of
+    /// `steps` levels from `sigma_max` to `sigma_min`, one call per level.
+    Ddim {
+        /// Network calls.
+        steps: usize,
+    },
+}
+
+impl Default for Sampler {
+    fn default() -> Self {
+        Sampler::Consistency { steps: 1 }
+    }
+}
+
+impl std::str::FromStr for Sampler {
+    type Err = PolicyError;
+    /// `consistency`, `consistency:K`, `ddim:K`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (kind, n) = s.split_once(':').unwrap_or((s, "1"));
+        let steps: usize = n.parse().ok().filter(|&k| k >= 1).ok_or_else(|| {
+            PolicyError::config(
+                "sampler",
+                format!("{s:?}: steps must be a positive integer"),
+            )
+        })?;
+        match kind {
+            "consistency" => Ok(Sampler::Consistency { steps }),
+            "ddim" => Ok(Sampler::Ddim { steps }),
+            _ => Err(PolicyError::config(
+                "sampler",
+                format!("{s:?} (expected consistency[:K] or ddim:K)"),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Sampler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Sampler::Consistency { steps } => write!(f, "consistency:{steps}"),
+            Sampler::Ddim { steps } => write!(f, "ddim:{steps}"),
+        }
+    }
+}
+
+/// Widths of the data a policy is built for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    /// Action width.
+    pub action: usize,
+    /// Robot-state width.
+    pub state: usize,
+    /// Object-state width.
+    pub env: usize,
+    /// Camera views.
+    pub views: usize,
+}
+
+/// Everything saved beside the weights (`policy.json` in a run directory).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyMeta {
+    /// The resolved configuration (cameras filled in).
+    pub config: PolicyConfig,
+    /// Data widths.
+    pub dims: Dims,
+    /// Training datasets.
+    pub datasets: Vec<PathBuf>,
+    /// Instruction of each training task.
+    pub instructions: Vec<String>,
+}
+
+/// The network plus its normalisation buffers (frozen parameters under `normalizer.*`, so
+/// a checkpoint carries them, as LeRobot's policies do).
+pub fn build(
+    cfg: &PolicyConfig,
+    dims: Dims,
+    device: &Device,
+) -> Result<(ConsistencyNet, ParamStore), PolicyError> {
+    let mut store = ParamStore::new(cfg.train.seed, device);
+    let net = ConsistencyNet::new(
+        store.pp("policy"),
+        cfg,
+        dims.action,
+        dims.state,
+        dims.env,
+        dims.views,
+    )?;
+    for (name, d) in [
+        ("state", dims.state),
+        ("environment_state", dims.env),
+        ("action", dims.action),
+    ] {
+        store.var(&format!("normalizer.{name}.mean"), &[d], Init::Zeros)?;
+        store.var(&format!("normalizer.{name}.std"), &[d], Init::Ones)?;
+    }
+    store.freeze("normalizer");
+    Ok((net, store))
+}
+
+/// Store the normalisation statistics in the frozen `normalizer.*` parameters.
+pub fn write_normalizer(store: &ParamStore, n: &Normalizer) -> Result<(), PolicyError> {
+    for (name, z) in [
+        ("state", &n.state),
+        ("environment_state", &n.environment_state),
+        ("action", &n.action),
+    ] {
+        let d = z.mean.len();
+        store.set(
+            &format!("normalizer.{name}.mean"),
+            &Tensor::from_vec(z.mean.clone(), d, store.device())?,
+        )?;
+        store.set(
+            &format!("normalizer.{name}.std"),
+            &Tensor::from_vec(z.std.clone(), d, store.device())?,
+        )?;
+    }
+    Ok(())
+}
+
+/// Read the statistics back.
+pub fn read_normalizer(store: &ParamStore) -> Result<Normalizer, PolicyError> {
+    let get = |name: &str| -> Result<Vec<f32>, PolicyError> {
+        let v = store
+            .get(name)
+            .ok_or_else(|| PolicyError::config("checkpoint", format!("missing {name}")))?;
+        Ok(v.as_tensor().to_dtype(DType::F32)?.to_vec1::<f32>()?)
+    };
+    let z = |name: &str| -> Result<ZScore, PolicyError> {
+        Ok(ZScore {
+            mean: get(&format!("normalizer.{name}.mean"))?,
+            std: get(&format!("normalizer.{name}.std"))?,
+        })
+    };
+    Ok(Normalizer {
+        state: z("state")?,
+        environment_state: z("environment_state")?,
+        action: z("action")?,
+    })
+}
+
+/// Sample clean normalised chunks `[b, H, A]` for a computed context.
+pub fn sample_chunk(
+    net: &ConsistencyNet,
+    context: &Tensor,
+    mask: &Tensor,
+    sampler: Sampler,
+    rng: &mut ChaCha8Rng,
+) -> Result<Tensor, PolicyError> {
+    let k = &net.config().consistency;
+    let b = context.dims3()?.0;
+    let shape = [b, net.config().model.horizon, net.action_dim()];
+    let device = context.device();
+    let dtype = context.dtype();
+    let noise = |rng: &mut ChaCha8Rng| normal_tensor(rng, &shape, device, dtype);
+    match sampler {
+        Sampler::Consistency { steps } => {
+            let x = (noise(rng)? * k.sigma_max)?;
+            let mut x0 = net.denoise(&x, &vec![k.sigma_max; b], context, mask)?;
+            if steps > 1 {
+                // Multistep consistency sampling (Song et al. 2023, alg. 1) on the Karras grid.
+                let grid = karras_sigmas(steps + 1, k.sigma_min, k.sigma_max, k.rho);
+                for &s in &grid[1..steps] {
+                    let std = (s * s - k.sigma_min * k.sigma_min).max(0.0).sqrt();
+                    let x = (&x0 + (noise(rng)? * std)?)?;
+                    x0 = net.denoise(&x, &vec![s; b], context, mask)?;
+                }
+            }
+            Ok(x0)
+        }
+        Sampler::Ddim { steps } => {
+            let grid = karras_sigmas(steps, k.sigma_min, k.sigma_max, k.rho);
+            let mut x = (noise(rng)? * k.sigma_max)?;
+            let mut x0 = x.clone();
+            for (i, &s) in grid.iter().enumerate() {
+                x0 = net.denoise(&x, &vec![s; b], context, mask)?;
+                let next = grid.get(i + 1).copied().unwrap_or(0.0);
+                let xv = x.flatten_all()?.to_vec1::<f32>()?;
+                let cv = x0.flatten_all()?.to_vec1::<f32>()?;
+                x = Tensor::from_vec(euler_step(&xv, &cv, s, next), &shape, device)?;
+            }
+            Ok(x0)
+        }
+    }
+}
+
+/// A trained policy ready to act (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct Policy {
+    net: ConsistencyNet,
+    store: std::sync::Arc<ParamStore>,
+    meta: PolicyMeta,
+    norm: Normalizer,
+    /// Sampler used by [`Policy::predict_action_chunk`].
+    pub sampler: Sampler,
+    /// Quality prompt asked for at deployment (always High in the paper).
+    pub quality: Quality,
+    queue: VecDeque<Vec<f32>>,
+    rng: ChaCha8Rng,
+    device: Device,
+}
+
+impl Policy {
+    /// Load from a run directory (`policy.json` + `model.safetensors`, or the latest
+    /// checkpoint of an unfinished run).
+    pub fn load(dir: &Path) -> Result<Policy, PolicyError> {
+        let mpath = dir.join("policy.json");
+        let text = std::fs::read_to_string(&mpath).map_err(PolicyError::io(&mpath))?;
+        let meta: PolicyMeta =
+            serde_json::from_str(&text).map_err(|e| PolicyError::data(&mpath, e.to_string()))?;
+        let device = Device::Cpu;
+        let (net, mut store) = build(&meta.config, meta.dims, &device)?;
+        let final_path = dir.join("model.safetensors");
+        let path = if final_path.exists() {
+            final_path
+        } else {
+            dir.join("checkpoint/model.safetensors")
+        };
+        valuerl_nn::load(&mut store, &path)?;
+        let norm = read_normalizer(&store)?;
+        Ok(Policy::from_parts(net, store, meta, norm))
+    }
+
+    /// A policy from its parts (used by training and tests).
+    pub fn from_parts(
+        net: ConsistencyNet,
+        store: ParamStore,
+        meta: PolicyMeta,
+        norm: Normalizer,
+    ) -> Policy {
+        let device = store.device().clone();
+        Policy {
+            net,
+            store: std::sync::Arc::new(store),
+            meta,
+            norm,
+            sampler: Sampler::default(),
+            quality: Quality::High,
+            queue: VecDeque::new(),
+            rng: valuerl_nn::named_rng(0, "policy/noise"),
+            device,
+        }
+    }
+
+    /// Training metadata.
+    pub fn meta(&self) -> &PolicyMeta {
+        &self.meta
+    }
+
+    /// The network.
+    pub fn net(&self) -> &ConsistencyNet {
+        &self.net
+    }
+
+    /// The parameters.
+    pub fn store(&self) -> &ParamStore {
+        &self.store
+    }
+
+    /// Normalisation statistics.
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.norm
+    }
+
+    /// Clear the action queue and reseed the sampling noise (call at every episode start).
+    pub fn reset(&mut self, seed: u64) {
+        self.queue.clear();
+        self.rng = valuerl_nn::named_rng(seed, "policy/noise");
+    }
+
+    /// The prompt the policy is conditioned on for `instruction`.
+    pub fn prompt_for(&self, instruction: &str, quality: Quality) -> String {
+        prompt(
+            instruction,
+            self.meta
+                .config
+                .variant
+                .quality_conditioned()
+                .then_some(quality),
+        )
+    }
+
+    /// The context inputs of one observation.
+    pub fn context_inputs(
+        &self,
+        obs: &Observation,
+        instruction: &str,
+        quality: Quality,
+    ) -> Result<ContextInputs, PolicyError> {
+        let d = self.meta.dims;
+        let m = &self.meta.config.model;
+        if obs.state.len() != d.state {
+            return Err(PolicyError::Observation(format!(
+                "state has {} values, the policy expects {}",
+                obs.state.len(),
+                d.state
+            )));
+        }
+        if obs.state.iter().any(|v| !v.is_finite()) {
+            return Err(PolicyError::Observation(
+                "state contains NaN or infinity".into(),
+            ));
+        }
+        let state = Tensor::from_vec(
+            self.norm.state.normalize(&obs.state),
+            (1, d.state),
+            &self.device,
+        )?;
+        let environment_state = if m.use_environment_state {
+            if obs.environment_state.len() != d.env
+                || obs.environment_state.iter().any(|v| !v.is_finite())
+            {
+                return Err(PolicyError::Observation(format!(
+                    "environment_state has {} values (finite ones expected), the policy expects {}",
+                    obs.environment_state.len(),
+                    d.env
+                )));
+            }
+            Some(Tensor::from_vec(
+                self.norm
+                    .environment_state
+                    .normalize(&obs.environment_state),
+                (1, d.env),
+                &self.device,
+            )?)
+        } else {
+            None
+        };
+        let images = if m.use_images {
+            let s = m.vit.image_size;
+            if obs.images.len() != d.views {
+                return Err(PolicyError::Observation(format!(
+                    "{} images, the policy expects {} views ({:?})",
+                    obs.images.len(),
+                    d.views,
+                    m.cameras
+                )));
+            }
+            let mut v = Vec::with_capacity(d.views * 3 * s * s);
+            for img in &obs.images {
+                if img.width as usize != s || img.height as usize != s {
+                    return Err(PolicyError::Observation(format!(
+                        "image is {}x{}, the policy expects {s}x{s}",
+                        img.width, img.height
+                    )));
+                }
+                push_chw(&mut v, &img.rgb, s);
+            }
+            Some(Tensor::from_vec(v, (1, d.views, 3, s, s), &self.device)?)
+        } else {
+            None
+        };
+        let p = self.prompt_for(instruction, quality);
+        let (prompt_ids, prompt_mask) = self.net.tokenize(&[p.as_str()])?;
+        Ok(ContextInputs {
+            state,
+            environment_state,
+            images,
+            prompt_ids,
+            prompt_mask,
+            prompt_index: Tensor::from_vec(vec![0u32], 1, &self.device)?,
+        })
+    }
+
+    /// A whole action chunk (`H` actions in dataset units) for `obs`, sampled with
+    /// [`Policy::sampler`] under the prompt [`Policy::quality`].
+    pub fn predict_action_chunk(
+        &mut self,
+        obs: &Observation,
+        instruction: &str,
+    ) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let x = self.context_inputs(obs, instruction, self.quality)?;
+        let sampler = self.sampler;
+        let net = &self.net;
+        let rng = &mut self.rng;
+        let chunk = valuerl_nn::inference(|| -> Result<Tensor, PolicyError> {
+            let (ctx, mask) = net.context(&x)?;
+            sample_chunk(net, &ctx, &mask, sampler, rng)
+        })?;
+        let rows = chunk.squeeze(0)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        Ok(rows
+            .iter()
+            .map(|r| self.norm.action.unnormalize(r))
+            .collect())
+    }
+
+    /// The next action: pops the queue, refilled with the first `n_action_steps` actions of a
+    /// new chunk when empty (LeRobot's `select_action`).
+    pub fn select_action(
+        &mut self,
+        obs: &Observation,
+        instruction: &str,
+    ) -> Result<Vec<f32>, PolicyError> {
+        if self.queue.is_empty() {
+            let n = self.meta.config.model.n_action_steps;
+            let chunk = self.predict_action_chunk(obs, instruction)?;
+            self.queue.extend(chunk.into_iter().take(n));
+        }
+        self.queue
+            .pop_front()
+            .ok_or_else(|| PolicyError::Observation("the policy produced an empty chunk".into()))
+    }
+}
+
+/// A [`Policy`] acting in an [`Env`]: each call returns the first `n_action_steps` actions of
+/// a fresh chunk (the rollout executes them open-loop, which is `select_action`'s queue).
+/// An error (an observation that does not fit) ends the episode and is kept in `last_error`.
+#[derive(Debug, Clone)]
+pub struct PolicyAgent {
+    /// The policy.
+    pub policy: Policy,
+    /// The error that ended the last episode, if any.
+    pub last_error: Option<String>,
+}
+
+impl PolicyAgent {
+    /// Wrap a policy.
+    pub fn new(policy: Policy) -> Self {
+        PolicyAgent {
+            policy,
+            last_error: None,
+        }
+    }
+}
+
+impl<E: Env> Agent<E> for PolicyAgent {
+    fn reset(&mut self, seed: u64) {
+        self.policy.reset(seed);
+        self.last_error = None;
+    }
+    fn act(&mut self, env: &E, obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
+        let n = self.policy.meta.config.model.n_action_steps;
+        match self
+            .policy
+            .predict_action_chunk(obs, &env.spec().instruction)
+        {
+            Ok(chunk) => Some(ActionChunk {
+                actions: chunk.into_iter().take(n).collect(),
+            }),
+            Err(e) => {
+                self.last_error = Some(e.to_string());
+                None
+            }
+        }
+    }
+}
