@@ -46,7 +46,7 @@ fn every_preset_favours_the_expert_and_marks_the_mistake_low() {
             assert_eq!(out.labels[1][t], Quality::Low, "{preset} frame {t}");
         }
         assert_eq!(out, label(&eps, None, &preset.config()).unwrap());
-        let json = serde_json::to_value(&out.thresholds).unwrap();
+        let json = serde_json::to_value(out.thresholds).unwrap();
         assert!(json["high_score"].is_number(), "{preset}: {json}");
     }
 }
