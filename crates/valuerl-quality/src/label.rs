@@ -112,10 +112,23 @@ pub fn value_deltas(values: &[f64], delta: usize) -> Vec<f64> {
         .collect()
 }
 
+/// Resolution of scores in frames: scores are rounded to a multiple of this, so that rounding
+/// noise in `v_{t+D} - v_t` (e.g. `1e-13` on a ground-truth ramp) does not order frames whose
+/// scores are equal in exact arithmetic; the tie rule (episode, then frame) orders them.
+pub const SCORE_RESOLUTION: f64 = 1e-6;
+
 /// The released code's score `A_t = T_max * delta_v_t - D` (frames of progress beyond nominal:
-/// an N-step advantage with reward -1 per frame, `D` steps ahead).
+/// an N-step advantage with reward -1 per frame, `D` steps ahead), rounded to
+/// [`SCORE_RESOLUTION`].
 pub fn score(delta_v: f64, t_max: f64, delta: usize) -> f64 {
-    t_max * delta_v - delta as f64
+    let a = t_max * delta_v - delta as f64;
+    let r = (a / SCORE_RESOLUTION).round() * SCORE_RESOLUTION;
+    // Keep -0.0 out of reports.
+    if r == 0.0 {
+        0.0
+    } else {
+        r
+    }
 }
 
 /// Label every frame of every episode. `values[e]` is episode `e`'s value curve (progress,

@@ -24,5 +24,5 @@ pub use error::QualityError;
 pub use histogram::{histograms_by_key, Histogram};
 pub use label::{
     apply_interventions, downgrade_short_runs, label, score, value_deltas, Labels, Quality,
-    Thresholds,
+    Thresholds, SCORE_RESOLUTION,
 };

@@ -5,6 +5,7 @@ mod bench;
 mod bench_value;
 mod dataset;
 mod metrics;
+mod quality;
 mod value;
 
 use clap::{Parser, Subcommand};
@@ -25,6 +26,9 @@ enum Command {
     /// Value-reliability metrics of per-episode value curves.
     #[command(subcommand)]
     Metrics(metrics::MetricsCmd),
+    /// Action-quality labels (Low / Medium / High) from value curves.
+    #[command(subcommand)]
+    Quality(quality::QualityCmd),
     /// Stage 1: train the value estimator, annotate datasets, plot value curves.
     #[command(subcommand)]
     Value(value::ValueCmd),
@@ -37,6 +41,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Dataset(c) => dataset::run(c),
         Command::Metrics(c) => metrics::run(c),
+        Command::Quality(c) => quality::run(c),
         Command::Value(c) => value::run(c),
         Command::Bench(a) => bench::run(a),
     };

@@ -560,3 +560,142 @@ fn value_train_annotate_plot_and_metrics() {
     ]);
     assert!(e.contains("3:1"), "{e}");
 }
+
+/// Per-profile label counts `[low, medium, high]` of the `quality` column, over all frames of
+/// the profile (`error_only`: only frames inside error segments, `is_error`).
+fn quality_counts(ds: &valuerl_data::Dataset, profile: &str, error_only: bool) -> [usize; 3] {
+    let mut c = [0; 3];
+    for m in ds
+        .episodes
+        .iter()
+        .filter(|m| m.operator.as_deref() == Some(profile))
+    {
+        let q = ds.frame_column_f64(m.episode_index, "quality").unwrap();
+        let ep = ds.episode(m.episode_index, false).unwrap();
+        for (f, q) in ep.frames.iter().zip(&q) {
+            if !error_only || f.is_error {
+                c[*q as usize] += 1;
+            }
+        }
+    }
+    c
+}
+
+fn frac(c: [usize; 3], k: usize) -> f64 {
+    c[k] as f64 / c.iter().sum::<usize>().max(1) as f64
+}
+
+/// `quality label` on a mixed expert / novice chip-insertion dataset.
+///
+/// (a) With `--value-column ground-truth --preset strict` the `quality` column is int64 with one
+/// label in {0, 1, 2} per frame, every other column is kept and the dataset still opens with
+/// images. The remaining-time target rises by exactly 1 / T_max per frame in every episode, so
+/// its labels cannot tell an expert from a novice: no frame is Low (the value never falls) and
+/// High goes to the first-ranked 30% of the tied frames. So (b) labels a stand-in for a reliable
+/// estimator instead: an `oracle` column that gains 1 / T_max per frame and loses 1 / T_max per
+/// frame inside error segments. With it, High is more frequent among expert frames than among
+/// novice error frames, and Low more frequent among novice error frames than expert frames.
+/// A missing value column fails naming the dataset, the column and `value annotate`.
+#[test]
+fn quality_labels_favour_expert_segments_over_novice_mistakes() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(
+        &ds,
+        "chip-insertion",
+        &["--episodes", "12"],
+        "2",
+        &["--mix", "expert=0.5,novice=0.5"],
+    );
+    let before = info(&ds);
+    let e = fails(&["quality", "label", "--dataset", s(&ds)]);
+    assert!(
+        e.contains(s(&ds)) && e.contains("\"value\"") && e.contains("value annotate"),
+        "{e}"
+    );
+
+    let out = ok(&[
+        "quality",
+        "label",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "ground-truth",
+        "--preset",
+        "strict",
+    ]);
+    assert!(out.contains("expert") && out.contains("novice"), "{out}");
+    let after = info(&ds);
+    assert_eq!(after["features"]["quality"]["dtype"], "int64");
+    for k in before["features"].as_object().unwrap().keys() {
+        assert!(after["features"].get(k).is_some(), "lost column {k}");
+    }
+    let d = valuerl_data::Dataset::open(&ds).unwrap();
+    let mut low = 0;
+    for m in &d.episodes {
+        let q = d.frame_column_f64(m.episode_index, "quality").unwrap();
+        assert_eq!(q.len(), m.length);
+        assert!(q.iter().all(|x| [0.0, 1.0, 2.0].contains(x)), "{q:?}");
+        low += q.iter().filter(|x| **x == 0.0).count();
+        let ep = d.episode(m.episode_index, true).unwrap();
+        assert!(!ep.frames[0].images.is_empty());
+    }
+    assert_eq!(
+        low, 0,
+        "the ground-truth value never falls, so nothing is Low"
+    );
+
+    // (b) the oracle column, written with the library.
+    let mut oracle = BTreeMap::new();
+    for m in &d.episodes {
+        let ep = d.episode(m.episode_index, false).unwrap();
+        let mut v = 0.0f32;
+        let mut col = Vec::new();
+        for f in &ep.frames {
+            col.push(v);
+            v += if f.is_error { -1.0 } else { 1.0 } / 5000.0;
+        }
+        oracle.insert(m.episode_index, col);
+    }
+    valuerl_data::add_frame_columns(
+        &d,
+        &[(
+            "oracle".to_string(),
+            valuerl_data::ColumnValues::F32(oracle),
+        )],
+    )
+    .unwrap();
+    let j: Value = serde_json::from_str(&ok(&[
+        "quality",
+        "label",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "oracle",
+        "--preset",
+        "strict",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(j["preset"], "strict");
+    assert_eq!(j["config"]["delta"], 20);
+    assert!(j["thresholds"]["high_score"].is_number(), "{j}");
+    let d = valuerl_data::Dataset::open(&ds).unwrap();
+    let expert = quality_counts(&d, "expert", false);
+    let novice_err = quality_counts(&d, "novice", true);
+    eprintln!("expert {expert:?}, novice error frames {novice_err:?}, report {j}");
+    assert!(novice_err.iter().sum::<usize>() > 0, "no novice errors");
+    assert!(
+        frac(expert, 2) > frac(novice_err, 2),
+        "{expert:?} {novice_err:?}"
+    );
+    assert!(
+        frac(novice_err, 0) > frac(expert, 0),
+        "{expert:?} {novice_err:?}"
+    );
+    let total: u64 = ["expert", "novice"]
+        .iter()
+        .map(|p| j["per_profile"][p]["frames"].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, d.total_frames() as u64);
+}
