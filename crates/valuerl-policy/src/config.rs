@@ -92,6 +92,9 @@ pub struct PolicyModelConfig {
     pub use_environment_state: bool,
     /// The text encoder of the instruction and quality prompt.
     pub text: TextConfig,
+    /// Hand the context one mean-pooled prompt token instead of every prompt token (much
+    /// cheaper on a CPU; the quality word still changes the token).
+    pub pool_text: bool,
     /// Width of the context and the action head.
     pub width: usize,
     /// Attention heads.
@@ -123,6 +126,7 @@ impl Default for PolicyModelConfig {
                 mlp_ratio: 2.0,
                 activation: Activation::GeluTanh,
             },
+            pool_text: false,
             width: 128,
             heads: 4,
             context_layers: 1,
@@ -137,8 +141,12 @@ impl Default for PolicyModelConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsistencyConfig {
-    /// Smallest noise level of the Karras grid.
+    /// Smallest noise level: the boundary of the preconditioning (`f(x, sigma_min) = x`) and
+    /// the end of the DDIM / multistep grids.
     pub sigma_min: f64,
+    /// Smallest noise level of the training grid. Appendix B samples sigma from [2, 80]; the
+    /// released code trains on the full grid down to `sigma_min` (0.002).
+    pub train_sigma_min: f64,
     /// Largest noise level; inference starts from `N(0, sigma_max^2 I)`.
     pub sigma_max: f64,
     /// Karras grid exponent rho.
@@ -165,6 +173,7 @@ impl Default for ConsistencyConfig {
     fn default() -> Self {
         Self {
             sigma_min: 0.002,
+            train_sigma_min: 2.0,
             sigma_max: 80.0,
             rho: 7.0,
             n_start: 2,
@@ -270,10 +279,12 @@ impl PolicyConfig {
             "reference-code" => {
                 c.consistency.parameterization = Parameterization::RawX0;
                 c.consistency.quality_dropout = 0.3;
+                c.consistency.train_sigma_min = c.consistency.sigma_min;
             }
             "low-dim" => {
                 c.model.use_images = false;
                 c.model.use_environment_state = true;
+                c.model.pool_text = true;
                 c.model.text.depth = 1;
                 c.model.text.dim = 64;
                 c.model.text.heads = 2;
@@ -288,6 +299,7 @@ impl PolicyConfig {
             "tiny" => {
                 c.model.use_images = false;
                 c.model.use_environment_state = true;
+                c.model.pool_text = true;
                 c.model.width = 64;
                 c.model.heads = 2;
                 c.model.head_layers = 2;
@@ -347,6 +359,11 @@ impl PolicyConfig {
             k.sigma_min > 0.0 && k.sigma_max > k.sigma_min,
             "consistency.sigma_max",
             "need 0 < sigma_min < sigma_max",
+        )?;
+        check(
+            k.train_sigma_min >= k.sigma_min && k.train_sigma_min < k.sigma_max,
+            "consistency.train_sigma_min",
+            "need sigma_min <= train_sigma_min < sigma_max",
         )?;
         check(k.rho > 0.0, "consistency.rho", "must be positive")?;
         check(

@@ -149,7 +149,7 @@ impl ConsistencyNet {
 
     /// The vision-language-state context. Shapes: see [`ContextInputs`] ->
     /// `(context [b, T, width], mask [b, T])` with
-    /// `T = L + 1 + [1 if object state] + [V * patches if images]`.
+    /// `T = L + 1 + [1 if object state] + [V * patches if images]` (`L = 1` with `pool_text`).
     pub fn context(&self, x: &ContextInputs) -> Result<(Tensor, Tensor), PolicyError> {
         let b = x.state.dims2()?.0;
         let dtype = x.state.dtype();
@@ -286,5 +286,172 @@ impl ConsistencyNet {
                 Ok((x.broadcast_mul(&col(skip)?)? + f.broadcast_mul(&col(out)?)?)?)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use valuerl_nn::{ParamStore, D};
+
+    fn small_cfg() -> PolicyConfig {
+        let mut c = PolicyConfig::preset("tiny").unwrap();
+        c.model.use_images = true;
+        c.model.vit.image_size = 16;
+        c.model.vit.patch = 8;
+        c.model.vit.dim = 16;
+        c.model.vit.heads = 2;
+        c.model.vit.depth = 1;
+        c.model.horizon = 4;
+        c.model.n_action_steps = 2;
+        c.model.pool_text = false;
+        c
+    }
+
+    fn inputs(net: &ConsistencyNet, d: &Device) -> ContextInputs {
+        let (ids, mask) = net
+            .tokenize(&["go Quality: High", "go Quality: Low"])
+            .unwrap();
+        let img: Vec<f32> = (0..2 * 2 * 3 * 16 * 16)
+            .map(|i| (i % 7) as f32 / 7.0)
+            .collect();
+        ContextInputs {
+            state: Tensor::from_vec(vec![0.1f32, -0.2, 0.3, 0.0, 0.5, -0.5], (2, 3), d).unwrap(),
+            environment_state: Some(
+                Tensor::from_vec(vec![1f32, 2.0, -1.0, 0.5], (2, 2), d).unwrap(),
+            ),
+            images: Some(Tensor::from_vec(img, (2, 2, 3, 16, 16), d).unwrap()),
+            prompt_ids: ids,
+            prompt_mask: mask,
+            prompt_index: Tensor::from_vec(vec![0u32, 1], 2, d).unwrap(),
+        }
+    }
+
+    #[test]
+    fn shapes_and_every_parameter_gets_a_gradient() {
+        let d = Device::Cpu;
+        let cfg = small_cfg();
+        let mut store = ParamStore::new(3, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let x = inputs(&net, &d);
+        let (ctx, mask) = net.context(&x).unwrap();
+        let l = x.prompt_ids.dims2().unwrap().1;
+        // T = L text tokens + state + object state + 2 views x 4 patches.
+        assert_eq!(ctx.dims(), &[2, l + 1 + 1 + 8, 64]);
+        assert_eq!(mask.dims(), &[2, l + 10]);
+        let noisy = Tensor::from_vec(
+            (0..40).map(|i| (i as f32 * 0.37).sin()).collect(),
+            (2, 4, 5),
+            &d,
+        )
+        .unwrap();
+        let x0 = net.denoise(&noisy, &[5.0, 0.5], &ctx, &mask).unwrap();
+        assert_eq!(x0.dims(), &[2, 4, 5]);
+        let loss = x0.sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in store.named_trainable() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let n = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(n > 0.0, "{name}: zero gradient");
+        }
+    }
+
+    #[test]
+    fn preconditioning_is_the_identity_at_sigma_min() {
+        let d = Device::Cpu;
+        let cfg = small_cfg();
+        let mut store = ParamStore::new(3, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let x = inputs(&net, &d);
+        let (ctx, mask) = net.context(&x).unwrap();
+        let noisy =
+            Tensor::from_vec((0..40).map(|i| i as f32 * 0.1).collect(), (2, 4, 5), &d).unwrap();
+        let s = cfg.consistency.sigma_min;
+        let x0 = net.denoise(&noisy, &[s, s], &ctx, &mask).unwrap();
+        let diff = (x0 - &noisy)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_keepdim(D::Minus1)
+            .unwrap();
+        let m = diff
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(m < 1e-5, "f(x, sigma_min) != x: {m}");
+    }
+
+    #[test]
+    fn finite_difference_check_of_the_action_head() {
+        // d loss / d action_out.bias[0] by autograd against a central difference (f64).
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.use_images = false;
+        let mut store = ParamStore::with_dtype(3, &d, valuerl_nn::DType::F64).unwrap();
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 0).unwrap();
+        let mut x = inputs(&net, &d);
+        x.images = None;
+        let to64 = |t: &Tensor| t.to_dtype(valuerl_nn::DType::F64).unwrap();
+        x.state = to64(&x.state);
+        x.environment_state = x.environment_state.as_ref().map(to64);
+        x.prompt_mask = to64(&x.prompt_mask);
+        let noisy = to64(
+            &Tensor::from_vec(
+                (0..40).map(|i| (i as f32 * 0.37).sin()).collect(),
+                (2, 4, 5),
+                &d,
+            )
+            .unwrap(),
+        );
+        let loss_of = |net: &ConsistencyNet| -> Tensor {
+            let (ctx, mask) = net.context(&x).unwrap();
+            net.denoise(&noisy, &[3.0, 0.7], &ctx, &mask)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
+        let name = "state_proj.weight";
+        let var = store.get(name).unwrap().clone();
+        let g = loss_of(&net).backward().unwrap();
+        let analytic = g
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap()[0];
+        let w0 = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        let h = 1e-5;
+        let mut eval_at = |delta: f64| {
+            let mut w = w0.clone();
+            w[0] += delta;
+            store
+                .set(name, &Tensor::from_vec(w, var.dims(), &d).unwrap())
+                .unwrap();
+            loss_of(&net).to_scalar::<f64>().unwrap()
+        };
+        let numeric = (eval_at(h) - eval_at(-h)) / (2.0 * h);
+        assert!(
+            (analytic - numeric).abs() < 1e-5 * (1.0 + numeric.abs()),
+            "{analytic} vs {numeric}"
+        );
     }
 }

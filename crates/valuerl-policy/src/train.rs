@@ -3,7 +3,8 @@
 //! `L_cons = w(sigma_i) ||f(x_sigma_i, sigma_i) - sg[f_ema(x~_sigma_{i+1}, sigma_{i+1})]||^2`,
 //! where `x_sigma_i = x0 + sigma_i eps`, `x~_sigma_{i+1}` is the Euler step of the student's
 //! own (detached) estimate from `sigma_i` to the adjacent, lower level `sigma_{i+1}` of a Karras
-//! grid whose size N follows the curriculum, `w = 1`, and the target network is an EMA of the
+//! grid over `[train_sigma_min, sigma_max]` (appendix B: [2, 80]) whose size N follows the
+//! curriculum, `w = 1`, and the target network is an EMA of the
 //! student. Quality prompts are replaced by "Medium" with probability `quality_dropout`.
 //!
 //! Run directory: `policy.json` (resolved config, data widths, datasets), `metrics.jsonl`
@@ -236,7 +237,7 @@ pub fn train(
         let b = batch(data, &samples, &qualities, &norm, cfg, &tok, &device)?;
         // Adjacent noise levels on the descending Karras grid of the curriculum's size.
         let n = curriculum_n(k, step);
-        let grid = karras_sigmas(n, k.sigma_min, k.sigma_max, k.rho);
+        let grid = karras_sigmas(n, k.train_sigma_min, k.sigma_max, k.rho);
         let mut s_i = Vec::with_capacity(samples.len());
         let mut s_next = Vec::with_capacity(samples.len());
         for _ in 0..samples.len() {

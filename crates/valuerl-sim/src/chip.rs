@@ -294,13 +294,23 @@ impl ChipWorld {
             self.chip_tilt,
             flag(self.chip_held()),
             flag(self.chip_seated()),
+            self.pcb[0] - self.ee[0],
+            self.pcb[1] - self.ee[1],
+            self.pcb[2] - self.ee[2],
+            self.chip[0] - self.ee[0],
+            self.chip[1] - self.ee[1],
+            self.chip[2] - self.ee[2],
+            self.slot()[0] - self.ee[0],
+            self.slot()[1] - self.ee[1],
+            self.slot()[2] - self.ee[2],
         ]
     }
 }
 
-/// Layout of chip-insertion's `observation.environment_state`: object poses and contact flags
-/// (the slot is fixed relative to the fixture, so it needs no entry).
-pub const ENV_STATE_NAMES: [&str; 12] = [
+/// Layout of chip-insertion's `observation.environment_state`: object poses and contact flags,
+/// then the PCB, chip and slot positions relative to the end effector (as robomimic's
+/// `object` observations carry relative poses).
+pub const ENV_STATE_NAMES: [&str; 21] = [
     "pcb_x_mm",
     "pcb_y_mm",
     "pcb_z_mm",
@@ -313,6 +323,15 @@ pub const ENV_STATE_NAMES: [&str; 12] = [
     "chip_tilt_deg",
     "chip_held",
     "chip_seated",
+    "pcb_rel_x_mm",
+    "pcb_rel_y_mm",
+    "pcb_rel_z_mm",
+    "chip_rel_x_mm",
+    "chip_rel_y_mm",
+    "chip_rel_z_mm",
+    "slot_rel_x_mm",
+    "slot_rel_y_mm",
+    "slot_rel_z_mm",
 ];
 
 /// The chip-insertion environment.

@@ -305,19 +305,43 @@ fn summary_table(ds: &Dataset) -> String {
 fn render(a: &RenderArgs) -> Result<()> {
     let ds = Dataset::open(&a.dir)?;
     let ep = ds.episode(a.episode, true)?;
-    let n = ep.frames.len();
-    if n == 0 {
+    if ep.frames.is_empty() {
         bail!("episode {} has no frames", a.episode);
     }
-    let every = if a.every == 0 {
+    let sheet = episode_sheet(&ep, ds.info.fps, a.every);
+    valuerl_plot::contact_sheet_png(&a.out, &sheet)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// Ground-truth value target of appendix A: `v*_t = clip(1 - r*_t / T_max, 0, 1)` with
+/// `r*_t = T - t` (+ `C_fail` on failed episodes).
+pub fn ground_truth_values(len: usize, success: bool, t_max: f64, c_fail: f64) -> Vec<f64> {
+    (0..len)
+        .map(|t| {
+            let r = (len - t) as f64 + if success { 0.0 } else { c_fail };
+            (1.0 - r / t_max).clamp(0.0, 1.0)
+        })
+        .collect()
+}
+
+/// A contact sheet of every `every`-th frame of `ep` (0: about 24 tiles) with stage, error
+/// and intervention captions.
+pub fn episode_sheet(
+    ep: &valuerl_core::Episode,
+    fps: u32,
+    every: usize,
+) -> valuerl_plot::ContactSheet {
+    let n = ep.frames.len();
+    let every = if every == 0 {
         n.div_ceil(24).max(1)
     } else {
-        a.every
+        every
     };
     let names = &ep.meta.stage_names;
     let mut tiles = Vec::new();
     let mut idx: Vec<usize> = (0..n).step_by(every).collect();
-    if idx.last() != Some(&(n - 1)) {
+    if n > 0 && idx.last() != Some(&(n - 1)) {
         idx.push(n - 1);
     }
     for t in idx {
@@ -327,7 +351,7 @@ fn render(a: &RenderArgs) -> Result<()> {
             .cloned()
             .unwrap_or_else(|| format!("stage {}", f.stage));
         let mut caption = vec![
-            format!("t={t} ({:.1}s)", t as f64 / ds.info.fps.max(1) as f64),
+            format!("t={t} ({:.1}s)", t as f64 / fps.max(1) as f64),
             stage,
         ];
         if f.is_error {
@@ -373,7 +397,7 @@ fn render(a: &RenderArgs) -> Result<()> {
     let title = format!(
         "{} episode {} ({}, {}, {} frames)",
         ep.meta.task,
-        a.episode,
+        ep.meta.episode_index,
         ep.meta
             .operator
             .clone()
@@ -386,18 +410,5 @@ fn render(a: &RenderArgs) -> Result<()> {
         (valuerl_plot::Rgb::RED, "error segment".into()),
         (valuerl_plot::Rgb::ORANGE, "human intervention".into()),
     ];
-    valuerl_plot::contact_sheet_png(&a.out, &sheet)?;
-    println!("wrote {}", a.out.display());
-    Ok(())
-}
-
-/// Ground-truth value target of appendix A: `v*_t = clip(1 - r*_t / T_max, 0, 1)` with
-/// `r*_t = T - t` (+ `C_fail` on failed episodes).
-pub fn ground_truth_values(len: usize, success: bool, t_max: f64, c_fail: f64) -> Vec<f64> {
-    (0..len)
-        .map(|t| {
-            let r = (len - t) as f64 + if success { 0.0 } else { c_fail };
-            (1.0 - r / t_max).clamp(0.0, 1.0)
-        })
-        .collect()
+    sheet
 }

@@ -5,6 +5,7 @@ mod bench;
 mod bench_value;
 mod dataset;
 mod metrics;
+mod policy;
 mod quality;
 mod value;
 
@@ -32,6 +33,11 @@ enum Command {
     /// Stage 1: train the value estimator, annotate datasets, plot value curves.
     #[command(subcommand)]
     Value(value::ValueCmd),
+    /// Stage 3: train the quality-conditioned consistency policy (or a baseline).
+    #[command(subcommand)]
+    Policy(policy::PolicyCmd),
+    /// Evaluate a policy (or a scripted / random baseline) in simulation.
+    Eval(policy::EvalArgs),
     /// Measure simulation, rendering and dataset-generation throughput.
     Bench(bench::BenchArgs),
 }
@@ -43,6 +49,8 @@ fn main() -> std::process::ExitCode {
         Command::Metrics(c) => metrics::run(c),
         Command::Quality(c) => quality::run(c),
         Command::Value(c) => value::run(c),
+        Command::Policy(c) => policy::run(c),
+        Command::Eval(a) => policy::eval(a),
         Command::Bench(a) => bench::run(a),
     };
     match result {

@@ -1,0 +1,229 @@
+//! Integration tests of the policy stage: training on generated data beats random actions,
+//! exact resume, quality prompts matter, the measured dropout rate, evaluation determinism
+//! and bad input.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers may panic: a panic is a test failure
+
+use std::path::{Path, PathBuf};
+use valuerl_data::{add_frame_columns, encode_episode, ColumnValues, Dataset, DatasetWriter};
+use valuerl_policy::data::{draw_samples, load, PolicyData};
+use valuerl_policy::train::prompt_qualities;
+use valuerl_policy::{
+    evaluate, train, Control, EvalConfig, EvalSubject, Event, PolicyConfig, Quality, Variant,
+};
+use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
+
+/// Write `n` demonstrations of `task` to `dir`, with a synthetic `quality` column (High on
+/// expert episodes, Low on novice ones, Medium otherwise) so value-guided variants can load it.
+fn dataset(dir: &Path, task: Task, n: usize, mix: &str, seed: u64) -> PathBuf {
+    let opts = SimOptions::default();
+    let spec = valuerl_sim::task::spec(task, &opts);
+    let mix: OperatorMix = mix.parse().unwrap();
+    let mut w = DatasetWriter::create(dir, &spec, false).unwrap();
+    for i in 0..n {
+        let ep = demonstration(task, &opts, seed, i, &mix, None);
+        w.append(&encode_episode(ep).unwrap()).unwrap();
+    }
+    let root = w.finish().unwrap().root;
+    let ds = Dataset::open(&root).unwrap();
+    let mut labels = Vec::new();
+    for e in 0..ds.len() {
+        let q = match ds.episodes[e].operator.as_deref() {
+            Some("expert") => 2,
+            Some("novice") => 0,
+            _ => 1,
+        };
+        labels.extend(std::iter::repeat_n(q, ds.episodes[e].length));
+    }
+    add_frame_columns(&ds, &[("quality", ColumnValues::I64(labels))]).unwrap();
+    root
+}
+
+fn go(_: &Event) -> Control {
+    Control::Continue
+}
+
+fn tiny(variant: Variant) -> PolicyConfig {
+    let mut c = PolicyConfig::preset("tiny").unwrap();
+    c.variant = variant;
+    c
+}
+
+#[test]
+fn quality_dropout_rate_matches_the_setting() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        4,
+        "expert=1",
+        3,
+    );
+    let mut cfg = tiny(Variant::VgStrict);
+    cfg.consistency.quality_dropout = 0.1;
+    let data: PolicyData = load(&[root], &mut cfg).unwrap();
+    let eps: Vec<usize> = (0..data.episodes.len()).collect();
+    let mut rng = valuerl_nn::named_rng(5, "test");
+    let samples = draw_samples(&mut rng, &data, &eps, 20_000);
+    let q = prompt_qualities(&data, &samples, &cfg, &mut rng);
+    // Every label is High (expert episodes), so a Medium prompt can only come from dropout.
+    let medium = q.iter().filter(|q| **q == Some(Quality::Medium)).count() as f64;
+    let rate = medium / q.len() as f64;
+    // Binomial(20000, 0.1): sd = 0.0021, so +-0.01 is about 5 sd.
+    assert!((rate - 0.1).abs() < 0.01, "measured dropout rate {rate}");
+    // BC gets no prompt at all.
+    let mut bc = tiny(Variant::Bc);
+    bc.consistency.quality_dropout = 0.1;
+    let q = prompt_qualities(&data, &samples, &bc, &mut rng);
+    assert!(
+        q.iter().all(|q| q.is_some()),
+        "labels load for any variant present"
+    );
+}
+
+#[test]
+fn resume_gives_the_same_weights_and_prompts_change_the_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        6,
+        "expert=0.5,novice=0.5",
+        4,
+    );
+    let mut cfg = tiny(Variant::VgStrict);
+    cfg.train.steps = 8;
+    cfg.train.checkpoint_every = 4;
+    cfg.train.val_every = 4;
+    let data = load(&[root], &mut cfg).unwrap();
+    let full = dir.path().join("full");
+    train(&cfg, &data, &full, false, &mut go).unwrap();
+    let part = dir.path().join("part");
+    let out = train(&cfg, &data, &part, false, &mut |e: &Event| match e {
+        Event::Step { step: 4, .. } => Control::Stop,
+        _ => Control::Continue,
+    })
+    .unwrap();
+    assert!(!out.finished);
+    assert_eq!(out.steps, 4);
+    let out = train(&cfg, &data, &part, true, &mut go).unwrap();
+    assert!(out.finished && out.steps == 8);
+    let a = std::fs::read(full.join("model.safetensors")).unwrap();
+    let b = std::fs::read(part.join("model.safetensors")).unwrap();
+    assert_eq!(a, b, "resumed weights differ from the uninterrupted run");
+
+    // The quality prompt reaches the action head: High and Low give different chunks from
+    // the same noise.
+    let mut p = valuerl_policy::Policy::load(&full).unwrap();
+    let (mut env, _) = (
+        valuerl_sim::chip::ChipEnv::new(valuerl_sim::chip::ChipConfig::default()),
+        (),
+    );
+    let (obs, _) = valuerl_core::Env::reset(&mut env, 1);
+    let instr = "Insert the chip into the slot of the PCB.";
+    p.quality = Quality::High;
+    p.reset(9);
+    let high = p.predict_action_chunk(&obs, instr).unwrap();
+    p.quality = Quality::Low;
+    p.reset(9);
+    let low = p.predict_action_chunk(&obs, instr).unwrap();
+    p.quality = Quality::High;
+    p.reset(9);
+    assert_eq!(
+        p.predict_action_chunk(&obs, instr).unwrap(),
+        high,
+        "same seed, same chunk"
+    );
+    assert_eq!(high.len(), cfg.model.horizon);
+    assert_ne!(high, low, "the quality prompt does not change the output");
+}
+
+#[test]
+fn bad_input_gives_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        2,
+        "expert=1",
+        5,
+    );
+    let mut cfg = tiny(Variant::VgStrict);
+    cfg.quality_column = "no_such_column".into();
+    let err = load(std::slice::from_ref(&root), &mut cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no_such_column") && err.contains("valuerl quality label"),
+        "{err}"
+    );
+    let mut cfg = tiny(Variant::Bc);
+    cfg.model.use_images = true;
+    cfg.model.cameras = vec!["nope".into()];
+    let err = load(std::slice::from_ref(&root), &mut cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("nope"), "{err}");
+    let err = load(&[dir.path().join("missing")], &mut tiny(Variant::Bc))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("missing"), "{err}");
+    // A policy given an observation of the wrong width says so instead of panicking.
+    let mut cfg = tiny(Variant::Bc);
+    cfg.train.steps = 1;
+    let data = load(&[root], &mut cfg).unwrap();
+    let run = dir.path().join("run");
+    train(&cfg, &data, &run, false, &mut go).unwrap();
+    let mut p = valuerl_policy::Policy::load(&run).unwrap();
+    let obs = valuerl_core::Observation {
+        state: vec![0.0; 3],
+        environment_state: vec![],
+        images: vec![],
+    };
+    let err = p.predict_action_chunk(&obs, "x").unwrap_err().to_string();
+    assert!(err.contains("state has 3 values"), "{err}");
+}
+
+/// Trains the tiny BC policy on generated expert demonstrations and checks it beats random
+/// actions; also that evaluation does not depend on the thread count.
+#[test]
+fn trained_policy_beats_random_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        40,
+        "expert=1",
+        6,
+    );
+    let mut cfg = tiny(Variant::Bc);
+    cfg.train.steps = std::env::var("VALUERL_POLICY_TEST_STEPS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(cfg.train.steps);
+    let data = load(&[root], &mut cfg).unwrap();
+    let run = dir.path().join("run");
+    train(&cfg, &data, &run, false, &mut go).unwrap();
+    let ecfg = EvalConfig {
+        task: Task::ChipInsertion,
+        episodes: 20,
+        seed: 1,
+        threads: 2,
+        ..EvalConfig::default()
+    };
+    let (policy, _) = evaluate(&EvalSubject::Policy(run.clone()), &ecfg, &|_| {}).unwrap();
+    let (random, _) = evaluate(&EvalSubject::Random, &ecfg, &|_| {}).unwrap();
+    eprintln!(
+        "policy {:.2} {:?}, random {:.2}",
+        policy.success_rate, policy.failure_groups, random.success_rate
+    );
+    assert!(
+        policy.success_rate > random.success_rate,
+        "policy {} <= random {}",
+        policy.success_rate,
+        random.success_rate
+    );
+    let one = EvalConfig { threads: 1, ..ecfg };
+    let (again, _) = evaluate(&EvalSubject::Policy(run), &one, &|_| {}).unwrap();
+    assert_eq!(again, policy, "evaluation depends on the thread count");
+}

@@ -1,0 +1,260 @@
+//! `valuerl policy train` and `valuerl eval`: stage 3, the quality-conditioned consistency
+//! policy and its baselines, and their evaluation in simulation.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use valuerl_core::OperatorProfile;
+use valuerl_policy::eval::format_table;
+use valuerl_policy::{
+    evaluate, Control, EvalConfig, EvalReport, EvalSubject, Event, PolicyConfig, Quality, Sampler,
+    Variant,
+};
+use valuerl_sim::Task;
+
+#[derive(Subcommand, Debug)]
+pub enum PolicyCmd {
+    /// Train a consistency policy (BC or value-guided) on one or more datasets.
+    Train(TrainArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset directory (repeat to concatenate several).
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
+    /// Variant: bc, vg-soft, vg-strict, vg-nh.
+    #[arg(long, default_value = "vg-strict")]
+    pub variant: String,
+    /// Per-frame label column of value-guided variants (written by `valuerl quality label`).
+    #[arg(long)]
+    pub quality_column: Option<String>,
+    /// Preset: paper, reference-code, low-dim, tiny.
+    #[arg(long, default_value = "low-dim")]
+    pub preset: String,
+    /// A JSON config overriding the preset (any subset of fields).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override the number of training steps.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Override the seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Run directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue an interrupted run from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Run directory of a trained policy.
+    #[arg(long, conflicts_with = "baseline")]
+    pub policy: Option<PathBuf>,
+    /// A reference instead of a policy: random, expert, average or novice.
+    #[arg(long)]
+    pub baseline: Option<String>,
+    /// Task: chip-insertion or block-disassembly.
+    #[arg(long, default_value = "chip-insertion")]
+    pub task: String,
+    /// Episodes (layouts).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Seed of the layouts and the policy's noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Sampler: consistency, consistency:K or ddim:K.
+    #[arg(long, default_value = "consistency")]
+    pub sampler: String,
+    /// Quality prompt of value-guided policies (the paper deploys high).
+    #[arg(long, default_value = "high")]
+    pub quality: String,
+    /// Write contact sheets of the first K rollouts.
+    #[arg(long, default_value_t = 0)]
+    pub record: usize,
+    /// Write the report as JSON here (default: print a table only).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
+    match (base, over) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
+            for (k, v) in o {
+                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (b, o) => *b = o.clone(),
+    }
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} ({{per_sec}}, ETA {{eta}}) {{msg}}"
+        ))
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b
+}
+
+pub fn run(cmd: PolicyCmd) -> Result<()> {
+    match cmd {
+        PolicyCmd::Train(a) => train(&a).map(|_| ()),
+    }
+}
+
+/// The resolved configuration of `a`.
+pub fn train_config(a: &TrainArgs) -> Result<PolicyConfig> {
+    let mut cfg = PolicyConfig::preset(&a.preset)?;
+    if let Some(p) = &a.config {
+        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+        let over: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
+        let mut base = serde_json::to_value(&cfg)?;
+        merge(&mut base, &over);
+        cfg = serde_json::from_value(base).with_context(|| format!("{}", p.display()))?;
+    }
+    cfg.variant = Variant::from_str(&a.variant)?;
+    if let Some(c) = &a.quality_column {
+        cfg.quality_column = c.clone();
+    }
+    if let Some(s) = a.steps {
+        cfg.train.steps = s;
+    }
+    if let Some(s) = a.seed {
+        cfg.train.seed = s;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Train as the CLI does (also used by `valuerl run`).
+pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
+    let mut cfg = train_config(a)?;
+    let data = valuerl_policy::data::load(&a.dataset, &mut cfg)?;
+    let frames: usize = data.episodes.iter().map(|e| e.action.len()).sum();
+    eprintln!(
+        "policy {}: {} episodes, {frames} frames; action {} / state {} / object state {} / {} cameras",
+        cfg.variant,
+        data.episodes.len(),
+        data.action_dim,
+        data.state_dim,
+        data.env_dim,
+        data.cameras.len()
+    );
+    let pb = bar(cfg.train.steps, "train policy");
+    pb.set_message("samples/s in log");
+    let mut on_event = |e: &Event| {
+        match e {
+            Event::Step { step, loss, .. } => {
+                pb.set_position(*step);
+                if step % 10 == 0 {
+                    pb.set_message(format!("loss {loss:.4}"));
+                }
+            }
+            Event::Val { step, action_mse } => {
+                pb.println(format!(
+                    "step {step}: val one-step action MSE {action_mse:.4}"
+                ));
+            }
+        }
+        Control::Continue
+    };
+    let out = valuerl_policy::train(&cfg, &data, &a.out, a.resume, &mut on_event)?;
+    pb.finish_and_clear();
+    eprintln!(
+        "trained {} steps -> {}{}",
+        out.steps,
+        a.out.display(),
+        out.val_action_mse
+            .map(|m| format!(" (val one-step action MSE {m:.4})"))
+            .unwrap_or_default()
+    );
+    Ok(out)
+}
+
+/// Parse `--baseline`.
+pub fn baseline(s: &str) -> Result<EvalSubject> {
+    Ok(match s {
+        "random" => EvalSubject::Random,
+        other => EvalSubject::Scripted(OperatorProfile::from_str(other).map_err(|_| {
+            anyhow::anyhow!("--baseline {other:?}: expected random, expert, average or novice")
+        })?),
+    })
+}
+
+/// Evaluate one subject with a progress bar.
+pub fn eval_subject(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    record_dir: Option<&Path>,
+) -> Result<EvalReport> {
+    let pb = bar(cfg.episodes as u64, &format!("eval {}", cfg.task.name()));
+    let done = |_ok: bool| pb.inc(1);
+    let (report, recorded) = evaluate(subject, cfg, &done)?;
+    pb.finish_and_clear();
+    if let Some(dir) = record_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+        for ep in &recorded {
+            let path = dir.join(format!("rollout_{:03}.png", ep.meta.episode_index));
+            let sheet = crate::dataset::episode_sheet(ep, 10, 0);
+            valuerl_plot::contact_sheet_png(&path, &sheet)?;
+            eprintln!("wrote {}", path.display());
+        }
+    }
+    if let Some(e) = report.per_episode.iter().find_map(|e| e.error.clone()) {
+        bail!("the policy could not act: {e}");
+    }
+    Ok(report)
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let subject = match (&a.policy, &a.baseline) {
+        (Some(p), None) => EvalSubject::Policy(p.clone()),
+        (None, Some(b)) => baseline(b)?,
+        _ => bail!("give --policy DIR or --baseline random|expert|average|novice"),
+    };
+    let cfg = EvalConfig {
+        task: Task::from_str(&a.task)?,
+        episodes: a.episodes,
+        seed: a.seed,
+        threads: a.threads,
+        sampler: Sampler::from_str(&a.sampler)?,
+        quality: Quality::from_str(&a.quality)?,
+        record: a.record,
+        image_size: 64,
+    };
+    let record_dir = a.out.as_ref().map(|o| o.with_extension("rollouts"));
+    let record_dir = if a.record > 0 {
+        Some(record_dir.unwrap_or_else(|| PathBuf::from("rollouts")))
+    } else {
+        None
+    };
+    let report = eval_subject(&subject, &cfg, record_dir.as_deref())?;
+    if let Some(out) = &a.out {
+        let tmp = out.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec_pretty(&report)?)
+            .with_context(|| format!("{}", tmp.display()))?;
+        std::fs::rename(&tmp, out).with_context(|| format!("{}", out.display()))?;
+        eprintln!("wrote {}", out.display());
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", format_table(std::slice::from_ref(&report)));
+    }
+    Ok(())
+}
