@@ -156,11 +156,16 @@ impl ConsistencyNet {
         let device = x.state.device().clone();
         // Each distinct prompt is encoded once, then gathered per sample.
         let text = self.text.forward(&x.prompt_ids, Some(&x.prompt_mask))?;
-        let text = self
-            .text_proj
-            .forward(&text)?
-            .index_select(&x.prompt_index, 0)?;
-        let text_mask = x.prompt_mask.index_select(&x.prompt_index, 0)?;
+        let text = self.text_proj.forward(&text)?;
+        let (text, text_mask) = if self.cfg.model.pool_text {
+            let pooled = valuerl_nn::text::masked_mean_pool(&text, &x.prompt_mask)?.unsqueeze(1)?;
+            let u = pooled.dims3()?.0;
+            (pooled, Tensor::ones((u, 1), dtype, &device)?)
+        } else {
+            (text, x.prompt_mask.clone())
+        };
+        let text = text.index_select(&x.prompt_index, 0)?;
+        let text_mask = text_mask.index_select(&x.prompt_index, 0)?;
         let mut tokens = vec![text, self.state_proj.forward(&x.state)?.unsqueeze(1)?];
         let mut masks = vec![text_mask];
         let mut extra = 1usize;

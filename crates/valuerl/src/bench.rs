@@ -36,6 +36,13 @@ pub struct BenchArgs {
     /// Timed steps of the value-estimator benchmark (0 skips it).
     #[arg(long, default_value_t = 5)]
     pub value_steps: usize,
+    /// Timed chunk predictions of the policy-latency benchmark (0 skips it); run with
+    /// RAYON_NUM_THREADS=1 for the one-core figure.
+    #[arg(long, default_value_t = 200)]
+    pub policy_calls: usize,
+    /// DDIM steps of the policy-latency comparison.
+    #[arg(long, default_value_t = 10)]
+    pub ddim_steps: usize,
 }
 
 /// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
@@ -277,6 +284,13 @@ pub fn run(a: BenchArgs) -> Result<()> {
             a.lerobot_python.as_deref(),
         )?);
     }
+    if a.policy_calls > 0 {
+        rows.extend(crate::bench_policy::run(
+            a.policy_calls,
+            a.ddim_steps,
+            a.lerobot_python.as_deref(),
+        )?);
+    }
     if a.json {
         let v: Vec<_> = rows
             .iter()
@@ -285,7 +299,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for (n, x, u) in &rows {
-            if *u == "x" {
+            if *u == "x" || *u == "ms" {
                 println!("{n:<56} {x:>14.2} {u}");
             } else {
                 println!("{n:<56} {x:>14.0} {u}");
