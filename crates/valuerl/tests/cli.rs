@@ -699,3 +699,89 @@ fn quality_labels_favour_expert_segments_over_novice_mistakes() {
         .sum();
     assert_eq!(total, d.total_frames() as u64);
 }
+
+/// `quality label` -> `policy train` -> `eval` from the command line, with the JSON report,
+/// a recorded contact sheet, the random baseline and clear errors for bad arguments.
+#[test]
+fn policy_train_and_eval_from_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(
+        &ds,
+        "chip-insertion",
+        &["--episodes", "4"],
+        "2",
+        &["--mix", "expert=0.5,novice=0.5"],
+    );
+    ok(&[
+        "quality",
+        "label",
+        "--dataset",
+        s(&ds),
+        "--value-column",
+        "ground-truth",
+        "--preset",
+        "strict",
+    ]);
+    let run = dir.path().join("policy");
+    ok(&[
+        "policy",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--variant",
+        "vg-strict",
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&run),
+    ]);
+    assert!(run.join("model.safetensors").exists() && run.join("policy.json").exists());
+    let report = dir.path().join("eval.json");
+    let table = ok(&[
+        "eval",
+        "--policy",
+        s(&run),
+        "--task",
+        "chip-insertion",
+        "--episodes",
+        "2",
+        "--record",
+        "1",
+        "--out",
+        s(&report),
+    ]);
+    assert!(table.contains("success"), "{table}");
+    let v: Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(v["episodes"], 2);
+    assert!(v["success_ci95"].is_array());
+    assert!(dir.path().join("eval.rollouts/rollout_000.png").exists());
+    let random = ok(&["eval", "--baseline", "random", "--episodes", "2", "--json"]);
+    let r: Value = serde_json::from_str(&random).unwrap();
+    assert_eq!(r["successes"], 0);
+    let e = fails(&["eval", "--baseline", "robot", "--episodes", "1"]);
+    assert!(e.contains("robot"), "{e}");
+    let e = fails(&[
+        "policy",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--variant",
+        "vg-best",
+        "--out",
+        s(&run),
+    ]);
+    assert!(e.contains("vg-best"), "{e}");
+    let e = fails(&[
+        "eval",
+        "--policy",
+        s(&run),
+        "--sampler",
+        "ddim:0",
+        "--episodes",
+        "1",
+    ]);
+    assert!(e.contains("ddim:0"), "{e}");
+}
