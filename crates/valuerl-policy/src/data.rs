@@ -314,7 +314,7 @@ impl Normalizer {
 /// and one validation episode when `fraction > 0` and there are two or more episodes.
 pub fn split(n: usize, seed: u64, fraction: f64) -> (Vec<usize>, Vec<usize>) {
     let mut idx: Vec<usize> = (0..n).collect();
-    let mut rng = valuerl_core::rng::stream_rng(valuerl_core::rng::mix64(seed ^ 0x7370_6c69_74));
+    let mut rng = valuerl_core::rng::stream_rng(valuerl_core::rng::mix64(seed ^ 0x0073_706c_6974));
     for i in (1..n).rev() {
         let j = rng.gen_range(0..=i);
         idx.swap(i, j);
@@ -373,6 +373,9 @@ pub struct Batch {
     pub mask: Tensor,
 }
 
+/// Turns prompts into `(ids, mask)` tensors.
+pub type Tokenize<'a> = dyn Fn(&[&str]) -> Result<(Tensor, Tensor), PolicyError> + 'a;
+
 /// Assemble the batch for `samples` with per-sample prompt qualities (`None`: no prompt, BC).
 pub fn batch(
     data: &PolicyData,
@@ -380,7 +383,7 @@ pub fn batch(
     qualities: &[Option<Quality>],
     norm: &Normalizer,
     cfg: &PolicyConfig,
-    tokenize: &dyn Fn(&[&str]) -> Result<(Tensor, Tensor), PolicyError>,
+    tokenize: &Tokenize<'_>,
     device: &Device,
 ) -> Result<Batch, PolicyError> {
     let b = samples.len();

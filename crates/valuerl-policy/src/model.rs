@@ -445,7 +445,7 @@ mod tests {
             .to_vec1::<f64>()
             .unwrap();
         let h = 1e-5;
-        let mut eval_at = |delta: f64| {
+        let eval_at = |delta: f64| {
             let mut w = w0.clone();
             w[0] += delta;
             store

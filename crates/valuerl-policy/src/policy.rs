@@ -29,11 +29,14 @@ pub enum Quality {
 impl Quality {
     /// From a stored label (0, 1 or 2).
     pub fn from_label(v: f64) -> Option<Quality> {
-        match v {
-            x if x == 0.0 => Some(Quality::Low),
-            x if x == 1.0 => Some(Quality::Medium),
-            x if x == 2.0 => Some(Quality::High),
-            _ => None,
+        if v == 0.0 {
+            Some(Quality::Low)
+        } else if v == 1.0 {
+            Some(Quality::Medium)
+        } else if v == 2.0 {
+            Some(Quality::High)
+        } else {
+            None
         }
     }
     /// The prompt word.
