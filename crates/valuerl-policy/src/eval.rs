@@ -56,7 +56,7 @@ pub struct EvalConfig {
     pub quality: Quality,
     /// Keep the frames (with images) of the first `record` episodes.
     pub record: usize,
-    /// Camera image size.
+    /// Camera image size of recorded rollouts (a policy that uses images gets its own size).
     pub image_size: u32,
 }
 
@@ -197,11 +197,16 @@ pub fn evaluate(
         EvalSubject::Random => Loaded::Random,
     };
     let uses_images = matches!(&loaded, Loaded::Policy(p) if p.meta().config.model.use_images);
+    // A policy that sees images gets them at the size it was trained on.
+    let image_size = match &loaded {
+        Loaded::Policy(p) if uses_images => p.meta().config.model.vit.image_size as u32,
+        _ => cfg.image_size,
+    };
     let is_policy = matches!(&loaded, Loaded::Policy(_));
     let task = cfg.task;
     let run = |i: usize| -> (Episode, Option<String>) {
         let opts = SimOptions {
-            image_size: cfg.image_size,
+            image_size,
             render: uses_images || i < cfg.record,
         };
         let seeds = episode_seeds(cfg.seed, task.name(), i as u64);

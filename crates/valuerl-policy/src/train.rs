@@ -109,8 +109,8 @@ pub fn ema_update(ema: &ParamStore, student: &ParamStore, decay: f64) -> Result<
     Ok(())
 }
 
-/// The prompt qualities of a batch: the sample's label (Medium with probability `dropout`),
-/// or `None` for BC.
+/// The prompt qualities of a batch: the sample's label (Medium with probability
+/// `quality_dropout`), or `None` for BC (no prompt, every sample equal).
 pub fn prompt_qualities(
     data: &PolicyData,
     samples: &[Sample],
