@@ -6,8 +6,10 @@ mod bench_policy;
 mod bench_value;
 mod dataset;
 mod metrics;
+mod pipeline;
 mod policy;
 mod quality;
+mod report;
 mod value;
 
 use clap::{Parser, Subcommand};
@@ -39,8 +41,19 @@ enum Command {
     Policy(policy::PolicyCmd),
     /// Evaluate a policy (or a scripted / random baseline) in simulation.
     Eval(policy::EvalArgs),
+    /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
+    Run(pipeline::RunArgs),
+    /// Regenerate the report of a finished run directory.
+    Report(ReportArgs),
     /// Measure simulation, rendering and dataset-generation throughput.
     Bench(bench::BenchArgs),
+}
+
+/// `valuerl report RUN_DIR`.
+#[derive(clap::Args, Debug)]
+struct ReportArgs {
+    /// A run directory written by `valuerl run`.
+    run_dir: std::path::PathBuf,
 }
 
 fn main() -> std::process::ExitCode {
@@ -52,6 +65,16 @@ fn main() -> std::process::ExitCode {
         Command::Value(c) => value::run(c),
         Command::Policy(c) => policy::run(c),
         Command::Eval(a) => policy::eval(a),
+        Command::Run(a) => pipeline::run(a),
+        Command::Report(a) => pipeline::run(pipeline::RunArgs {
+            config: a
+                .run_dir
+                .join("config.toml")
+                .exists()
+                .then(|| a.run_dir.join("config.toml")),
+            out: a.run_dir,
+            from: Some("report".into()),
+        }),
         Command::Bench(a) => bench::run(a),
     };
     match result {

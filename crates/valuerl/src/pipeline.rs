@@ -1,0 +1,488 @@
+//! `valuerl run`: the whole study in one command (issue 7). Stages, in order: `generate`
+//! (datasets per task and data size), `value` (one estimator per history variant, trained on
+//! the largest dataset), `annotate` (copies of each dataset annotated by the estimators the
+//! policy variants need, then labelled strict and soft), `metrics` (reliability metrics of each
+//! history variant), `policy` (BC, VG-Soft, VG-Strict, VG-NH per data size), `eval` (every
+//! policy plus random and scripted-expert references) and `report`.
+//!
+//! Each unit of work lives in its own directory under the run with a `done.json` holding the
+//! fingerprint of its resolved inputs (config section + upstream fingerprints) and its wall
+//! time; a rerun skips units whose fingerprint matches, and `--from STAGE` redoes that stage
+//! and every later one. Stage 4 (online improvement) is not built yet: the report says so.
+
+use crate::policy::{eval_subject, TrainArgs as PolicyTrainArgs};
+use crate::quality::{LabelArgs, QualityCmd};
+use crate::value::{AnnotateArgs, TrainArgs as ValueTrainArgs, ValueCmd};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use valuerl_core::OperatorProfile;
+use valuerl_policy::{EvalConfig, EvalReport, EvalSubject};
+
+/// Stage names, in order.
+pub const STAGES: [&str; 7] = [
+    "generate", "value", "annotate", "metrics", "policy", "eval", "report",
+];
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Study config (TOML); default: the built-in `quick` config (configs/quick.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory.
+    #[arg(long, default_value = "runs/quick")]
+    pub out: PathBuf,
+    /// Redo this stage and every later one (generate, value, annotate, metrics, policy, eval, report).
+    #[arg(long)]
+    pub from: Option<String>,
+}
+
+/// The study's configuration (`configs/*.toml`); every field documented, defaults = `quick`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StudyConfig {
+    /// Run seed: every random draw of every stage derives from it.
+    pub seed: u64,
+    /// Tasks (chip-insertion, block-disassembly).
+    pub tasks: Vec<String>,
+    /// Demonstration episodes per dataset size (offline scaling); the largest trains the
+    /// value estimators.
+    pub episodes: Vec<usize>,
+    /// Operator mix of the demonstrations.
+    pub mix: String,
+    /// Value-estimator preset (`tiny`, `short-history`, ...); the history mode is set per variant.
+    pub value_preset: String,
+    /// Value training steps.
+    pub value_steps: u64,
+    /// T_max (frames) of value targets and metrics (sim episodes are hundreds of frames).
+    pub t_max: f64,
+    /// C_fail (frames).
+    pub c_fail: f64,
+    /// History variants of the ablation: `none`, `short` (5 frames back), `long` (30).
+    pub histories: Vec<String>,
+    /// Policy preset (`tiny`, `low-dim`, `paper`).
+    pub policy_preset: String,
+    /// Policy training steps.
+    pub policy_steps: u64,
+    /// Policy variants (bc, vg-soft, vg-strict, vg-nh).
+    pub variants: Vec<String>,
+    /// Evaluation episodes per policy.
+    pub eval_episodes: usize,
+}
+
+impl Default for StudyConfig {
+    fn default() -> Self {
+        StudyConfig {
+            seed: 0,
+            tasks: vec!["chip-insertion".into()],
+            episodes: vec![20, 60],
+            mix: "expert=0.2,average=0.5,novice=0.3".into(),
+            value_preset: "tiny".into(),
+            value_steps: 1200,
+            t_max: 1000.0,
+            c_fail: 500.0,
+            histories: vec!["none".into(), "short".into(), "long".into()],
+            policy_preset: "tiny".into(),
+            policy_steps: 1500,
+            variants: ["bc", "vg-soft", "vg-strict", "vg-nh"]
+                .map(String::from)
+                .to_vec(),
+            eval_episodes: 30,
+        }
+    }
+}
+
+fn history_mode(h: &str) -> Result<&'static str> {
+    Ok(match h {
+        "none" => "none",
+        "short" => "offset:5",
+        "long" => "offset:30",
+        other => bail!("histories: {other:?} (expected none, short or long)"),
+    })
+}
+
+fn fingerprint(v: &impl Serialize) -> String {
+    let s = serde_json::to_string(v).unwrap_or_default();
+    format!("{:016x}", valuerl_core::rng::fnv1a(&s))
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Done {
+    fingerprint: String,
+    seconds: f64,
+}
+
+/// Bookkeeping of one run: which stages are forced, and the time spent per stage.
+struct Runner {
+    root: PathBuf,
+    force_from: usize,
+    timings: std::collections::BTreeMap<String, f64>,
+}
+
+impl Runner {
+    /// Run `f` in `dir` unless it is done with the same fingerprint (and its stage is not
+    /// forced). Returns the fingerprint.
+    fn unit(
+        &mut self,
+        stage: &str,
+        dir: &Path,
+        inputs: &impl Serialize,
+        f: impl FnOnce() -> Result<()>,
+    ) -> Result<String> {
+        let fp = fingerprint(inputs);
+        let done_path = dir.join("done.json");
+        let forced = STAGES.iter().position(|s| *s == stage).unwrap_or(0) >= self.force_from;
+        if !forced {
+            if let Ok(text) = std::fs::read_to_string(&done_path) {
+                if let Ok(d) = serde_json::from_str::<Done>(&text) {
+                    if d.fingerprint == fp {
+                        *self.timings.entry(stage.into()).or_insert(0.0) += d.seconds;
+                        return Ok(fp);
+                    }
+                }
+            }
+        }
+        let _ = std::fs::remove_file(&done_path);
+        std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+        eprintln!(
+            "[{stage}] {}",
+            dir.strip_prefix(&self.root).unwrap_or(dir).display()
+        );
+        let t0 = Instant::now();
+        f()?;
+        let seconds = t0.elapsed().as_secs_f64();
+        *self.timings.entry(stage.into()).or_insert(0.0) += seconds;
+        let tmp = done_path.with_extension("json.tmp");
+        std::fs::write(
+            &tmp,
+            serde_json::to_vec(&Done {
+                fingerprint: fp.clone(),
+                seconds,
+            })?,
+        )?;
+        std::fs::rename(&tmp, &done_path)?;
+        Ok(fp)
+    }
+}
+
+/// Copy a dataset directory (the annotation stage writes columns into its own copy).
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    if to.exists() {
+        std::fs::remove_dir_all(to)?;
+    }
+    std::fs::create_dir_all(to)?;
+    for e in std::fs::read_dir(from).with_context(|| format!("{}", from.display()))? {
+        let e = e?;
+        let dst = to.join(e.file_name());
+        if e.file_type()?.is_dir() {
+            copy_dir(&e.path(), &dst)?;
+        } else {
+            std::fs::copy(e.path(), &dst)?;
+        }
+    }
+    Ok(())
+}
+
+/// Read a study config (TOML); `None` gives the default.
+pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
+    let Some(p) = path else {
+        return Ok(StudyConfig::default());
+    };
+    let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+    let cfg: StudyConfig = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+    if cfg.episodes.is_empty() || cfg.tasks.is_empty() || cfg.histories.is_empty() {
+        bail!(
+            "{}: tasks, episodes and histories must not be empty",
+            p.display()
+        );
+    }
+    Ok(cfg)
+}
+
+/// Everything the report needs, written as `report/report.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StudyResults {
+    /// The resolved config.
+    pub config: StudyConfig,
+    /// Per task: history variant -> reliability metrics.
+    pub metrics: Vec<(String, String, valuerl_metrics::MetricsReport)>,
+    /// Per task, data size and subject: the evaluation.
+    pub evals: Vec<(String, usize, String, EvalReport)>,
+    /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
+    pub labels: Vec<(String, String, String, [usize; 3])>,
+    /// Seconds per stage.
+    pub timings: std::collections::BTreeMap<String, f64>,
+}
+
+pub fn run(a: RunArgs) -> Result<()> {
+    let cfg = read_config(a.config.as_deref())?;
+    let force_from = match &a.from {
+        Some(s) => STAGES
+            .iter()
+            .position(|x| x == s)
+            .with_context(|| format!("--from {s:?}: expected one of {STAGES:?}"))?,
+        None => STAGES.len(),
+    };
+    let root = a.out.clone();
+    std::fs::create_dir_all(&root).with_context(|| format!("{}", root.display()))?;
+    // The resolved config, so `valuerl report RUN` and reruns see exactly what ran.
+    std::fs::write(root.join("config.toml"), toml::to_string(&cfg)?)?;
+    let mut r = Runner {
+        root: root.clone(),
+        force_from,
+        timings: Default::default(),
+    };
+    let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
+    let mut results = StudyResults {
+        config: cfg.clone(),
+        metrics: Vec::new(),
+        evals: Vec::new(),
+        labels: Vec::new(),
+        timings: Default::default(),
+    };
+    for task in &cfg.tasks {
+        // 1. Datasets.
+        let mut data_fp = std::collections::BTreeMap::new();
+        for &n in &cfg.episodes {
+            let dir = root.join(format!("data/{task}-{n}"));
+            let inputs = (task, n, &cfg.mix, cfg.seed);
+            let ds = dir.join("dataset");
+            let fp = r.unit("generate", &dir, &inputs, || {
+                let g = crate::dataset::GenerateArgs {
+                    task: task.clone(),
+                    episodes: Some(n),
+                    hours: None,
+                    mix: cfg.mix.clone(),
+                    seed: cfg.seed,
+                    out: ds.clone(),
+                    threads: 0,
+                    image_size: 64,
+                    overwrite: true,
+                };
+                crate::dataset::generate(&g, true).map(|_| ())
+            })?;
+            data_fp.insert(n, fp);
+        }
+        let big = root.join(format!("data/{task}-{largest}/dataset"));
+        // 2. Value estimators of the history ablation.
+        let mut value_fp = std::collections::BTreeMap::new();
+        for h in &cfg.histories {
+            let dir = root.join(format!("value/{task}/{h}"));
+            let inputs = (
+                &data_fp[&largest],
+                h,
+                &cfg.value_preset,
+                cfg.value_steps,
+                cfg.t_max,
+                cfg.c_fail,
+                cfg.seed,
+            );
+            let mode = history_mode(h)?;
+            let fp = r.unit("value", &dir, &inputs, || {
+                let over = dir.join("override.json");
+                std::fs::write(
+                    &over,
+                    serde_json::to_vec(
+                        &serde_json::json!({"target": {"t_max": cfg.t_max, "c_fail": cfg.c_fail}}),
+                    )?,
+                )?;
+                crate::value::run(ValueCmd::Train(ValueTrainArgs {
+                    dataset: vec![big.clone()],
+                    ratio: None,
+                    preset: cfg.value_preset.clone(),
+                    config: Some(over),
+                    history: Some(mode.into()),
+                    steps: Some(cfg.value_steps),
+                    seed: Some(cfg.seed),
+                    out: dir.join("model"),
+                    resume: dir.join("model/checkpoint/state.json").exists(),
+                }))
+            })?;
+            value_fp.insert(h.clone(), fp);
+        }
+        // 3. Annotated + labelled copies: every size for the histories the policies use
+        //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all.
+        let mut ann_fp = std::collections::BTreeMap::new();
+        for h in &cfg.histories {
+            for &n in &cfg.episodes {
+                let needed = n == largest || h == "short" || h == "none";
+                if !needed {
+                    continue;
+                }
+                let dir = root.join(format!("annotated/{task}/n{n}-{h}"));
+                let inputs = (&data_fp[&n], &value_fp[h]);
+                let src = root.join(format!("data/{task}-{n}/dataset"));
+                let model = root.join(format!("value/{task}/{h}/model"));
+                let t_max = cfg.t_max;
+                let fp = r.unit("annotate", &dir, &inputs, || {
+                    let ds = dir.join("dataset");
+                    copy_dir(&src, &ds)?;
+                    crate::value::run(ValueCmd::Annotate(AnnotateArgs {
+                        model: model.clone(),
+                        dataset: ds.clone(),
+                        every: None,
+                        smooth: None,
+                    }))?;
+                    for (preset, column) in [("strict", "quality"), ("soft", "quality_soft")] {
+                        crate::quality::run(QualityCmd::Label(label_args(
+                            &ds, preset, column, t_max,
+                        )))?;
+                    }
+                    Ok(())
+                })?;
+                ann_fp.insert((h.clone(), n), fp);
+            }
+        }
+        // 4. Reliability metrics of each history variant on the largest dataset.
+        for h in &cfg.histories {
+            let dir = root.join(format!("metrics/{task}/{h}"));
+            let ds = root.join(format!("annotated/{task}/n{largest}-{h}/dataset"));
+            let inputs = &ann_fp[&(h.clone(), largest)];
+            let t_max = cfg.t_max;
+            let c_fail = cfg.c_fail;
+            r.unit("metrics", &dir, inputs, || {
+                let source = crate::metrics::Source {
+                    input: None,
+                    dataset: Some(ds.clone()),
+                    value_column: "value".into(),
+                    c_fail,
+                };
+                let params = valuerl_metrics::MetricParams {
+                    t_max: t_max as u32,
+                    ..Default::default()
+                };
+                let input = crate::metrics::load(&source, params.t_max)?;
+                let report = valuerl_metrics::compute(&input, &params)?;
+                std::fs::write(
+                    dir.join("metrics.json"),
+                    serde_json::to_vec_pretty(&report)?,
+                )?;
+                let ep = input.episodes.iter().position(|e| e.success).unwrap_or(0);
+                crate::metrics::plot_episode(&source, &params, ep, &dir.join("value_curve.png"))
+            })?;
+            let text = std::fs::read_to_string(dir.join("metrics.json"))?;
+            results
+                .metrics
+                .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
+            results.labels.extend(label_histogram(
+                task,
+                h,
+                &root.join(format!("annotated/{task}/n{largest}-{h}/dataset")),
+            )?);
+        }
+        // 5-6. Policies per data size and variant, and their evaluation.
+        let ecfg = EvalConfig {
+            task: task.parse()?,
+            episodes: cfg.eval_episodes,
+            seed: cfg.seed ^ 0x6576_616c,
+            threads: 0,
+            ..EvalConfig::default()
+        };
+        for &n in &cfg.episodes {
+            for v in &cfg.variants {
+                let (h, column) = match v.as_str() {
+                    "bc" | "vg-strict" => ("short", "quality"),
+                    "vg-soft" => ("short", "quality_soft"),
+                    "vg-nh" => ("none", "quality"),
+                    other => bail!("variants: unknown {other:?}"),
+                };
+                let Some(afp) = ann_fp.get(&(h.to_string(), n)) else {
+                    bail!("variant {v} needs the {h:?} history variant in `histories`");
+                };
+                let dir = root.join(format!("policy/{task}/n{n}-{v}"));
+                let inputs = (afp, v, &cfg.policy_preset, cfg.policy_steps, cfg.seed);
+                let ds = root.join(format!("annotated/{task}/n{n}-{h}/dataset"));
+                let pfp = r.unit("policy", &dir, &inputs, || {
+                    crate::policy::train(&PolicyTrainArgs {
+                        dataset: vec![ds.clone()],
+                        variant: v.clone(),
+                        quality_column: Some(column.into()),
+                        preset: cfg.policy_preset.clone(),
+                        config: None,
+                        steps: Some(cfg.policy_steps),
+                        seed: Some(cfg.seed),
+                        out: dir.join("model"),
+                        resume: true,
+                    })
+                    .map(|_| ())
+                })?;
+                let edir = root.join(format!("eval/{task}/n{n}-{v}"));
+                let model = dir.join("model");
+                r.unit("eval", &edir, &(pfp, &ecfg), || {
+                    let rep = eval_subject(&EvalSubject::Policy(model.clone()), &ecfg, None)?;
+                    std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
+                    Ok(())
+                })?;
+                let rep: EvalReport =
+                    serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
+                results.evals.push((task.clone(), n, v.clone(), rep));
+            }
+        }
+        for (name, subject) in [
+            ("random", EvalSubject::Random),
+            (
+                "scripted-expert",
+                EvalSubject::Scripted(OperatorProfile::Expert),
+            ),
+        ] {
+            let edir = root.join(format!("eval/{task}/{name}"));
+            r.unit("eval", &edir, &(name, &ecfg), || {
+                let rep = eval_subject(&subject, &ecfg, None)?;
+                std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
+                Ok(())
+            })?;
+            let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
+            results.evals.push((task.clone(), 0, name.into(), rep));
+        }
+    }
+    // 7. Report (always rewritten).
+    let t0 = Instant::now();
+    results.timings = r.timings.clone();
+    crate::report::write(&root, &mut results)?;
+    results
+        .timings
+        .insert("report".into(), t0.elapsed().as_secs_f64());
+    eprintln!("report: {}", root.join("report/report.md").display());
+    Ok(())
+}
+
+fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
+    LabelArgs {
+        dataset: ds.to_path_buf(),
+        preset: preset.into(),
+        value_column: "value".into(),
+        column: column.into(),
+        delta: None,
+        top: None,
+        c_fail: 2500.0,
+        t_max: Some(t_max),
+        json: true,
+    }
+}
+
+/// Strict-label counts per operator profile of an annotated dataset.
+fn label_histogram(
+    task: &str,
+    h: &str,
+    ds: &Path,
+) -> Result<Vec<(String, String, String, [usize; 3])>> {
+    let d = valuerl_data::Dataset::open(ds)?;
+    let mut by: std::collections::BTreeMap<String, [usize; 3]> = Default::default();
+    for m in &d.episodes {
+        let q = d.frame_column_f64(m.episode_index, "quality")?;
+        let e = by
+            .entry(m.operator.clone().unwrap_or_else(|| "unknown".into()))
+            .or_default();
+        for v in q {
+            if (0.0..=2.0).contains(&v) {
+                e[v as usize] += 1;
+            }
+        }
+    }
+    Ok(by
+        .into_iter()
+        .map(|(p, c)| (task.to_string(), h.to_string(), p, c))
+        .collect())
+}

@@ -1,0 +1,254 @@
+//! The study report (`report/report.md`, `report/report.json`, PNG plots) from a run's
+//! results: the paper's Table 1 / Figure 5 / Table 2 analogues with 95% Wilson intervals, a
+//! verdict per finding computed from the intervals (never tuned), and the time per stage.
+
+use crate::pipeline::StudyResults;
+use anyhow::{Context, Result};
+use std::fmt::Write as _;
+use std::path::Path;
+use valuerl_policy::EvalReport;
+
+fn pct(r: &EvalReport) -> String {
+    format!(
+        "{:.0}% [{:.0}, {:.0}] ({}/{})",
+        100.0 * r.success_rate,
+        100.0 * r.success_ci95.0,
+        100.0 * r.success_ci95.1,
+        r.successes,
+        r.episodes
+    )
+}
+
+fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
+    v.map(|x| format!("{:.*}", digits, x * scale))
+        .unwrap_or_else(|| "-".into())
+}
+
+/// `a` beats `b` when `a`'s interval lies above `b`'s; the reverse is "does not hold"; an
+/// overlap is "inconclusive".
+fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
+    if a.success_ci95.0 > b.success_ci95.1 {
+        "holds"
+    } else if b.success_ci95.0 > a.success_ci95.1 {
+        "does not hold (reversed)"
+    } else {
+        "inconclusive (intervals overlap)"
+    }
+}
+
+/// Write the report files under `root/report`.
+pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
+    let dir = root.join("report");
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+    let cfg = &res.config;
+    let mut md = String::new();
+    let _ = writeln!(md, "# valuerl study report\n");
+    let _ = writeln!(
+        md,
+        "Seed {} (every stage derives its draws from it); tasks {:?}; dataset sizes {:?} episodes \
+         (mix {}); value preset `{}` ({} steps, T_max {} frames, C_fail {}); policy preset `{}` \
+         ({} steps); {} evaluation episodes per policy, on the same layouts for every subject. \
+         Intervals are 95% Wilson intervals over evaluation episodes; reliability metrics are \
+         point estimates over the largest dataset's episodes (no interval).\n",
+        cfg.seed,
+        cfg.tasks,
+        cfg.episodes,
+        cfg.mix,
+        cfg.value_preset,
+        cfg.value_steps,
+        cfg.t_max,
+        cfg.c_fail,
+        cfg.policy_preset,
+        cfg.policy_steps,
+        cfg.eval_episodes
+    );
+    let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
+    let find = |task: &str, n: usize, v: &str| {
+        res.evals
+            .iter()
+            .find(|(t, k, s, _)| t == task && *k == n && s == v)
+            .map(|x| &x.3)
+    };
+    let mut findings = Vec::new();
+    for task in &cfg.tasks {
+        let _ = writeln!(md, "## {task}\n");
+        // Table 1.
+        let _ = writeln!(
+            md,
+            "### Table 1 analogue: value reliability and downstream success\n"
+        );
+        let _ = writeln!(
+            md,
+            "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+        );
+        let mut voc: Vec<(String, f64)> = Vec::new();
+        for (t, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+            let _ = t;
+            let (pol, rep) = match h.as_str() {
+                "short" => ("VG-Strict", find(task, largest, "vg-strict")),
+                "none" => ("VG-NH", find(task, largest, "vg-nh")),
+                _ => ("-", None),
+            };
+            let _ = writeln!(
+                md,
+                "| {h} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
+                opt(m.mor, 100.0, 1),
+                opt(m.bump_ratio, 1.0, 3),
+                opt(m.bump_magnitude_frames, 1.0, 2),
+                opt(m.error_sensitivity_frames, 1.0, 1),
+                opt(m.error_slope_frames, 1.0, 2),
+                opt(m.voc_spearman, 1.0, 3),
+                rep.map(pct).unwrap_or_else(|| "not trained".into())
+            );
+            if let Some(v) = m.voc_spearman {
+                voc.push((h.clone(), v));
+            }
+        }
+        let _ = writeln!(
+            md,
+            "\nPaper (real robots): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
+        );
+        let best = voc
+            .iter()
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|x| x.0.clone());
+        findings.push(format!(
+            "{task}: short history gives the most reliable values: {} (highest VOC: {}; point estimates, no interval)",
+            if best.as_deref() == Some("short") { "holds" } else { "does not hold" },
+            best.unwrap_or_else(|| "-".into())
+        ));
+        let _ = writeln!(
+            md,
+            "Rank correlation between reliability metrics and downstream success: not computed: it needs at \
+             least 3 history variants with a downstream policy, this run has {} (short -> VG-Strict, none -> VG-NH).\n",
+            res.metrics.iter().filter(|x| &x.0 == task && (x.1 == "short" || x.1 == "none")).count()
+        );
+        // Figure 5.
+        let _ = writeln!(
+            md,
+            "### Figure 5 analogue: offline success against data size\n"
+        );
+        let mut head = "| variant |".to_string();
+        let mut sep = "| --- |".to_string();
+        for n in &cfg.episodes {
+            let _ = write!(head, " {n} episodes |");
+            sep.push_str(" --- |");
+        }
+        let _ = writeln!(md, "{head}\n{sep}");
+        let mut chart = valuerl_plot::LineChart::new(
+            format!("{task}: success against data size"),
+            "demonstration episodes",
+            "success rate",
+        );
+        chart.y_range = Some((0.0, 1.0));
+        for v in &cfg.variants {
+            let mut row = format!("| {v} |");
+            let mut pts = Vec::new();
+            for &n in &cfg.episodes {
+                match find(task, n, v) {
+                    Some(r) => {
+                        let _ = write!(row, " {} |", pct(r));
+                        pts.push((n as f64, r.success_rate));
+                    }
+                    None => row.push_str(" - |"),
+                }
+            }
+            let _ = writeln!(md, "{row}");
+            chart
+                .series
+                .push(valuerl_plot::Series::line(v.clone(), pts));
+        }
+        for name in ["random", "scripted-expert"] {
+            if let Some(r) = find(task, 0, name) {
+                let _ = writeln!(md, "| {name} (reference) | {} |", pct(r));
+            }
+        }
+        let png = dir.join(format!("{task}_offline_success.png"));
+        valuerl_plot::line_chart_png(&png, &chart)?;
+        let _ = writeln!(md, "\n![offline success]({task}_offline_success.png)\n");
+        let _ = writeln!(md, "Paper, chip, 10/50/120 h: BC 4/22/20, VG-Soft 10/26/28, VG-NH 6/26/30, VG-Strict 10/36/46.\n");
+        if let (Some(vg), Some(bc)) = (find(task, largest, "vg-strict"), find(task, largest, "bc"))
+        {
+            findings.push(format!(
+                "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {})",
+                verdict(vg, bc),
+                pct(vg),
+                pct(bc)
+            ));
+        }
+        let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
+        if let (Some(a0), Some(b0), Some(a1), Some(b1)) = (
+            find(task, smallest, "vg-strict"),
+            find(task, smallest, "bc"),
+            find(task, largest, "vg-strict"),
+            find(task, largest, "bc"),
+        ) {
+            let g0 = a0.success_rate - b0.success_rate;
+            let g1 = a1.success_rate - b1.success_rate;
+            findings.push(format!(
+                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; no interval on the gap)",
+                if largest > smallest && g1 > g0 { "holds" } else { "does not hold" },
+                100.0 * g0,
+                100.0 * g1
+            ));
+        }
+        // Failure breakdown.
+        let _ = writeln!(md, "### Failure breakdown by stage (n = {largest})\n");
+        let _ = writeln!(
+            md,
+            "| subject | failures by group | by final stage |\n| --- | --- | --- |"
+        );
+        for (t, n, v, r) in &res.evals {
+            if t == task && (*n == largest || *n == 0) {
+                let _ = writeln!(
+                    md,
+                    "| {v} | {:?} | {:?} |",
+                    r.failure_groups, r.failures_by_stage
+                );
+            }
+        }
+        // Labels.
+        let _ = writeln!(
+            md,
+            "\n### Strict label histograms (largest dataset), Low / Medium / High frames\n"
+        );
+        let _ = writeln!(
+            md,
+            "| history | operator | Low | Medium | High |\n| --- | --- | --- | --- | --- |"
+        );
+        for (t, h, p, c) in &res.labels {
+            if t == task {
+                let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
+            }
+        }
+        let _ = writeln!(md, "\nValue curves of a successful episode per history variant: `metrics/{task}/<history>/value_curve.png`.\n");
+        // Online.
+        let _ = writeln!(
+            md,
+            "### Figure 6 / Table 2 analogue: online improvement\n\nNot run: stage 4 (online rounds, residual adapter, DAgger) is not built yet (issue 6).\nPaper, one round (chip/block): DAgger 20/66, Soft 32/84, Strict 56/70, NH 40/70.\n"
+        );
+        findings.push(format!(
+            "{task}: online value-guided improvement beats DAgger: not tested (stage 4 not built)"
+        ));
+    }
+    let _ = writeln!(md, "## Findings\n");
+    for f in &findings {
+        let _ = writeln!(md, "- {f}");
+    }
+    let _ = writeln!(
+        md,
+        "\n## Time per stage\n\n| stage | seconds |\n| --- | --- |"
+    );
+    for (s, t) in &res.timings {
+        let _ = writeln!(md, "| {s} | {t:.1} |");
+    }
+    let tmp = dir.join("report.md.tmp");
+    std::fs::write(&tmp, md)?;
+    std::fs::rename(&tmp, dir.join("report.md"))?;
+    let mut json = serde_json::to_value(&*res)?;
+    json["findings"] = serde_json::json!(findings);
+    let tmp = dir.join("report.json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&json)?)?;
+    std::fs::rename(&tmp, dir.join("report.json"))?;
+    Ok(())
+}
