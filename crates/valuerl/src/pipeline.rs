@@ -85,7 +85,7 @@ impl Default for StudyConfig {
             c_fail: 500.0,
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
-            policy_steps: 1500,
+            policy_steps: 1000,
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh"]
                 .map(String::from)
                 .to_vec(),
@@ -188,7 +188,9 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 /// Read a study config (TOML); `None` gives the default.
 pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
     let Some(p) = path else {
-        return Ok(StudyConfig::default());
+        // The built-in default is configs/quick.toml, compiled in.
+        return toml::from_str(include_str!("../../../configs/quick.toml"))
+            .context("built-in configs/quick.toml");
     };
     let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
     let cfg: StudyConfig = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;

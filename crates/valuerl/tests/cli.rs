@@ -785,3 +785,74 @@ fn policy_train_and_eval_from_the_cli() {
     ]);
     assert!(e.contains("ddim:0"), "{e}");
 }
+
+/// `valuerl run --config configs/smoke.toml` end to end: every stage, the report with every
+/// table, a rerun that skips finished stages, `--from`, and `valuerl report`.
+#[test]
+fn smoke_study_runs_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/smoke.toml");
+    ok(&["run", "--config", s(&config), "--out", s(&run)]);
+    let md = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    for needle in [
+        "Table 1 analogue",
+        "Figure 5 analogue",
+        "Failure breakdown",
+        "label histograms",
+        "Figure 6 / Table 2 analogue",
+        "Rank correlation",
+        "## Findings",
+        "Time per stage",
+        "Paper",
+    ] {
+        assert!(md.contains(needle), "report lacks {needle:?}");
+    }
+    let json: Value =
+        serde_json::from_slice(&std::fs::read(run.join("report/report.json")).unwrap()).unwrap();
+    assert_eq!(json["metrics"].as_array().unwrap().len(), 3);
+    // 2 sizes x 4 variants + random + scripted expert.
+    assert_eq!(json["evals"].as_array().unwrap().len(), 10);
+    assert!(run
+        .join("report/chip-insertion_offline_success.png")
+        .exists());
+    // A rerun skips every finished unit (their done.json are untouched).
+    let done = run.join("policy/chip-insertion/n6-bc/done.json");
+    let before = std::fs::read(&done).unwrap();
+    let out = valuerl(&["run", "--config", s(&config), "--out", s(&run)]);
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("[policy]") && !stderr.contains("[value]"),
+        "{stderr}"
+    );
+    assert_eq!(std::fs::read(&done).unwrap(), before);
+    // --from eval redoes only the evaluations and the report.
+    let out = valuerl(&[
+        "run",
+        "--config",
+        s(&config),
+        "--out",
+        s(&run),
+        "--from",
+        "eval",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stderr.contains("[eval]") && !stderr.contains("[policy]"),
+        "{stderr}"
+    );
+    std::fs::remove_file(run.join("report/report.md")).unwrap();
+    ok(&["report", s(&run)]);
+    assert!(run.join("report/report.md").exists());
+    let e = fails(&[
+        "run",
+        "--config",
+        s(&config),
+        "--out",
+        s(&run),
+        "--from",
+        "nope",
+    ]);
+    assert!(e.contains("nope"), "{e}");
+}
