@@ -303,6 +303,7 @@ impl ChipWorld {
             self.slot()[0] - self.ee[0],
             self.slot()[1] - self.ee[1],
             self.slot()[2] - self.ee[2],
+            wrap_deg(self.pcb_yaw - self.yaw),
         ]
     }
 }
@@ -310,7 +311,7 @@ impl ChipWorld {
 /// Layout of chip-insertion's `observation.environment_state`: object poses and contact flags,
 /// then the PCB, chip and slot positions relative to the end effector (as robomimic's
 /// `object` observations carry relative poses).
-pub const ENV_STATE_NAMES: [&str; 21] = [
+pub const ENV_STATE_NAMES: [&str; 22] = [
     "pcb_x_mm",
     "pcb_y_mm",
     "pcb_z_mm",
@@ -332,6 +333,7 @@ pub const ENV_STATE_NAMES: [&str; 21] = [
     "slot_rel_x_mm",
     "slot_rel_y_mm",
     "slot_rel_z_mm",
+    "pcb_rel_yaw_deg",
 ];
 
 /// The chip-insertion environment.

@@ -60,7 +60,9 @@ pub struct StudyConfig {
     pub t_max: f64,
     /// C_fail (frames).
     pub c_fail: f64,
-    /// History variants of the ablation: `none`, `short` (5 frames back), `long` (30).
+    /// History variants of the ablation: `none`, `short` (one frame 5 back) and `long` (one
+    /// frame 30 back), as the released code implements them (`offset:k`; `stack:k` would
+    /// encode k frames per sample).
     pub histories: Vec<String>,
     /// Policy preset (`tiny`, `low-dim`, `paper`).
     pub policy_preset: String,
