@@ -205,6 +205,9 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
     Ok(cfg)
 }
 
+/// `(task, history, operator profile, [Low, Medium, High] frame counts)`.
+pub type LabelRow = (String, String, String, [usize; 3]);
+
 /// Everything the report needs, written as `report/report.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StudyResults {
@@ -215,7 +218,7 @@ pub struct StudyResults {
     /// Per task, data size and subject: the evaluation.
     pub evals: Vec<(String, usize, String, EvalReport)>,
     /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
-    pub labels: Vec<(String, String, String, [usize; 3])>,
+    pub labels: Vec<LabelRow>,
     /// Seconds per stage.
     pub timings: std::collections::BTreeMap<String, f64>,
 }
@@ -467,11 +470,7 @@ fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
 }
 
 /// Strict-label counts per operator profile of an annotated dataset.
-fn label_histogram(
-    task: &str,
-    h: &str,
-    ds: &Path,
-) -> Result<Vec<(String, String, String, [usize; 3])>> {
+fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<Vec<LabelRow>> {
     let d = valuerl_data::Dataset::open(ds)?;
     let mut by: std::collections::BTreeMap<String, [usize; 3]> = Default::default();
     for m in &d.episodes {
