@@ -13,7 +13,7 @@
 use crate::config::PolicyConfig;
 use crate::error::PolicyError;
 use crate::model::ContextInputs;
-use crate::policy::{prompt, Quality};
+use crate::policy::{prompt, quality_of_label, Quality};
 use rand::Rng;
 use std::path::{Path, PathBuf};
 use valuerl_core::EpisodeMeta;
@@ -174,7 +174,7 @@ pub fn load(roots: &[PathBuf], cfg: &mut PolicyConfig) -> Result<PolicyData, Pol
                     })?;
                 let mut q = Vec::with_capacity(col.len());
                 for (t, v) in col.iter().enumerate() {
-                    q.push(Quality::from_label(*v).ok_or_else(|| {
+                    q.push(quality_of_label(*v).ok_or_else(|| {
                         PolicyError::data(
                             root,
                             format!(

@@ -14,61 +14,33 @@ use std::path::{Path, PathBuf};
 use valuerl_core::{ActionChunk, Agent, Env, Observation, StepInfo};
 use valuerl_nn::{normal_tensor, ChaCha8Rng, DType, Device, Init, ParamStore, Tensor};
 
-/// The action-quality indicator `q^act_t` (§3.1) and its prompt (appendix B).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Quality {
-    /// 0: the action lowered the estimated progress.
-    Low,
-    /// 1: neutral.
-    Medium,
-    /// 2: the action raised the estimated progress.
-    High,
-}
+/// The action-quality indicator `q^act_t` (§3.1), shared with the labelling crate.
+pub use valuerl_quality::Quality;
 
-impl Quality {
-    /// From a stored label (0, 1 or 2).
-    pub fn from_label(v: f64) -> Option<Quality> {
-        if v == 0.0 {
-            Some(Quality::Low)
-        } else if v == 1.0 {
-            Some(Quality::Medium)
-        } else if v == 2.0 {
-            Some(Quality::High)
-        } else {
-            None
-        }
-    }
-    /// The prompt word.
-    pub fn word(self) -> &'static str {
-        match self {
-            Quality::Low => "Low",
-            Quality::Medium => "Medium",
-            Quality::High => "High",
-        }
+/// The label stored in a dataset column (0, 1 or 2, as a float), if it is one.
+pub fn quality_of_label(v: f64) -> Option<Quality> {
+    if v.fract() == 0.0 && (0.0..=2.0).contains(&v) {
+        Quality::from_index(v as i64)
+    } else {
+        None
     }
 }
 
-impl std::str::FromStr for Quality {
-    type Err = PolicyError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.to_ascii_lowercase().as_str() {
-            "low" => Ok(Quality::Low),
-            "medium" => Ok(Quality::Medium),
-            "high" => Ok(Quality::High),
-            _ => Err(PolicyError::config(
-                "quality",
-                format!("{s:?} (expected low, medium or high)"),
-            )),
-        }
-    }
+/// Parse `low`, `medium` or `high` (any case).
+pub fn parse_quality(s: &str) -> Result<Quality, PolicyError> {
+    Quality::ALL
+        .into_iter()
+        .find(|q| q.name().eq_ignore_ascii_case(s))
+        .ok_or_else(|| {
+            PolicyError::config("quality", format!("{s:?} (expected low, medium or high)"))
+        })
 }
 
 /// `l^qc_t = [l; l^act_t]`: the instruction with "Quality: Low|Medium|High" appended
 /// (appendix B); `None` leaves the instruction alone (BC).
 pub fn prompt(instruction: &str, quality: Option<Quality>) -> String {
     match quality {
-        Some(q) => format!("{instruction} Quality: {}", q.word()),
+        Some(q) => format!("{instruction} Quality: {}", q.name()),
         None => instruction.to_string(),
     }
 }

@@ -9,8 +9,7 @@ use std::str::FromStr;
 use valuerl_core::OperatorProfile;
 use valuerl_policy::eval::format_table;
 use valuerl_policy::{
-    evaluate, Control, EvalConfig, EvalReport, EvalSubject, Event, PolicyConfig, Quality, Sampler,
-    Variant,
+    evaluate, Control, EvalConfig, EvalReport, EvalSubject, Event, PolicyConfig, Sampler, Variant,
 };
 use valuerl_sim::Task;
 
@@ -233,7 +232,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         seed: a.seed,
         threads: a.threads,
         sampler: Sampler::from_str(&a.sampler)?,
-        quality: Quality::from_str(&a.quality)?,
+        quality: valuerl_policy::policy::parse_quality(&a.quality)?,
         record: a.record,
         image_size: 64,
     };
