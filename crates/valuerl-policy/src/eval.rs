@@ -84,7 +84,7 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Steps.
     pub length: usize,
-    /// Stage being worked on at the end.
+    /// Furthest stage reached (the one not completed, for a failure).
     pub final_stage: usize,
     /// Its name.
     pub final_stage_name: String,
@@ -113,7 +113,7 @@ pub struct EvalReport {
     pub mean_length: f64,
     /// Mean length of successful episodes.
     pub mean_success_length: Option<f64>,
-    /// Failed episodes by the stage they ended in.
+    /// Failed episodes by the furthest stage they reached.
     pub failures_by_stage: BTreeMap<String, usize>,
     /// Failed episodes by error group (chip insertion: grasp / adjust / insert error, as the
     /// paper's Figure 5b; block disassembly: the kind of subgoal: grasp / pull / place).
@@ -246,7 +246,9 @@ pub fn evaluate(
     let mut failure_groups = BTreeMap::new();
     let mut recorded = Vec::new();
     for (i, (ep, error)) in results.into_iter().enumerate() {
-        let stage = ep.frames.last().map(|f| f.stage).unwrap_or(0);
+        // The furthest subgoal reached is the one the episode failed to complete (a drop can
+        // send the world back to an earlier stage; that is not where progress stopped).
+        let stage = ep.frames.iter().map(|f| f.stage).max().unwrap_or(0);
         let name = ep
             .meta
             .stage_names
