@@ -215,6 +215,8 @@ pub struct StudyResults {
     pub config: StudyConfig,
     /// Per task: history variant -> reliability metrics.
     pub metrics: Vec<(String, String, valuerl_metrics::MetricsReport)>,
+    /// Per task: history variant -> 95% bootstrap intervals of the headline metrics.
+    pub metric_ci: Vec<(String, String, MetricCi)>,
     /// Per task, data size and subject: the evaluation.
     pub evals: Vec<(String, usize, String, EvalReport)>,
     /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
@@ -245,6 +247,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     let mut results = StudyResults {
         config: cfg.clone(),
         metrics: Vec::new(),
+        metric_ci: Vec::new(),
         evals: Vec::new(),
         labels: Vec::new(),
         timings: Default::default(),
@@ -346,10 +349,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         for h in &cfg.histories {
             let dir = root.join(format!("metrics/{task}/{h}"));
             let ds = root.join(format!("annotated/{task}/n{largest}-{h}/dataset"));
-            let inputs = &ann_fp[&(h.clone(), largest)];
+            let inputs = (&ann_fp[&(h.clone(), largest)], "bootstrap-200");
             let t_max = cfg.t_max;
             let c_fail = cfg.c_fail;
-            r.unit("metrics", &dir, inputs, || {
+            r.unit("metrics", &dir, &inputs, || {
                 let source = crate::metrics::Source {
                     input: None,
                     dataset: Some(ds.clone()),
@@ -366,12 +369,19 @@ pub fn run(a: RunArgs) -> Result<()> {
                     dir.join("metrics.json"),
                     serde_json::to_vec_pretty(&report)?,
                 )?;
+                let seed = seed_for(cfg.seed, &format!("{task}/{h}"));
+                let ci = bootstrap_ci(&input, &params, seed, 200);
+                std::fs::write(dir.join("metrics_ci.json"), serde_json::to_vec_pretty(&ci)?)?;
                 let ep = input.episodes.iter().position(|e| e.success).unwrap_or(0);
                 crate::metrics::plot_episode(&source, &params, ep, &dir.join("value_curve.png"))
             })?;
             let text = std::fs::read_to_string(dir.join("metrics.json"))?;
             results
                 .metrics
+                .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
+            let text = std::fs::read_to_string(dir.join("metrics_ci.json"))?;
+            results
+                .metric_ci
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
             results.labels.extend(label_histogram(
                 task,
@@ -453,6 +463,83 @@ pub fn run(a: RunArgs) -> Result<()> {
         .insert("report".into(), t0.elapsed().as_secs_f64());
     eprintln!("report: {}", root.join("report/report.md").display());
     Ok(())
+}
+
+/// 95% percentile-bootstrap intervals (episodes resampled with replacement) of the headline
+/// reliability metrics; a metric undefined in a resample is left out of that resample.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MetricCi {
+    /// Resamples drawn.
+    pub resamples: usize,
+    /// MOR (fraction).
+    pub mor: Option<(f64, f64)>,
+    /// Bump Ratio.
+    pub bump_ratio: Option<(f64, f64)>,
+    /// Bump Magnitude (frames).
+    pub bump_magnitude_frames: Option<(f64, f64)>,
+    /// Error Sensitivity (frames).
+    pub error_sensitivity_frames: Option<(f64, f64)>,
+    /// Error Slope (frames per frame).
+    pub error_slope_frames: Option<(f64, f64)>,
+    /// Spearman VOC.
+    pub voc_spearman: Option<(f64, f64)>,
+}
+
+fn seed_for(seed: u64, what: &str) -> u64 {
+    valuerl_core::rng::mix64(seed ^ valuerl_core::rng::fnv1a(what))
+}
+
+/// See [`MetricCi`].
+pub fn bootstrap_ci(
+    input: &valuerl_metrics::MetricsInput,
+    params: &valuerl_metrics::MetricParams,
+    seed: u64,
+    resamples: usize,
+) -> MetricCi {
+    use rand::Rng;
+    let n = input.episodes.len();
+    let mut rng = valuerl_core::rng::stream_rng(seed);
+    let mut cols: [Vec<f64>; 6] = Default::default();
+    for _ in 0..resamples {
+        let eps = (0..n)
+            .map(|_| input.episodes[rng.gen_range(0..n.max(1))].clone())
+            .collect();
+        let Ok(r) =
+            valuerl_metrics::compute(&valuerl_metrics::MetricsInput { episodes: eps }, params)
+        else {
+            continue;
+        };
+        for (c, v) in cols.iter_mut().zip([
+            r.mor,
+            r.bump_ratio,
+            r.bump_magnitude_frames,
+            r.error_sensitivity_frames,
+            r.error_slope_frames,
+            r.voc_spearman,
+        ]) {
+            if let Some(v) = v.filter(|v| v.is_finite()) {
+                c.push(v);
+            }
+        }
+    }
+    let ci = |mut v: Vec<f64>| -> Option<(f64, f64)> {
+        if v.len() < 20 {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        Some((at(0.025), at(0.975)))
+    };
+    let [a, b, c, d, e, f] = cols;
+    MetricCi {
+        resamples,
+        mor: ci(a),
+        bump_ratio: ci(b),
+        bump_magnitude_frames: ci(c),
+        error_sensitivity_frames: ci(d),
+        error_slope_frames: ci(e),
+        voc_spearman: ci(f),
+    }
 }
 
 fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {

@@ -24,6 +24,21 @@ fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
         .unwrap_or_else(|| "-".into())
 }
 
+/// A metric with its bootstrap interval.
+fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) -> String {
+    match ci {
+        Some((lo, hi)) => format!(
+            "{} [{:.*}, {:.*}]",
+            opt(v, scale, digits),
+            digits,
+            lo * scale,
+            digits,
+            hi * scale
+        ),
+        None => opt(v, scale, digits),
+    }
+}
+
 /// `a` beats `b` when `a`'s interval lies above `b`'s; the reverse is "does not hold"; an
 /// overlap is "inconclusive".
 fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
@@ -48,8 +63,9 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         "Seed {} (every stage derives its draws from it); tasks {:?}; dataset sizes {:?} episodes \
          (mix {}); value preset `{}` ({} steps, T_max {} frames, C_fail {}); policy preset `{}` \
          ({} steps); {} evaluation episodes per policy, on the same layouts for every subject. \
-         Intervals are 95% Wilson intervals over evaluation episodes; reliability metrics are \
-         point estimates over the largest dataset's episodes (no interval).\n",
+         Success intervals are 95% Wilson intervals over evaluation episodes; reliability metrics \
+         come with 95% percentile-bootstrap intervals over the largest dataset's episodes (200 \
+         resamples, seeded).\n",
         cfg.seed,
         cfg.tasks,
         cfg.episodes,
@@ -82,8 +98,13 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
         );
         let mut voc: Vec<(String, f64)> = Vec::new();
-        for (t, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
-            let _ = t;
+        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+            let ci = res
+                .metric_ci
+                .iter()
+                .find(|x| &x.0 == task && &x.1 == h)
+                .map(|x| x.2.clone())
+                .unwrap_or_default();
             let (pol, rep) = match h.as_str() {
                 "short" => ("VG-Strict", find(task, largest, "vg-strict")),
                 "none" => ("VG-NH", find(task, largest, "vg-nh")),
@@ -92,12 +113,17 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             let _ = writeln!(
                 md,
                 "| {h} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
-                opt(m.mor, 100.0, 1),
-                opt(m.bump_ratio, 1.0, 3),
-                opt(m.bump_magnitude_frames, 1.0, 2),
-                opt(m.error_sensitivity_frames, 1.0, 1),
-                opt(m.error_slope_frames, 1.0, 2),
-                opt(m.voc_spearman, 1.0, 3),
+                with_ci(m.mor, ci.mor, 100.0, 1),
+                with_ci(m.bump_ratio, ci.bump_ratio, 1.0, 3),
+                with_ci(m.bump_magnitude_frames, ci.bump_magnitude_frames, 1.0, 2),
+                with_ci(
+                    m.error_sensitivity_frames,
+                    ci.error_sensitivity_frames,
+                    1.0,
+                    1
+                ),
+                with_ci(m.error_slope_frames, ci.error_slope_frames, 1.0, 2),
+                with_ci(m.voc_spearman, ci.voc_spearman, 1.0, 3),
                 rep.map(pct).unwrap_or_else(|| "not trained".into())
             );
             if let Some(v) = m.voc_spearman {
@@ -112,9 +138,36 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             .iter()
             .max_by(|a, b| a.1.total_cmp(&b.1))
             .map(|x| x.0.clone());
+        let ci_of = |h: &str| {
+            res.metric_ci
+                .iter()
+                .find(|x| &x.0 == task && x.1 == h)
+                .and_then(|x| x.2.voc_spearman)
+        };
+        // Holds when short's VOC interval lies above every other variant's.
+        let short = ci_of("short");
+        let others: Vec<Option<(f64, f64)>> = voc
+            .iter()
+            .filter(|x| x.0 != "short")
+            .map(|x| ci_of(&x.0))
+            .collect();
+        let verdict_voc = match short {
+            Some((lo, _))
+                if !others.is_empty()
+                    && others.iter().all(|o| o.is_some_and(|(_, hi)| lo > hi)) =>
+            {
+                "holds"
+            }
+            Some((_, hi))
+                if !others.is_empty()
+                    && others.iter().any(|o| o.is_some_and(|(lo, _)| lo > hi)) =>
+            {
+                "does not hold (another variant is better)"
+            }
+            _ => "inconclusive (intervals overlap or are missing)",
+        };
         findings.push(format!(
-            "{task}: short history gives the most reliable values: {} (highest VOC: {}; point estimates, no interval)",
-            if best.as_deref() == Some("short") { "holds" } else { "does not hold" },
+            "{task}: short history gives the most reliable values (VOC): {verdict_voc}; highest point estimate: {}",
             best.unwrap_or_else(|| "-".into())
         ));
         let _ = writeln!(
