@@ -17,15 +17,19 @@ pub enum Variant {
     VgStrict,
     /// Value-guided, strict labels from the no-history value estimator.
     VgNh,
+    /// Value-guided, strict labels from the long-history value estimator (not in the paper's
+    /// offline table; it completes Table 1's downstream column for the long-history row).
+    VgLh,
 }
 
 impl Variant {
     /// Every variant, in the paper's table order.
-    pub const ALL: [Variant; 4] = [
+    pub const ALL: [Variant; 5] = [
         Variant::Bc,
         Variant::VgSoft,
         Variant::VgStrict,
         Variant::VgNh,
+        Variant::VgLh,
     ];
     /// The command-line name.
     pub fn name(self) -> &'static str {
@@ -34,6 +38,7 @@ impl Variant {
             Variant::VgSoft => "vg-soft",
             Variant::VgStrict => "vg-strict",
             Variant::VgNh => "vg-nh",
+            Variant::VgLh => "vg-lh",
         }
     }
     /// Whether the variant conditions on the quality prompt.
@@ -57,7 +62,9 @@ impl std::str::FromStr for Variant {
             .ok_or_else(|| {
                 PolicyError::config(
                     "variant",
-                    format!("unknown variant {s:?} (expected bc, vg-soft, vg-strict or vg-nh)"),
+                    format!(
+                        "unknown variant {s:?} (expected bc, vg-soft, vg-strict, vg-nh or vg-lh)"
+                    ),
                 )
             })
     }

@@ -68,7 +68,7 @@ pub struct StudyConfig {
     pub policy_preset: String,
     /// Policy training steps.
     pub policy_steps: u64,
-    /// Policy variants (bc, vg-soft, vg-strict, vg-nh).
+    /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh).
     pub variants: Vec<String>,
     /// Evaluation episodes per policy.
     pub eval_episodes: usize,
@@ -88,7 +88,7 @@ impl Default for StudyConfig {
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
             policy_steps: 1000,
-            variants: ["bc", "vg-soft", "vg-strict", "vg-nh"]
+            variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
             eval_episodes: 30,
@@ -147,7 +147,14 @@ impl Runner {
             }
         }
         let _ = std::fs::remove_file(&done_path);
+        // An interrupted unit with the same inputs resumes from what it left (training
+        // checkpoints); one whose inputs changed starts from an empty directory.
+        let started = dir.join("started.json");
+        if std::fs::read_to_string(&started).ok().as_deref() != Some(fp.as_str()) && dir.exists() {
+            std::fs::remove_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+        }
         std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+        std::fs::write(&started, &fp).with_context(|| format!("{}", started.display()))?;
         eprintln!(
             "[{stage}] {}",
             dir.strip_prefix(&self.root).unwrap_or(dir).display()
@@ -257,7 +264,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         let mut data_fp = std::collections::BTreeMap::new();
         for &n in &cfg.episodes {
             let dir = root.join(format!("data/{task}-{n}"));
-            let inputs = (task, n, &cfg.mix, cfg.seed);
+            // The env spec is part of the inputs: a change of the task's observation layout
+            // (e.g. new object-state fields) invalidates the data and everything downstream.
+            let spec = valuerl_sim::task::spec(task.parse()?, &valuerl_sim::SimOptions::default());
+            let inputs = (task, n, &cfg.mix, cfg.seed, &spec);
             let ds = dir.join("dataset");
             let fp = r.unit("generate", &dir, &inputs, || {
                 let g = crate::dataset::GenerateArgs {
@@ -317,7 +327,11 @@ pub fn run(a: RunArgs) -> Result<()> {
         let mut ann_fp = std::collections::BTreeMap::new();
         for h in &cfg.histories {
             for &n in &cfg.episodes {
-                let needed = n == largest || h == "short" || h == "none";
+                let used = |v: &str| cfg.variants.iter().any(|x| x == v);
+                let needed = n == largest
+                    || h == "short"
+                    || (h == "none" && used("vg-nh"))
+                    || (h == "long" && used("vg-lh"));
                 if !needed {
                     continue;
                 }
@@ -403,6 +417,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     "bc" | "vg-strict" => ("short", "quality"),
                     "vg-soft" => ("short", "quality_soft"),
                     "vg-nh" => ("none", "quality"),
+                    "vg-lh" => ("long", "quality"),
                     other => bail!("variants: unknown {other:?}"),
                 };
                 let Some(afp) = ann_fp.get(&(h.to_string(), n)) else {

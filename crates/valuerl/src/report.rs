@@ -108,6 +108,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             let (pol, rep) = match h.as_str() {
                 "short" => ("VG-Strict", find(task, largest, "vg-strict")),
                 "none" => ("VG-NH", find(task, largest, "vg-nh")),
+                "long" => ("VG-LH", find(task, largest, "vg-lh")),
                 _ => ("-", None),
             };
             let _ = writeln!(
@@ -170,12 +171,52 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             "{task}: short history gives the most reliable values (VOC): {verdict_voc}; highest point estimate: {}",
             best.unwrap_or_else(|| "-".into())
         ));
+        // Rank correlation of each metric with downstream success across history variants.
+        let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64)> = Vec::new();
+        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+            let v = match h.as_str() {
+                "short" => "vg-strict",
+                "none" => "vg-nh",
+                "long" => "vg-lh",
+                _ => continue,
+            };
+            if let Some(r) = find(task, largest, v) {
+                pairs.push((m, r.success_rate));
+            }
+        }
         let _ = writeln!(
             md,
-            "Rank correlation between reliability metrics and downstream success: not computed: it needs at \
-             least 3 history variants with a downstream policy, this run has {} (short -> VG-Strict, none -> VG-NH).\n",
-            res.metrics.iter().filter(|x| &x.0 == task && (x.1 == "short" || x.1 == "none")).count()
+            "Spearman rank correlation of each reliability metric with downstream success across the {} history \
+             variants with a downstream policy (seed {}; {} evaluation episodes each):\n",
+            pairs.len(),
+            cfg.seed,
+            cfg.eval_episodes
         );
+        let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+        let metric_cols: [(&str, fn(&valuerl_metrics::MetricsReport) -> Option<f64>); 6] = [
+            ("MOR", |m| m.mor),
+            ("Bump Ratio", |m| m.bump_ratio),
+            ("Bump Magnitude", |m| m.bump_magnitude_frames),
+            ("Error Sensitivity", |m| m.error_sensitivity_frames),
+            ("Error Slope", |m| m.error_slope_frames),
+            ("VOC", |m| m.voc_spearman),
+        ];
+        let mut cells = Vec::new();
+        for (name, get) in metric_cols {
+            let xs: Option<Vec<f64>> = pairs.iter().map(|p| get(p.0)).collect();
+            let cell = match xs {
+                _ if pairs.len() < 3 => "needs 3 variants".to_string(),
+                _ if success.windows(2).all(|w| w[0] == w[1]) => {
+                    "undefined (equal success)".to_string()
+                }
+                Some(xs) => valuerl_metrics::spearman(&xs, &success)
+                    .map(|r| format!("{r:+.2}"))
+                    .unwrap_or_else(|| "undefined".into()),
+                None => "metric missing".into(),
+            };
+            cells.push(format!("{name}: {cell}"));
+        }
+        let _ = writeln!(md, "{}\n", cells.join("; "));
         // Figure 5.
         let _ = writeln!(
             md,

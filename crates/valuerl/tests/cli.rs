@@ -801,7 +801,7 @@ fn smoke_study_runs_end_to_end() {
         "Failure breakdown",
         "label histograms",
         "Figure 6 / Table 2 analogue",
-        "Rank correlation",
+        "Spearman rank correlation",
         "## Findings",
         "Time per stage",
         "Paper",
@@ -811,8 +811,8 @@ fn smoke_study_runs_end_to_end() {
     let json: Value =
         serde_json::from_slice(&std::fs::read(run.join("report/report.json")).unwrap()).unwrap();
     assert_eq!(json["metrics"].as_array().unwrap().len(), 3);
-    // 2 sizes x 4 variants + random + scripted expert.
-    assert_eq!(json["evals"].as_array().unwrap().len(), 10);
+    // 2 sizes x 5 variants + random + scripted expert.
+    assert_eq!(json["evals"].as_array().unwrap().len(), 12);
     assert!(run
         .join("report/chip-insertion_offline_success.png")
         .exists());
