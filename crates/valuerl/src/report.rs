@@ -24,6 +24,9 @@ fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
         .unwrap_or_else(|| "-".into())
 }
 
+/// Reads one metric of a report.
+type MetricOf = fn(&valuerl_metrics::MetricsReport) -> Option<f64>;
+
 /// A metric with its bootstrap interval.
 fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) -> String {
     match ci {
@@ -193,7 +196,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             cfg.eval_episodes
         );
         let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
-        let metric_cols: [(&str, fn(&valuerl_metrics::MetricsReport) -> Option<f64>); 6] = [
+        let metric_cols: [(&str, MetricOf); 6] = [
             ("MOR", |m| m.mor),
             ("Bump Ratio", |m| m.bump_ratio),
             ("Bump Magnitude", |m| m.bump_magnitude_frames),
