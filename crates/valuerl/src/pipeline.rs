@@ -470,12 +470,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
     }
     // 7. Report (always rewritten).
-    let t0 = Instant::now();
     results.timings = r.timings.clone();
     crate::report::write(&root, &mut results)?;
-    results
-        .timings
-        .insert("report".into(), t0.elapsed().as_secs_f64());
     eprintln!("report: {}", root.join("report/report.md").display());
     Ok(())
 }
