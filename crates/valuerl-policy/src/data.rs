@@ -340,21 +340,31 @@ pub struct Sample {
     pub t: usize,
 }
 
-/// `n` samples uniform over the frames of `eps`.
+/// `n` samples uniform over the frames of `eps` (none when `eps` holds no frame).
 pub fn draw_samples(rng: &mut impl Rng, data: &PolicyData, eps: &[usize], n: usize) -> Vec<Sample> {
-    let total: usize = eps.iter().map(|&e| data.episodes[e].action.len()).sum();
+    let total: usize = eps
+        .iter()
+        .filter_map(|&e| data.episodes.get(e))
+        .map(|e| e.action.len())
+        .sum();
+    let Some(&first) = eps.first() else {
+        return Vec::new();
+    };
+    if total == 0 {
+        return Vec::new();
+    }
     (0..n)
         .map(|_| {
             let mut k = rng.gen_range(0..total.max(1));
             for &e in eps {
-                let len = data.episodes[e].action.len();
+                let len = data.episodes.get(e).map_or(0, |x| x.action.len());
                 if k < len {
                     return Sample { episode: e, t: k };
                 }
                 k -= len;
             }
             Sample {
-                episode: eps[0],
+                episode: first,
                 t: 0,
             }
         })
