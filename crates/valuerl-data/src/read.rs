@@ -38,6 +38,14 @@ pub struct FrameColumns {
 }
 
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
+    read_parquet_episode(path, None)
+}
+
+/// Read a data file, only the row groups that can hold `episode` when given: row groups whose
+/// `episode_index` statistics exclude it are skipped (valuerl writes one row group per
+/// episode, so reading one episode no longer decodes the whole file; files without statistics
+/// are read whole). Callers still filter rows by `episode_index`.
+fn read_parquet_episode(path: &Path, episode: Option<i64>) -> Result<Vec<RecordBatch>, DataError> {
     let file = File::open(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             DataError::Missing {
@@ -50,10 +58,32 @@ fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
             }
         }
     })?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(DataError::pq(path))?
-        .build()
-        .map_err(DataError::pq(path))?;
+    let mut builder =
+        ParquetRecordBatchReaderBuilder::try_new(file).map_err(DataError::pq(path))?;
+    if let Some(e) = episode {
+        let meta = builder.metadata().clone();
+        let col = meta
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .position(|c| c.path().string() == "episode_index");
+        if let Some(col) = col {
+            let keep: Vec<usize> = (0..meta.num_row_groups())
+                .filter(|&g| match meta.row_group(g).column(col).statistics() {
+                    Some(parquet::file::statistics::Statistics::Int64(st)) => {
+                        match (st.min_opt(), st.max_opt()) {
+                            (Some(lo), Some(hi)) => *lo <= e && e <= *hi,
+                            _ => true,
+                        }
+                    }
+                    _ => true,
+                })
+                .collect();
+            builder = builder.with_row_groups(keep);
+        }
+    }
+    let reader = builder.build().map_err(DataError::pq(path))?;
     reader.map(|b| b.map_err(DataError::arrow(path))).collect()
 }
 
@@ -601,7 +631,7 @@ impl Dataset {
             .unwrap_or(0);
         let image_keys = self.info.image_keys();
         let mut frames = Vec::new();
-        for b in read_parquet(path)? {
+        for b in read_parquet_episode(path, Some(e as i64))? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| ep[r] == e as i64).collect();
             if rows.is_empty() {
@@ -704,7 +734,7 @@ impl Dataset {
         let pos = self.position(e)?;
         let path = &self.files[pos];
         let mut out = Vec::new();
-        for b in read_parquet(path)? {
+        for b in read_parquet_episode(path, Some(e as i64))? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let col = column(&b, path, name)?;
             let vals: Vec<f64> = match col.data_type() {
