@@ -4,7 +4,7 @@
 //! `bench/policy_torch.py` run in the same command on one thread. Weights are the untrained
 //! seeded initialisation (latency does not depend on their values).
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, Result};
 use std::time::Instant;
 use valuerl_core::Observation;
 use valuerl_policy::data::{Normalizer, ZScore};
@@ -96,38 +96,26 @@ pub fn run(
         ),
     ];
     if let Some(py) = python {
-        let script =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/policy_torch.py");
         let m = &cfg.model;
-        let o = std::process::Command::new(py)
-            .arg(&script)
-            .args(["--calls", &calls.to_string()])
-            .args(["--ddim-steps", &ddim_steps.to_string()])
-            .args(["--width", &m.width.to_string()])
-            .args(["--heads", &m.heads.to_string()])
-            .args(["--context-layers", &m.context_layers.to_string()])
-            .args(["--head-layers", &m.head_layers.to_string()])
-            .args(["--text-dim", &m.text.dim.to_string()])
-            .args(["--text-depth", &m.text.depth.to_string()])
-            .args(["--text-heads", &m.text.heads.to_string()])
-            .args(["--text-max-len", &m.text.max_len.to_string()])
-            .args(["--horizon", &m.horizon.to_string()])
-            .args(["--env-dim", &dims.env.to_string()])
-            .args(["--prompt", &format!("{INSTRUCTION} Quality: High")])
-            .env("HF_HUB_OFFLINE", "1")
-            .output()
-            .with_context(|| format!("running {py} {}", script.display()))?;
-        let line = String::from_utf8_lossy(&o.stdout)
-            .lines()
-            .last()
-            .unwrap_or("")
-            .to_string();
-        let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
-            anyhow!(
-                "bench/policy_torch.py printed no result ({e}): {}",
-                String::from_utf8_lossy(&o.stderr)
-            )
-        })?;
+        let v = crate::bench_value::reference_json(
+            py,
+            "policy_torch.py",
+            &[
+                ("--calls", calls.to_string()),
+                ("--ddim-steps", ddim_steps.to_string()),
+                ("--width", m.width.to_string()),
+                ("--heads", m.heads.to_string()),
+                ("--context-layers", m.context_layers.to_string()),
+                ("--head-layers", m.head_layers.to_string()),
+                ("--text-dim", m.text.dim.to_string()),
+                ("--text-depth", m.text.depth.to_string()),
+                ("--text-heads", m.text.heads.to_string()),
+                ("--text-max-len", m.text.max_len.to_string()),
+                ("--horizon", m.horizon.to_string()),
+                ("--env-dim", dims.env.to_string()),
+                ("--prompt", format!("{INSTRUCTION} Quality: High")),
+            ],
+        )?;
         let f = |a: &str, b: &str| v[a][b].as_f64().unwrap_or(f64::NAN);
         let py_params = v["params"].as_f64().unwrap_or(f64::NAN);
         if py_params != params as f64 {

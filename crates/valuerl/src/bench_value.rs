@@ -54,6 +54,37 @@ fn random_inputs(
     })
 }
 
+/// Runs the reference script `bench/<script>` with `py` (offline) and returns the JSON object
+/// it prints as its last stdout line.
+pub fn reference_json(
+    py: &str,
+    script: &str,
+    args: &[(&str, String)],
+) -> Result<serde_json::Value> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../bench")
+        .join(script);
+    let mut cmd = std::process::Command::new(py);
+    cmd.arg(&path).env("HF_HUB_OFFLINE", "1");
+    for (k, v) in args {
+        cmd.args([k, v.as_str()]);
+    }
+    let o = cmd
+        .output()
+        .with_context(|| format!("running {py} {}", path.display()))?;
+    let line = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .last()
+        .unwrap_or("")
+        .to_string();
+    serde_json::from_str(&line).map_err(|e| {
+        anyhow!(
+            "bench/{script} printed no result ({e}): {}",
+            String::from_utf8_lossy(&o.stderr)
+        )
+    })
+}
+
 /// Measures valuerl's value estimator for `preset` (`short-history`, the default model, or
 /// any other preset name) over `steps` timed training steps and annotation passes; with
 /// `python` (an interpreter with torch), also runs `bench/value_torch.py` on the same
@@ -132,36 +163,24 @@ pub fn run(
         ),
     ];
     if let Some(py) = python {
-        let script =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/value_torch.py");
         let model_json = serde_json::to_string(&cfg.model)?;
-        let o = std::process::Command::new(py)
-            .arg(&script)
-            .args(["--preset", preset])
-            .args(["--steps", &steps.to_string()])
-            .args(["--threads", &threads.to_string()])
-            .args(["--batch", &TRAIN_BATCH.to_string()])
-            .args(["--infer-batch", &INFER_BATCH.to_string()])
-            .args(["--lr", &tr.lr.to_string()])
-            .args(["--beta1", &tr.beta1.to_string()])
-            .args(["--beta2", &tr.beta2.to_string()])
-            .args(["--weight-decay", &tr.weight_decay.to_string()])
-            .args(["--grad-clip", &tr.grad_clip.to_string()])
-            .args(["--model-json", &model_json])
-            .env("HF_HUB_OFFLINE", "1")
-            .output()
-            .with_context(|| format!("running {py} {}", script.display()))?;
-        let line = String::from_utf8_lossy(&o.stdout)
-            .lines()
-            .last()
-            .unwrap_or("")
-            .to_string();
-        let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
-            anyhow!(
-                "bench/value_torch.py printed no result ({e}): {}",
-                String::from_utf8_lossy(&o.stderr)
-            )
-        })?;
+        let v = reference_json(
+            py,
+            "value_torch.py",
+            &[
+                ("--preset", preset.to_string()),
+                ("--steps", steps.to_string()),
+                ("--threads", threads.to_string()),
+                ("--batch", TRAIN_BATCH.to_string()),
+                ("--infer-batch", INFER_BATCH.to_string()),
+                ("--lr", tr.lr.to_string()),
+                ("--beta1", tr.beta1.to_string()),
+                ("--beta2", tr.beta2.to_string()),
+                ("--weight-decay", tr.weight_decay.to_string()),
+                ("--grad-clip", tr.grad_clip.to_string()),
+                ("--model-json", model_json),
+            ],
+        )?;
         let field = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
         let (py_train, py_infer, py_params) = (
             field("train_samples_per_s"),

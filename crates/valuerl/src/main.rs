@@ -4,6 +4,7 @@
 mod bench;
 mod bench_policy;
 mod bench_value;
+mod common;
 mod dataset;
 mod metrics;
 mod pipeline;

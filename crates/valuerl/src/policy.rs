@@ -1,9 +1,9 @@
 //! `valuerl policy train` and `valuerl eval`: stage 3, the quality-conditioned consistency
 //! policy and its baselines, and their evaluation in simulation.
 
+use crate::common::{bar, with_json_override};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use valuerl_core::OperatorProfile;
@@ -87,28 +87,6 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
-    match (base, over) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
-            for (k, v) in o {
-                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
-            }
-        }
-        (b, o) => *b = o.clone(),
-    }
-}
-
-fn bar(len: u64, what: &str) -> ProgressBar {
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template(&format!(
-            "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} ({{per_sec}}, ETA {{eta}}) {{msg}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    b
-}
-
 pub fn run(cmd: PolicyCmd) -> Result<()> {
     match cmd {
         PolicyCmd::Train(a) => train(&a).map(|_| ()),
@@ -119,12 +97,7 @@ pub fn run(cmd: PolicyCmd) -> Result<()> {
 pub fn train_config(a: &TrainArgs) -> Result<PolicyConfig> {
     let mut cfg = PolicyConfig::preset(&a.preset)?;
     if let Some(p) = &a.config {
-        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-        let over: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
-        let mut base = serde_json::to_value(&cfg)?;
-        merge(&mut base, &over);
-        cfg = serde_json::from_value(base).with_context(|| format!("{}", p.display()))?;
+        cfg = with_json_override(cfg, p)?;
     }
     cfg.variant = Variant::from_str(&a.variant)?;
     if let Some(c) = &a.quality_column {

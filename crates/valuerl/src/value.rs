@@ -1,8 +1,8 @@
 //! `valuerl value ...`: train the value estimator, annotate datasets, plot value curves.
 
+use crate::common::{bar, with_json_override};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use valuerl_value::config::PRESETS;
 use valuerl_value::train::{Control, Event};
@@ -81,17 +81,6 @@ pub struct PlotArgs {
     pub value_column: String,
 }
 
-fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
-    match (base, over) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
-            for (k, v) in o {
-                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
-            }
-        }
-        (b, o) => *b = o.clone(),
-    }
-}
-
 fn parse_ratio(s: Option<&str>, n: usize) -> Result<Vec<f64>> {
     let Some(s) = s else { return Ok(vec![1.0; n]) };
     let r: Vec<f64> = s
@@ -111,17 +100,6 @@ fn parse_ratio(s: Option<&str>, n: usize) -> Result<Vec<f64>> {
     Ok(r)
 }
 
-fn bar(len: u64, what: &str) -> ProgressBar {
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template(&format!(
-            "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} ({{per_sec}}, ETA {{eta}}) {{msg}}"
-        ))
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    b
-}
-
 pub fn run(cmd: ValueCmd) -> Result<()> {
     match cmd {
         ValueCmd::Train(a) => train(a),
@@ -134,12 +112,7 @@ fn train(a: TrainArgs) -> Result<()> {
     let mut cfg =
         ValueConfig::preset(&a.preset).with_context(|| format!("presets: {PRESETS:?}"))?;
     if let Some(p) = &a.config {
-        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-        let over: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
-        let mut base = serde_json::to_value(&cfg)?;
-        merge(&mut base, &over);
-        cfg = serde_json::from_value(base).with_context(|| format!("{}", p.display()))?;
+        cfg = with_json_override(cfg, p)?;
     }
     if let Some(h) = &a.history {
         cfg.model.history = h.parse::<HistoryMode>().map_err(anyhow::Error::msg)?;
