@@ -11,7 +11,7 @@ use crate::write::write_json;
 use crate::{DataError, Dataset};
 use arrow_array::cast::AsArray;
 use arrow_array::types::Int64Type;
-use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch};
+use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ArrowWriter;
@@ -31,6 +31,14 @@ pub enum ColumnValues {
     F32(BTreeMap<usize, Vec<f32>>),
     /// An `int64` column.
     I64(BTreeMap<usize, Vec<i64>>),
+    /// A `float32` vector column of width `dim` (a FixedSizeList, as `action`), one vector
+    /// per frame.
+    F32Vec {
+        /// Width of every vector.
+        dim: usize,
+        /// Vectors per episode index.
+        values: BTreeMap<usize, Vec<Vec<f32>>>,
+    },
 }
 
 impl ColumnValues {
@@ -38,18 +46,42 @@ impl ColumnValues {
         match self {
             ColumnValues::F32(m) => m.get(&e).map(Vec::len),
             ColumnValues::I64(m) => m.get(&e).map(Vec::len),
+            ColumnValues::F32Vec { values, .. } => values.get(&e).map(Vec::len),
         }
     }
     fn dtype(&self) -> (&'static str, DataType) {
         match self {
             ColumnValues::F32(_) => ("float32", DataType::Float32),
             ColumnValues::I64(_) => ("int64", DataType::Int64),
+            ColumnValues::F32Vec { dim, .. } => (
+                "float32",
+                DataType::FixedSizeList(
+                    Arc::new(Field::new("item", DataType::Float32, true)),
+                    *dim as i32,
+                ),
+            ),
         }
     }
-    fn all_f64(&self) -> Vec<f64> {
+    fn width(&self) -> usize {
         match self {
-            ColumnValues::F32(m) => m.values().flatten().map(|v| f64::from(*v)).collect(),
-            ColumnValues::I64(m) => m.values().flatten().map(|v| *v as f64).collect(),
+            ColumnValues::F32Vec { dim, .. } => *dim,
+            _ => 1,
+        }
+    }
+    /// Every value per vector component (one column for scalar columns).
+    fn components(&self) -> Vec<Vec<f64>> {
+        match self {
+            ColumnValues::F32(m) => vec![m.values().flatten().map(|v| f64::from(*v)).collect()],
+            ColumnValues::I64(m) => vec![m.values().flatten().map(|v| *v as f64).collect()],
+            ColumnValues::F32Vec { dim, values } => (0..*dim)
+                .map(|d| {
+                    values
+                        .values()
+                        .flatten()
+                        .map(|v| f64::from(v[d]))
+                        .collect()
+                })
+                .collect(),
         }
     }
 }
@@ -114,6 +146,27 @@ pub fn add_frame_columns(
                     name,
                     format!("episode {e} has a non-finite value"),
                 ));
+            }
+        }
+        if let ColumnValues::F32Vec { dim, values } = vals {
+            for (e, rows) in values {
+                if let Some(t) = rows.iter().position(|r| r.len() != *dim) {
+                    return Err(DataError::invalid(
+                        &info_path,
+                        name,
+                        format!(
+                            "episode {e} frame {t} has {} values, expected {dim}",
+                            rows[t].len()
+                        ),
+                    ));
+                }
+                if let Some(t) = rows.iter().position(|r| r.iter().any(|x| !x.is_finite())) {
+                    return Err(DataError::invalid(
+                        &info_path,
+                        name,
+                        format!("episode {e} frame {t} has a non-finite value"),
+                    ));
+                }
             }
         }
     }
@@ -204,7 +257,7 @@ pub fn add_frame_columns(
                             .collect::<Result<_, _>>()?;
                         let eu = e as usize;
                         let arr: ArrayRef = match vals {
-                            ColumnValues::F32(m) => Arc::new(Float32Array::from(gather(
+                            ColumnValues::F32(m) => Arc::new(Float32Array::from(gather_rows(
                                 m,
                                 eu,
                                 &frames,
@@ -212,7 +265,26 @@ pub fn add_frame_columns(
                                 f.name(),
                             )?)),
                             ColumnValues::I64(m) => {
-                                Arc::new(Int64Array::from(gather(m, eu, &frames, path, f.name())?))
+                                Arc::new(Int64Array::from(gather_rows(
+                                    m,
+                                    eu,
+                                    &frames,
+                                    path,
+                                    f.name(),
+                                )?))
+                            }
+                            ColumnValues::F32Vec { dim, values } => {
+                                let rows = gather_rows(values, eu, &frames, path, f.name())?;
+                                let flat: Vec<f32> = rows.into_iter().flatten().collect();
+                                Arc::new(
+                                    FixedSizeListArray::try_new(
+                                        Arc::new(Field::new("item", DataType::Float32, true)),
+                                        *dim as i32,
+                                        Arc::new(Float32Array::from(flat)),
+                                        None,
+                                    )
+                                    .map_err(DataError::arrow(&tmp))?,
+                                )
                             }
                         };
                         cols.push(arr);
@@ -244,7 +316,7 @@ pub fn add_frame_columns(
     for (name, vals) in columns {
         info.features.insert(
             name.clone(),
-            json!({"dtype": vals.dtype().0, "shape": [1], "names": null}),
+            json!({"dtype": vals.dtype().0, "shape": [vals.width()], "names": null}),
         );
     }
     write_json(
@@ -264,7 +336,7 @@ pub fn add_frame_columns(
             Err(_) => serde_json::Map::new(),
         };
     for (name, vals) in columns {
-        let s = FeatureStats::from_columns(&[vals.all_f64()]);
+        let s = FeatureStats::from_columns(&vals.components());
         stats.insert(name.clone(), serde_json::to_value(s).unwrap_or_default());
     }
     write_json(&stats_path, &serde_json::Value::Object(stats))
@@ -272,7 +344,7 @@ pub fn add_frame_columns(
 
 /// The values of episode `e` at `frames`, naming the column when the episode or a frame
 /// is missing.
-fn gather<T: Copy>(
+fn gather_rows<T: Clone>(
     m: &BTreeMap<usize, Vec<T>>,
     e: usize,
     frames: &[usize],
@@ -285,7 +357,7 @@ fn gather<T: Copy>(
     frames
         .iter()
         .map(|&t| {
-            v.get(t).copied().ok_or_else(|| {
+            v.get(t).cloned().ok_or_else(|| {
                 DataError::invalid(
                     path,
                     "frame_index",

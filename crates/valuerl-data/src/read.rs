@@ -729,6 +729,40 @@ impl Dataset {
 }
 
 impl Dataset {
+    /// One float vector per-frame column (e.g. `action.policy`) of episode `e`: one row of
+    /// the declared width per frame; a missing column or a non-finite value names the file
+    /// and the column.
+    pub fn frame_column_vec(&self, e: usize, name: &str) -> Result<Vec<Vec<f32>>, DataError> {
+        let pos = self.position(e)?;
+        let path = &self.files[pos];
+        let dim = self
+            .info
+            .feature(name)
+            .and_then(|f| f.shape.first().copied())
+            .ok_or_else(|| DataError::MissingField {
+                path: self.root.join("meta/info.json"),
+                field: name.to_string(),
+            })?;
+        let mut out = Vec::new();
+        for b in read_parquet_episode(path, Some(e as i64))? {
+            let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
+            let rows = float_rows(column(&b, path, name)?, path, name, dim)?;
+            for (r, row) in rows.into_iter().enumerate() {
+                if ep[r] == e as i64 {
+                    if row.iter().any(|v| !v.is_finite()) {
+                        return Err(DataError::invalid(
+                            path,
+                            name,
+                            format!("episode {e} frame {}: value is not finite", out.len()),
+                        ));
+                    }
+                    out.push(row);
+                }
+            }
+        }
+        Ok(out)
+    }
+
     /// One numeric per-frame column (e.g. `value`) of episode `e`, as `f64`.
     pub fn frame_column_f64(&self, e: usize, name: &str) -> Result<Vec<f64>, DataError> {
         let pos = self.position(e)?;

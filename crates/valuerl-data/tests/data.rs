@@ -709,3 +709,46 @@ fn stats_json_covers_every_feature() {
     assert_eq!(num(&stats["frame_index"]["max"][0]), (longest - 1) as f64);
     assert_eq!(num(&stats["index"]["max"][0]), (total - 1) as f64);
 }
+
+#[test]
+fn vector_frame_columns_round_trip_and_keep_every_other_column() {
+    use std::collections::BTreeMap;
+    use valuerl_data::{add_frame_columns, ColumnValues};
+    let (_tmp, root) = chip_dataset();
+    let ds = Dataset::open(&root).unwrap();
+    let before = ds.episode(0, false).unwrap();
+    let mut rows = BTreeMap::new();
+    for m in &ds.episodes {
+        let v: Vec<Vec<f32>> = (0..m.length)
+            .map(|t| vec![t as f32, m.episode_index as f32, -0.5])
+            .collect();
+        rows.insert(m.episode_index, v);
+    }
+    let col = ColumnValues::F32Vec {
+        dim: 3,
+        values: rows.clone(),
+    };
+    add_frame_columns(&ds, &[("action.policy".to_string(), col)]).unwrap();
+    let ds = Dataset::open(&root).unwrap();
+    assert_eq!(ds.info.feature("action.policy").unwrap().shape, vec![3]);
+    for m in &ds.episodes {
+        let got = ds.frame_column_vec(m.episode_index, "action.policy").unwrap();
+        assert_eq!(got, rows[&m.episode_index]);
+    }
+    assert_eq!(ds.episode(0, false).unwrap(), before);
+    // A wrong width names the column.
+    let mut bad = rows;
+    bad.get_mut(&0).unwrap()[1] = vec![1.0];
+    let err = add_frame_columns(
+        &ds,
+        &[(
+            "action.policy".to_string(),
+            ColumnValues::F32Vec { dim: 3, values: bad },
+        )],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("action.policy") && err.contains("expected 3"), "{err}");
+    let err = ds.frame_column_vec(0, "nope").unwrap_err().to_string();
+    assert!(err.contains("nope"), "{err}");
+}

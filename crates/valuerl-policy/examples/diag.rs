@@ -23,7 +23,10 @@ fn main() {
             .unwrap()
             .actions[0]
             .clone();
-        let e = op.act(&env, &obs, &info).unwrap().actions[0].clone();
+        let e = op
+            .act(&env, &obs, &info)
+            .map(|c| c.actions[0].clone())
+            .unwrap_or_default();
         if t % 4 == 0 {
             println!(
                 "t={t:3} stage={} state={:?}\n      env={:?}\n      policy={:?}\n      expert={:?}",
