@@ -74,13 +74,7 @@ impl ColumnValues {
             ColumnValues::F32(m) => vec![m.values().flatten().map(|v| f64::from(*v)).collect()],
             ColumnValues::I64(m) => vec![m.values().flatten().map(|v| *v as f64).collect()],
             ColumnValues::F32Vec { dim, values } => (0..*dim)
-                .map(|d| {
-                    values
-                        .values()
-                        .flatten()
-                        .map(|v| f64::from(v[d]))
-                        .collect()
-                })
+                .map(|d| values.values().flatten().map(|v| f64::from(v[d])).collect())
                 .collect(),
         }
     }
@@ -264,15 +258,13 @@ pub fn add_frame_columns(
                                 path,
                                 f.name(),
                             )?)),
-                            ColumnValues::I64(m) => {
-                                Arc::new(Int64Array::from(gather_rows(
-                                    m,
-                                    eu,
-                                    &frames,
-                                    path,
-                                    f.name(),
-                                )?))
-                            }
+                            ColumnValues::I64(m) => Arc::new(Int64Array::from(gather_rows(
+                                m,
+                                eu,
+                                &frames,
+                                path,
+                                f.name(),
+                            )?)),
                             ColumnValues::F32Vec { dim, values } => {
                                 let rows = gather_rows(values, eu, &frames, path, f.name())?;
                                 let flat: Vec<f32> = rows.into_iter().flatten().collect();

@@ -732,7 +732,9 @@ fn vector_frame_columns_round_trip_and_keep_every_other_column() {
     let ds = Dataset::open(&root).unwrap();
     assert_eq!(ds.info.feature("action.policy").unwrap().shape, vec![3]);
     for m in &ds.episodes {
-        let got = ds.frame_column_vec(m.episode_index, "action.policy").unwrap();
+        let got = ds
+            .frame_column_vec(m.episode_index, "action.policy")
+            .unwrap();
         assert_eq!(got, rows[&m.episode_index]);
     }
     assert_eq!(ds.episode(0, false).unwrap(), before);
@@ -743,12 +745,18 @@ fn vector_frame_columns_round_trip_and_keep_every_other_column() {
         &ds,
         &[(
             "action.policy".to_string(),
-            ColumnValues::F32Vec { dim: 3, values: bad },
+            ColumnValues::F32Vec {
+                dim: 3,
+                values: bad,
+            },
         )],
     )
     .unwrap_err()
     .to_string();
-    assert!(err.contains("action.policy") && err.contains("expected 3"), "{err}");
+    assert!(
+        err.contains("action.policy") && err.contains("expected 3"),
+        "{err}"
+    );
     let err = ds.frame_column_vec(0, "nope").unwrap_err().to_string();
     assert!(err.contains("nope"), "{err}");
 }

@@ -1,5 +1,6 @@
 //! The crate's error type.
 
+use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 /// Errors of the online stage, naming the field or tensor at fault. Nothing in this crate
@@ -27,6 +28,42 @@ pub enum OnlineError {
     /// A tensor error.
     #[error(transparent)]
     Nn(#[from] valuerl_nn::NnError),
+    /// A file or run directory cannot be used.
+    #[error("{path}: {message}")]
+    Data {
+        /// The file or directory.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Reading or writing a file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A rollout could not be run (the policy did not fit the task's observations).
+    #[error("rollout {index}: {message}")]
+    Rollout {
+        /// The rollout's index in its round.
+        index: usize,
+        /// What went wrong.
+        message: String,
+    },
+    /// The base policy or its training.
+    #[error(transparent)]
+    Policy(#[from] valuerl_policy::PolicyError),
+    /// The value estimator or its training.
+    #[error(transparent)]
+    Value(#[from] valuerl_value::ValueError),
+    /// Quality labelling.
+    #[error(transparent)]
+    Quality(#[from] valuerl_quality::QualityError),
+    /// A dataset.
+    #[error(transparent)]
+    Dataset(#[from] valuerl_data::DataError),
 }
 
 impl OnlineError {
@@ -34,6 +71,20 @@ impl OnlineError {
         OnlineError::Config {
             field: field.to_string(),
             message: message.into(),
+        }
+    }
+
+    pub(crate) fn data(path: &Path, message: impl Into<String>) -> Self {
+        OnlineError::Data {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
+    }
+
+    pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Self + '_ {
+        move |source| OnlineError::Io {
+            path: path.to_path_buf(),
+            source,
         }
     }
 

@@ -241,6 +241,19 @@ pub fn evaluate(
     let results = run_indexed(cfg.episodes, cfg.threads, run, |(ep, _)| {
         on_done(ep.meta.success)
     });
+    summarize(&subject.name(), is_policy, cfg, results)
+}
+
+/// The report of finished evaluation rollouts `(episode, error that ended it)` in episode
+/// order, and the first `cfg.record` episodes (for agents evaluated outside [`evaluate`],
+/// such as an adapted online policy). `is_policy` records `cfg.sampler` in the report.
+pub fn summarize(
+    subject: &str,
+    is_policy: bool,
+    cfg: &EvalConfig,
+    results: Vec<(Episode, Option<String>)>,
+) -> Result<(EvalReport, Vec<Episode>), PolicyError> {
+    let task = cfg.task;
     let mut per_episode = Vec::with_capacity(results.len());
     let mut failures_by_stage = BTreeMap::new();
     let mut failure_groups = BTreeMap::new();
@@ -274,6 +287,9 @@ pub fn evaluate(
         }
     }
     let n = per_episode.len();
+    if n == 0 {
+        return Err(PolicyError::config("episodes", "must be at least 1"));
+    }
     let successes = per_episode.iter().filter(|e| e.success).count();
     let ci = valuerl_metrics::wilson_interval(successes as u64, n as u64, 1.959_963_984_540_054)?;
     let lens: Vec<f64> = per_episode
@@ -282,7 +298,7 @@ pub fn evaluate(
         .map(|e| e.length as f64)
         .collect();
     let report = EvalReport {
-        subject: subject.name(),
+        subject: subject.to_string(),
         task: task.name().to_string(),
         sampler: is_policy.then(|| cfg.sampler.to_string()),
         episodes: n,

@@ -29,7 +29,7 @@ pub use config::{
     Variant,
 };
 pub use error::PolicyError;
-pub use eval::{evaluate, EvalConfig, EvalReport, EvalSubject};
+pub use eval::{evaluate, summarize, EvalConfig, EvalReport, EvalSubject};
 pub use model::ConsistencyNet;
-pub use policy::{Policy, PolicyAgent, Quality, Sampler};
-pub use train::{train, Control, Event, TrainOutcome};
+pub use policy::{BaseOutput, Policy, PolicyAgent, Quality, Sampler};
+pub use train::{train, train_from, Control, Event, TrainOutcome};

@@ -240,6 +240,19 @@ pub fn sample_chunk(
     }
 }
 
+/// The frozen policy's computation for one observation (batch 1, normalised units).
+#[derive(Debug, Clone)]
+pub struct BaseOutput {
+    /// Context tokens `[1, T, width]`.
+    pub context: Tensor,
+    /// Context mask `[1, T]` (1 = token).
+    pub mask: Tensor,
+    /// Normalised robot state `[1, S]`.
+    pub state: Tensor,
+    /// Normalised action chunk `[1, H, A]`.
+    pub chunk: Tensor,
+}
+
 /// A trained policy ready to act (see the module documentation).
 #[derive(Debug, Clone)]
 pub struct Policy {
@@ -418,6 +431,39 @@ impl Policy {
         })
     }
 
+    /// The context, the normalised state and a sampled normalised chunk for `obs` (what a
+    /// residual adapter on this frozen policy reads, paper §3.3), under [`Policy::sampler`]
+    /// and the prompt [`Policy::quality`].
+    pub fn base_output(
+        &mut self,
+        obs: &Observation,
+        instruction: &str,
+    ) -> Result<BaseOutput, PolicyError> {
+        let x = self.context_inputs(obs, instruction, self.quality)?;
+        let sampler = self.sampler;
+        let net = &self.net;
+        let rng = &mut self.rng;
+        valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
+            let (context, mask) = net.context(&x)?;
+            let chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
+            Ok(BaseOutput {
+                context,
+                mask,
+                state: x.state.clone(),
+                chunk,
+            })
+        })
+    }
+
+    /// A normalised chunk `[1, H, A]` in dataset units, one row per step.
+    pub fn unnormalize_chunk(&self, chunk: &Tensor) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let rows = chunk.squeeze(0)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        Ok(rows
+            .iter()
+            .map(|r| self.norm.action.unnormalize(r))
+            .collect())
+    }
+
     /// A whole action chunk (`H` actions in dataset units) for `obs`, sampled with
     /// [`Policy::sampler`] under the prompt [`Policy::quality`].
     pub fn predict_action_chunk(
@@ -425,19 +471,8 @@ impl Policy {
         obs: &Observation,
         instruction: &str,
     ) -> Result<Vec<Vec<f32>>, PolicyError> {
-        let x = self.context_inputs(obs, instruction, self.quality)?;
-        let sampler = self.sampler;
-        let net = &self.net;
-        let rng = &mut self.rng;
-        let chunk = valuerl_nn::inference(|| -> Result<Tensor, PolicyError> {
-            let (ctx, mask) = net.context(&x)?;
-            sample_chunk(net, &ctx, &mask, sampler, rng)
-        })?;
-        let rows = chunk.squeeze(0)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        Ok(rows
-            .iter()
-            .map(|r| self.norm.action.unnormalize(r))
-            .collect())
+        let out = self.base_output(obs, instruction)?;
+        self.unnormalize_chunk(&out.chunk)
     }
 
     /// The next action: pops the queue, refilled with the first `n_action_steps` actions of a

@@ -148,6 +148,21 @@ pub fn train(
     resume: bool,
     on_event: &mut dyn FnMut(&Event) -> Control,
 ) -> Result<TrainOutcome, PolicyError> {
+    train_from(cfg, data, out, resume, None, on_event)
+}
+
+/// [`train`], starting from the weights and the normalisation statistics of `init` (fine-tuning,
+/// as DAgger retrains the pretrained policy on aggregated data) instead of a fresh
+/// initialisation and statistics fitted to `data`. `init` must have the same architecture and
+/// data widths as `cfg` and `data`.
+pub fn train_from(
+    cfg: &PolicyConfig,
+    data: &PolicyData,
+    out: &Path,
+    resume: bool,
+    init: Option<&crate::Policy>,
+    on_event: &mut dyn FnMut(&Event) -> Control,
+) -> Result<TrainOutcome, PolicyError> {
     cfg.validate()?;
     std::fs::create_dir_all(out.join("checkpoint")).map_err(PolicyError::io(out))?;
     let device = Device::Cpu;
@@ -163,7 +178,32 @@ pub fn train(
             "no training episodes after the validation split",
         ));
     }
-    let norm = Normalizer::fit(data, &train_eps);
+    let norm = match init {
+        Some(p) => {
+            if p.meta().dims != dims {
+                return Err(PolicyError::config(
+                    "init",
+                    format!(
+                        "the initial policy has widths {:?} but the data has {:?}",
+                        p.meta().dims,
+                        dims
+                    ),
+                ));
+            }
+            for (name, var) in p.store().named() {
+                if !store.contains(&name) {
+                    return Err(PolicyError::config(
+                        "init",
+                        format!("the initial policy's tensor {name} is not in this architecture"),
+                    ));
+                }
+                store.set(&name, var.as_tensor())?;
+                ema_store.set(&name, var.as_tensor())?;
+            }
+            p.normalizer().clone()
+        }
+        None => Normalizer::fit(data, &train_eps),
+    };
     write_normalizer(&store, &norm)?;
     write_normalizer(&ema_store, &norm)?;
     let mut opt = AdamW::new(&store, cfg.adamw())?;

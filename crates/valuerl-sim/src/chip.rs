@@ -304,14 +304,34 @@ impl ChipWorld {
             self.slot()[1] - self.ee[1],
             self.slot()[2] - self.ee[2],
             wrap_deg(self.pcb_yaw - self.yaw),
+            self.pcb[0] - FIXTURE[0],
+            self.pcb[1] - FIXTURE[1],
+            self.chip[0] - self.slot()[0],
+            self.chip[1] - self.slot()[1],
+            self.chip_bottom() - RIM_Z,
+            near(self.pcb[0] - self.ee[0]),
+            near(self.pcb[1] - self.ee[1]),
+            near(self.chip[0] - self.ee[0]),
+            near(self.chip[1] - self.ee[1]),
+            near(self.pcb[0] - FIXTURE[0]),
+            near(self.pcb[1] - FIXTURE[1]),
+            near(self.chip[0] - self.slot()[0]),
+            near(self.chip[1] - self.slot()[1]),
+            near(self.pcb_yaw),
+            near(wrap_deg(self.pcb_yaw - self.yaw)),
+            near(self.chip_tilt),
         ]
     }
 }
 
 /// Layout of chip-insertion's `observation.environment_state`: object poses and contact flags,
 /// then the PCB, chip and slot positions relative to the end effector (as robomimic's
-/// `object` observations carry relative poses).
-pub const ENV_STATE_NAMES: [&str; 22] = [
+/// `object` observations carry relative poses), then the goal errors: the PCB relative to the
+/// fixture, the chip relative to the slot and the chip's bottom above the rim, then the
+/// errors that fine motions correct, clipped to [`NEAR_MM`] millimetres or degrees (so that,
+/// after z-scoring, a millimetre or a degree near the goal is not drowned by the workspace's
+/// scale).
+pub const ENV_STATE_NAMES: [&str; 38] = [
     "pcb_x_mm",
     "pcb_y_mm",
     "pcb_z_mm",
@@ -334,7 +354,30 @@ pub const ENV_STATE_NAMES: [&str; 22] = [
     "slot_rel_y_mm",
     "slot_rel_z_mm",
     "pcb_rel_yaw_deg",
+    "pcb_to_fixture_x_mm",
+    "pcb_to_fixture_y_mm",
+    "chip_to_slot_x_mm",
+    "chip_to_slot_y_mm",
+    "chip_above_rim_mm",
+    "pcb_rel_x_near_mm",
+    "pcb_rel_y_near_mm",
+    "chip_rel_x_near_mm",
+    "chip_rel_y_near_mm",
+    "pcb_to_fixture_x_near_mm",
+    "pcb_to_fixture_y_near_mm",
+    "chip_to_slot_x_near_mm",
+    "chip_to_slot_y_near_mm",
+    "pcb_yaw_near_deg",
+    "pcb_rel_yaw_near_deg",
+    "chip_tilt_near_deg",
 ];
+
+/// Range (mm or degrees) of the clipped near-goal features of [`ENV_STATE_NAMES`].
+pub const NEAR_MM: f32 = 10.0;
+
+fn near(d: f32) -> f32 {
+    d.clamp(-NEAR_MM, NEAR_MM)
+}
 
 /// The chip-insertion environment.
 #[derive(Debug, Clone)]

@@ -15,4 +15,5 @@ pub mod profile;
 pub mod render;
 pub mod task;
 
-pub use task::{demonstration, OperatorMix, SimOptions, Task, TaskError};
+pub use intervener::InterveneParams;
+pub use task::{demonstration, rollout_intervened, OperatorMix, SimOptions, Task, TaskError};

@@ -3,6 +3,7 @@
 
 use crate::block::{BlockConfig, BlockEnv, BlockOperator};
 use crate::chip::{ChipConfig, ChipEnv, ChipOperator};
+use crate::intervener::{InterveneParams, Intervener};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -242,5 +243,37 @@ pub fn demonstration(
             &mut BlockOperator::new(profile),
             meta,
         ),
+    }
+}
+
+/// Roll out `policy` in `task` watched by the scripted human intervener (paper §3.3): a
+/// `human` operator of that profile takes over when the robot errs or is stuck and hands back
+/// after the next subgoal. Frames the human chose are flagged `intervention`. The layout comes
+/// from `meta.seeds.layout`; the intervener (and through it the policy and the human) is
+/// reset with `meta.seeds.intervener`. Returns the episode and the policy (for its state).
+pub fn rollout_intervened<P>(
+    task: Task,
+    opts: &SimOptions,
+    meta: RolloutMeta,
+    policy: P,
+    human: OperatorProfile,
+    params: InterveneParams,
+) -> (Episode, P)
+where
+    P: Agent<ChipEnv> + Agent<BlockEnv>,
+{
+    let mut meta = meta;
+    meta.seeds.operator = meta.seeds.intervener;
+    match task {
+        Task::ChipInsertion => {
+            let mut a = Intervener::new(policy, ChipOperator::new(human), params);
+            let ep = rollout(&mut ChipEnv::new(chip_cfg(opts)), &mut a, meta);
+            (ep, a.policy)
+        }
+        Task::BlockDisassembly => {
+            let mut a = Intervener::new(policy, BlockOperator::new(human), params);
+            let ep = rollout(&mut BlockEnv::new(block_cfg(opts)), &mut a, meta);
+            (ep, a.policy)
+        }
     }
 }

@@ -233,6 +233,21 @@ pub fn train(
     resume: bool,
     on_event: &mut dyn FnMut(&Event) -> Control,
 ) -> Result<TrainOutcome, ValueError> {
+    train_from(cfg, data, ratios, out, resume, None, on_event)
+}
+
+/// [`train`], starting from the weights of the trained estimator in the run directory `init`
+/// (fine-tuning on online rollouts, paper §3.3) instead of a fresh initialisation. `init`
+/// must have the architecture of `cfg`; a tensor it lacks is named in the error.
+pub fn train_from(
+    cfg: &ValueConfig,
+    data: &[LoadedDataset],
+    ratios: &[f64],
+    out: &Path,
+    resume: bool,
+    init: Option<&Path>,
+    on_event: &mut dyn FnMut(&Event) -> Control,
+) -> Result<TrainOutcome, ValueError> {
     cfg.validate()?;
     if data.is_empty()
         || ratios.len() != data.len()
@@ -250,6 +265,15 @@ pub fn train(
     std::fs::create_dir_all(out).map_err(ValueError::io(out))?;
     let device = Device::Cpu;
     let (model, mut store) = build(cfg, &device)?;
+    if let Some(dir) = init {
+        let final_path = dir.join("model.safetensors");
+        let path = if final_path.exists() {
+            final_path
+        } else {
+            dir.join("checkpoint/model.safetensors")
+        };
+        valuerl_nn::load(&mut store, &path)?;
+    }
     let tr = &cfg.train;
     let mut opt = AdamW::new(&store, tr.adamw())?;
     let sched = LrSchedule {
