@@ -7,6 +7,7 @@ mod bench_value;
 mod common;
 mod dataset;
 mod metrics;
+mod online;
 mod pipeline;
 mod policy;
 mod quality;
@@ -40,6 +41,9 @@ enum Command {
     /// Stage 3: train the quality-conditioned consistency policy (or a baseline).
     #[command(subcommand)]
     Policy(policy::PolicyCmd),
+    /// Stage 4: online rounds with human intervention, the residual adapter, DAgger.
+    #[command(subcommand)]
+    Online(online::OnlineCmd),
     /// Evaluate a policy (or a scripted / random baseline) in simulation.
     Eval(policy::EvalArgs),
     /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
@@ -65,6 +69,7 @@ fn main() -> std::process::ExitCode {
         Command::Quality(c) => quality::run(c),
         Command::Value(c) => value::run(c),
         Command::Policy(c) => policy::run(c),
+        Command::Online(c) => online::run(c),
         Command::Eval(a) => policy::eval(a),
         Command::Run(a) => pipeline::run(a),
         Command::Report(a) => pipeline::run(pipeline::RunArgs {

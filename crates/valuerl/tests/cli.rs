@@ -786,6 +786,105 @@ fn policy_train_and_eval_from_the_cli() {
     assert!(e.contains("ddim:0"), "{e}");
 }
 
+/// `valuerl online run` (one short value-guided round) and `valuerl online gate-plot`.
+#[test]
+fn online_run_and_gate_plot_from_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(
+        &ds,
+        "chip-insertion",
+        &["--episodes", "4"],
+        "2",
+        &["--mix", "expert=0.5,novice=0.5"],
+    );
+    let policy = dir.path().join("policy");
+    ok(&[
+        "policy",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--variant",
+        "bc",
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&policy),
+    ]);
+    let value = dir.path().join("value");
+    ok(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&value),
+    ]);
+    let over = dir.path().join("online.json");
+    std::fs::write(
+        &over,
+        r#"{"value_steps": 3, "train": {"batch_size": 8}, "adapter": {"latents": 4, "width": 32}}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("online");
+    let args = [
+        "online",
+        "run",
+        "--policy",
+        s(&policy),
+        "--value",
+        s(&value),
+        "--variant",
+        "online-strict",
+        "--rounds",
+        "1",
+        "--rollouts-per-round",
+        "2",
+        "--eval-episodes",
+        "2",
+        "--adapter-steps",
+        "3",
+        "--threads",
+        "2",
+        "--config",
+        s(&over),
+        "--out",
+        s(&out),
+    ];
+    let table = ok(&args);
+    assert!(
+        table.contains("online-strict") && table.contains("95% CI"),
+        "{table}"
+    );
+    let v: Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(v["rounds"].as_array().unwrap().len(), 2);
+    // Rerunning the finished run is a no-op.
+    let again = ok(&args);
+    assert_eq!(again, table);
+    let png = dir.path().join("gate.png");
+    let msg = ok(&["online", "gate-plot", "--run", s(&out), "--out", s(&png)]);
+    assert!(msg.contains("round 1"), "{msg}");
+    assert_png(&png);
+    let e = fails(&[
+        "online",
+        "run",
+        "--policy",
+        s(&policy),
+        "--variant",
+        "online-best",
+        "--out",
+        s(&out),
+    ]);
+    assert!(e.contains("online-best"), "{e}");
+}
+
 /// `valuerl run --config configs/smoke.toml` end to end: every stage, the report with every
 /// table, a rerun that skips finished stages, `--from`, and `valuerl report`.
 #[test]
