@@ -3,12 +3,14 @@
 //! the largest dataset), `annotate` (copies of each dataset annotated by the estimators the
 //! policy variants need, then labelled strict and soft), `metrics` (reliability metrics of each
 //! history variant), `policy` (BC, VG-Soft, VG-Strict, VG-NH per data size), `eval` (every
-//! policy plus random and scripted-expert references) and `report`.
+//! policy plus random and scripted-expert references), `online` (rounds of online
+//! improvement from the VG-Strict policy of the largest data size for each online variant,
+//! then the gate trace of Online-Strict) and `report`.
 //!
 //! Each unit of work lives in its own directory under the run with a `done.json` holding the
 //! fingerprint of its resolved inputs (config section + upstream fingerprints) and its wall
 //! time; a rerun skips units whose fingerprint matches, and `--from STAGE` redoes that stage
-//! and every later one. Stage 4 (online improvement) is not built yet: the report says so.
+//! and every later one; the online runs resume at their round units.
 
 use crate::policy::{eval_subject, TrainArgs as PolicyTrainArgs};
 use crate::quality::{LabelArgs, QualityCmd};
@@ -22,8 +24,8 @@ use valuerl_core::OperatorProfile;
 use valuerl_policy::{EvalConfig, EvalReport, EvalSubject};
 
 /// Stage names, in order.
-pub const STAGES: [&str; 7] = [
-    "generate", "value", "annotate", "metrics", "policy", "eval", "report",
+pub const STAGES: [&str; 8] = [
+    "generate", "value", "annotate", "metrics", "policy", "eval", "online", "report",
 ];
 
 #[derive(Args, Debug)]
@@ -34,7 +36,8 @@ pub struct RunArgs {
     /// Run directory.
     #[arg(long, default_value = "runs/quick")]
     pub out: PathBuf,
-    /// Redo this stage and every later one (generate, value, annotate, metrics, policy, eval, report).
+    /// Redo this stage and every later one (generate, value, annotate, metrics, policy, eval,
+    /// online, report).
     #[arg(long)]
     pub from: Option<String>,
 }
@@ -72,6 +75,16 @@ pub struct StudyConfig {
     pub variants: Vec<String>,
     /// Evaluation episodes per policy.
     pub eval_episodes: usize,
+    /// Online variants (online-strict, online-soft, online-nh, dagger); empty skips stage 4.
+    pub online_variants: Vec<String>,
+    /// Online rounds per variant (paper: 3).
+    pub online_rounds: usize,
+    /// Rollouts per round (paper: 500 on the real robot).
+    pub online_rollouts: usize,
+    /// Adapter (or DAgger retraining) gradient steps per round (paper: at most 900).
+    pub online_steps: u64,
+    /// Value fine-tuning steps per round.
+    pub online_value_steps: u64,
 }
 
 impl Default for StudyConfig {
@@ -92,6 +105,13 @@ impl Default for StudyConfig {
                 .map(String::from)
                 .to_vec(),
             eval_episodes: 30,
+            online_variants: ["online-strict", "online-soft", "online-nh", "dagger"]
+                .map(String::from)
+                .to_vec(),
+            online_rounds: 2,
+            online_rollouts: 20,
+            online_steps: 600,
+            online_value_steps: 200,
         }
     }
 }
@@ -228,6 +248,9 @@ pub struct StudyResults {
     pub evals: Vec<(String, usize, String, EvalReport)>,
     /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
     pub labels: Vec<LabelRow>,
+    /// Per task and online variant: the rounds' evaluations.
+    #[serde(default)]
+    pub online: Vec<(String, valuerl_online::OnlineSummary)>,
     /// Seconds per stage.
     pub timings: std::collections::BTreeMap<String, f64>,
 }
@@ -257,6 +280,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         metric_ci: Vec::new(),
         evals: Vec::new(),
         labels: Vec::new(),
+        online: Vec::new(),
         timings: Default::default(),
     };
     for task in &cfg.tasks {
@@ -467,6 +491,96 @@ pub fn run(a: RunArgs) -> Result<()> {
             })?;
             let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
             results.evals.push((task.clone(), 0, name.into(), rep));
+        }
+        // 7. Online rounds from VG-Strict at the largest size (the paper starts from it).
+        if !cfg.online_variants.is_empty() {
+            let base = root.join(format!("policy/{task}/n{largest}-vg-strict/model"));
+            if !base.join("policy.json").exists() {
+                bail!("online_variants need the vg-strict policy variant");
+            }
+            let pfp = std::fs::read_to_string(
+                root.join(format!("policy/{task}/n{largest}-vg-strict/done.json")),
+            )
+            .unwrap_or_default();
+            let offline = root.join(format!("annotated/{task}/n{largest}-short/dataset"));
+            for v in &cfg.online_variants {
+                let value = match v.as_str() {
+                    "online-strict" | "online-soft" => Some("short"),
+                    "online-nh" => Some("none"),
+                    "dagger" => None,
+                    other => bail!("online_variants: unknown {other:?}"),
+                };
+                let value_dir = match value {
+                    Some(h) => {
+                        if !cfg.histories.iter().any(|x| x == h) {
+                            bail!("online variant {v} needs the {h:?} history variant");
+                        }
+                        Some(root.join(format!("value/{task}/{h}/model")))
+                    }
+                    None => None,
+                };
+                let vfp = value.map(|h| value_fp[h].clone());
+                let dir = root.join(format!("online/{task}/{v}"));
+                let inputs = (
+                    &pfp,
+                    &vfp,
+                    v,
+                    cfg.online_rounds,
+                    cfg.online_rollouts,
+                    cfg.online_steps,
+                    cfg.online_value_steps,
+                    cfg.eval_episodes,
+                    cfg.seed,
+                );
+                let args = crate::online::RunArgs {
+                    policy: base.clone(),
+                    value: value_dir,
+                    offline: vec![offline.clone()],
+                    task: task.clone(),
+                    rounds: Some(cfg.online_rounds),
+                    rollouts_per_round: Some(cfg.online_rollouts),
+                    variant: v.clone(),
+                    eval_episodes: Some(cfg.eval_episodes),
+                    adapter_steps: Some(cfg.online_steps),
+                    seed: Some(cfg.seed),
+                    threads: Some(0),
+                    config: None,
+                    out: dir.join("run"),
+                };
+                let steps = cfg.online_steps;
+                let vsteps = cfg.online_value_steps;
+                let eval_seed = ecfg.seed;
+                r.unit("online", &dir, &inputs, || {
+                    let over = dir.join("override.json");
+                    std::fs::write(
+                        &over,
+                        serde_json::to_vec(&serde_json::json!({
+                            "dagger_steps": steps,
+                            "value_steps": vsteps,
+                            "eval_seed": eval_seed,
+                        }))?,
+                    )?;
+                    let mut a = args.clone();
+                    a.config = Some(over);
+                    if crate::online::online_run(&a)?.is_none() {
+                        bail!("online run {} stopped early", a.out.display());
+                    }
+                    if v == "online-strict" {
+                        crate::online::gate_plot(&crate::online::GatePlotArgs {
+                            run: a.out.clone(),
+                            round: None,
+                            episode: 0,
+                            out: dir.join("gate.png"),
+                        })?;
+                    }
+                    Ok(())
+                })?;
+                let s: valuerl_online::OnlineSummary = serde_json::from_slice(
+                    &std::fs::read(dir.join("run/summary.json"))
+                        .with_context(|| format!("{}", dir.display()))?,
+                )?;
+                results.online.push((task.clone(), s));
+            }
         }
     }
     // 7. Report (always rewritten).

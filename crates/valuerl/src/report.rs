@@ -54,6 +54,137 @@ fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
     }
 }
 
+fn round_pct(r: &valuerl_online::run::RoundSummary) -> String {
+    format!(
+        "{:.0}% [{:.0}, {:.0}] ({}/{})",
+        100.0 * r.success_rate,
+        100.0 * r.success_ci95.0,
+        100.0 * r.success_ci95.1,
+        r.successes,
+        r.episodes
+    )
+}
+
+/// Figure 6 / Table 2 analogue: success per round of each online variant, the gate trace
+/// and the finding "online value-guided improvement beats DAgger".
+fn online_section(
+    md: &mut String,
+    findings: &mut Vec<String>,
+    dir: &Path,
+    root: &Path,
+    task: &str,
+    res: &StudyResults,
+) -> Result<()> {
+    let _ = writeln!(md, "### Figure 6 / Table 2 analogue: online improvement\n");
+    let runs: Vec<&valuerl_online::OnlineSummary> = res
+        .online
+        .iter()
+        .filter(|(t, _)| t == task)
+        .map(|(_, s)| s)
+        .collect();
+    if runs.is_empty() {
+        let _ = writeln!(md, "Not run (`online_variants` is empty).\n");
+        findings.push(format!(
+            "{task}: online value-guided improvement beats DAgger: not tested (no online variants configured)"
+        ));
+        return Ok(());
+    }
+    let rounds = runs.iter().map(|s| s.rounds.len()).max().unwrap_or(0);
+    let _ = writeln!(
+        md,
+        "Every variant starts from the VG-Strict policy of the largest data size (round 0) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening.\n",
+        runs[0].eval_seed,
+        runs[0]
+            .rounds
+            .get(1)
+            .and_then(|r| r.collected.as_ref())
+            .map_or(0, |c| c.rollouts)
+    );
+    let mut head = "| variant |".to_string();
+    let mut sep = "| --- |".to_string();
+    for k in 0..rounds {
+        let _ = write!(head, " round {k} |");
+        sep.push_str(" --- |");
+    }
+    let _ = writeln!(md, "{head} human frames | D_on+ share |\n{sep} --- | --- |");
+    let mut chart = valuerl_plot::LineChart::new(
+        format!("{task}: success per online round"),
+        "round",
+        "success rate",
+    );
+    chart.y_range = Some((0.0, 1.0));
+    for s in &runs {
+        let mut row = format!("| {} |", s.variant.name());
+        let mut pts = Vec::new();
+        for r in &s.rounds {
+            let _ = write!(row, " {} |", round_pct(r));
+            pts.push((r.round as f64, r.success_rate));
+        }
+        let (human, frames) = s
+            .rounds
+            .iter()
+            .filter_map(|r| r.collected.as_ref())
+            .fold((0, 0), |(h, f), c| {
+                (h + c.intervention_frames, f + c.frames)
+            });
+        let high = s
+            .rounds
+            .last()
+            .and_then(|r| r.online_high_fraction)
+            .map_or("-".to_string(), |f| format!("{:.0}%", 100.0 * f));
+        let _ = writeln!(
+            md,
+            "{row} {:.0}% | {high} |",
+            100.0 * human as f64 / frames.max(1) as f64
+        );
+        chart
+            .series
+            .push(valuerl_plot::Series::line(s.variant.name(), pts));
+    }
+    let png = dir.join(format!("{task}_online_success.png"));
+    valuerl_plot::line_chart_png(&png, &chart)?;
+    let _ = writeln!(md, "\n![online success]({task}_online_success.png)\n");
+    let gate = root.join(format!("online/{task}/online-strict/gate.png"));
+    if gate.exists() {
+        let dst = dir.join(format!("{task}_gate.png"));
+        std::fs::copy(&gate, &dst).with_context(|| format!("{}", gate.display()))?;
+        let _ = writeln!(
+            md,
+            "Gate trace of Online-Strict's last adapter over evaluation episode 0 (Figure 7 analogue):\n\n![gate]({task}_gate.png)\n"
+        );
+    }
+    let _ = writeln!(
+        md,
+        "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
+    );
+    let last = |name: &str| {
+        runs.iter()
+            .find(|s| s.variant.name() == name)
+            .and_then(|s| s.rounds.last())
+    };
+    match (last("online-strict"), last("dagger")) {
+        (Some(a), Some(b)) => {
+            let v = if a.success_ci95.0 > b.success_ci95.1 {
+                "holds"
+            } else if b.success_ci95.0 > a.success_ci95.1 {
+                "does not hold (reversed)"
+            } else {
+                "inconclusive (intervals overlap)"
+            };
+            findings.push(format!(
+                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {})",
+                a.round,
+                round_pct(a),
+                round_pct(b)
+            ));
+        }
+        _ => findings.push(format!(
+            "{task}: online value-guided improvement beats DAgger: not tested (needs online-strict and dagger)"
+        )),
+    }
+    Ok(())
+}
+
 /// Write the report files under `root/report`.
 pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     let dir = root.join("report");
@@ -320,13 +451,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         }
         let _ = writeln!(md, "\nValue curves of a successful episode per history variant: `metrics/{task}/<history>/value_curve.png`.\n");
         // Online.
-        let _ = writeln!(
-            md,
-            "### Figure 6 / Table 2 analogue: online improvement\n\nNot run: stage 4 (online rounds, residual adapter, DAgger) is not built yet (issue 6).\nPaper, one round (chip/block): DAgger 20/66, Soft 32/84, Strict 56/70, NH 40/70.\n"
-        );
-        findings.push(format!(
-            "{task}: online value-guided improvement beats DAgger: not tested (stage 4 not built)"
-        ));
+        online_section(&mut md, &mut findings, &dir, root, task, res)?;
     }
     let _ = writeln!(md, "## Findings\n");
     for f in &findings {

@@ -915,6 +915,19 @@ fn smoke_study_runs_end_to_end() {
     assert!(run
         .join("report/chip-insertion_offline_success.png")
         .exists());
+    // Stage 4: every online variant ran its round from VG-Strict, with the gate trace.
+    let online = json["online"].as_array().unwrap();
+    assert_eq!(online.len(), 4);
+    for o in online {
+        assert_eq!(o[1]["rounds"].as_array().unwrap().len(), 2, "{o}");
+    }
+    assert!(md.contains("online-strict") && md.contains("dagger"));
+    for png in [
+        "chip-insertion_online_success.png",
+        "chip-insertion_gate.png",
+    ] {
+        assert_png(&run.join("report").join(png));
+    }
     // A rerun skips every finished unit (their done.json are untouched).
     let done = run.join("policy/chip-insertion/n6-bc/done.json");
     let before = std::fs::read(&done).unwrap();
@@ -922,7 +935,7 @@ fn smoke_study_runs_end_to_end() {
     assert!(out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !stderr.contains("[policy]") && !stderr.contains("[value]"),
+        !stderr.contains("[policy]") && !stderr.contains("[value]") && !stderr.contains("[online]"),
         "{stderr}"
     );
     assert_eq!(std::fs::read(&done).unwrap(), before);
