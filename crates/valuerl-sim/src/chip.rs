@@ -82,6 +82,11 @@ pub struct ChipConfig {
     pub slip_rate: f32,
     /// Probability per step of dropping a held object, per mm/step of speed above 11 mm/step.
     pub drop_rate: f32,
+    /// Velocity tracking error of the arm: each step's executed translation and yaw change are
+    /// the commanded ones times `1 + actuation_noise * N(0, 1)` per axis (tilt and gripper are
+    /// exact). Proportional, so fine motions stay precise while fast ones scatter, as a real
+    /// arm tracks a space-mouse; 0 executes commands exactly.
+    pub actuation_noise: f32,
 }
 
 impl Default for ChipConfig {
@@ -94,6 +99,7 @@ impl Default for ChipConfig {
             max_steps: 600,
             slip_rate: 0.004,
             drop_rate: 0.003,
+            actuation_noise: 0.1,
         }
     }
 }
@@ -909,8 +915,15 @@ impl Env for ChipEnv {
                 .filter(|v| v.is_finite())
                 .unwrap_or(0.0)
         };
-        let d = [a(0), a(1), a(2)].map(|v| v.clamp(-MAX_STEP_MM, MAX_STEP_MM));
-        let dyaw = a(3).clamp(-MAX_YAW_DEG, MAX_YAW_DEG);
+        let mut d = [a(0), a(1), a(2)].map(|v| v.clamp(-MAX_STEP_MM, MAX_STEP_MM));
+        let mut dyaw = a(3).clamp(-MAX_YAW_DEG, MAX_YAW_DEG);
+        let k = self.cfg.actuation_noise;
+        if k > 0.0 {
+            for v in &mut d {
+                *v *= 1.0 + k * gauss(&mut self.rng);
+            }
+            dyaw *= 1.0 + k * gauss(&mut self.rng);
+        }
         let dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
         let grip_cmd = action
             .get(5)

@@ -43,6 +43,12 @@ pub struct BenchArgs {
     /// DDIM steps of the policy-latency comparison.
     #[arg(long, default_value_t = 10)]
     pub ddim_steps: usize,
+    /// Rollouts of the online-collection benchmark (0 skips stage 4's benchmark).
+    #[arg(long, default_value_t = 8)]
+    pub online_rollouts: usize,
+    /// Timed adapter training steps of the online benchmark.
+    #[arg(long, default_value_t = 100)]
+    pub adapter_steps: u64,
 }
 
 /// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
@@ -289,6 +295,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
             a.policy_calls,
             a.ddim_steps,
             a.lerobot_python.as_deref(),
+        )?);
+    }
+    if a.online_rollouts > 0 {
+        rows.extend(crate::bench_online::run(
+            a.online_rollouts,
+            a.adapter_steps,
         )?);
     }
     if a.json {

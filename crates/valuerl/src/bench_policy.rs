@@ -32,13 +32,10 @@ fn time_ms(p: &mut Policy, obs: &Observation, calls: usize) -> Result<(f64, f64)
     Ok((percentile(&t, 0.5), percentile(&t, 0.99)))
 }
 
-/// Rows `(name, value, unit)`; with `python`, also the PyTorch twin's and the ratios.
-pub fn run(
-    calls: usize,
-    ddim_steps: usize,
-    python: Option<&str>,
-) -> Result<Vec<(String, f64, &'static str)>> {
-    let mut cfg = PolicyConfig::preset("low-dim")?;
+/// A value-guided policy of `preset` with chip-insertion widths, seeded initial weights and
+/// identity normalisation (for timing: cost does not depend on the weights' values).
+pub fn random_policy(preset: &str) -> Result<Policy> {
+    let mut cfg = PolicyConfig::preset(preset)?;
     cfg.variant = Variant::VgStrict;
     let dims = Dims {
         action: 6,
@@ -47,7 +44,6 @@ pub fn run(
         views: 0,
     };
     let (net, store) = build(&cfg, dims, &valuerl_nn::Device::Cpu)?;
-    let params = store.num_trainable_params();
     let z = |d: usize| ZScore {
         mean: vec![0.0; d],
         std: vec![1.0; d],
@@ -58,12 +54,24 @@ pub fn run(
         action: z(dims.action),
     };
     let meta = PolicyMeta {
-        config: cfg.clone(),
+        config: cfg,
         dims,
         datasets: Vec::new(),
         instructions: vec![INSTRUCTION.into()],
     };
-    let mut p = Policy::from_parts(net, store, meta, norm);
+    Ok(Policy::from_parts(net, store, meta, norm))
+}
+
+/// Rows `(name, value, unit)`; with `python`, also the PyTorch twin's and the ratios.
+pub fn run(
+    calls: usize,
+    ddim_steps: usize,
+    python: Option<&str>,
+) -> Result<Vec<(String, f64, &'static str)>> {
+    let mut p = random_policy("low-dim")?;
+    let cfg = p.meta().config.clone();
+    let dims = p.meta().dims;
+    let params = p.store().num_trainable_params();
     let obs = Observation {
         state: vec![0.1; dims.state],
         environment_state: vec![0.2; dims.env],

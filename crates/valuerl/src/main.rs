@@ -2,6 +2,7 @@
 //! the I/O; it knows nothing about model internals.
 
 mod bench;
+mod bench_online;
 mod bench_policy;
 mod bench_value;
 mod common;
