@@ -59,6 +59,11 @@ pub struct RunArgs {
     /// Worker threads for rollouts (0 = all cores); results do not depend on it.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Adapter and loss preset: `paper` (corr + keep + gate, online:offline 3:1) or
+    /// `reference-code` (the release: 32 latents x 512 wide, zero-residual and gate-sparsity
+    /// terms, soft gate target 0.7, online:offline 2:1).
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
     /// A JSON file overriding any subset of the online configuration.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -104,6 +109,12 @@ pub fn config_of(a: &RunArgs) -> Result<OnlineConfig> {
         task: a.task.parse::<Task>()?,
         ..OnlineConfig::default()
     };
+    cfg.adapter = valuerl_online::AdapterConfig::preset(&a.preset)?;
+    cfg.loss = valuerl_online::AdapterLossConfig::preset(&a.preset)?;
+    if a.preset == "reference-code" {
+        // The release mixes offline : online 1 : 2.
+        cfg.train.online_ratio = 2.0;
+    }
     if let Some(p) = &a.config {
         cfg = crate::common::with_json_override(cfg, p)?;
     }

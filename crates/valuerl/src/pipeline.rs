@@ -544,6 +544,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     adapter_steps: Some(cfg.online_steps),
                     seed: Some(cfg.seed),
                     threads: Some(0),
+                    preset: "paper".into(),
                     config: None,
                     out: dir.join("run"),
                 };
