@@ -313,6 +313,12 @@ impl PolicyConfig {
                 c.model.text.dim = 32;
                 c.model.text.heads = 2;
                 c.model.text.depth = 1;
+                // Short chunks: with this small a network, 16-step chunks fit the expert's
+                // actions poorly (validation MSE 0.13 vs 0.05 with H = 4 on 300 expert chip
+                // episodes) and the policy never mounts the PCB; H = 4 re-planned every 2
+                // steps is the first setting that completes chip insertion at all.
+                c.model.horizon = 4;
+                c.model.n_action_steps = 2;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 c.train.lr = 2e-3;

@@ -229,10 +229,11 @@ fn evaluation_is_deterministic_across_thread_counts() {
     assert_eq!(random.successes, 0, "random actions solved chip insertion");
 }
 
-/// Trains the `low-dim` BC policy on generated expert demonstrations and checks it beats
-/// random actions (issue 5's acceptance test). Slow (minutes) and, at the time of writing,
-/// failing: the policy reaches the PCB but misses the grasp (0/20). Run with
-/// `VALUERL_POLICY_SUCCESS_TEST=1`; `VALUERL_POLICY_TEST_STEPS` overrides the steps.
+/// Trains the `tiny` BC policy on 300 generated expert demonstrations and checks it beats
+/// random actions over 30 layouts (issue 5's acceptance test). Slow (about 6 minutes in a
+/// release build); run with `VALUERL_POLICY_SUCCESS_TEST=1 cargo test --release -p
+/// valuerl-policy --test policy trained_policy`. `VALUERL_POLICY_TEST_STEPS` overrides the
+/// 4000 steps, `VALUERL_POLICY_TEST_EPISODES` the 300 demonstrations.
 #[test]
 fn trained_policy_beats_random_actions() {
     if std::env::var_os("VALUERL_POLICY_SUCCESS_TEST").is_none() {
@@ -241,25 +242,28 @@ fn trained_policy_beats_random_actions() {
         );
         return;
     }
+    let env_num = |k: &str, d: usize| {
+        std::env::var(k)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(d)
+    };
     let dir = tempfile::tempdir().unwrap();
     let root = dataset(
         &dir.path().join("ds"),
         Task::ChipInsertion,
-        60,
+        env_num("VALUERL_POLICY_TEST_EPISODES", 300),
         "expert=1",
         6,
     );
     let mut cfg = tiny(Variant::Bc);
-    cfg.train.steps = std::env::var("VALUERL_POLICY_TEST_STEPS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(2000);
+    cfg.train.steps = env_num("VALUERL_POLICY_TEST_STEPS", 4000) as u64;
     let data = load(&[root], &mut cfg).unwrap();
     let run = dir.path().join("run");
     train(&cfg, &data, &run, false, &mut go).unwrap();
     let ecfg = EvalConfig {
         task: Task::ChipInsertion,
-        episodes: 20,
+        episodes: 30,
         seed: 1,
         threads: 2,
         ..EvalConfig::default()
@@ -267,8 +271,8 @@ fn trained_policy_beats_random_actions() {
     let (policy, _) = evaluate(&EvalSubject::Policy(run), &ecfg, &|_| {}).unwrap();
     let (random, _) = evaluate(&EvalSubject::Random, &ecfg, &|_| {}).unwrap();
     eprintln!(
-        "policy {:.2} {:?}, random {:.2}",
-        policy.success_rate, policy.failure_groups, random.success_rate
+        "policy {:.2} {:?} {:?}, random {:.2}",
+        policy.success_rate, policy.success_ci95, policy.failure_groups, random.success_rate
     );
     assert!(
         policy.success_rate > random.success_rate,
