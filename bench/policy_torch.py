@@ -154,13 +154,19 @@ class ConsistencyNet(nn.Module):
         self.head_norm = layer_norm(w)
         self.action_out = linear(w, a.action_dim)
 
-    def encode_context(self, state, env, ids, mask):
-        """-> (context [1, T, W], additive mask bias [1, 1, 1, T])."""
+    def encode_prompt(self, ids, mask):
+        """-> (prompt tokens [1, L', W], mask [1, L']); L' = 1 with pool_text."""
         text = self.text_proj(self.text(ids, mask))  # [1, L, W]
         if self.pool_text:  # masked mean over the prompt tokens -> one token
             m = mask.unsqueeze(2)
             text = (text * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp(min=1.0)
             mask = torch.ones(1, 1)
+        return text, mask
+
+    def encode_context(self, state, env, ids, mask, prompt=None):
+        """-> (context [1, T, W], additive mask bias [1, 1, 1, T]). `prompt`: a cached
+        `encode_prompt` result (valuerl's Policy caches the deployment prompt's encoding)."""
+        text, mask = prompt if prompt is not None else self.encode_prompt(ids, mask)
         tokens = [text, self.state_proj(state).unsqueeze(1)]
         if self.env_proj is not None:
             tokens.append(self.env_proj(env).unsqueeze(1))
@@ -234,6 +240,8 @@ def main():
     ]:
         ap.add_argument("--" + opt, type=typ, default=default, help=hlp)
     ap.add_argument("--pool-text", action=argparse.BooleanOptionalAction, default=True)
+    ap.add_argument("--cache-prompt", action=argparse.BooleanOptionalAction, default=True,
+                    help="encode the prompt once, as valuerl's Policy does")
     a = ap.parse_args()
     if a.sigma_features < 2 or a.sigma_features % 2:
         raise SystemExit("--sigma-features must be even and at least 2")
@@ -255,13 +263,17 @@ def main():
     shape = (1, a.horizon, a.action_dim)
     grid = karras_sigmas(a.ddim_steps)
 
+    # As valuerl's Policy: the deployment prompt is encoded once and reused every call.
+    with torch.inference_mode():
+        cached = net.encode_prompt(ids, mask) if a.cache_prompt else None
+
     def one_step():
-        ctx, bias = net.encode_context(state, env, ids, mask)
+        ctx, bias = net.encode_context(state, env, ids, mask, cached)
         x = torch.randn(shape, generator=gen) * SIGMA_MAX
         return net.denoise(x, SIGMA_MAX, ctx, bias)
 
     def ddim():
-        ctx, bias = net.encode_context(state, env, ids, mask)
+        ctx, bias = net.encode_context(state, env, ids, mask, cached)
         x = torch.randn(shape, generator=gen) * SIGMA_MAX
         x0 = x
         for i, s in enumerate(grid):
@@ -282,7 +294,8 @@ def main():
     print(json.dumps({
         "torch_version": torch.__version__, "threads": 1, "params": params,
         "one_step_ms": one, "ddim_ms": multi, "calls": a.calls, "warmup": a.warmup,
-        "prompt_tokens": ids.shape[1], "pool_text": a.pool_text}))
+        "prompt_tokens": ids.shape[1], "pool_text": a.pool_text,
+        "cache_prompt": a.cache_prompt}))
 
 
 if __name__ == "__main__":

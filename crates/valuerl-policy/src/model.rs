@@ -151,19 +151,43 @@ impl ConsistencyNet {
     /// `(context [b, T, width], mask [b, T])` with
     /// `T = L + 1 + [1 if object state] + [V * patches if images]` (`L = 1` with `pool_text`).
     pub fn context(&self, x: &ContextInputs) -> Result<(Tensor, Tensor), PolicyError> {
+        let (text, text_mask) = self.encode_prompts(&x.prompt_ids, &x.prompt_mask)?;
+        self.context_with_prompts(x, &text, &text_mask)
+    }
+
+    /// The prompt tokens of the context for `u` distinct prompts: `ids, mask [u, L]` ->
+    /// `(tokens [u, L', width], mask [u, L'])` with `L' = 1` under `pool_text`. A deployed
+    /// policy asks the same prompt every step, so it may compute this once and reuse it
+    /// through [`ConsistencyNet::context_with_prompts`].
+    pub fn encode_prompts(
+        &self,
+        ids: &Tensor,
+        mask: &Tensor,
+    ) -> Result<(Tensor, Tensor), PolicyError> {
+        let text = self.text.forward(ids, Some(mask))?;
+        let text = self.text_proj.forward(&text)?;
+        if self.cfg.model.pool_text {
+            let pooled = valuerl_nn::text::masked_mean_pool(&text, mask)?.unsqueeze(1)?;
+            let u = pooled.dims3()?.0;
+            Ok((pooled, Tensor::ones((u, 1), text.dtype(), text.device())?))
+        } else {
+            let m = mask.to_dtype(text.dtype())?;
+            Ok((text, m))
+        }
+    }
+
+    /// [`ConsistencyNet::context`] with the prompts already encoded by
+    /// [`ConsistencyNet::encode_prompts`] (`x.prompt_ids` and `x.prompt_mask` are not read;
+    /// `x.prompt_index` picks each sample's prompt).
+    pub fn context_with_prompts(
+        &self,
+        x: &ContextInputs,
+        text: &Tensor,
+        text_mask: &Tensor,
+    ) -> Result<(Tensor, Tensor), PolicyError> {
         let b = x.state.dims2()?.0;
         let dtype = x.state.dtype();
         let device = x.state.device().clone();
-        // Each distinct prompt is encoded once, then gathered per sample.
-        let text = self.text.forward(&x.prompt_ids, Some(&x.prompt_mask))?;
-        let text = self.text_proj.forward(&text)?;
-        let (text, text_mask) = if self.cfg.model.pool_text {
-            let pooled = valuerl_nn::text::masked_mean_pool(&text, &x.prompt_mask)?.unsqueeze(1)?;
-            let u = pooled.dims3()?.0;
-            (pooled, Tensor::ones((u, 1), dtype, &device)?)
-        } else {
-            (text, x.prompt_mask.clone())
-        };
         let text = text.index_select(&x.prompt_index, 0)?;
         let text_mask = text_mask.index_select(&x.prompt_index, 0)?;
         let mut tokens = vec![text, self.state_proj.forward(&x.state)?.unsqueeze(1)?];

@@ -267,6 +267,8 @@ pub struct Policy {
     queue: VecDeque<Vec<f32>>,
     rng: ChaCha8Rng,
     device: Device,
+    /// The last prompt and its encoding (the prompt is the same every step of an episode).
+    prompt_cache: Option<(String, Tensor, Tensor)>,
 }
 
 impl Policy {
@@ -308,6 +310,7 @@ impl Policy {
             queue: VecDeque::new(),
             rng: valuerl_nn::named_rng(0, "policy/noise"),
             device,
+            prompt_cache: None,
         }
     }
 
@@ -440,11 +443,23 @@ impl Policy {
         instruction: &str,
     ) -> Result<BaseOutput, PolicyError> {
         let x = self.context_inputs(obs, instruction, self.quality)?;
+        let p = self.prompt_for(instruction, self.quality);
+        let cached = matches!(&self.prompt_cache, Some((q, _, _)) if *q == p);
+        if !cached {
+            let net = &self.net;
+            let (t, m) =
+                valuerl_nn::inference(|| net.encode_prompts(&x.prompt_ids, &x.prompt_mask))?;
+            self.prompt_cache = Some((p, t, m));
+        }
         let sampler = self.sampler;
         let net = &self.net;
         let rng = &mut self.rng;
+        let (text, text_mask) = match &self.prompt_cache {
+            Some((_, t, m)) => (t, m),
+            None => return Err(PolicyError::Observation("prompt encoding missing".into())),
+        };
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
-            let (context, mask) = net.context(&x)?;
+            let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
             let chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
             Ok(BaseOutput {
                 context,

@@ -136,6 +136,10 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     );
     assert_eq!(high.len(), cfg.model.horizon);
     assert_ne!(high, low, "the quality prompt does not change the output");
+    // The cached prompt encoding changes nothing: a fresh policy gives the same chunk.
+    let mut fresh = valuerl_policy::Policy::load(&full).unwrap();
+    fresh.reset(9);
+    assert_eq!(fresh.predict_action_chunk(&obs, instr).unwrap(), high);
 }
 
 #[test]

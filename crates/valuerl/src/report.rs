@@ -449,7 +449,19 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
             }
         }
-        let _ = writeln!(md, "\nValue curves of a successful episode per history variant: `metrics/{task}/<history>/value_curve.png`.\n");
+        let _ = writeln!(
+            md,
+            "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
+        );
+        for h in &cfg.histories {
+            let src = root.join(format!("metrics/{task}/{h}/value_curve.png"));
+            if src.exists() {
+                let name = format!("{task}_{h}_value_curve.png");
+                std::fs::copy(&src, dir.join(&name))
+                    .with_context(|| format!("{}", src.display()))?;
+                let _ = writeln!(md, "{h} history:\n\n![{h} value curve]({name})\n");
+            }
+        }
         // Online.
         online_section(&mut md, &mut findings, &dir, root, task, res)?;
     }

@@ -900,6 +900,8 @@ fn smoke_study_runs_end_to_end() {
         "Failure breakdown",
         "label histograms",
         "Figure 6 / Table 2 analogue",
+        "Value curves",
+        "Gate trace",
         "Spearman rank correlation",
         "## Findings",
         "Time per stage",
