@@ -15,6 +15,7 @@ use crate::error::PolicyError;
 use crate::model::ContextInputs;
 use crate::policy::{prompt, quality_of_label, Quality};
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use valuerl_core::EpisodeMeta;
 use valuerl_data::{Dataset, ENV_STATE};
@@ -329,6 +330,58 @@ pub fn split(n: usize, seed: u64, fraction: f64) -> (Vec<usize>, Vec<usize>) {
     val.sort_unstable();
     train.sort_unstable();
     (train, val)
+}
+
+/// An action dimension that takes exactly two values in the data (a gripper's open / close
+/// command): a policy snaps its output to the nearer of the two, as the teleoperator who
+/// recorded the data only ever commanded one or the other. Without this, a regressor
+/// averaging "close" and "open" commands in similar states outputs a half-closed gripper
+/// that never crosses the grasp or release threshold.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BinaryAction {
+    /// Action dimension.
+    pub dim: usize,
+    /// The lower recorded value.
+    pub low: f32,
+    /// The higher recorded value.
+    pub high: f32,
+}
+
+impl BinaryAction {
+    /// `v` snapped to `low` or `high` (the midpoint goes to `high`).
+    pub fn snap(&self, v: f32) -> f32 {
+        if v >= 0.5 * (self.low + self.high) {
+            self.high
+        } else {
+            self.low
+        }
+    }
+}
+
+/// The two-valued action dimensions of `data` (see [`BinaryAction`]).
+pub fn binary_actions(data: &PolicyData) -> Vec<BinaryAction> {
+    let mut out = Vec::new();
+    for d in 0..data.action_dim {
+        let mut vals: Vec<f32> = Vec::with_capacity(2);
+        let mut two = true;
+        'eps: for e in &data.episodes {
+            for a in &e.action {
+                let v = a[d];
+                if !vals.contains(&v) {
+                    if vals.len() == 2 {
+                        two = false;
+                        break 'eps;
+                    }
+                    vals.push(v);
+                }
+            }
+        }
+        if two && vals.len() == 2 {
+            let (low, high) = (vals[0].min(vals[1]), vals[0].max(vals[1]));
+            out.push(BinaryAction { dim: d, low, high });
+        }
+    }
+    out
 }
 
 /// One training sample: frame `t` of episode `episode`.

@@ -124,6 +124,10 @@ pub struct PolicyMeta {
     pub datasets: Vec<PathBuf>,
     /// Instruction of each training task.
     pub instructions: Vec<String>,
+    /// Two-valued action dimensions of the training data, snapped at inference (absent in
+    /// checkpoints written before they were recorded: nothing is snapped).
+    #[serde(default)]
+    pub binary_actions: Vec<crate::data::BinaryAction>,
 }
 
 /// The network plus its normalisation buffers (frozen parameters under `normalizer.*`, so
@@ -475,7 +479,15 @@ impl Policy {
         let rows = chunk.squeeze(0)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         Ok(rows
             .iter()
-            .map(|r| self.norm.action.unnormalize(r))
+            .map(|r| {
+                let mut a = self.norm.action.unnormalize(r);
+                for b in &self.meta.binary_actions {
+                    if let Some(v) = a.get_mut(b.dim) {
+                        *v = b.snap(*v);
+                    }
+                }
+                a
+            })
             .collect())
     }
 

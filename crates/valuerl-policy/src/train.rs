@@ -251,6 +251,7 @@ pub fn train_from(
         dims,
         datasets: data.roots.clone(),
         instructions,
+        binary_actions: crate::data::binary_actions(data),
     };
     write_atomic(
         &out.join("policy.json"),

@@ -140,6 +140,16 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     let mut fresh = valuerl_policy::Policy::load(&full).unwrap();
     fresh.reset(9);
     assert_eq!(fresh.predict_action_chunk(&obs, instr).unwrap(), high);
+    // The gripper command (dimension 5) takes two values in the data, 0 and 1: it is
+    // recorded as binary and the policy's gripper outputs are snapped to them.
+    let b = &fresh.meta().binary_actions;
+    assert_eq!(b.len(), 1, "{b:?}");
+    assert_eq!((b[0].dim, b[0].low, b[0].high), (5, 0.0, 1.0));
+    assert!(high.iter().all(|a| a[5] == 0.0 || a[5] == 1.0), "{high:?}");
+    assert!(
+        high.iter().any(|a| a[0] != a[0].round()),
+        "continuous dims are not snapped"
+    );
 }
 
 #[test]

@@ -58,6 +58,7 @@ pub fn random_policy(preset: &str) -> Result<Policy> {
         dims,
         datasets: Vec::new(),
         instructions: vec![INSTRUCTION.into()],
+        binary_actions: Vec::new(),
     };
     Ok(Policy::from_parts(net, store, meta, norm))
 }

@@ -16,6 +16,7 @@ use valuerl_policy::Policy;
 use valuerl_sim::Task;
 
 #[derive(Subcommand, Debug)]
+#[allow(clippy::large_enum_variant)] // parsed once per process
 pub enum OnlineCmd {
     /// Rounds of rollouts with intervention, value fine-tuning, labels and adapter (or
     /// DAgger) training, each evaluated; rerun the same command to resume.

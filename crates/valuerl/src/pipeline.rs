@@ -92,7 +92,7 @@ impl Default for StudyConfig {
         StudyConfig {
             seed: 0,
             tasks: vec!["chip-insertion".into()],
-            episodes: vec![20, 60],
+            episodes: vec![60, 200],
             mix: "expert=0.2,average=0.5,novice=0.3".into(),
             value_preset: "tiny".into(),
             value_steps: 1200,
@@ -100,7 +100,7 @@ impl Default for StudyConfig {
             c_fail: 500.0,
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
-            policy_steps: 1000,
+            policy_steps: 2000,
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
