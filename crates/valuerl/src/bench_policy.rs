@@ -18,7 +18,19 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted.get(i).copied().unwrap_or(f64::NAN)
 }
 
+/// Median and p99 latency of `calls` chunk predictions, run on a worker thread of a rayon
+/// pool of the configured size: candle hands every CPU op to the rayon pool, so a caller
+/// outside it pays a thread hand-off (wake-up and wait) per op, which at these tensor sizes
+/// costs more than the op itself. A deployment loop should call the policy the same way.
 fn time_ms(p: &mut Policy, obs: &Observation, calls: usize) -> Result<(f64, f64)> {
+    let threads = valuerl_nn::backend::utils::get_num_threads();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    pool.install(|| time_ms_here(p, obs, calls))
+}
+
+fn time_ms_here(p: &mut Policy, obs: &Observation, calls: usize) -> Result<(f64, f64)> {
     for _ in 0..10 {
         p.predict_action_chunk(obs, INSTRUCTION)?;
     }

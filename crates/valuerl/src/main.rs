@@ -64,7 +64,25 @@ struct ReportArgs {
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
+    // Run the command on a worker of the rayon pool: candle hands each CPU tensor op to the
+    // current rayon pool, and a caller outside any pool pays a thread hand-off (wake a
+    // worker, block until it finishes) per op, which at our tensor sizes costs more than the
+    // op (measured: one-step policy latency 3.8 ms -> 1.2 ms on one thread).
+    let result = match rayon::ThreadPoolBuilder::new().build() {
+        Ok(pool) => pool.install(|| dispatch(cli)),
+        Err(_) => dispatch(cli),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
         Command::Dataset(c) => dataset::run(c),
         Command::Metrics(c) => metrics::run(c),
         Command::Quality(c) => quality::run(c),
@@ -83,12 +101,5 @@ fn main() -> std::process::ExitCode {
             from: Some("report".into()),
         }),
         Command::Bench(a) => bench::run(a),
-    };
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
-        }
     }
 }
