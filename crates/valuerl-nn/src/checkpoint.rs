@@ -5,7 +5,9 @@
 //! a key is missing or has the wrong shape. [`load_into`] does the same with a key map
 //! (store name -> file key), for external weights under upstream names (e.g. a SigLIP
 //! checkpoint: `|n| format!("vision_model.{n}")`); [`load_frozen`] loads the parameters
-//! under one prefix and freezes them.
+//! under one prefix and freezes them, [`load_frozen_mapped`] also maps shapes (a conv
+//! patch embedding into its linear form). [`save_trainable`] / [`load_trainable`] leave
+//! frozen parameters out; [`tensor_shapes`] reads a file's header only.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -201,9 +203,22 @@ pub fn read_tensors(path: &Path) -> Result<TensorsAndMetadata> {
 
 /// Saves every parameter of `store` under its name.
 pub fn save(store: &ParamStore, path: &Path) -> Result<()> {
+    save_filtered(store, path, |_| true)
+}
+
+/// Saves the parameters of `store` that are not frozen ([`ParamStore::freeze`]), under
+/// their names. With nothing frozen the file is byte-identical to [`save`]'s. Frozen
+/// parameters (e.g. a pretrained vision tower) are reloaded from their own checkpoint, so
+/// run checkpoints stay small; restore with [`load_trainable`].
+pub fn save_trainable(store: &ParamStore, path: &Path) -> Result<()> {
+    save_filtered(store, path, |n| !store.is_frozen(n))
+}
+
+fn save_filtered(store: &ParamStore, path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     let tensors: Vec<(String, Tensor)> = store
         .named()
         .into_iter()
+        .filter(|(n, _)| keep(n))
         .map(|(n, v)| (n, v.as_detached_tensor()))
         .collect();
     let mut meta = HashMap::new();
@@ -218,6 +233,23 @@ pub fn load(store: &mut ParamStore, path: &Path) -> Result<LoadReport> {
     load_into(store, path, |n| n.to_string())
 }
 
+/// Fills the parameters of `store` that are not frozen from the file, by name (the
+/// counterpart of [`save_trainable`]); frozen parameters are untouched.
+pub fn load_trainable(store: &mut ParamStore, path: &Path) -> Result<LoadReport> {
+    let frozen: std::collections::HashSet<String> = store
+        .named()
+        .into_iter()
+        .map(|(n, _)| n)
+        .filter(|n| store.is_frozen(n))
+        .collect();
+    load_filtered(
+        store,
+        path,
+        |n| !frozen.contains(n),
+        same_shape(|n| n.to_string()),
+    )
+}
+
 /// Fills every parameter of `store` from key `key_map(name)` of the file (converting the
 /// dtype to the store's). Fails on the first missing key or shape mismatch, naming key
 /// and file, before changing any parameter.
@@ -226,7 +258,7 @@ pub fn load_into(
     path: &Path,
     key_map: impl Fn(&str) -> String,
 ) -> Result<LoadReport> {
-    load_filtered(store, path, |_| true, key_map)
+    load_filtered(store, path, |_| true, same_shape(key_map))
 }
 
 /// Loads the parameters of `store` under `prefix` from the file, with key
@@ -239,16 +271,48 @@ pub fn load_frozen(
     prefix: &str,
     key_map: impl Fn(&str) -> String,
 ) -> Result<LoadReport> {
-    let report = load_filtered(store, path, |n| under_prefix(n, prefix), key_map)?;
+    load_frozen_mapped(store, path, prefix, same_shape(key_map))
+}
+
+/// Where a store parameter lives in an upstream file: its key there and the shape it has
+/// there. The shape may differ from the parameter's (e.g. a conv patch embedding
+/// `[dim, c, p, p]` filling a linear `[dim, c * p * p]`) but must hold as many elements;
+/// the tensor is reshaped row-major into the parameter.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UpstreamKey {
+    /// The key in the file.
+    pub key: String,
+    /// The shape the tensor must have in the file.
+    pub shape: Vec<usize>,
+}
+
+/// [`load_frozen`] with a key *and shape* map: parameter `(name, shape)` is read from
+/// `map(name, shape)`. A missing key is [`NnError::MissingKey`]; a tensor whose shape in
+/// the file is not the mapped shape is [`NnError::ShapeMismatch`] naming the key, the file,
+/// the expected (file-form) shape and the shape found. Nothing changes on error.
+pub fn load_frozen_mapped(
+    store: &mut ParamStore,
+    path: &Path,
+    prefix: &str,
+    map: impl Fn(&str, &[usize]) -> UpstreamKey,
+) -> Result<LoadReport> {
+    let report = load_filtered(store, path, |n| under_prefix(n, prefix), map)?;
     store.freeze(prefix);
     Ok(report)
+}
+
+fn same_shape(key_map: impl Fn(&str) -> String) -> impl Fn(&str, &[usize]) -> UpstreamKey {
+    move |n, shape| UpstreamKey {
+        key: key_map(n),
+        shape: shape.to_vec(),
+    }
 }
 
 fn load_filtered(
     store: &mut ParamStore,
     path: &Path,
     keep: impl Fn(&str) -> bool,
-    key_map: impl Fn(&str) -> String,
+    map: impl Fn(&str, &[usize]) -> UpstreamKey,
 ) -> Result<LoadReport> {
     let bytes = std::fs::read(path).map_err(io_err(path))?;
     let st = SafeTensors::deserialize(&bytes).map_err(st_err(path))?;
@@ -258,20 +322,22 @@ fn load_filtered(
         if !keep(&name) {
             continue;
         }
-        let key = key_map(&name);
+        let UpstreamKey { key, shape } = map(&name, var.dims());
         let view = st.tensor(&key).map_err(|_| NnError::MissingKey {
             key: key.clone(),
             file: path.to_path_buf(),
         })?;
-        if view.shape() != var.dims() {
+        if view.shape() != shape.as_slice() || shape.iter().product::<usize>() != var.elem_count() {
             return Err(NnError::ShapeMismatch {
                 key,
                 file: path.to_path_buf(),
-                expected: var.dims().to_vec(),
+                expected: shape,
                 found: view.shape().to_vec(),
             });
         }
-        let t = from_view(&view, store.device(), path)?.to_dtype(store.dtype())?;
+        let t = from_view(&view, store.device(), path)?
+            .to_dtype(store.dtype())?
+            .reshape(var.dims())?;
         used.insert(key);
         staged.push((name, var, t));
     }
@@ -289,6 +355,47 @@ fn load_filtered(
     unused.sort();
     report.unused_keys = unused;
     Ok(report)
+}
+
+/// Tensor shapes of a safetensors file, by key, read from its header only (the tensor
+/// data, possibly gigabytes, is not read). Errors name the file.
+pub fn tensor_shapes(path: &Path) -> Result<std::collections::BTreeMap<String, Vec<usize>>> {
+    use std::io::Read;
+    let bad = |message: String| NnError::BadCheckpoint {
+        file: path.to_path_buf(),
+        message,
+    };
+    let mut f = std::fs::File::open(path).map_err(io_err(path))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(io_err(path))?;
+    let n = u64::from_le_bytes(len);
+    // safetensors caps the header at 100 MB.
+    if n > 100_000_000 {
+        return Err(bad(format!("header length {n} is not plausible")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(io_err(path))?;
+    let v: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| bad(format!("header: {e}")))?;
+    let obj = v
+        .as_object()
+        .ok_or_else(|| bad("header is not a JSON object".into()))?;
+    let mut out = std::collections::BTreeMap::new();
+    for (k, t) in obj {
+        if k == "__metadata__" {
+            continue;
+        }
+        let shape = t["shape"]
+            .as_array()
+            .and_then(|a| {
+                a.iter()
+                    .map(|d| d.as_u64().map(|d| d as usize))
+                    .collect::<Option<Vec<usize>>>()
+            })
+            .ok_or_else(|| bad(format!("tensor `{k}`: no integer `shape`")))?;
+        out.insert(k.clone(), shape);
+    }
+    Ok(out)
 }
 
 /// A conv patch-embedding weight `[dim, c, p, p]` (SigLIP `patch_embedding.weight`)

@@ -44,6 +44,14 @@ pub enum NnError {
         /// The shape found in the file.
         found: Vec<usize>,
     },
+    /// A checkpoint file is malformed or does not describe the expected model.
+    #[error("checkpoint {file}: {message}")]
+    BadCheckpoint {
+        /// The file.
+        file: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// A parameter name was registered twice.
     #[error("parameter `{0}` is already registered")]
     DuplicateParam(String),

@@ -38,7 +38,10 @@ pub use candle_core::{DType, Device, IndexOp, Module, Shape, Tensor, Var, D};
 pub use candle_core as backend;
 
 pub use attention::{CrossBlock, MultiHeadAttention, TransformerBlock};
-pub use checkpoint::{load, load_frozen, load_into, save, LoadReport};
+pub use checkpoint::{
+    load, load_frozen, load_frozen_mapped, load_into, load_trainable, save, save_trainable,
+    tensor_shapes, LoadReport, UpstreamKey,
+};
 pub use error::{NnError, Result};
 pub use init::{named_rng, normal_tensor, uniform_tensor, Init, ParamBuilder, ParamStore};
 pub use layers::{Activation, Embedding, LayerNorm, Linear, Mlp};
@@ -47,4 +50,4 @@ pub use optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 pub use perceiver::{PerceiverConfig, PerceiverResampler, PerceiverVariant};
 pub use rand_chacha::ChaCha8Rng;
 pub use text::{ByteTokenizer, TextConfig, TextEncoder};
-pub use vit::{VisionEncoder, VitConfig};
+pub use vit::{load_siglip_vision, siglip_vision_config, VisionEncoder, VitConfig};

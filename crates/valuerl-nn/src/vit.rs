@@ -12,13 +12,20 @@
 //! row-major reshape `[dim, c, p, p] -> [dim, c * p * p]`, and the conv bias is the
 //! linear bias unchanged. Patches are ordered row-major over the grid (`gy * gw + gx`),
 //! as the conv output flattened by SigLIP.
+//!
+//! Upstream checkpoints: [`siglip_vision_config`] reads a tower's shape from the tensor
+//! shapes of a HF SigLIP / PaliGemma safetensors file, [`load_siglip_vision`] loads it
+//! (frozen) into an encoder's parameters, mapping the conv patch embedding.
 
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
+use std::path::Path;
+
 use crate::attention::TransformerBlock;
+use crate::checkpoint::{load_frozen_mapped, tensor_shapes, LoadReport, UpstreamKey};
 use crate::error::{NnError, Result};
-use crate::init::{Init, ParamBuilder};
+use crate::init::{Init, ParamBuilder, ParamStore};
 use crate::layers::{Activation, LayerNorm, Linear};
 
 /// Configuration of a [`VisionEncoder`].
@@ -188,6 +195,141 @@ impl VisionEncoder {
     }
 }
 
+/// The [`VitConfig`] of the vision tower stored under `prefix` (e.g. `vision_model.` for HF
+/// SigLIP, `vision_tower.vision_model.` for PaliGemma) in a safetensors file, read from the
+/// tensor shapes in its header:
+///
+/// - `{prefix}embeddings.patch_embedding.weight` `[dim, channels, patch, patch]` gives
+///   `dim`, `channels` and `patch`;
+/// - `{prefix}embeddings.position_embedding.weight` `[num_positions, dim]` gives the grid
+///   side `sqrt(num_positions)` and so `image_size = side * patch`;
+/// - the layers `{prefix}encoder.layers.{i}.` present (0, 1, ..) give `depth`;
+/// - `{prefix}encoder.layers.0.mlp.fc1.weight` `[mlp, dim]` gives `mlp_ratio = mlp / dim`.
+///
+/// The number of heads cannot be read from shapes (`q_proj` is `[dim, dim]` for any head
+/// count), so it is an argument, as is the activation. A missing key is
+/// [`NnError::MissingKey`]; an implausible shape is [`NnError::ShapeMismatch`] or
+/// [`NnError::BadCheckpoint`], naming the key and the file.
+pub fn siglip_vision_config(
+    path: &Path,
+    prefix: &str,
+    heads: usize,
+    activation: Activation,
+) -> Result<VitConfig> {
+    let shapes = tensor_shapes(path)?;
+    let get = |k: &str| -> Result<&Vec<usize>> {
+        let key = format!("{prefix}{k}");
+        shapes.get(&key).ok_or_else(|| NnError::MissingKey {
+            key,
+            file: path.to_path_buf(),
+        })
+    };
+    let bad = |k: &str, what: String| NnError::BadCheckpoint {
+        file: path.to_path_buf(),
+        message: format!("key `{prefix}{k}`: {what}"),
+    };
+    let pk = "embeddings.patch_embedding.weight";
+    let (dim, channels, patch) = match get(pk)?.as_slice() {
+        &[d, c, p, q] if p == q && d > 0 && c > 0 && p > 0 => (d, c, p),
+        other => {
+            return Err(bad(
+                pk,
+                format!("shape {other:?}, expected a conv weight [dim, channels, patch, patch]"),
+            ))
+        }
+    };
+    let qk = "embeddings.position_embedding.weight";
+    let n_pos = match get(qk)?.as_slice() {
+        &[n, d] if d == dim => n,
+        other => {
+            return Err(NnError::ShapeMismatch {
+                key: format!("{prefix}{qk}"),
+                file: path.to_path_buf(),
+                expected: vec![0, dim],
+                found: other.to_vec(),
+            })
+        }
+    };
+    let side = (n_pos as f64).sqrt().round() as usize;
+    if side * side != n_pos || side == 0 {
+        return Err(bad(
+            qk,
+            format!("{n_pos} positions is not a square grid (class tokens are not supported)"),
+        ));
+    }
+    let mut depth = 0;
+    while shapes.contains_key(&format!(
+        "{prefix}encoder.layers.{depth}.self_attn.q_proj.weight"
+    )) {
+        depth += 1;
+    }
+    let fk = "encoder.layers.0.mlp.fc1.weight";
+    let mlp = match get(fk)?.as_slice() {
+        &[m, d] if d == dim && m > 0 => m,
+        other => {
+            return Err(NnError::ShapeMismatch {
+                key: format!("{prefix}{fk}"),
+                file: path.to_path_buf(),
+                expected: vec![0, dim],
+                found: other.to_vec(),
+            })
+        }
+    };
+    let cfg = VitConfig {
+        image_size: side * patch,
+        patch,
+        channels,
+        dim,
+        depth,
+        heads,
+        mlp_ratio: mlp as f64 / dim as f64,
+        activation,
+    };
+    cfg.validate().map_err(|e| NnError::BadCheckpoint {
+        file: path.to_path_buf(),
+        message: format!("vision tower under `{prefix}`: {e}"),
+    })?;
+    if cfg.mlp_hidden() != mlp {
+        return Err(bad(
+            fk,
+            format!("MLP width {mlp} not representable as a ratio of {dim}"),
+        ));
+    }
+    Ok(cfg)
+}
+
+/// Loads the [`VisionEncoder`] whose parameters are under `store_prefix` in `store` (built
+/// with the config of [`siglip_vision_config`]) from the HF-named tensors under
+/// `file_prefix` of a safetensors file, and freezes `store_prefix`.
+///
+/// Store `{store_prefix}.{name}` is read from `{file_prefix}{name}`; the conv patch
+/// embedding `[dim, c, p, p]` fills the linear `[dim, c * p * p]` by a row-major reshape
+/// (see the module docs and [`crate::checkpoint::conv_patch_weight_to_linear`]); every
+/// other tensor has the same shape in both. Keys the encoder does not use (the SigLIP
+/// pooling `head.*`, a text tower, a language model, `position_ids`) are listed in the
+/// report's `unused_keys`. A missing key or wrong shape is an error naming the key, the file
+/// and (for a shape) both shapes, before any parameter changes.
+pub fn load_siglip_vision(
+    store: &mut ParamStore,
+    path: &Path,
+    cfg: &VitConfig,
+    store_prefix: &str,
+    file_prefix: &str,
+) -> Result<LoadReport> {
+    let sp = format!("{}.", store_prefix.trim_end_matches('.'));
+    let conv = vec![cfg.dim, cfg.channels, cfg.patch, cfg.patch];
+    load_frozen_mapped(store, path, store_prefix, |name, shape| {
+        let rest = name.strip_prefix(&sp).unwrap_or(name);
+        let key = format!("{file_prefix}{rest}");
+        let shape = if rest == "embeddings.patch_embedding.weight" {
+            conv.clone()
+        } else {
+            shape.to_vec()
+        };
+        UpstreamKey { key, shape }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,5 +389,183 @@ mod tests {
         let cfg: VitConfig = serde_json::from_str(r#"{"dim": 32}"#).unwrap();
         assert_eq!(cfg.image_size, 64);
         assert!(serde_json::from_str::<VitConfig>(r#"{"dmi": 32}"#).is_err());
+    }
+
+    fn rand(shape: &[usize], seed: u64) -> Tensor {
+        let mut rng = crate::init::named_rng(seed, "vit-test");
+        crate::init::uniform_tensor(&mut rng, shape, -1.0, 1.0, &Device::Cpu, DType::F32).unwrap()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    use candle_core::DType;
+
+    #[test]
+    fn conv_patch_embedding_equals_linear_form() {
+        // SigLIP: conv2d(kernel = stride = p) + bias, flatten(2).transpose(1, 2).
+        let (b, c, p, d, side) = (2, 3, 4, 5, 8);
+        let img = rand(&[b, c, side, side], 1);
+        let w = rand(&[d, c, p, p], 2);
+        let bias = rand(&[d], 3);
+        let conv = img
+            .conv2d(&w, 0, p, 1, 1)
+            .unwrap()
+            .broadcast_add(&bias.reshape((1, d, 1, 1)).unwrap())
+            .unwrap()
+            .flatten_from(2)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap();
+        let lin_w = crate::checkpoint::conv_patch_weight_to_linear(&w).unwrap();
+        let lin = patchify(&img, p)
+            .unwrap()
+            .broadcast_matmul(&lin_w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&bias)
+            .unwrap();
+        assert_eq!(conv.dims(), lin.dims());
+        assert!(max_abs_diff(&conv, &lin) < 1e-5);
+    }
+
+    fn tower_cfg() -> VitConfig {
+        VitConfig {
+            image_size: 16,
+            patch: 4,
+            dim: 12,
+            depth: 2,
+            heads: 3,
+            mlp_ratio: 25.0 / 12.0,
+            ..VitConfig::default()
+        }
+    }
+
+    /// A HF-named file of the encoder under `vision` in `s` (conv patch weight, the
+    /// `head.*` and `position_ids` SigLIP also ships), with `edit` applied to the list.
+    fn write_hf(
+        s: &ParamStore,
+        cfg: &VitConfig,
+        path: &Path,
+        edit: impl Fn(&mut Vec<(String, Tensor)>),
+    ) {
+        let mut t: Vec<(String, Tensor)> = Vec::new();
+        for (name, var) in s.named() {
+            let rest = name.strip_prefix("vision.").unwrap();
+            let mut x = var.as_tensor().clone();
+            if rest == "embeddings.patch_embedding.weight" {
+                x = x.reshape((cfg.dim, 3, cfg.patch, cfg.patch)).unwrap();
+            }
+            t.push((format!("vision_model.{rest}"), x));
+        }
+        t.push(("vision_model.head.probe".into(), rand(&[1, 1, cfg.dim], 9)));
+        edit(&mut t);
+        crate::checkpoint::write_tensors(path, &t, Default::default()).unwrap();
+    }
+
+    #[test]
+    fn siglip_checkpoint_config_and_frozen_load() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        let cfg = tower_cfg();
+        assert_eq!(cfg.mlp_hidden(), 25);
+        let mut src = ParamStore::new(1, &Device::Cpu);
+        let a = VisionEncoder::new(src.pp("vision"), &cfg).unwrap();
+        write_hf(&src, &cfg, &path, |_| {});
+        let got = siglip_vision_config(&path, "vision_model.", 3, Activation::GeluTanh).unwrap();
+        assert_eq!(got, cfg);
+        let mut dst = ParamStore::new(2, &Device::Cpu);
+        let b = VisionEncoder::new(dst.pp("vision"), &got).unwrap();
+        dst.var("head.w", &[2], Init::Ones).unwrap();
+        let img = rand(&[2, 3, 16, 16], 4);
+        assert!(max_abs_diff(&a.forward(&img).unwrap(), &b.forward(&img).unwrap()) > 1e-3);
+        let rep = load_siglip_vision(&mut dst, &path, &got, "vision", "vision_model.").unwrap();
+        assert_eq!(rep.unused_keys, vec!["vision_model.head.probe".to_string()]);
+        assert!(max_abs_diff(&a.forward(&img).unwrap(), &b.forward(&img).unwrap()) < 1e-6);
+        assert!(dst.is_frozen("vision.encoder.layers.1.mlp.fc2.weight"));
+        assert!(!dst.is_frozen("head.w"));
+        assert_eq!(dst.named_trainable().len(), 1);
+    }
+
+    #[test]
+    fn siglip_checkpoint_errors_name_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = tower_cfg();
+        let mut src = ParamStore::new(1, &Device::Cpu);
+        let _ = VisionEncoder::new(src.pp("vision"), &cfg).unwrap();
+        let fresh = || {
+            let mut s = ParamStore::new(2, &Device::Cpu);
+            let _ = VisionEncoder::new(s.pp("vision"), &cfg).unwrap();
+            s
+        };
+        // Missing key.
+        let missing = dir.path().join("missing.safetensors");
+        let gone = "vision_model.encoder.layers.1.self_attn.v_proj.bias";
+        write_hf(&src, &cfg, &missing, |t| t.retain(|(n, _)| n != gone));
+        let msg = load_siglip_vision(&mut fresh(), &missing, &cfg, "vision", "vision_model.")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains(gone) && msg.contains("missing.safetensors"),
+            "{msg}"
+        );
+        // A linear-form patch embedding where the conv form is expected.
+        let wrong = dir.path().join("wrong.safetensors");
+        let pk = "vision_model.embeddings.patch_embedding.weight";
+        write_hf(&src, &cfg, &wrong, |t| {
+            for (n, x) in t.iter_mut() {
+                if n == pk {
+                    *x = x.reshape((12, 48)).unwrap();
+                }
+            }
+        });
+        let mut s = fresh();
+        let before: Vec<f32> = s
+            .get("vision.post_layernorm.bias")
+            .unwrap()
+            .as_tensor()
+            .to_vec1()
+            .unwrap();
+        let err = load_siglip_vision(&mut s, &wrong, &cfg, "vision", "vision_model.").unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains(pk) && msg.contains("[12, 3, 4, 4]") && msg.contains("[12, 48]"),
+            "{msg}"
+        );
+        // Nothing changed, nothing frozen.
+        let after: Vec<f32> = s
+            .get("vision.post_layernorm.bias")
+            .unwrap()
+            .as_tensor()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(before, after);
+        assert!(!s.is_frozen("vision.post_layernorm.bias"));
+        // The config reader names the key it needs.
+        let msg = siglip_vision_config(
+            &missing,
+            "vision_tower.vision_model.",
+            3,
+            Activation::GeluTanh,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            msg.contains("vision_tower.vision_model.embeddings.patch_embedding.weight"),
+            "{msg}"
+        );
+        let msg = siglip_vision_config(&wrong, "vision_model.", 3, Activation::GeluTanh)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains(pk) && msg.contains("[12, 48]"), "{msg}");
     }
 }
