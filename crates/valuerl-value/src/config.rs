@@ -1,6 +1,7 @@
 //! Configuration of the value stage. Defaults are the paper's values where it gives them
 //! (appendix A); the released code's choices are the `reference-code` preset.
 
+use crate::backbone::Backbone;
 use crate::error::ValueError;
 use crate::targets::Sigma;
 use serde::{Deserialize, Serialize};
@@ -91,8 +92,18 @@ pub struct ModelConfig {
     pub history_camera: String,
     /// History mode (paper section 4.1: none / short = 5 frames / long = 30 frames).
     pub history: HistoryMode,
-    /// Image encoder (small SigLIP-style ViT trained from scratch).
+    /// Image encoder (small SigLIP-style ViT trained from scratch). With a pretrained
+    /// `backbone` only three of its fields apply: `dim` (the model width, which the tower's
+    /// features are projected to), `image_size` (the dataset's frame size, resized to the
+    /// tower's) and `mlp_ratio` / `activation` (the value head's MLPs); the tower's own shape
+    /// comes from its checkpoint.
     pub vit: VitConfig,
+    /// Where the image encoder comes from: `scratch` (default, `vit` above, trained), or the
+    /// frozen vision tower of a local SigLIP / PaliGemma checkpoint with cached features
+    /// ([`crate::backbone`]). Omitted from serialised configs when `scratch`, so existing
+    /// configs and fingerprints are unchanged.
+    #[serde(skip_serializing_if = "Backbone::is_scratch")]
+    pub backbone: Backbone,
     /// Text encoder of the instruction.
     pub text: TextConfig,
     /// Perceiver resampler summarising the history into `num_queries` tokens.
@@ -112,6 +123,7 @@ impl Default for ModelConfig {
             history_camera: String::new(),
             history: HistoryMode::Stack(5),
             vit: VitConfig::default(),
+            backbone: Backbone::Scratch,
             text: TextConfig::default(),
             perceiver: PerceiverConfig::default(),
             head_depth: 2,
@@ -336,6 +348,7 @@ impl ValueConfig {
         m.vit
             .validate()
             .map_err(|e| ValueError::config("model.vit", e.to_string()))?;
+        m.backbone.validate()?;
         if m.text.dim != m.vit.dim || m.perceiver.dim != m.vit.dim {
             return Err(ValueError::config(
                 "model.text.dim",
@@ -397,6 +410,56 @@ impl ValueConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backbone::Pretrained;
+
+    #[test]
+    fn backbone_config_round_trips_and_parses() {
+        let mut c = ValueConfig::preset("tiny").unwrap();
+        c.model.backbone = "siglip:/m/model.safetensors".parse().unwrap();
+        let s = serde_json::to_string(&c).unwrap();
+        assert!(
+            s.contains(r#""backbone":{"kind":"siglip","checkpoint":"/m/model.safetensors""#),
+            "{s}"
+        );
+        assert_eq!(serde_json::from_str::<ValueConfig>(&s).unwrap(), c);
+        let b: Backbone = serde_json::from_str(
+            r#"{"kind": "paligemma", "checkpoint": "p.safetensors", "heads": 16, "cache": false}"#,
+        )
+        .unwrap();
+        let Backbone::Paligemma(p) = &b else {
+            panic!("{b:?}")
+        };
+        assert_eq!(p.heads, Some(16));
+        assert!(!p.cache && p.encode_batch == 32);
+        assert_eq!(b.prefix().as_deref(), Some("vision_tower.vision_model."));
+        assert!(serde_json::from_str::<Backbone>(
+            r#"{"kind": "siglip", "checkpoint": "p", "hedas": 16}"#
+        )
+        .is_err());
+        assert!(
+            serde_json::from_str::<Backbone>(r#"{"kind": "clip", "checkpoint": "p"}"#).is_err()
+        );
+        assert_eq!(
+            serde_json::from_str::<Backbone>(r#"{"kind": "scratch"}"#).unwrap(),
+            Backbone::Scratch
+        );
+        assert_eq!("scratch".parse::<Backbone>().unwrap(), Backbone::Scratch);
+        assert!("siglip:".parse::<Backbone>().is_err());
+        assert!("clip:/x".parse::<Backbone>().is_err());
+        let mut p = Pretrained::new("x");
+        p.prefix = Some("tower".into());
+        assert_eq!(
+            Backbone::Siglip(p.clone()).prefix().as_deref(),
+            Some("tower.")
+        );
+        p.heads = Some(0);
+        c.model.backbone = Backbone::Siglip(p);
+        assert!(c
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("model.backbone.heads"));
+    }
 
     #[test]
     fn history_modes_parse_and_offsets() {
@@ -423,6 +486,9 @@ mod tests {
             assert_eq!(c, back);
         }
         assert!(ValueConfig::preset("huge").is_err());
+        // The default backbone is not serialised (configs and fingerprints unchanged).
+        let v = serde_json::to_value(ValueConfig::default()).unwrap();
+        assert!(v["model"].get("backbone").is_none());
         let mut c = ValueConfig::default();
         c.train.batch_size = 0;
         assert!(c

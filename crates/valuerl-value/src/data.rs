@@ -11,6 +11,7 @@
 
 use crate::config::ValueConfig;
 use crate::error::ValueError;
+use crate::features::FeatureTable;
 use crate::model::Inputs;
 use crate::targets::{hl_gauss, remaining_time, value_target};
 use rand::Rng;
@@ -289,7 +290,7 @@ pub fn draw_samples(
         .collect()
 }
 
-fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
+pub(crate) fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
     // HWC u8 -> CHW, SigLIP normalisation to [-1, 1].
     for c in 0..3 {
         for i in 0..size * size {
@@ -309,6 +310,22 @@ pub fn batch(
     tokenize: &Tokenize<'_>,
     device: &Device,
 ) -> Result<(Inputs, Tensor, Vec<f32>), ValueError> {
+    batch_with(data, None, samples, cfg, tokenize, device)
+}
+
+/// [`batch`], with the views (current and history) taken from frozen-tower `features` when
+/// given: `images [b, V, P, D]`, `history [b, k, P, D]` instead of pixels.
+pub fn batch_with(
+    data: &[LoadedDataset],
+    features: Option<&FeatureTable>,
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    tokenize: &Tokenize<'_>,
+    device: &Device,
+) -> Result<(Inputs, Tensor, Vec<f32>), ValueError> {
+    if let Some(ft) = features {
+        return batch_features(data, ft, samples, cfg, tokenize, device);
+    }
     let b = samples.len();
     let v = cfg.model.cameras.len();
     let size = cfg.model.vit.image_size;
@@ -349,6 +366,78 @@ pub fn batch(
     };
     let (text_ids, text_mask) = tokenize(&texts)?;
     let targets = Tensor::from_vec(soft, (b, cfg.model.bins), device)?;
+    Ok((
+        Inputs {
+            images,
+            history,
+            text_ids,
+            text_mask,
+        },
+        targets,
+        scalar,
+    ))
+}
+
+/// Soft and scalar targets of `samples`.
+fn targets(
+    data: &[LoadedDataset],
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    device: &Device,
+) -> Result<(Tensor, Vec<f32>), ValueError> {
+    let sigma = cfg
+        .target
+        .sigma
+        .in_value_units(cfg.model.bins, cfg.target.t_max);
+    let mut soft = Vec::with_capacity(samples.len() * cfg.model.bins);
+    let mut scalar = Vec::with_capacity(samples.len());
+    for s in samples {
+        let y = data[s.dataset].episodes[s.episode].targets[s.frame];
+        soft.extend(hl_gauss(f64::from(y), cfg.model.bins, sigma));
+        scalar.push(y);
+    }
+    let t = Tensor::from_vec(soft, (samples.len(), cfg.model.bins), device)?;
+    Ok((t, scalar))
+}
+
+fn batch_features(
+    data: &[LoadedDataset],
+    ft: &FeatureTable,
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    tokenize: &Tokenize<'_>,
+    device: &Device,
+) -> Result<(Inputs, Tensor, Vec<f32>), ValueError> {
+    let b = samples.len();
+    let v = cfg.model.cameras.len();
+    let offsets = cfg.model.history.offsets();
+    let mut cur = Vec::with_capacity(b * v);
+    let mut hist = Vec::with_capacity(b * offsets.len());
+    let mut texts = Vec::with_capacity(b);
+    for s in samples {
+        let d = &data[s.dataset];
+        for c in 0..v {
+            cur.push(ft.frame(data, s.dataset, s.episode, c, s.frame)?);
+        }
+        for &o in &offsets {
+            let t = s.frame.saturating_sub(o);
+            hist.push(ft.frame(data, s.dataset, s.episode, d.history_view, t)?);
+        }
+        texts.push(d.episodes[s.episode].meta.instruction.as_str());
+    }
+    let stack = |parts: &[Tensor], n: usize| -> Result<Tensor, ValueError> {
+        let t = Tensor::cat(parts, 0)?.to_device(device)?; // [b * n, P, D]
+        let (_, p, dt) = t.dims3()?;
+        Ok(t.reshape((b, n, p, dt))?)
+    };
+    let images = stack(&cur, v)?;
+    let history = if offsets.is_empty() {
+        None
+    } else {
+        Some(stack(&hist, offsets.len())?)
+    };
+    let (text_ids, text_mask) = tokenize(&texts)?;
+    let (targets, scalar) = targets(data, samples, cfg, device)?;
     Ok((
         Inputs {
             images,

@@ -6,19 +6,25 @@
 //! `K = 256` logits over value bins. Targets are remaining time with a failure penalty,
 //! HL-Gauss soft targets, cross-entropy; values decode by expectation. Also: training with
 //! AdamW, warm-up + cosine, clipping, exact resume; and annotation of whole datasets.
+//! The image encoder is a small ViT trained from scratch by default, or the frozen vision
+//! tower of a local SigLIP / PaliGemma checkpoint with an on-disk feature cache
+//! ([`backbone`], [`features`]).
 //!
 //! This crate must not know about policies, the CLI or specific tasks; it reads episodes
 //! through `valuerl-data` and tensors through `valuerl-nn`.
 
 pub mod annotate;
+pub mod backbone;
 pub mod config;
 pub mod data;
 mod error;
+pub mod features;
 pub mod model;
 pub mod spline;
 pub mod targets;
 pub mod train;
 
+pub use backbone::{Backbone, Pretrained};
 pub use config::{HistoryMode, ValueConfig};
 pub use error::ValueError;
 pub use model::ValueEstimator;

@@ -1,7 +1,9 @@
 //! `ValueEstimator`: the history-conditioned distributional value estimator (section 3.1).
 
+use crate::backbone::Tower;
 use crate::config::ModelConfig;
 use crate::error::ValueError;
+use crate::features::FrozenTower;
 use valuerl_nn::{
     CrossBlock, Init, LayerNorm, Linear, ParamBuilder, PerceiverResampler, Tensor, TextEncoder,
     VisionEncoder, D,
@@ -9,12 +11,16 @@ use valuerl_nn::{
 
 /// The estimator. Parameter names: `vision.*`, `text.*`, `view_embedding`,
 /// `history_time_embedding`, `perceiver.*`, `value_query`, `head.layers.{i}.*`,
-/// `head.norm.*`, `head.out.*`.
+/// `head.norm.*`, `head.out.*`; with a pretrained backbone (`model.backbone`) `vision.*` is
+/// the frozen upstream tower (its own width) and `vision_proj.*` maps its features to the
+/// model width `model.vit.dim`.
 #[derive(Debug, Clone)]
 pub struct ValueEstimator {
     cfg: ModelConfig,
     n_views: usize,
     vision: VisionEncoder,
+    vision_proj: Option<Linear>,
+    frozen: Option<FrozenTower>,
     text: TextEncoder,
     view_embedding: Tensor,
     history_time_embedding: Option<Tensor>,
@@ -26,11 +32,17 @@ pub struct ValueEstimator {
 }
 
 /// One batch of model inputs.
+///
+/// With a frozen pretrained backbone, `images` and `history` may instead hold the tower's
+/// precomputed features (rank 4: `[b, V, P, D_tower]` and `[b, k, P, D_tower]`, the output of
+/// [`ValueEstimator::encode_frames`]); training and annotation pass features from the
+/// feature cache ([`crate::features`]) so the tower does not run.
 #[derive(Debug, Clone)]
 pub struct Inputs {
-    /// Current views `[b, V, 3, H, W]`, SigLIP-normalised to `[-1, 1]`.
+    /// Current views `[b, V, 3, H, W]`, SigLIP-normalised to `[-1, 1]` (or features, above).
     pub images: Tensor,
-    /// History frames of the history camera `[b, k, 3, H, W]` (absent when `k = 0`).
+    /// History frames of the history camera `[b, k, 3, H, W]` (absent when `k = 0`; or
+    /// features, above).
     pub history: Option<Tensor>,
     /// Instruction tokens `[b, T]` (u32).
     pub text_ids: Tensor,
@@ -39,14 +51,44 @@ pub struct Inputs {
 }
 
 impl ValueEstimator {
-    /// Build the estimator for `n_views` cameras, its parameters created in `pb`.
+    /// Build the estimator for `n_views` cameras, its parameters created in `pb`. Only for
+    /// the default backbone trained from scratch; a pretrained one is built (and its weights
+    /// loaded) by [`crate::train::build`].
     pub fn new(
-        mut pb: ParamBuilder<'_>,
+        pb: ParamBuilder<'_>,
         cfg: &ModelConfig,
         n_views: usize,
     ) -> Result<Self, ValueError> {
+        if !cfg.backbone.is_scratch() {
+            return Err(ValueError::config(
+                "model.backbone",
+                format!(
+                    "a {} backbone is built by valuerl_value::train::build, which loads its weights",
+                    cfg.backbone.kind()
+                ),
+            ));
+        }
+        Self::with_tower(pb, cfg, n_views, None)
+    }
+
+    /// Build the estimator with the vision tower `tower` (its parameters under `vision`, to
+    /// be loaded and frozen by [`crate::backbone::load_tower`]) and a trainable projection
+    /// `vision_proj` from the tower's width to `model.vit.dim`; `None` builds the
+    /// from-scratch ViT of `model.vit` (as [`ValueEstimator::new`]).
+    pub fn with_tower(
+        mut pb: ParamBuilder<'_>,
+        cfg: &ModelConfig,
+        n_views: usize,
+        tower: Option<&Tower>,
+    ) -> Result<Self, ValueError> {
         let d = cfg.vit.dim;
-        let vision = VisionEncoder::new(pb.pp("vision"), &cfg.vit)?;
+        let (vision, vision_proj) = match tower {
+            None => (VisionEncoder::new(pb.pp("vision"), &cfg.vit)?, None),
+            Some(t) => (
+                VisionEncoder::new(pb.pp("vision"), &t.vit)?,
+                Some(Linear::new(pb.pp("vision_proj"), t.vit.dim, d)?),
+            ),
+        };
         let text = TextEncoder::new(pb.pp("text"), &cfg.text)?;
         let view_embedding = pb.var(
             "view_embedding",
@@ -84,6 +126,8 @@ impl ValueEstimator {
             cfg: cfg.clone(),
             n_views,
             vision,
+            vision_proj,
+            frozen: None,
             text,
             view_embedding,
             history_time_embedding,
@@ -98,6 +142,77 @@ impl ValueEstimator {
     /// The architecture.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// The frozen pretrained tower (`None` when the image encoder is trained from scratch).
+    pub fn frozen(&self) -> Option<&FrozenTower> {
+        self.frozen.as_ref()
+    }
+
+    /// Mutable [`ValueEstimator::frozen`] (to point it at a feature cache directory).
+    pub fn frozen_mut(&mut self) -> Option<&mut FrozenTower> {
+        self.frozen.as_mut()
+    }
+
+    pub(crate) fn set_frozen(&mut self, f: FrozenTower) {
+        self.frozen = Some(f);
+    }
+
+    /// Features of the frozen tower for SigLIP-normalised frames.
+    ///
+    /// Shape: `pixels [n, 3, S, S]` (`S` = `model.vit.image_size`, resized bilinearly to the
+    /// tower's image size when it differs) -> `[n, P, D_tower]` (the tower's
+    /// `post_layernorm` output), detached, computed with fused inference kernels. Counted in
+    /// [`crate::features::CacheStats::frames_encoded`].
+    pub fn encode_frames(&self, pixels: &Tensor) -> Result<Tensor, ValueError> {
+        let Some(f) = &self.frozen else {
+            return Err(ValueError::config(
+                "model.backbone",
+                "encode_frames needs a frozen pretrained backbone (this one is trained from scratch)",
+            ));
+        };
+        let (n, _, h, w) = pixels.dims4()?;
+        let size = f.tower.vit.image_size;
+        let x = if h != size || w != size {
+            crate::features::resize_bilinear(pixels, size)?
+        } else {
+            pixels.clone()
+        };
+        let out = valuerl_nn::inference(|| self.vision.forward(&x))?.detach();
+        f.count_encoded(n);
+        Ok(out)
+    }
+
+    /// `[b, n, ..]` views (pixels, rank 5, or frozen-tower features, rank 4) -> `[b, n, P, d]`.
+    fn encode_views(&self, x: &Tensor, what: &str) -> Result<Tensor, ValueError> {
+        let d = self.cfg.vit.dim;
+        match (x.rank(), &self.vision_proj) {
+            (5, None) => {
+                let (b, v, c, h, w) = x.dims5()?;
+                let vis = self.vision.forward(&x.reshape((b * v, c, h, w))?)?; // [b*v, P, d]
+                let p = vis.dim(1)?;
+                Ok(vis.reshape((b, v, p, d))?)
+            }
+            (5, Some(proj)) => {
+                let (b, v, c, h, w) = x.dims5()?;
+                let f = self.encode_frames(&x.reshape((b * v, c, h, w))?)?;
+                let (_, p, dt) = f.dims3()?;
+                Ok(proj.forward(&f.reshape((b, v, p, dt))?)?)
+            }
+            (4, Some(proj)) => Ok(proj.forward(x)?),
+            (r, proj) => Err(ValueError::config(
+                "model.backbone",
+                format!(
+                    "{what} of rank {r} {:?}: expected pixels [b, n, 3, H, W]{}",
+                    x.dims(),
+                    if proj.is_some() {
+                        " or tower features [b, n, P, D]"
+                    } else {
+                        " (features only with a frozen pretrained backbone)"
+                    }
+                ),
+            )),
+        }
     }
 
     /// The instruction tokenizer's output for `texts`: `(ids [b, T] u32, mask [b, T] f32)`.
@@ -117,7 +232,16 @@ impl ValueEstimator {
     /// 3. Head: `[history tokens, value query]` pass through cross-attention blocks over the
     ///    context; the value query's output, normalised, maps to `K` logits.
     pub fn forward(&self, x: &Inputs) -> Result<Tensor, ValueError> {
-        let (b, v, c, h, w) = x.images.dims5()?;
+        let dims = x.images.dims();
+        let (b, v) = match dims {
+            [b, v, ..] if dims.len() >= 4 => (*b, *v),
+            _ => {
+                return Err(ValueError::config(
+                    "model.cameras",
+                    format!("images of shape {dims:?}: expected [b, V, ..]"),
+                ))
+            }
+        };
         if v != self.n_views {
             return Err(ValueError::config(
                 "model.cameras",
@@ -125,10 +249,9 @@ impl ValueEstimator {
             ));
         }
         let d = self.cfg.vit.dim;
-        let vis = self.vision.forward(&x.images.reshape((b * v, c, h, w))?)?; // [b*V, P, d]
-        let p = vis.dim(1)?;
+        let vis = self.encode_views(&x.images, "images")?; // [b, V, P, d]
+        let p = vis.dim(2)?;
         let vis = vis
-            .reshape((b, v, p, d))?
             .broadcast_add(&self.view_embedding.unsqueeze(0)?)?
             .reshape((b, v * p, d))?;
         let txt = self.text.forward(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
@@ -138,10 +261,9 @@ impl ValueEstimator {
         let query = self.value_query.broadcast_as((b, 1, d))?;
         let mut suffix = match (&x.history, &self.perceiver, &self.history_time_embedding) {
             (Some(hist), Some(perc), Some(time)) => {
-                let (_, k, _, _, _) = hist.dims5()?;
-                let hv = self.vision.forward(&hist.reshape((b * k, c, h, w))?)?;
-                let hv = hv
-                    .reshape((b, k, p, d))?
+                let k = hist.dim(1)?;
+                let hv = self
+                    .encode_views(hist, "history")?
                     .broadcast_add(&time.unsqueeze(0)?)?
                     .reshape((b, k * p, d))?;
                 let tokens = perc.forward(&hv, None)?; // [b, n_q, d]

@@ -7,14 +7,20 @@
 //! - `metrics.jsonl`: one JSON object per line with `step` and namespaced keys
 //!   (`loss/value`, `lr`, `grad_norm`, `samples_per_s`, `val/loss`, `val/voc`);
 //! - `checkpoint/`: `model.safetensors`, `optimizer.safetensors`, `state.json` (`step`);
-//! - `model.safetensors`: the final weights.
+//! - `model.safetensors`: the final weights;
+//! - with a pretrained backbone: `feature_cache/` (unless `model.backbone.cache_dir` puts it
+//!   elsewhere, see [`crate::features`]). The frozen tower is not in the run's
+//!   safetensors files (only trainable parameters are); it is reloaded from its checkpoint,
+//!   whose weight fingerprint `config.json` records (`backbone_fingerprint`) and
+//!   [`load_model`] checks.
 //!
 //! Batches at step `s` are drawn from a generator seeded by `(seed, s)`, so a resumed run
 //! draws exactly the batches the uninterrupted run would have.
 
 use crate::config::ValueConfig;
-use crate::data::{batch, draw_samples, split, LoadedDataset, Sample};
+use crate::data::{batch_with, draw_samples, split, LoadedDataset, Sample};
 use crate::error::ValueError;
+use crate::features::{CacheStats, FeatureTable, FrozenTower};
 use crate::model::{decode, soft_cross_entropy, ValueEstimator};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -68,6 +74,8 @@ pub struct TrainOutcome {
     pub finished: bool,
     /// Last validation.
     pub val: Option<ValMetrics>,
+    /// What the feature cache did (pretrained backbones only).
+    pub features: Option<CacheStats>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -80,6 +88,9 @@ struct RunConfig {
     value: ValueConfig,
     datasets: Vec<PathBuf>,
     ratios: Vec<f64>,
+    /// Weight fingerprint of the frozen pretrained tower (absent when trained from scratch).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    backbone_fingerprint: Option<String>,
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ValueError> {
@@ -88,18 +99,60 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ValueError> {
     std::fs::rename(&tmp, path).map_err(ValueError::io(path))
 }
 
-/// Build the estimator and its parameters for `cfg` (cameras resolved).
+/// Build the estimator and its parameters for `cfg` (cameras resolved). With a pretrained
+/// backbone the tower is read from its checkpoint and frozen (errors name the missing or
+/// mismatched key and the file); its features are not cached until a cache directory is set
+/// ([`crate::features::FrozenTower::cache_dir`]; [`train`] and [`load_model`] set the run's).
 pub fn build(
     cfg: &ValueConfig,
     device: &Device,
 ) -> Result<(ValueEstimator, ParamStore), ValueError> {
     let mut store = ParamStore::new(cfg.train.seed, device);
-    let model = ValueEstimator::new(store.root(), &cfg.model, cfg.model.cameras.len())?;
+    let tower = crate::backbone::resolve(&cfg.model.backbone)?;
+    let mut model = ValueEstimator::with_tower(
+        store.root(),
+        &cfg.model,
+        cfg.model.cameras.len(),
+        tower.as_ref(),
+    )?;
+    if let (Some(t), Some(p)) = (tower, cfg.model.backbone.pretrained()) {
+        let weights = crate::backbone::load_tower(&mut store, &t)?;
+        model.set_frozen(FrozenTower::new(
+            t,
+            weights,
+            cfg.model.vit.image_size,
+            p.encode_batch,
+        ));
+    }
     Ok((model, store))
 }
 
+/// Point a frozen tower's feature cache at the run directory `dir` (or the configured one).
+fn use_cache(model: &mut ValueEstimator, cfg: &ValueConfig, dir: &Path) {
+    let p = cfg.model.backbone.pretrained();
+    if let (Some(f), Some(p)) = (model.frozen_mut(), p) {
+        f.cache_dir = p.cache.then(|| {
+            p.cache_dir
+                .clone()
+                .unwrap_or_else(|| dir.join("feature_cache"))
+        });
+    }
+}
+
+/// The weights file of a run directory: the final one, else the latest checkpoint's.
+fn run_weights(dir: &Path) -> PathBuf {
+    let final_path = dir.join("model.safetensors");
+    if final_path.exists() {
+        final_path
+    } else {
+        dir.join("checkpoint/model.safetensors")
+    }
+}
+
 /// Load a trained estimator from a run directory (its `config.json` and `model.safetensors`,
-/// or the latest checkpoint when the run has not finished).
+/// or the latest checkpoint when the run has not finished). With a pretrained backbone the
+/// tower is reloaded from its checkpoint and must have the weights the run was trained with;
+/// the model's feature cache is the run's.
 pub fn load_model(
     dir: &Path,
     device: &Device,
@@ -110,18 +163,41 @@ pub fn load_model(
         path: cpath.clone(),
         message: e.to_string(),
     })?;
-    let (model, mut store) = build(&rc.value, device)?;
-    let final_path = dir.join("model.safetensors");
-    let path = if final_path.exists() {
-        final_path
-    } else {
-        dir.join("checkpoint/model.safetensors")
-    };
-    valuerl_nn::load(&mut store, &path)?;
+    let (mut model, mut store) = build(&rc.value, device)?;
+    check_tower(&model, rc.backbone_fingerprint.as_deref(), &cpath)?;
+    use_cache(&mut model, &rc.value, dir);
+    valuerl_nn::load_trainable(&mut store, &run_weights(dir))?;
     Ok((model, store, rc.value))
 }
 
-/// Score `samples` with the model: decoded values.
+/// The loaded tower must be the one recorded in `recorded_in`.
+fn check_tower(
+    model: &ValueEstimator,
+    recorded: Option<&str>,
+    recorded_in: &Path,
+) -> Result<(), ValueError> {
+    let have = model.frozen().map(|f| f.weights.as_str());
+    if let (Some(want), Some(have)) = (recorded, have) {
+        if want != have {
+            let ckpt = model
+                .frozen()
+                .map(|f| f.tower.checkpoint.display().to_string())
+                .unwrap_or_default();
+            return Err(ValueError::Data {
+                path: recorded_in.to_path_buf(),
+                message: format!(
+                    "backbone_fingerprint {want} but the tower in {ckpt} now has weights {have} \
+                     (the checkpoint changed since this run was trained)"
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Score `samples` with the model: decoded values. With a frozen pretrained backbone, the
+/// tower features of the episodes the samples touch come from the model's feature cache
+/// (computed and cached when absent).
 pub fn predict(
     model: &ValueEstimator,
     data: &[LoadedDataset],
@@ -129,9 +205,25 @@ pub fn predict(
     cfg: &ValueConfig,
     device: &Device,
 ) -> Result<Vec<f64>, ValueError> {
+    let feats = match model.frozen() {
+        Some(_) => Some(FeatureTable::compute(model, data, Some(samples))?),
+        None => None,
+    };
+    predict_with(model, data, feats.as_ref(), samples, cfg, device)
+}
+
+/// [`predict`] with precomputed tower features (`None`: from pixels).
+pub fn predict_with(
+    model: &ValueEstimator,
+    data: &[LoadedDataset],
+    features: Option<&FeatureTable>,
+    samples: &[Sample],
+    cfg: &ValueConfig,
+    device: &Device,
+) -> Result<Vec<f64>, ValueError> {
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(cfg.annotate.batch_size.max(1)) {
-        let (x, _, _) = batch(data, chunk, cfg, &|t| model.tokenize(t), device)?;
+        let (x, _, _) = batch_with(data, features, chunk, cfg, &|t| model.tokenize(t), device)?;
         // No gradients needed: fused kernels.
         out.extend(valuerl_nn::inference(|| decode(&model.forward(&x)?))?);
     }
@@ -141,6 +233,7 @@ pub fn predict(
 fn validate(
     model: &ValueEstimator,
     data: &[LoadedDataset],
+    features: Option<&FeatureTable>,
     val: &[Vec<usize>],
     cfg: &ValueConfig,
     device: &Device,
@@ -164,7 +257,14 @@ fn validate(
                     frame: t,
                 })
                 .collect();
-            let (x, targets, _) = batch(data, &samples, cfg, &|t| model.tokenize(t), device)?;
+            let (x, targets, _) = batch_with(
+                data,
+                features,
+                &samples,
+                cfg,
+                &|t| model.tokenize(t),
+                device,
+            )?;
             let logits = valuerl_nn::inference(|| model.forward(&x))?;
             losses.push(soft_cross_entropy(&logits, &targets)?.to_scalar::<f32>()? as f64);
             if ep.meta.success {
@@ -201,7 +301,7 @@ fn save_checkpoint(
         std::fs::remove_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
     }
     std::fs::create_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
-    valuerl_nn::save(store, &tmp.join("model.safetensors"))?;
+    valuerl_nn::save_trainable(store, &tmp.join("model.safetensors"))?;
     opt.save_state(&tmp.join("optimizer.safetensors"))?;
     let state = serde_json::to_vec(&State { step }).map_err(|e| ValueError::Data {
         path: tmp.clone(),
@@ -239,6 +339,10 @@ pub fn train(
 /// [`train`], starting from the weights of the trained estimator in the run directory `init`
 /// (fine-tuning on online rollouts, paper §3.3) instead of a fresh initialisation. `init`
 /// must have the architecture of `cfg`; a tensor it lacks is named in the error.
+///
+/// With a pretrained backbone (`model.backbone`), the tower is loaded frozen, every frame's
+/// features are computed once (or read from the feature cache) before the first step, and
+/// every step, validation and checkpoint touches only the trainable head.
 pub fn train_from(
     cfg: &ValueConfig,
     data: &[LoadedDataset],
@@ -264,15 +368,18 @@ pub fn train_from(
     }
     std::fs::create_dir_all(out).map_err(ValueError::io(out))?;
     let device = Device::Cpu;
-    let (model, mut store) = build(cfg, &device)?;
+    let (mut model, mut store) = build(cfg, &device)?;
+    use_cache(&mut model, cfg, out);
     if let Some(dir) = init {
-        let final_path = dir.join("model.safetensors");
-        let path = if final_path.exists() {
-            final_path
-        } else {
-            dir.join("checkpoint/model.safetensors")
-        };
-        valuerl_nn::load(&mut store, &path)?;
+        if model.frozen().is_some() {
+            let ip = dir.join("config.json");
+            if let Ok(text) = std::fs::read_to_string(&ip) {
+                if let Ok(rc) = serde_json::from_str::<RunConfig>(&text) {
+                    check_tower(&model, rc.backbone_fingerprint.as_deref(), &ip)?;
+                }
+            }
+        }
+        valuerl_nn::load_trainable(&mut store, &run_weights(dir))?;
     }
     let tr = &cfg.train;
     let mut opt = AdamW::new(&store, tr.adamw())?;
@@ -304,7 +411,7 @@ pub fn train_from(
             path: sp.clone(),
             message: e.to_string(),
         })?;
-        valuerl_nn::load(&mut store, &out.join("checkpoint/model.safetensors"))?;
+        valuerl_nn::load_trainable(&mut store, &out.join("checkpoint/model.safetensors"))?;
         opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
         start = st.step;
         // Keep the log lines up to the checkpoint.
@@ -328,6 +435,7 @@ pub fn train_from(
         value: cfg.clone(),
         datasets: data.iter().map(|d| d.root.clone()).collect(),
         ratios: ratios.to_vec(),
+        backbone_fingerprint: model.frozen().map(|f| f.weights.clone()),
     };
     write_atomic(
         &out.join("config.json"),
@@ -344,6 +452,13 @@ pub fn train_from(
     let mut log_line = |v: serde_json::Value| -> Result<(), ValueError> {
         writeln!(log, "{v}").map_err(ValueError::io(&log_path))
     };
+    // Frozen tower: every frame's features once, before the first step (the cache makes a
+    // rerun skip the tower entirely).
+    let feats = match model.frozen() {
+        Some(_) => Some(FeatureTable::compute(&model, data, None)?),
+        None => None,
+    };
+    let feats = feats.as_ref();
     let vars = store.trainable_vars();
     let mut last_val = None;
     let t0 = Instant::now();
@@ -351,7 +466,8 @@ pub fn train_from(
     while step < tr.steps {
         let mut rng = stream_rng(mix64(tr.seed ^ 0x7472_6169_6e00) ^ step);
         let samples = draw_samples(&mut rng, data, &train_eps, ratios, tr.batch_size);
-        let (x, targets, _) = batch(data, &samples, cfg, &|t| model.tokenize(t), &device)?;
+        let (x, targets, _) =
+            batch_with(data, feats, &samples, cfg, &|t| model.tokenize(t), &device)?;
         let loss = soft_cross_entropy(&model.forward(&x)?, &targets)?;
         let mut grads = loss.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
@@ -379,7 +495,7 @@ pub fn train_from(
             lr,
         });
         if step % tr.val_every.max(1) == 0 || step == tr.steps {
-            let v = validate(&model, data, &val_eps, cfg, &device, step)?;
+            let v = validate(&model, data, feats, &val_eps, cfg, &device, step)?;
             log_line(serde_json::json!({"step": step, "val/loss": v.loss, "val/voc": v.voc}))?;
             if on_event(&Event::Val(v.clone())) == Control::Stop {
                 control = Control::Stop;
@@ -394,13 +510,15 @@ pub fn train_from(
                 steps: step,
                 finished: false,
                 val: last_val,
+                features: model.frozen().map(FrozenTower::stats),
             });
         }
     }
-    valuerl_nn::save(&store, &out.join("model.safetensors"))?;
+    valuerl_nn::save_trainable(&store, &out.join("model.safetensors"))?;
     Ok(TrainOutcome {
         steps: step,
         finished: true,
         val: last_val,
+        features: model.frozen().map(FrozenTower::stats),
     })
 }

@@ -1,0 +1,336 @@
+//! Frozen-tower features and their on-disk cache (issue 3).
+//!
+//! With a pretrained backbone ([`crate::backbone`]) the vision tower is frozen, so the
+//! features of a frame never change: each camera stream of each episode is encoded once
+//! ([`crate::ValueEstimator::encode_frames`]) and training batches, validation and
+//! annotation read features instead of running the tower (paper §3.1: the estimator's
+//! trainable part is the head on top of the backbone).
+//!
+//! Cache layout, under the cache directory (`model.backbone.cache_dir`, default
+//! `<run>/feature_cache`):
+//!
+//! ```text
+//! <cache>/<fingerprint>/tower.json                  what the fingerprint stands for
+//! <cache>/<fingerprint>/<stream>.safetensors        `features` [T, P, D] (f32) of one
+//!                                                    camera of one episode
+//! ```
+//!
+//! `fingerprint` hashes the tower's loaded weights (names, shapes, values), its resolved
+//! architecture, the input image size and the feature format, so another checkpoint, prefix,
+//! image size or resize rule never reads stale features. `stream` hashes the camera's frames
+//! (every pixel, the frame count and the image size), so the entry is keyed by content: a
+//! regenerated dataset at the same path misses, and a copy of a dataset (the pipeline's
+//! `annotated/` copies) hits. Each file's metadata also records the dataset root, episode
+//! index and camera it was first computed for. Files are written atomically (a temporary
+//! file and a rename); a file that cannot be read back or has the wrong shape is recomputed
+//! and replaced.
+
+use crate::backbone::{Hasher, Tower};
+use crate::data::{push_image, LoadedDataset, LoadedEpisode, Sample};
+use crate::error::ValueError;
+use crate::model::ValueEstimator;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use valuerl_nn::{Device, Tensor};
+
+/// Version of the feature format and preprocessing (part of the fingerprint).
+pub const FEATURE_FORMAT: &str = "valuerl-value/features/1 (siglip-normalised, bilinear resize)";
+
+/// What the feature cache did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CacheStats {
+    /// Camera streams (one camera of one episode) read from the cache.
+    pub hits: u64,
+    /// Camera streams computed by the tower (absent, stale or with the cache off).
+    pub misses: u64,
+    /// Frames run through the tower.
+    pub frames_encoded: u64,
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    hits: AtomicU64,
+    misses: AtomicU64,
+    frames: AtomicU64,
+}
+
+/// A loaded frozen tower: what it is, its fingerprint and where its features are cached.
+#[derive(Debug, Clone)]
+pub struct FrozenTower {
+    /// The resolved tower.
+    pub tower: Tower,
+    /// Fingerprint of the loaded weights ([`crate::backbone::load_tower`]).
+    pub weights: String,
+    /// Fingerprint of the features (weights, architecture, input size, format).
+    pub fingerprint: String,
+    /// Input image side of the dataset frames (`model.vit.image_size`).
+    pub input_size: usize,
+    /// Frames per tower forward pass.
+    pub encode_batch: usize,
+    /// Cache directory (`None`: features are computed and held in memory only).
+    pub cache_dir: Option<PathBuf>,
+    counters: Arc<Counters>,
+}
+
+impl FrozenTower {
+    /// The tower `tower` with loaded-weights fingerprint `weights`, fed `input_size` frames.
+    pub fn new(tower: Tower, weights: String, input_size: usize, encode_batch: usize) -> Self {
+        let mut h = Hasher::new();
+        h.str(FEATURE_FORMAT);
+        h.str(&weights);
+        h.str(&serde_json::to_string(&tower.vit).unwrap_or_default());
+        h.u64(input_size as u64);
+        FrozenTower {
+            tower,
+            weights,
+            fingerprint: h.hex(),
+            input_size,
+            encode_batch: encode_batch.max(1),
+            cache_dir: None,
+            counters: Arc::default(),
+        }
+    }
+
+    /// Counts so far (shared by clones of the model).
+    pub fn stats(&self) -> CacheStats {
+        CacheStats {
+            hits: self.counters.hits.load(Ordering::Relaxed),
+            misses: self.counters.misses.load(Ordering::Relaxed),
+            frames_encoded: self.counters.frames.load(Ordering::Relaxed),
+        }
+    }
+
+    pub(crate) fn count_encoded(&self, n: usize) {
+        self.counters.frames.fetch_add(n as u64, Ordering::Relaxed);
+    }
+
+    /// The directory holding this tower's cached features.
+    pub fn dir(&self) -> Option<PathBuf> {
+        self.cache_dir.as_ref().map(|d| d.join(&self.fingerprint))
+    }
+}
+
+/// Bilinear resize (half-pixel centres, edges clamped; PyTorch's `align_corners=False`
+/// without antialiasing) as two interpolation matrices.
+///
+/// Shape: `images [n, c, h, w]` -> `[n, c, size, size]`.
+pub fn resize_bilinear(images: &Tensor, size: usize) -> Result<Tensor, ValueError> {
+    let (_, _, h, w) = images.dims4()?;
+    let ry = resize_matrix(h, size, images.device())?; // [size, h]
+    let rx = resize_matrix(w, size, images.device())?; // [size, w]
+    let x = images.broadcast_matmul(&rx.t()?)?; // [n, c, h, size]
+    Ok(ry.broadcast_matmul(&x)?) // [n, c, size, size]
+}
+
+fn resize_matrix(from: usize, to: usize, device: &Device) -> Result<Tensor, ValueError> {
+    let mut m = vec![0f32; to * from];
+    let scale = from as f64 / to as f64;
+    for i in 0..to {
+        let src = ((i as f64 + 0.5) * scale - 0.5).clamp(0.0, (from - 1) as f64);
+        let i0 = src.floor() as usize;
+        let i1 = (i0 + 1).min(from - 1);
+        let w1 = (src - i0 as f64) as f32;
+        m[i * from + i0] += 1.0 - w1;
+        m[i * from + i1] += w1;
+    }
+    Ok(Tensor::from_vec(m, (to, from), device)?)
+}
+
+fn stream_key(ep: &LoadedEpisode, camera: usize, size: usize) -> String {
+    let mut h = Hasher::new();
+    h.u64(ep.views.len() as u64);
+    h.u64(size as u64);
+    for f in &ep.views {
+        h.bytes(&f[camera]);
+    }
+    h.hex()
+}
+
+fn read_cached(path: &Path, frames: usize) -> Option<Tensor> {
+    let (tensors, _) = valuerl_nn::checkpoint::read_tensors(path).ok()?;
+    let (_, t) = tensors.into_iter().find(|(n, _)| n == "features")?;
+    (t.rank() == 3 && t.dim(0).ok()? == frames).then_some(t)
+}
+
+fn write_manifest(dir: &Path, f: &FrozenTower) -> Result<(), ValueError> {
+    let path = dir.join("tower.json");
+    if path.exists() {
+        return Ok(());
+    }
+    let m = serde_json::json!({
+        "format": FEATURE_FORMAT,
+        "fingerprint": f.fingerprint,
+        "weights": f.weights,
+        "tower": f.tower,
+        "input_size": f.input_size,
+    });
+    let bytes = serde_json::to_vec_pretty(&m).map_err(|e| ValueError::Data {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    let tmp = dir.join("tower.json.tmp");
+    std::fs::write(&tmp, bytes).map_err(ValueError::io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(ValueError::io(&path))
+}
+
+/// Features `[T, P, D]` of every camera of one episode (in the model's camera order), read
+/// from the cache or computed by the tower (and then cached). `root` is recorded in the
+/// cache files' metadata only.
+pub fn episode_features(
+    model: &ValueEstimator,
+    root: &Path,
+    ep: &LoadedEpisode,
+) -> Result<Vec<Tensor>, ValueError> {
+    let Some(f) = model.frozen() else {
+        return Err(ValueError::config(
+            "model.backbone",
+            "features need a frozen pretrained backbone",
+        ));
+    };
+    let size = f.input_size;
+    let n_cams = ep.views.first().map_or(0, Vec::len);
+    let dir = f.dir();
+    if let Some(d) = &dir {
+        std::fs::create_dir_all(d).map_err(ValueError::io(d))?;
+        write_manifest(d, f)?;
+    }
+    let mut out = Vec::with_capacity(n_cams);
+    for c in 0..n_cams {
+        let key = stream_key(ep, c, size);
+        let path = dir.as_ref().map(|d| d.join(format!("{key}.safetensors")));
+        if let Some(t) = path.as_deref().and_then(|p| read_cached(p, ep.views.len())) {
+            f.counters.hits.fetch_add(1, Ordering::Relaxed);
+            out.push(t);
+            continue;
+        }
+        f.counters.misses.fetch_add(1, Ordering::Relaxed);
+        let mut parts = Vec::new();
+        for chunk in ep.views.chunks(f.encode_batch) {
+            let mut px = Vec::with_capacity(chunk.len() * 3 * size * size);
+            for frame in chunk {
+                push_image(&mut px, &frame[c], size);
+            }
+            let x = Tensor::from_vec(px, (chunk.len(), 3, size, size), &Device::Cpu)?;
+            parts.push(model.encode_frames(&x)?);
+        }
+        let t = Tensor::cat(&parts, 0)?;
+        if let Some(p) = &path {
+            let meta = HashMap::from([
+                ("format".to_string(), FEATURE_FORMAT.to_string()),
+                ("fingerprint".to_string(), f.fingerprint.clone()),
+                ("dataset".to_string(), root.display().to_string()),
+                (
+                    "episode_index".to_string(),
+                    ep.meta.episode_index.to_string(),
+                ),
+                (
+                    "camera".to_string(),
+                    model
+                        .config()
+                        .cameras
+                        .get(c)
+                        .cloned()
+                        .unwrap_or_else(|| c.to_string()),
+                ),
+                ("frames".to_string(), ep.views.len().to_string()),
+            ]);
+            valuerl_nn::checkpoint::write_tensors(p, &[("features".to_string(), t.clone())], meta)?;
+        }
+        out.push(t);
+    }
+    Ok(out)
+}
+
+/// Per-camera features of loaded episodes: `[dataset][episode]` -> one `[T, P, D]` tensor per
+/// camera (`None` for episodes not computed).
+#[derive(Debug, Clone, Default)]
+pub struct FeatureTable {
+    table: Vec<Vec<Option<Vec<Tensor>>>>,
+}
+
+impl FeatureTable {
+    /// Features of every episode of `data` (`only`: just the episodes these samples touch).
+    pub fn compute(
+        model: &ValueEstimator,
+        data: &[LoadedDataset],
+        only: Option<&[Sample]>,
+    ) -> Result<Self, ValueError> {
+        let mut table: Vec<Vec<Option<Vec<Tensor>>>> =
+            data.iter().map(|d| vec![None; d.episodes.len()]).collect();
+        let wanted = |d: usize, e: usize| {
+            only.is_none_or(|s| s.iter().any(|s| s.dataset == d && s.episode == e))
+        };
+        for (d, ds) in data.iter().enumerate() {
+            for (e, ep) in ds.episodes.iter().enumerate() {
+                if wanted(d, e) {
+                    table[d][e] = Some(episode_features(model, &ds.root, ep)?);
+                }
+            }
+        }
+        Ok(FeatureTable { table })
+    }
+
+    /// Features `[1, P, D]` of camera `camera` at `frame` of episode `e` of dataset `d`.
+    pub fn frame(
+        &self,
+        data: &[LoadedDataset],
+        d: usize,
+        e: usize,
+        camera: usize,
+        frame: usize,
+    ) -> Result<Tensor, ValueError> {
+        let t = self
+            .table
+            .get(d)
+            .and_then(|x| x.get(e))
+            .and_then(Option::as_ref)
+            .and_then(|cams| cams.get(camera))
+            .ok_or_else(|| ValueError::Data {
+                path: data.get(d).map(|x| x.root.clone()).unwrap_or_default(),
+                message: format!("no features computed for episode {e} camera {camera}"),
+            })?;
+        Ok(t.narrow(0, frame, 1)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_is_identity_at_the_same_size_and_keeps_constants() {
+        let x = Tensor::from_vec(
+            (0..2 * 3 * 4 * 4).map(|i| i as f32).collect::<Vec<_>>(),
+            (2, 3, 4, 4),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let same = resize_bilinear(&x, 4).unwrap();
+        let a: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = same.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b);
+        let c = Tensor::full(0.25f32, (1, 3, 6, 6), &Device::Cpu).unwrap();
+        let up: Vec<f32> = resize_bilinear(&c, 9)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(up.len(), 3 * 81);
+        assert!(up.iter().all(|v| (v - 0.25).abs() < 1e-6));
+        // 2 -> 4 along a row [0, 1]: PyTorch gives [0, 0.25, 0.75, 1].
+        let r = Tensor::from_vec(vec![0f32, 1.0, 0.0, 1.0], (1, 1, 2, 2), &Device::Cpu).unwrap();
+        let row: Vec<f32> = resize_bilinear(&r, 4)
+            .unwrap()
+            .narrow(2, 0, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(row, vec![0.0, 0.25, 0.75, 1.0]);
+    }
+}
