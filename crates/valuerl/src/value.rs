@@ -6,7 +6,7 @@ use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use valuerl_value::config::PRESETS;
 use valuerl_value::train::{Control, Event};
-use valuerl_value::{HistoryMode, ValueConfig};
+use valuerl_value::{Backbone, HistoryMode, ValueConfig};
 
 #[derive(Subcommand, Debug)]
 pub enum ValueCmd {
@@ -29,7 +29,9 @@ pub struct TrainArgs {
     /// Preset: no-history, short-history, long-history, reference-code, tiny.
     #[arg(long, default_value = "short-history")]
     pub preset: String,
-    /// A JSON config overriding the preset (any subset of fields).
+    /// A JSON config overriding the preset (any subset of fields), e.g. a frozen SigLIP
+    /// vision tower: `{"model": {"backbone": {"kind": "siglip", "checkpoint":
+    /// "PATH/model.safetensors"}}}` (or `"kind": "paligemma"`; see `valuerl_value::backbone`).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override the history mode: none, offset:K, stack:K.
@@ -100,6 +102,22 @@ fn parse_ratio(s: Option<&str>, n: usize) -> Result<Vec<f64>> {
     Ok(r)
 }
 
+/// Make a pretrained backbone's paths (from `--config`, relative to the working directory)
+/// absolute, so the run's `config.json` loads from any directory.
+fn absolute_backbone_paths(b: &mut Backbone) -> Result<()> {
+    if let Some(p) = b.pretrained_mut() {
+        p.checkpoint = std::fs::canonicalize(&p.checkpoint)
+            .with_context(|| format!("model.backbone.checkpoint {}", p.checkpoint.display()))?;
+        if let Some(d) = &p.cache_dir {
+            p.cache_dir = Some(
+                std::path::absolute(d)
+                    .with_context(|| format!("model.backbone.cache_dir {}", d.display()))?,
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn run(cmd: ValueCmd) -> Result<()> {
     match cmd {
         ValueCmd::Train(a) => train(a),
@@ -136,6 +154,7 @@ fn train(a: TrainArgs) -> Result<()> {
     } else {
         let first = valuerl_data::Dataset::open(&a.dataset[0])?;
         valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
+        absolute_backbone_paths(&mut cfg.model.backbone)?;
     }
     cfg.validate()?;
     let load = bar(a.dataset.len() as u64, "loading");
@@ -150,9 +169,10 @@ fn train(a: TrainArgs) -> Result<()> {
         .map(|d| d.episodes.iter().map(|e| e.views.len()).sum::<usize>())
         .sum();
     eprintln!(
-        "training {} ({} history) on {} episodes / {frames} frames, {} steps of {}",
+        "training {} ({} history, {} backbone) on {} episodes / {frames} frames, {} steps of {}",
         a.preset,
         cfg.model.history,
+        cfg.model.backbone.kind(),
         data.iter().map(|d| d.episodes.len()).sum::<usize>(),
         cfg.train.steps,
         cfg.train.batch_size
@@ -182,6 +202,12 @@ fn train(a: TrainArgs) -> Result<()> {
     let outcome =
         valuerl_value::train::train(&cfg, &data, &ratios, &a.out, a.resume, &mut on_event)?;
     pb.finish_and_clear();
+    if let Some(f) = &outcome.features {
+        println!(
+            "feature cache: {} camera streams read, {} computed ({} frames through the frozen tower)",
+            f.hits, f.misses, f.frames_encoded
+        );
+    }
     println!(
         "trained {} steps into {}; last validation: loss {}, VOC {}",
         outcome.steps,
