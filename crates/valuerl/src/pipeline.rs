@@ -338,6 +338,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     preset: cfg.value_preset.clone(),
                     config: Some(over),
                     history: Some(mode.into()),
+                    backbone: None,
                     steps: Some(cfg.value_steps),
                     seed: Some(cfg.seed),
                     out: dir.join("model"),

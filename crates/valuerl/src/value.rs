@@ -37,6 +37,11 @@ pub struct TrainArgs {
     /// Override the history mode: none, offset:K, stack:K.
     #[arg(long)]
     pub history: Option<String>,
+    /// Image backbone: `scratch` (a small ViT trained with the head), or a frozen upstream
+    /// vision tower `siglip:PATH/model.safetensors` / `paligemma:PATH/model.safetensors`
+    /// whose features are cached on disk (other backbone fields via `--config`).
+    #[arg(long)]
+    pub backbone: Option<String>,
     /// Override the number of training steps.
     #[arg(long)]
     pub steps: Option<u64>,
@@ -140,6 +145,11 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     if let Some(s) = a.seed {
         cfg.train.seed = s;
+    }
+    if let Some(b) = &a.backbone {
+        cfg.model.backbone = b
+            .parse::<Backbone>()
+            .map_err(|e| anyhow::anyhow!("--backbone {b:?}: {e}"))?;
     }
     let ratios = parse_ratio(a.ratio.as_deref(), a.dataset.len())?;
     if a.resume {

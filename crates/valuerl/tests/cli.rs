@@ -786,6 +786,70 @@ fn policy_train_and_eval_from_the_cli() {
     assert!(e.contains("ddim:0"), "{e}");
 }
 
+/// `valuerl value train --backbone siglip:PATH`: a frozen upstream-named tower is loaded and
+/// its features cached; a missing checkpoint names the file.
+#[test]
+fn value_train_with_a_frozen_siglip_tower() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    generate(&ds, "chip-insertion", &["--episodes", "2"], "2", &[]);
+    let vit = valuerl_nn::VitConfig {
+        image_size: 32,
+        patch: 16,
+        dim: 16,
+        depth: 1,
+        heads: 2,
+        ..valuerl_nn::VitConfig::default()
+    };
+    let ckpt = valuerl_value::backbone::write_test_checkpoint(
+        &dir.path().join("siglip"),
+        valuerl_value::backbone::TestLayout::Siglip,
+        &vit,
+        3,
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let spec = format!("siglip:{}", ckpt.display());
+    let out = ok(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--backbone",
+        &spec,
+        "--out",
+        s(&run),
+    ]);
+    assert!(
+        out.contains("siglip") || run.join("model.safetensors").exists(),
+        "{out}"
+    );
+    assert!(run.join("model.safetensors").exists());
+    assert!(
+        run.join("feature_cache").exists(),
+        "features cached under the run"
+    );
+    let e = fails(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "2",
+        "--backbone",
+        "siglip:/nonexistent/model.safetensors",
+        "--out",
+        s(&dir.path().join("bad")),
+    ]);
+    assert!(e.contains("nonexistent"), "{e}");
+}
+
 /// `valuerl online run` (one short value-guided round) and `valuerl online gate-plot`.
 #[test]
 fn online_run_and_gate_plot_from_the_cli() {
