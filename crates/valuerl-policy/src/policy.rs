@@ -258,6 +258,11 @@ pub struct BaseOutput {
 }
 
 /// A trained policy ready to act (see the module documentation).
+///
+/// Latency: the tensor backend runs CPU kernels through rayon, so on a latency-critical path
+/// call the policy from a rayon worker (`rayon::ThreadPool::install`); called from a thread
+/// outside any pool, every op pays a thread hand-off (measured: 3.8 ms instead of 1.2 ms per
+/// one-step chunk on one core, see BENCHMARKS.md).
 #[derive(Debug, Clone)]
 pub struct Policy {
     net: ConsistencyNet,
