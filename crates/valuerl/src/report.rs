@@ -19,6 +19,19 @@ fn pct(r: &EvalReport) -> String {
     )
 }
 
+/// Mean furthest stage over a report's episodes with a 95% normal interval.
+fn progress(r: &EvalReport) -> String {
+    let xs: Vec<f64> = r.per_episode.iter().map(|e| e.final_stage as f64).collect();
+    let n = xs.len() as f64;
+    if xs.is_empty() {
+        return "-".into();
+    }
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let half = 1.96 * (var / n).sqrt();
+    format!("{mean:.2} [{:.2}, {:.2}]", mean - half, mean + half)
+}
+
 fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
     v.map(|x| format!("{:.*}", digits, x * scale))
         .unwrap_or_else(|| "-".into())
@@ -420,6 +433,41 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 100.0 * g1
             ));
         }
+        // Progress: subgoals completed, which still ranks policies when few succeed.
+        let _ = writeln!(
+            md,
+            "### Subgoals completed (mean over evaluation episodes, 95% normal interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
+        );
+        let mut head = "| variant |".to_string();
+        let mut sep = "| --- |".to_string();
+        for n in &cfg.episodes {
+            let _ = write!(head, " {n} episodes |");
+            sep.push_str(" --- |");
+        }
+        let _ = writeln!(md, "{head}\n{sep}");
+        for v in cfg
+            .variants
+            .iter()
+            .map(String::as_str)
+            .chain(["random", "scripted-expert"])
+        {
+            let mut row = format!("| {v} |");
+            let sizes: Vec<usize> = if v == "random" || v == "scripted-expert" {
+                vec![0]
+            } else {
+                cfg.episodes.clone()
+            };
+            for n in sizes {
+                match find(task, n, v) {
+                    Some(r) => {
+                        let _ = write!(row, " {} |", progress(r));
+                    }
+                    None => row.push_str(" - |"),
+                }
+            }
+            let _ = writeln!(md, "{row}");
+        }
+        let _ = writeln!(md);
         // Failure breakdown.
         let _ = writeln!(md, "### Failure breakdown by stage (n = {largest})\n");
         let _ = writeln!(
