@@ -425,3 +425,31 @@ mod tests {
         assert_eq!(meta.get("format").map(String::as_str), Some(FORMAT));
     }
 }
+
+/// Writes `bytes` to `path` atomically: to `path` with extension `tmp`, then renamed over it,
+/// so an interrupted write never leaves a half-written file (run configs, checkpoint state).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// On resume from the checkpoint taken after step `step`: keeps only the lines of the JSON
+/// lines log at `path` whose `"step"` is at most `step`, so the resumed run appends what the
+/// interrupted one had logged after its last checkpoint exactly once. A missing log is fine.
+pub fn trim_log_to_step(path: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    write_atomic(path, kept.as_bytes())
+}

@@ -40,7 +40,7 @@ pub use candle_core as backend;
 pub use attention::{CrossBlock, MultiHeadAttention, TransformerBlock};
 pub use checkpoint::{
     load, load_frozen, load_frozen_mapped, load_into, load_trainable, save, save_trainable,
-    tensor_shapes, LoadReport, UpstreamKey,
+    tensor_shapes, trim_log_to_step, write_atomic, LoadReport, UpstreamKey,
 };
 pub use error::{NnError, Result};
 pub use init::{named_rng, normal_tensor, uniform_tensor, Init, ParamBuilder, ParamStore};

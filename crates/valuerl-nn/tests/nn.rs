@@ -510,3 +510,25 @@ fn frozen_params_are_not_updated() {
         }
     }
 }
+
+#[test]
+fn resumed_log_keeps_the_lines_up_to_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("metrics.jsonl");
+    valuerl_nn::trim_log_to_step(&log, 3).unwrap(); // no log yet: nothing to do
+    let lines: String = (1..=6)
+        .map(|s| format!("{{\"step\":{s},\"loss\":0.5}}\n"))
+        .chain(["not json\n".to_string()])
+        .collect();
+    std::fs::write(&log, lines).unwrap();
+    valuerl_nn::trim_log_to_step(&log, 3).unwrap();
+    let kept = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(
+        kept,
+        "{\"step\":1,\"loss\":0.5}\n{\"step\":2,\"loss\":0.5}\n{\"step\":3,\"loss\":0.5}\n"
+    );
+    assert!(
+        !dir.path().join("metrics.tmp").exists(),
+        "the write is atomic"
+    );
+}

@@ -263,9 +263,7 @@ struct RunRecord {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OnlineError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(OnlineError::io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(OnlineError::io(path))
+    Ok(valuerl_nn::write_atomic(path, bytes)?)
 }
 
 fn write_json(path: &Path, v: &impl Serialize) -> Result<(), OnlineError> {

@@ -152,9 +152,7 @@ fn build(
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OnlineError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(OnlineError::io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(OnlineError::io(path))
+    Ok(valuerl_nn::write_atomic(path, bytes)?)
 }
 
 fn read_meta(dir: &Path) -> Result<AdapterMeta, OnlineError> {
@@ -346,20 +344,7 @@ fn run_steps(
     let device = Device::Cpu;
     let log_path = out.join("metrics.jsonl");
     if start > 0 {
-        // Keep the log lines up to the checkpoint.
-        if let Ok(text) = std::fs::read_to_string(&log_path) {
-            let kept: String = text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v["step"].as_u64())
-                        .is_some_and(|s| s <= start)
-                })
-                .map(|l| format!("{l}\n"))
-                .collect();
-            write_atomic(&log_path, kept.as_bytes())?;
-        }
+        valuerl_nn::trim_log_to_step(&log_path, start)?;
     }
     let mut log = std::fs::OpenOptions::new()
         .create(true)

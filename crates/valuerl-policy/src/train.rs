@@ -76,9 +76,7 @@ struct State {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(PolicyError::io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(PolicyError::io(path))
+    Ok(valuerl_nn::write_atomic(path, bytes)?)
 }
 
 /// Masked mean squared error. Shapes: `a, b: [n, H, A]`, `mask: [n, H, 1]` -> scalar.
@@ -223,19 +221,7 @@ pub fn train_from(
         valuerl_nn::load(&mut ema_store, &out.join("checkpoint/ema.safetensors"))?;
         opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
         start = st.step;
-        if let Ok(text) = std::fs::read_to_string(&log_path) {
-            let kept: String = text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v["step"].as_u64())
-                        .is_some_and(|s| s <= start)
-                })
-                .map(|l| format!("{l}\n"))
-                .collect();
-            write_atomic(&log_path, kept.as_bytes())?;
-        }
+        valuerl_nn::trim_log_to_step(&log_path, start)?;
     } else {
         let _ = std::fs::remove_file(&log_path);
     }

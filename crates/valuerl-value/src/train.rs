@@ -94,9 +94,7 @@ struct RunConfig {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ValueError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(ValueError::io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(ValueError::io(path))
+    Ok(valuerl_nn::write_atomic(path, bytes)?)
 }
 
 /// Build the estimator and its parameters for `cfg` (cameras resolved). With a pretrained
@@ -414,20 +412,7 @@ pub fn train_from(
         valuerl_nn::load_trainable(&mut store, &out.join("checkpoint/model.safetensors"))?;
         opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
         start = st.step;
-        // Keep the log lines up to the checkpoint.
-        if let Ok(text) = std::fs::read_to_string(&log_path) {
-            let kept: String = text
-                .lines()
-                .filter(|l| {
-                    serde_json::from_str::<serde_json::Value>(l)
-                        .ok()
-                        .and_then(|v| v["step"].as_u64())
-                        .is_some_and(|s| s <= start)
-                })
-                .map(|l| format!("{l}\n"))
-                .collect();
-            write_atomic(&log_path, kept.as_bytes())?;
-        }
+        valuerl_nn::trim_log_to_step(&log_path, start)?;
     } else {
         let _ = std::fs::remove_file(&log_path);
     }
