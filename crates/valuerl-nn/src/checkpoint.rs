@@ -405,27 +405,6 @@ pub fn conv_patch_weight_to_linear(w: &Tensor) -> Result<Tensor> {
     Ok(w.contiguous()?.reshape((d, c * p1 * p2))?)
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::init::Init;
-
-    #[test]
-    fn atomic_write_leaves_no_tmp() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("sub").join("p.safetensors");
-        let dev = Device::Cpu;
-        let mut s = ParamStore::new(1, &dev);
-        s.var("a", &[2, 2], Init::Normal { std: 1.0 }).unwrap();
-        save(&s, &path).unwrap();
-        assert!(path.exists());
-        assert!(!tmp_path(&path).exists());
-        let (t, meta) = read_tensors(&path).unwrap();
-        assert_eq!(t.len(), 1);
-        assert_eq!(meta.get("format").map(String::as_str), Some(FORMAT));
-    }
-}
-
 /// Writes `bytes` to `path` atomically: to `path` with extension `tmp`, then renamed over it,
 /// so an interrupted write never leaves a half-written file (run configs, checkpoint state).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -452,4 +431,25 @@ pub fn trim_log_to_step(path: &Path, step: u64) -> Result<()> {
         .map(|l| format!("{l}\n"))
         .collect();
     write_atomic(path, kept.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::init::Init;
+
+    #[test]
+    fn atomic_write_leaves_no_tmp() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub").join("p.safetensors");
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(1, &dev);
+        s.var("a", &[2, 2], Init::Normal { std: 1.0 }).unwrap();
+        save(&s, &path).unwrap();
+        assert!(path.exists());
+        assert!(!tmp_path(&path).exists());
+        let (t, meta) = read_tensors(&path).unwrap();
+        assert_eq!(t.len(), 1);
+        assert_eq!(meta.get("format").map(String::as_str), Some(FORMAT));
+    }
 }
