@@ -244,8 +244,8 @@ fn evaluation_is_deterministic_across_thread_counts() {
 }
 
 /// Trains the `tiny` BC policy on 300 generated expert demonstrations and checks it beats
-/// random actions over 30 layouts (issue 5's acceptance test). Slow (about 6 minutes in a
-/// release build); run with `VALUERL_POLICY_SUCCESS_TEST=1 cargo test --release -p
+/// random actions over 30 layouts (issue 5's acceptance test). Slow (139 s in a
+/// release build on the 2-core dev machine; observed 2/30 against 0/30, interval 2-21%); run with `VALUERL_POLICY_SUCCESS_TEST=1 cargo test --release -p
 /// valuerl-policy --test policy trained_policy`. `VALUERL_POLICY_TEST_STEPS` overrides the
 /// 4000 steps, `VALUERL_POLICY_TEST_EPISODES` the 300 demonstrations.
 #[test]
