@@ -129,13 +129,66 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// Applies the activation element-wise (all three have a backward in candle 0.9).
+    /// Applies the activation element-wise (all three have a backward in candle 0.9). In
+    /// inference mode the tanh-GELU of a contiguous f32 CPU tensor runs as
+    /// [`FastGeluTanh`] (same function, no autograd).
     pub fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Activation::GeluErf => x.gelu_erf()?,
-            Activation::GeluTanh => x.gelu()?,
+            Activation::GeluTanh => {
+                if crate::mode::in_inference()
+                    && x.dtype() == candle_core::DType::F32
+                    && x.device().is_cpu()
+                    && x.is_contiguous()
+                {
+                    x.apply_op1_no_bwd(&FastGeluTanh)?
+                } else {
+                    x.gelu()?
+                }
+            }
             Activation::Relu => x.relu()?,
         })
+    }
+}
+
+/// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))` (PyTorch's `gelu(approximate="tanh")`)
+/// with `tanh(u) = 1 - 2 / (exp(2u) + 1)`: candle's GELU calls libm's `tanhf`, which goes
+/// through `expm1f` and was 15% of a one-step policy call in `perf`; one `expf` per element
+/// is cheaper. Agrees with candle's `gelu` to about 1e-6 (tested). Inference only: it has
+/// no backward pass, so [`Activation::apply`] uses it only in inference mode.
+#[derive(Debug, Clone, Copy)]
+pub struct FastGeluTanh;
+
+impl candle_core::CustomOp1 for FastGeluTanh {
+    fn name(&self) -> &'static str {
+        "fast-gelu-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let candle_core::CpuStorage::F32(v) = storage else {
+            return Err(candle_core::Error::Msg(
+                "fast-gelu-tanh: f32 storage expected".into(),
+            ));
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            return Err(candle_core::Error::Msg(
+                "fast-gelu-tanh: contiguous input expected".into(),
+            ));
+        };
+        const K: f32 = 0.797_884_6; // sqrt(2 / pi)
+        let out: Vec<f32> = v[start..end]
+            .iter()
+            .map(|&x| {
+                let u = K * (x + 0.044_715 * x * x * x);
+                let t = 1.0 - 2.0 / ((2.0 * u).exp() + 1.0);
+                0.5 * x * (1.0 + t)
+            })
+            .collect();
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 }
 

@@ -532,3 +532,34 @@ fn resumed_log_keeps_the_lines_up_to_the_checkpoint() {
         "the write is atomic"
     );
 }
+
+#[test]
+fn fast_inference_gelu_matches_candles_gelu() {
+    let x = (randn("gelu", &[4, 257], DType::F32) * 6.0).unwrap();
+    let extreme = Tensor::new(
+        &[-100f32, -20.0, -1e-4, 0.0, 1e-4, 20.0, 100.0],
+        &Device::Cpu,
+    )
+    .unwrap()
+    .unsqueeze(0)
+    .unwrap();
+    for t in [x, extreme] {
+        let slow = t
+            .gelu()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let fast = valuerl_nn::inference(|| Activation::GeluTanh.apply(&t))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (a, b) in slow.iter().zip(&fast) {
+            assert!(b.is_finite());
+            assert!((a - b).abs() <= 2e-6 * (1.0 + a.abs()), "{a} vs {b}");
+        }
+    }
+}
