@@ -8,15 +8,29 @@ use std::fmt::Write as _;
 use std::path::Path;
 use valuerl_policy::EvalReport;
 
-fn pct(r: &EvalReport) -> String {
+/// `rate% [lo, hi] (successes/episodes)`.
+fn success_cell(rate: f64, ci: (f64, f64), successes: usize, episodes: usize) -> String {
     format!(
-        "{:.0}% [{:.0}, {:.0}] ({}/{})",
-        100.0 * r.success_rate,
-        100.0 * r.success_ci95.0,
-        100.0 * r.success_ci95.1,
-        r.successes,
-        r.episodes
+        "{:.0}% [{:.0}, {:.0}] ({successes}/{episodes})",
+        100.0 * rate,
+        100.0 * ci.0,
+        100.0 * ci.1,
     )
+}
+
+fn pct(r: &EvalReport) -> String {
+    success_cell(r.success_rate, r.success_ci95, r.successes, r.episodes)
+}
+
+/// The header and separator rows of a table with one column per dataset size.
+fn size_header(episodes: &[usize]) -> String {
+    let mut head = "| variant |".to_string();
+    let mut sep = "| --- |".to_string();
+    for n in episodes {
+        let _ = write!(head, " {n} episodes |");
+        sep.push_str(" --- |");
+    }
+    format!("{head}\n{sep}")
 }
 
 /// Mean furthest stage over a report's episodes with a 95% normal interval.
@@ -58,9 +72,14 @@ fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) ->
 /// `a` beats `b` when `a`'s interval lies above `b`'s; the reverse is "does not hold"; an
 /// overlap is "inconclusive".
 fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
-    if a.success_ci95.0 > b.success_ci95.1 {
+    verdict_of(a.success_ci95, b.success_ci95)
+}
+
+/// [`verdict`] on two success intervals.
+fn verdict_of(a: (f64, f64), b: (f64, f64)) -> &'static str {
+    if a.0 > b.1 {
         "holds"
-    } else if b.success_ci95.0 > a.success_ci95.1 {
+    } else if b.0 > a.1 {
         "does not hold (reversed)"
     } else {
         "inconclusive (intervals overlap)"
@@ -68,14 +87,7 @@ fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
 }
 
 fn round_pct(r: &valuerl_online::run::RoundSummary) -> String {
-    format!(
-        "{:.0}% [{:.0}, {:.0}] ({}/{})",
-        100.0 * r.success_rate,
-        100.0 * r.success_ci95.0,
-        100.0 * r.success_ci95.1,
-        r.successes,
-        r.episodes
-    )
+    success_cell(r.success_rate, r.success_ci95, r.successes, r.episodes)
 }
 
 /// Figure 6 / Table 2 analogue: success per round of each online variant, the gate trace
@@ -177,13 +189,7 @@ fn online_section(
     };
     match (last("online-strict"), last("dagger")) {
         (Some(a), Some(b)) => {
-            let v = if a.success_ci95.0 > b.success_ci95.1 {
-                "holds"
-            } else if b.success_ci95.0 > a.success_ci95.1 {
-                "does not hold (reversed)"
-            } else {
-                "inconclusive (intervals overlap)"
-            };
+            let v = verdict_of(a.success_ci95, b.success_ci95);
             findings.push(format!(
                 "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {})",
                 a.round,
@@ -369,13 +375,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             md,
             "### Figure 5 analogue: offline success against data size\n"
         );
-        let mut head = "| variant |".to_string();
-        let mut sep = "| --- |".to_string();
-        for n in &cfg.episodes {
-            let _ = write!(head, " {n} episodes |");
-            sep.push_str(" --- |");
-        }
-        let _ = writeln!(md, "{head}\n{sep}");
+        let _ = writeln!(md, "{}", size_header(&cfg.episodes));
         let mut chart = valuerl_plot::LineChart::new(
             format!("{task}: success against data size"),
             "demonstration episodes",
@@ -438,13 +438,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             md,
             "### Subgoals completed (mean over evaluation episodes, 95% normal interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
         );
-        let mut head = "| variant |".to_string();
-        let mut sep = "| --- |".to_string();
-        for n in &cfg.episodes {
-            let _ = write!(head, " {n} episodes |");
-            sep.push_str(" --- |");
-        }
-        let _ = writeln!(md, "{head}\n{sep}");
+        let _ = writeln!(md, "{}", size_header(&cfg.episodes));
         for v in cfg
             .variants
             .iter()
