@@ -1,7 +1,10 @@
 //! Where a ViT forward spends its time (profiling aid): the full encoder against its
-//! matmuls alone, in training mode and in inference mode.
+//! matmuls alone, in training mode (forward, and forward + backward) and in inference mode.
 //! `cargo run --release -p valuerl-nn --example vit_profile`.
 use std::time::Instant;
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use valuerl_nn::{DType, Device, ParamStore, Tensor, VisionEncoder, VitConfig};
 fn main() -> valuerl_nn::Result<()> {
     let dev = Device::Cpu;
@@ -22,7 +25,27 @@ fn main() -> valuerl_nn::Result<()> {
         );
         Ok(())
     };
-    time("vit forward, composed ops", &|| vit.forward(&x).map(|_| ()))?;
+    // `vit_profile train` times only forward + backward (for `perf record`).
+    if std::env::args().nth(1).as_deref() == Some("train") {
+        for _ in 0..20 {
+            vit.forward(&x)?.sqr()?.sum_all()?.backward()?;
+        }
+        return Ok(());
+    }
+    if std::env::args().nth(1).as_deref() == Some("infer") {
+        for _ in 0..40 {
+            valuerl_nn::inference(|| vit.forward(&x))?;
+        }
+        return Ok(());
+    }
+    time("vit forward, training mode", &|| {
+        vit.forward(&x).map(|_| ())
+    })?;
+    time("vit forward + backward, training mode", &|| {
+        let y = vit.forward(&x)?;
+        y.sqr()?.sum_all()?.backward()?;
+        Ok(())
+    })?;
     time("vit forward, inference mode", &|| {
         valuerl_nn::inference(|| vit.forward(&x)).map(|_| ())
     })?;

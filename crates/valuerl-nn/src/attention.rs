@@ -3,10 +3,11 @@
 //! Parameter names follow SigLIP / HF CLIP: `self_attn.{q,k,v,out}_proj`, `layer_norm1`,
 //! `layer_norm2`, `mlp.fc1`, `mlp.fc2`.
 
-use candle_core::{Tensor, D};
+use candle_core::Tensor;
 
 use crate::error::{NnError, Result};
 use crate::init::ParamBuilder;
+use crate::kernels;
 use crate::layers::{Activation, LayerNorm, Linear, Mlp};
 use crate::ops;
 
@@ -50,17 +51,10 @@ impl MultiHeadAttention {
         self.dim
     }
 
-    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, t, _) = x.dims3()?;
-        Ok(x.reshape((b, t, self.heads, self.dim / self.heads))?
-            .transpose(1, 2)?
-            .contiguous()?)
-    }
-
     /// Shapes: `q_in: [b, tq, dim]`, `kv_in: [b, tk, dim]`, `mask: [b, tk]` (1 = attend,
     /// 0 = padding; any numeric dtype) -> `[b, tq, dim]`.
     pub fn forward(&self, q_in: &Tensor, kv_in: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-        let (b, tq, d) = q_in.dims3()?;
+        let (b, _, d) = q_in.dims3()?;
         let (bk, tk, dk) = kv_in.dims3()?;
         if d != self.dim || dk != self.dim || b != bk {
             return Err(NnError::Config(format!(
@@ -70,24 +64,23 @@ impl MultiHeadAttention {
                 kv_in.dims()
             )));
         }
-        let q = self.split_heads(&self.q_proj.forward(q_in)?)?; // [b, h, tq, hd]
-        let k = self.split_heads(&self.k_proj.forward(kv_in)?)?; // [b, h, tk, hd]
-        let v = self.split_heads(&self.v_proj.forward(kv_in)?)?; // [b, h, tk, hd]
-        let scale = 1.0 / ((self.dim / self.heads) as f64).sqrt();
-        let kt = k.transpose(2, 3)?.contiguous()?; // [b, h, hd, tk]
-        let mut scores = (q.matmul(&kt)? * scale)?; // [b, h, tq, tk]
-        if let Some(m) = mask {
-            if m.dims() != [b, tk] {
-                return Err(NnError::Config(format!(
-                    "attention mask must be [{b}, {tk}], got {:?}",
-                    m.dims()
-                )));
+        let q = self.q_proj.forward(q_in)?; // [b, tq, dim]
+        let k = self.k_proj.forward(kv_in)?; // [b, tk, dim]
+        let v = self.v_proj.forward(kv_in)?; // [b, tk, dim]
+        let bias = match mask {
+            Some(m) => {
+                if m.dims() != [b, tk] {
+                    return Err(NnError::Config(format!(
+                        "attention mask must be [{b}, {tk}], got {:?}",
+                        m.dims()
+                    )));
+                }
+                Some(ops::mask_to_bias(m, q.dtype())?.reshape((b, tk))?)
             }
-            scores = scores.broadcast_add(&ops::mask_to_bias(m, scores.dtype())?)?;
-        }
-        let attn = ops::softmax(&scores, D::Minus1)?;
-        let out = attn.matmul(&v)?; // [b, h, tq, hd]
-        let out = out.transpose(1, 2)?.reshape((b, tq, self.dim))?;
+            None => None,
+        };
+        // softmax(q_h k_h^T / sqrt(hd) + bias) v_h per head, fused (with its backward).
+        let out = kernels::attention(&q, &k, &v, self.heads, bias.as_ref())?; // [b, tq, dim]
         self.out_proj.forward(&out)
     }
 }

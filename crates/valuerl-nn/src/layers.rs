@@ -1,9 +1,9 @@
 //! Basic layers: [`Linear`], [`LayerNorm`], [`Mlp`], [`Embedding`].
 
-use candle_core::{Tensor, D};
+use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{NnError, Result};
+use crate::error::Result;
 use crate::init::{Init, ParamBuilder};
 
 /// A fully connected layer `y = x W^T + b`. Parameters: `weight [out, in]`, `bias [out]`.
@@ -46,29 +46,10 @@ impl Linear {
         self.bias.as_ref()
     }
 
-    /// Shape: `x: [.., in]` -> `[.., out]`. Leading dims are flattened into one matmul.
+    /// Shape: `x: [.., in]` -> `[.., out]`: [`crate::kernels::linear`] (one fused op for
+    /// f32 CPU tensors, leading dims flattened into one matmul otherwise).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims().to_vec();
-        let Some((&in_dim, lead)) = dims.split_last() else {
-            return Err(NnError::Config(
-                "Linear input must have at least 1 dim".into(),
-            ));
-        };
-        let (out_dim, w_in) = self.weight.dims2()?;
-        if in_dim != w_in {
-            return Err(NnError::Config(format!(
-                "Linear expects last dim {w_in}, got shape {dims:?}"
-            )));
-        }
-        let n: usize = lead.iter().product();
-        let x2 = x.reshape((n, in_dim))?;
-        let mut y = x2.matmul(&self.weight.t()?)?;
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
-        }
-        let mut out_shape = lead.to_vec();
-        out_shape.push(out_dim);
-        Ok(y.reshape(out_shape)?)
+        crate::kernels::linear(x, &self.weight, self.bias.as_ref())
     }
 }
 
@@ -95,8 +76,13 @@ impl LayerNorm {
     }
 
     /// Shape: `x: [.., dim]` -> `[.., dim]`; `(x - mean) / sqrt(var + eps) * weight + bias`
-    /// with the biased variance.
+    /// with the biased variance. f32 CPU tensors take the fused kernel
+    /// [`crate::kernels::layer_norm`] (with its backward pass); other devices use candle's
+    /// fused kernel in inference mode and the composed primitives when training.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() == candle_core::DType::F32 && x.device().is_cpu() {
+            return crate::kernels::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
         if crate::mode::in_inference() {
             let x = x.contiguous()?;
             return Ok(candle_nn::ops::layer_norm(
@@ -106,12 +92,7 @@ impl LayerNorm {
                 self.eps as f32,
             )?);
         }
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let inv = (var + self.eps)?.sqrt()?.recip()?;
-        let y = xc.broadcast_mul(&inv)?;
-        Ok(y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)?)
+        crate::kernels::layer_norm_composed(x, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -129,66 +110,14 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// Applies the activation element-wise (all three have a backward in candle 0.9). In
-    /// inference mode the tanh-GELU of a contiguous f32 CPU tensor runs as
-    /// [`FastGeluTanh`] (same function, no autograd).
+    /// Applies the activation element-wise (all three have a backward pass). The tanh-GELU
+    /// of an f32 CPU tensor is the fused [`crate::kernels::gelu_tanh`].
     pub fn apply(self, x: &Tensor) -> Result<Tensor> {
         Ok(match self {
             Activation::GeluErf => x.gelu_erf()?,
-            Activation::GeluTanh => {
-                if crate::mode::in_inference()
-                    && x.dtype() == candle_core::DType::F32
-                    && x.device().is_cpu()
-                    && x.is_contiguous()
-                {
-                    x.apply_op1_no_bwd(&FastGeluTanh)?
-                } else {
-                    x.gelu()?
-                }
-            }
+            Activation::GeluTanh => crate::kernels::gelu_tanh(x)?,
             Activation::Relu => x.relu()?,
         })
-    }
-}
-
-/// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))` (PyTorch's `gelu(approximate="tanh")`)
-/// with `tanh(u) = 1 - 2 / (exp(2u) + 1)`: candle's GELU calls libm's `tanhf`, which goes
-/// through `expm1f` and was 15% of a one-step policy call in `perf`; one `expf` per element
-/// is cheaper. Agrees with candle's `gelu` to about 1e-6 (tested). Inference only: it has
-/// no backward pass, so [`Activation::apply`] uses it only in inference mode.
-#[derive(Debug, Clone, Copy)]
-pub struct FastGeluTanh;
-
-impl candle_core::CustomOp1 for FastGeluTanh {
-    fn name(&self) -> &'static str {
-        "fast-gelu-tanh"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &candle_core::CpuStorage,
-        layout: &candle_core::Layout,
-    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let candle_core::CpuStorage::F32(v) = storage else {
-            return Err(candle_core::Error::Msg(
-                "fast-gelu-tanh: f32 storage expected".into(),
-            ));
-        };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            return Err(candle_core::Error::Msg(
-                "fast-gelu-tanh: contiguous input expected".into(),
-            ));
-        };
-        const K: f32 = 0.797_884_6; // sqrt(2 / pi)
-        let out: Vec<f32> = v[start..end]
-            .iter()
-            .map(|&x| {
-                let u = K * (x + 0.044_715 * x * x * x);
-                let t = 1.0 - 2.0 / ((2.0 * u).exp() + 1.0);
-                0.5 * x * (1.0 + t)
-            })
-            .collect();
-        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 }
 

@@ -22,7 +22,9 @@
 pub mod attention;
 pub mod checkpoint;
 pub mod error;
+pub mod gemm;
 pub mod init;
+pub mod kernels;
 pub mod layers;
 pub mod mode;
 pub mod ops;

@@ -8,13 +8,28 @@ use candle_core::{Tensor, D};
 
 use crate::error::Result;
 
-/// Softmax over `dim`, composed from primitives (max-subtracted, max detached).
+/// Softmax over `dim`. Over the last dim of an f32 CPU tensor it is the fused kernel
+/// [`crate::kernels::softmax_last_dim`] (with its backward pass); otherwise it is composed
+/// from primitives (candle's fused kernel in inference mode).
 ///
 /// Shape: `x: [..]` -> `[..]` (same shape).
 pub fn softmax(x: &Tensor, dim: D) -> Result<Tensor> {
-    if crate::mode::in_inference() && matches!(dim, D::Minus1) {
-        return Ok(candle_nn::ops::softmax_last_dim(&x.contiguous()?)?);
+    if matches!(dim, D::Minus1) {
+        if x.dtype() == candle_core::DType::F32 && x.device().is_cpu() {
+            return crate::kernels::softmax_last_dim(x);
+        }
+        if crate::mode::in_inference() {
+            return Ok(candle_nn::ops::softmax_last_dim(&x.contiguous()?)?);
+        }
     }
+    softmax_composed(x, dim)
+}
+
+/// Softmax over `dim` composed from primitives (max-subtracted, max detached); runs on any
+/// device and dtype.
+///
+/// Shape: `x: [..]` -> `[..]` (same shape).
+pub fn softmax_composed(x: &Tensor, dim: D) -> Result<Tensor> {
     let max = x.max_keepdim(dim)?.detach();
     let e = x.broadcast_sub(&max)?.exp()?;
     let s = e.sum_keepdim(dim)?;
