@@ -29,6 +29,43 @@ use crate::gemm::MatRef;
 /// count.
 const ROW_BLOCK: usize = 32;
 
+/// `exp(x)` in plain arithmetic that the compiler vectorises (libm's `expf` is a scalar call
+/// per element and was the largest non-matmul cost of attention and GELU in `perf`):
+/// `exp(x) = 2^n exp(r)` with `n = round(x / ln 2)` (by the 1.5 * 2^23 rounding trick),
+/// `r = x - n ln 2` (split in two constants for accuracy) and a degree-6 Taylor polynomial
+/// on `|r| <= ln2 / 2` (truncation error below 2e-7 relative). Inputs below -87 give exactly
+/// 0 (so masked attention keys get exactly zero weight), inputs above 88 are clamped.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
+    let xc = x.clamp(-87.0, 88.0);
+    let n = (xc * LOG2E + ROUND) - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// In-place `row = exp(row - max(row)) / sum`, the numerically safe softmax of one row.
+#[inline]
+fn softmax_row(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
+    let sum: f32 = row.iter().sum();
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
 fn fused_ok(ts: &[&Tensor]) -> bool {
     ts.iter()
         .all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
@@ -322,16 +359,7 @@ impl SoftmaxOp {
                             }
                         }
                     }
-                    let max = orow.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for v in orow.iter_mut() {
-                        *v = (*v - max).exp();
-                        sum += *v;
-                    }
-                    let inv = 1.0 / sum;
-                    for v in orow.iter_mut() {
-                        *v *= inv;
-                    }
+                    softmax_row(orow);
                 }
             });
         Ok(out)
@@ -441,11 +469,12 @@ const GELU_C: f32 = 0.044_715;
 /// Elements per parallel task of the element-wise kernels.
 const ELEM_BLOCK: usize = 16 * 1024;
 
-/// `tanh(u)` as `1 - 2 / (exp(2u) + 1)`: one `expf` (libm's `tanhf` goes through `expm1f`
-/// and was 15 % of a one-step policy call in `perf`). Saturates correctly at both ends.
+/// `tanh(u)` as `1 - 2 / (exp(2u) + 1)` with [`exp_fast`] (libm's `tanhf` goes through
+/// `expm1f` and was 15 % of a one-step policy call in `perf`). Saturates correctly at both
+/// ends.
 #[inline]
 fn tanh_fast(u: f32) -> f32 {
-    1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
+    1.0 - 2.0 / (exp_fast(2.0 * u) + 1.0)
 }
 
 /// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))` (PyTorch's `gelu(approximate="tanh")`)
@@ -918,14 +947,7 @@ impl AttnDims {
                     .for_each(|(v, b)| *v = self.scale * *v + b),
                 None => row.iter_mut().for_each(|v| *v *= self.scale),
             }
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for v in row.iter_mut() {
-                *v = (*v - max).exp();
-                sum += *v;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|v| *v *= inv);
+            softmax_row(row);
         }
         Ok(())
     }
@@ -1449,6 +1471,21 @@ mod tests {
         );
         assert!(attention(&q, &k, &v, 5, None).is_err());
         assert!(attention(&q, &k, &v, heads, Some(&mask.narrow(1, 0, 3).unwrap())).is_err());
+    }
+
+    #[test]
+    fn exp_fast_is_accurate() {
+        let mut worst = 0f32;
+        for i in -86_900..88_000 {
+            let x = i as f32 * 1e-3;
+            let (a, b) = (exp_fast(x), x.exp());
+            worst = worst.max(((a - b) / b).abs());
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+        assert_eq!(exp_fast(-1e9), 0.0);
+        assert_eq!(exp_fast(-87.5), 0.0);
+        assert!(exp_fast(1e9).is_finite());
+        assert_eq!(exp_fast(0.0), 1.0);
     }
 
     #[test]

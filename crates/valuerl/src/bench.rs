@@ -29,6 +29,11 @@ pub struct BenchArgs {
     /// and report the ratio (defaults to $VALUERL_LEROBOT_PYTHON).
     #[arg(long, env = "VALUERL_LEROBOT_PYTHON")]
     pub lerobot_python: Option<String>,
+    /// Python with torch (no lerobot needed) for the PyTorch twins of the value-estimator and
+    /// policy benchmarks (`bench/value_torch.py`, `bench/policy_torch.py`); defaults to
+    /// $VALUERL_TORCH_PYTHON, then to the lerobot Python.
+    #[arg(long, env = "VALUERL_TORCH_PYTHON")]
+    pub torch_python: Option<String>,
     /// Value-estimator preset to time (training samples/s, annotation frames/s), against
     /// `bench/value_torch.py` when a Python is given.
     #[arg(long, default_value = "short-history")]
@@ -283,18 +288,19 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "x",
         ));
     }
+    let torch_python = a.torch_python.as_deref().or(a.lerobot_python.as_deref());
     if a.value_steps > 0 {
         rows.extend(crate::bench_value::run(
             &a.value_preset,
             a.value_steps,
-            a.lerobot_python.as_deref(),
+            torch_python,
         )?);
     }
     if a.policy_calls > 0 {
         rows.extend(crate::bench_policy::run(
             a.policy_calls,
             a.ddim_steps,
-            a.lerobot_python.as_deref(),
+            torch_python,
         )?);
     }
     if a.online_rollouts > 0 {

@@ -15,6 +15,12 @@ mod quality;
 mod report;
 mod value;
 
+/// mimalloc instead of the system allocator: every tensor op allocates its output, and
+/// glibc's malloc hands large blocks back to the kernel on free, so each op paid for fresh,
+/// zeroed pages (10-20 % of a training step in `perf`, in `clear_page` / page faults).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use clap::{Parser, Subcommand};
 
 /// Offline-to-online robot RL built around reliable value estimation (Robo-ValueRL).
