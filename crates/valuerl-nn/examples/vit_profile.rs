@@ -11,7 +11,10 @@ fn main() -> valuerl_nn::Result<()> {
     let cfg = VitConfig::default();
     let mut store = ParamStore::new(0, &dev);
     let vit = VisionEncoder::new(store.root(), &cfg)?;
-    let b = 64;
+    let b: usize = std::env::var("VIT_BATCH")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(64);
     let x = Tensor::ones((b, 3, 64, 64), DType::F32, &dev)?;
     let time = |label: &str, f: &dyn Fn() -> valuerl_nn::Result<()>| -> valuerl_nn::Result<()> {
         f()?;

@@ -115,9 +115,9 @@ impl TransformerBlock {
     /// Shapes: `x: [b, t, dim]`, `mask: [b, t]` (1 = keep) -> `[b, t, dim]`.
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
         let h = self.layer_norm1.forward(x)?;
-        let x = (x + self.self_attn.forward(&h, &h, mask)?)?;
+        let x = kernels::add_in_place(self.self_attn.forward(&h, &h, mask)?, x)?;
         let h = self.layer_norm2.forward(&x)?;
-        Ok((&x + self.mlp.forward(&h)?)?)
+        kernels::add_in_place(self.mlp.forward(&h)?, &x)
     }
 }
 
@@ -165,11 +165,11 @@ impl CrossBlock {
         context_mask: Option<&Tensor>,
     ) -> Result<Tensor> {
         let h = self.layer_norm1.forward(x)?;
-        let x = (x + self.self_attn.forward(&h, &h, x_mask)?)?;
+        let x = kernels::add_in_place(self.self_attn.forward(&h, &h, x_mask)?, x)?;
         let h = self.layer_norm_cross.forward(&x)?;
-        let x = (&x + self.cross_attn.forward(&h, context, context_mask)?)?;
+        let x = kernels::add_in_place(self.cross_attn.forward(&h, context, context_mask)?, &x)?;
         let h = self.layer_norm2.forward(&x)?;
-        Ok((&x + self.mlp.forward(&h)?)?)
+        kernels::add_in_place(self.mlp.forward(&h)?, &x)
     }
 }
 

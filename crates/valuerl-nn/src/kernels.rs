@@ -42,13 +42,16 @@ pub fn exp_fast(x: f32) -> f32 {
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
     let xc = x.clamp(-87.0, 88.0);
-    let n = (xc * LOG2E + ROUND) - ROUND;
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = xc - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // `t`'s low mantissa bits hold the integer `n` (t = 1.5 * 2^23 + n), so `2^n` is built
+    // with integer ops only; an `as i32` cast would stop vectorisation (it saturates).
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
     if x < -87.0 {
         0.0
     } else {
@@ -477,6 +480,12 @@ fn tanh_fast(u: f32) -> f32 {
     1.0 - 2.0 / (exp_fast(2.0 * u) + 1.0)
 }
 
+/// The tanh-GELU of one value.
+#[inline(always)]
+fn gelu_tanh_scalar(x: f32) -> f32 {
+    0.5 * x * (1.0 + tanh_fast(GELU_K * (x + GELU_C * x * x * x)))
+}
+
 /// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))` (PyTorch's `gelu(approximate="tanh")`)
 /// with a backward pass.
 ///
@@ -505,10 +514,9 @@ impl CustomOp1 for GeluTanhOp {
         out.par_chunks_mut(ELEM_BLOCK)
             .zip(x.par_chunks(ELEM_BLOCK))
             .for_each(|(o, xs)| {
-                for (o, &x) in o.iter_mut().zip(xs) {
-                    let t = tanh_fast(GELU_K * (x + GELU_C * x * x * x));
-                    *o = 0.5 * x * (1.0 + t);
-                }
+                o.iter_mut()
+                    .zip(xs)
+                    .for_each(|(o, &x)| *o = gelu_tanh_scalar(x))
             });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -555,6 +563,151 @@ impl CustomOp2 for GeluTanhBwdOp {
             });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
+}
+
+// ---------------------------------------------------------------------------------------
+// Residual add and in-place inference ops
+// ---------------------------------------------------------------------------------------
+
+/// `a + b` for same-shape tensors, split over the rayon pool (candle's CPU binary ops run on
+/// one thread), with its backward pass (the gradient passes to both).
+///
+/// Shapes: `a: [..]`, `b: [..]` (the same) -> `[..]`.
+pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.dims() == b.dims() && fused_ok(&[a, b]) {
+        return Ok(a.contiguous()?.apply_op2(&b.contiguous()?, AddOp)?);
+    }
+    Ok((a + b)?)
+}
+
+struct AddOp;
+
+impl CustomOp2 for AddOp {
+    fn name(&self) -> &'static str {
+        "valuerl-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (a, b) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
+        if a.len() != b.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "{op}: shapes {:?} and {:?}",
+                l1.dims(),
+                l2.dims()
+            )));
+        }
+        let mut out = a.to_vec();
+        out.par_chunks_mut(ELEM_BLOCK)
+            .zip(b.par_chunks(ELEM_BLOCK))
+            .for_each(|(o, bs)| o.iter_mut().zip(bs).for_each(|(o, b)| *o += b));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad.clone()), Some(grad.clone())))
+    }
+}
+
+/// Inference only: `dst += src` in place, no new buffer. `dst` must be a contiguous f32 CPU
+/// tensor that the caller has just created and nothing else shares (an op's fresh output);
+/// otherwise this falls back to `dst + src`. Returns the sum.
+pub fn add_in_place(dst: Tensor, src: &Tensor) -> Result<Tensor> {
+    if crate::mode::in_inference()
+        && dst.dims() == src.dims()
+        && dst.is_contiguous()
+        && fused_ok(&[&dst, src])
+    {
+        dst.inplace_op2(&src.contiguous()?, &AddInPlace)?;
+        return Ok(dst);
+    }
+    add(&dst, src)
+}
+
+struct AddInPlace;
+
+impl candle_core::InplaceOp2 for AddInPlace {
+    fn name(&self) -> &'static str {
+        "valuerl-add-in-place"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let op = self.name();
+        let b = slice(s2, l2, op)?;
+        let a = slice_mut(s1, l1, op)?;
+        if a.len() != b.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "{op}: shapes {:?} and {:?}",
+                l1.dims(),
+                l2.dims()
+            )));
+        }
+        a.par_chunks_mut(ELEM_BLOCK)
+            .zip(b.par_chunks(ELEM_BLOCK))
+            .for_each(|(o, bs)| o.iter_mut().zip(bs).for_each(|(o, b)| *o += b));
+        Ok(())
+    }
+}
+
+/// Inference only: the tanh-GELU applied in place to `x`, under the same conditions as
+/// [`add_in_place`] (falls back to [`gelu_tanh`]).
+pub fn gelu_tanh_in_place(x: Tensor) -> Result<Tensor> {
+    if crate::mode::in_inference() && x.is_contiguous() && fused_ok(&[&x]) {
+        x.inplace_op1(&GeluInPlace)?;
+        return Ok(x);
+    }
+    gelu_tanh(&x)
+}
+
+struct GeluInPlace;
+
+impl candle_core::InplaceOp1 for GeluInPlace {
+    fn name(&self) -> &'static str {
+        "valuerl-gelu-tanh-in-place"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        let x = slice_mut(s, l, self.name())?;
+        x.par_chunks_mut(ELEM_BLOCK)
+            .for_each(|xs| xs.iter_mut().for_each(|x| *x = gelu_tanh_scalar(*x)));
+        Ok(())
+    }
+}
+
+fn slice_mut<'a>(
+    s: &'a mut CpuStorage,
+    l: &Layout,
+    op: &str,
+) -> candle_core::Result<&'a mut [f32]> {
+    let CpuStorage::F32(v) = s else {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: f32 storage expected"
+        )));
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: contiguous input expected"
+        )));
+    };
+    Ok(&mut v[a..b])
 }
 
 // ---------------------------------------------------------------------------------------
@@ -616,11 +769,18 @@ impl LinearOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (out_dim, in_dim) = lw.shape().dims2()?;
         let n = x.len() / in_dim.max(1);
-        let mut out = vec![0f32; n * out_dim];
-        if let Some(b) = b {
-            out.par_chunks_mut(ROW_BLOCK * out_dim.max(1))
-                .for_each(|blk| blk.chunks_mut(out_dim).for_each(|r| r.copy_from_slice(b)));
-        }
+        // The output starts as the bias rows (built by copying, not on top of a zeroed buffer)
+        // and the product is accumulated onto them.
+        let mut out = match b {
+            Some(b) => {
+                let mut v = Vec::with_capacity(n * out_dim);
+                for _ in 0..n {
+                    v.extend_from_slice(b);
+                }
+                v
+            }
+            None => vec![0f32; n * out_dim],
+        };
         crate::gemm::matmul(
             &mut out,
             0,
@@ -1471,6 +1631,29 @@ mod tests {
         );
         assert!(attention(&q, &k, &v, 5, None).is_err());
         assert!(attention(&q, &k, &v, heads, Some(&mask.narrow(1, 0, 3).unwrap())).is_err());
+    }
+
+    #[test]
+    fn add_and_in_place_ops_match_candle() {
+        let a = randn(&[33, 70], 40);
+        let b = randn(&[33, 70], 41);
+        check_against_composed(
+            &[a.clone(), b.clone()],
+            &|t| add(&t[0], &t[1]).unwrap(),
+            &|t| (&t[0] + &t[1]).unwrap(),
+            1e-6,
+        );
+        let want = (&a + &b).unwrap();
+        let fresh = (&a * 1.0).unwrap();
+        let got = crate::mode::inference(|| add_in_place(fresh, &b)).unwrap();
+        assert_eq!(max_abs_diff(&got, &want), 0.0);
+        let fresh = (&a * 1.0).unwrap();
+        let got = crate::mode::inference(|| gelu_tanh_in_place(fresh)).unwrap();
+        assert_eq!(max_abs_diff(&got, &gelu_tanh(&a).unwrap()), 0.0);
+        // Outside inference mode the inputs are left alone.
+        let fresh = (&a * 1.0).unwrap();
+        let _ = add_in_place(fresh.clone(), &b).unwrap();
+        assert_eq!(max_abs_diff(&fresh, &a), 0.0);
     }
 
     #[test]

@@ -150,7 +150,12 @@ impl Mlp {
 
     /// Shape: `x: [.., dim]` -> `[.., out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.act.apply(&self.fc1.forward(x)?)?;
+        let h = self.fc1.forward(x)?;
+        let h = match self.act {
+            // fc1's output is fresh, so inference may apply the activation in place.
+            Activation::GeluTanh => crate::kernels::gelu_tanh_in_place(h)?,
+            act => act.apply(&h)?,
+        };
         self.fc2.forward(&h)
     }
 }
