@@ -1447,7 +1447,7 @@ mod tests {
             crate::ops::softmax_composed(&s, D::Minus1).unwrap()
         };
         check_against_composed(
-            &[scores.clone()],
+            std::slice::from_ref(&scores),
             &|t| attention_softmax(&t[0], 0.3, Some(&bias)).unwrap(),
             &|t| composed(&t[0]),
             1e-5,
@@ -1485,7 +1485,7 @@ mod tests {
     fn gelu_matches_candle_values_and_gradients() {
         let x = (randn(&[40_000], 10) * 3.0).unwrap();
         check_against_composed(
-            &[x.clone()],
+            std::slice::from_ref(&x),
             &|t| gelu_tanh(&t[0]).unwrap(),
             &|t| t[0].gelu().unwrap(),
             2e-5,

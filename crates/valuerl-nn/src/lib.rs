@@ -11,10 +11,13 @@
 //! It must not know about datasets, the CLI, file layouts of episodes, or any specific
 //! task, loss or robot: those belong to the stage crates that use it.
 //!
-//! Two rules hold throughout:
-//! * every trainable computation is composed from primitive ops that have a backward
-//!   pass in candle (candle's fused `layer_norm`, `rms_norm` and `softmax_last_dim`
-//!   silently drop gradients, so they are never used; see [`ops`]);
+//! Two rules hold throughout (and `unsafe` code lives only in [`gemm`]):
+//! * every trainable computation has a backward pass: on f32 CPU tensors the layers run
+//!   our fused [`kernels`] (layer norm, softmax, attention, linear, GELU, each with its own
+//!   backward registered with candle's autograd and tested against the composed
+//!   primitives); elsewhere they are composed from primitive candle ops (candle's fused
+//!   `layer_norm`, `rms_norm` and `softmax_last_dim` silently drop gradients, so they are
+//!   never used in training; see [`ops`]);
 //! * every random number (initial weights, noise) comes from a ChaCha8 stream seeded by
 //!   a `u64`, never from candle's unseedable RNG, so the same seed gives bit-identical
 //!   weights and outputs.
