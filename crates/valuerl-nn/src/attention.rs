@@ -64,9 +64,6 @@ impl MultiHeadAttention {
                 kv_in.dims()
             )));
         }
-        let q = self.q_proj.forward(q_in)?; // [b, tq, dim]
-        let k = self.k_proj.forward(kv_in)?; // [b, tk, dim]
-        let v = self.v_proj.forward(kv_in)?; // [b, tk, dim]
         let bias = match mask {
             Some(m) => {
                 if m.dims() != [b, tk] {
@@ -75,14 +72,56 @@ impl MultiHeadAttention {
                         m.dims()
                     )));
                 }
-                Some(ops::mask_to_bias(m, q.dtype())?.reshape((b, tk))?)
+                Some(ops::mask_to_bias(m, q_in.dtype())?.reshape((b, tk))?)
             }
             None => None,
         };
-        // softmax(q_h k_h^T / sqrt(hd) + bias) v_h per head, fused (with its backward).
-        let out = kernels::attention(&q, &k, &v, self.heads, bias.as_ref())?; // [b, tq, dim]
+        let bias = bias.as_ref();
+        // softmax(q_h k_h^T / sqrt(hd) + bias) v_h per head, fused (with its backward). The
+        // projections that read the same input run as one matmul on their stacked weights
+        // (`[q | k | v]` for self-attention, `[k | v]` for cross-attention); the attention
+        // kernel reads the heads out of the packed result in place.
+        let out = if q_in.id() == kv_in.id() {
+            match stack(&[&self.q_proj, &self.k_proj, &self.v_proj])? {
+                Some((w, bb)) => {
+                    let qkv = kernels::linear(q_in, &w, Some(&bb))?; // [b, t, 3 dim]
+                    kernels::self_attention_packed(&qkv, self.heads, bias)?
+                }
+                None => self.separate(q_in, kv_in, bias)?,
+            }
+        } else {
+            match stack(&[&self.k_proj, &self.v_proj])? {
+                Some((w, bb)) => {
+                    let q = self.q_proj.forward(q_in)?; // [b, tq, dim]
+                    let kv = kernels::linear(kv_in, &w, Some(&bb))?; // [b, tk, 2 dim]
+                    kernels::cross_attention_packed(&q, &kv, self.heads, bias)?
+                }
+                None => self.separate(q_in, kv_in, bias)?,
+            }
+        }; // [b, tq, dim]
         self.out_proj.forward(&out)
     }
+}
+
+impl MultiHeadAttention {
+    /// Attention with the three projections applied one by one (layers without biases).
+    fn separate(&self, q_in: &Tensor, kv_in: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let q = self.q_proj.forward(q_in)?;
+        let k = self.k_proj.forward(kv_in)?;
+        let v = self.v_proj.forward(kv_in)?;
+        kernels::attention(&q, &k, &v, self.heads, bias)
+    }
+}
+
+/// The weights `[n * out, in]` and biases `[n * out]` of linear layers stacked along the
+/// output dim, so that one matmul computes all of them; `None` if a layer has no bias.
+fn stack(layers: &[&Linear]) -> Result<Option<(Tensor, Tensor)>> {
+    let biases: Option<Vec<&Tensor>> = layers.iter().map(|l| l.bias()).collect();
+    let Some(biases) = biases else {
+        return Ok(None);
+    };
+    let weights: Vec<&Tensor> = layers.iter().map(|l| l.weight()).collect();
+    Ok(Some((Tensor::cat(&weights, 0)?, Tensor::cat(&biases, 0)?)))
 }
 
 /// A pre-norm transformer block:

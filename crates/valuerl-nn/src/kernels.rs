@@ -1003,7 +1003,6 @@ pub fn attention(
     if fused_ok(&ts) {
         let op = AttentionOp {
             heads,
-            scale: scale as f32,
             bias: bias.map(Tensor::contiguous).transpose()?,
         };
         return Ok(q
@@ -1022,59 +1021,146 @@ pub fn attention(
     Ok(out.transpose(1, 2)?.reshape((b, tq, d))?)
 }
 
-/// The contiguous f32 CPU data of a tensor held by an op (the bias, the incoming gradient).
-fn held_data<T>(
-    t: &Tensor,
+/// The f32 data of a contiguous CPU tensor's storage (a read guard from
+/// [`Tensor::storage_and_layout`] kept alive by the caller).
+fn storage_slice<'a>(
+    s: &'a candle_core::Storage,
+    l: &Layout,
     op: &str,
-    f: impl FnOnce(&[f32]) -> candle_core::Result<T>,
-) -> candle_core::Result<T> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*storage else {
+) -> candle_core::Result<&'a [f32]> {
+    let candle_core::Storage::Cpu(cpu) = s else {
         return Err(candle_core::Error::Msg(format!(
             "{op}: CPU tensor expected"
         )));
     };
-    f(slice(cpu, layout, op)?)
+    slice(cpu, l, op)
 }
 
-struct AttentionOp {
+/// Self-attention on packed projections: `qkv = [q | k | v]` along the last dim (one matmul
+/// for all three, see [`crate::MultiHeadAttention`]), same maths as [`attention`], with a
+/// backward pass to `qkv`.
+///
+/// Shapes: `qkv: [b, t, 3 * dim]`, `bias: [b, t]` -> `[b, t, dim]`.
+pub fn self_attention_packed(qkv: &Tensor, heads: usize, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (b, t, d3) = qkv.dims3()?;
+    let d = d3 / 3;
+    if d3 % 3 != 0 || heads == 0 || d % heads != 0 {
+        return Err(crate::error::NnError::Config(format!(
+            "packed self-attention with {heads} heads got qkv {:?}",
+            qkv.dims()
+        )));
+    }
+    check_bias(bias, b, t)?;
+    let mut ts = vec![qkv];
+    ts.extend(bias);
+    if fused_ok(&ts) {
+        let op = PackedAttentionOp {
+            heads,
+            bias: bias.map(Tensor::contiguous).transpose()?,
+        };
+        return Ok(qkv.contiguous()?.apply_op1(op)?);
+    }
+    let q = qkv.narrow(2, 0, d)?;
+    let k = qkv.narrow(2, d, d)?;
+    let v = qkv.narrow(2, 2 * d, d)?;
+    attention(&q, &k, &v, heads, bias)
+}
+
+/// Cross-attention on packed key / value projections `kv = [k | v]`; see
+/// [`self_attention_packed`].
+///
+/// Shapes: `q: [b, tq, dim]`, `kv: [b, tk, 2 * dim]`, `bias: [b, tk]` -> `[b, tq, dim]`.
+pub fn cross_attention_packed(
+    q: &Tensor,
+    kv: &Tensor,
     heads: usize,
-    scale: f32,
-    /// `[b, tk]` additive bias, contiguous.
-    bias: Option<Tensor>,
+    bias: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (b, _, d) = q.dims3()?;
+    let (bk, tk, d2) = kv.dims3()?;
+    if bk != b || d2 != 2 * d || heads == 0 || d % heads != 0 {
+        return Err(crate::error::NnError::Config(format!(
+            "packed cross-attention with {heads} heads got q {:?}, kv {:?}",
+            q.dims(),
+            kv.dims()
+        )));
+    }
+    check_bias(bias, b, tk)?;
+    let mut ts = vec![q, kv];
+    ts.extend(bias);
+    if fused_ok(&ts) {
+        let op = PackedAttentionOp {
+            heads,
+            bias: bias.map(Tensor::contiguous).transpose()?,
+        };
+        return Ok(q.contiguous()?.apply_op2(&kv.contiguous()?, op)?);
+    }
+    let k = kv.narrow(2, 0, d)?;
+    let v = kv.narrow(2, d, d)?;
+    attention(q, &k, &v, heads, bias)
 }
 
-/// Geometry of one attention call.
+fn check_bias(bias: Option<&Tensor>, b: usize, tk: usize) -> Result<()> {
+    match bias {
+        Some(m) if m.dims() != [b, tk] => Err(crate::error::NnError::Config(format!(
+            "attention bias must be [{b}, {tk}], got {:?}",
+            m.dims()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// Where q, k and v of one attention call live: element `j` of head `h` of token `i` of batch
+/// element `bi` is at `(bi * t + i) * rs + off + h * hd + j` of its slice (`t` = `tq` for q,
+/// `tk` for k and v), so packed `[q | k | v]` projections are read without copies.
 #[derive(Clone, Copy)]
-struct AttnDims {
+struct AttnGeom {
+    b: usize,
     tq: usize,
     tk: usize,
     d: usize,
     hd: usize,
     heads: usize,
     scale: f32,
+    q_rs: usize,
+    q_off: usize,
+    kv_rs: usize,
+    k_off: usize,
+    v_off: usize,
 }
 
-impl AttnDims {
-    fn of(
-        lq: &Layout,
-        lk: &Layout,
+impl AttnGeom {
+    fn new(
+        (b, tq, tk, d): (usize, usize, usize, usize),
         heads: usize,
-        scale: f32,
-    ) -> candle_core::Result<(usize, Self)> {
-        let (b, tq, d) = lq.shape().dims3()?;
-        let (_, tk, _) = lk.shape().dims3()?;
-        Ok((
+        (q_rs, q_off): (usize, usize),
+        (kv_rs, k_off, v_off): (usize, usize, usize),
+    ) -> Self {
+        let hd = d / heads.max(1);
+        AttnGeom {
             b,
-            AttnDims {
-                tq,
-                tk,
-                d,
-                hd: d / heads.max(1),
-                heads,
-                scale,
-            },
-        ))
+            tq,
+            tk,
+            d,
+            hd,
+            heads,
+            scale: 1.0 / (hd.max(1) as f32).sqrt(),
+            q_rs,
+            q_off,
+            kv_rs,
+            k_off,
+            v_off,
+        }
+    }
+
+    fn q<'a>(&self, q: &'a [f32], bi: usize, h: usize) -> MatRef<'a> {
+        let off = bi * self.tq * self.q_rs + self.q_off + h * self.hd;
+        MatRef::rows(q, off, self.tq, self.hd, self.q_rs)
+    }
+
+    fn kv<'a>(&self, x: &'a [f32], col: usize, bi: usize, h: usize) -> MatRef<'a> {
+        let off = bi * self.tk * self.kv_rs + col + h * self.hd;
+        MatRef::rows(x, off, self.tk, self.hd, self.kv_rs)
     }
 
     /// `P = softmax(scale q_h k_h^T + bias)` of batch element `bi`, head `h`, into `p [tq * tk]`.
@@ -1087,17 +1173,9 @@ impl AttnDims {
         bi: usize,
         h: usize,
     ) -> candle_core::Result<()> {
-        let AttnDims { tq, tk, d, hd, .. } = *self;
-        crate::gemm::matmul(
-            p,
-            0,
-            tk,
-            false,
-            MatRef::rows(q, bi * tq * d + h * hd, tq, hd, d),
-            MatRef::rows(k, bi * tk * d + h * hd, tk, hd, d).t(),
-            1,
-        )
-        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let tk = self.tk;
+        let kh = self.kv(k, self.k_off, bi, h);
+        crate::gemm::matmul(p, 0, tk, false, self.q(q, bi, h), kh.t(), 1).map_err(msg)?;
         let brow = bias.map(|bv| &bv[bi * tk..(bi + 1) * tk]);
         for row in p.chunks_mut(tk) {
             match brow {
@@ -1110,6 +1188,158 @@ impl AttnDims {
             softmax_row(row);
         }
         Ok(())
+    }
+
+    /// The attention output of batch element `bi` into `o [tq * d]` (row-major).
+    fn forward_batch(
+        &self,
+        o: &mut [f32],
+        (q, k, v): (&[f32], &[f32], &[f32]),
+        bias: Option<&[f32]>,
+        bi: usize,
+    ) -> candle_core::Result<()> {
+        let mut p = vec![0f32; self.tq * self.tk];
+        for h in 0..self.heads {
+            self.probs(&mut p, q, k, bias, bi, h)?;
+            let pm = MatRef::rows(&p, 0, self.tq, self.tk, self.tk);
+            let vh = self.kv(v, self.v_off, bi, h);
+            crate::gemm::matmul(o, h * self.hd, self.d, false, pm, vh, 1).map_err(msg)?;
+        }
+        Ok(())
+    }
+
+    /// The whole output `[b, tq, d]`, batch elements in parallel.
+    fn forward(
+        &self,
+        qkv: (&[f32], &[f32], &[f32]),
+        bias: Option<&[f32]>,
+    ) -> candle_core::Result<Vec<f32>> {
+        let mut out = vec![0f32; self.b * self.tq * self.d];
+        out.par_chunks_mut((self.tq * self.d).max(1))
+            .enumerate()
+            .try_for_each(|(bi, o)| self.forward_batch(o, qkv, bias, bi))?;
+        Ok(out)
+    }
+
+    /// Gradients `(dq [tq * d], dk [tk * d], dv [tk * d])` (row-major) of batch element `bi`
+    /// from the incoming gradient `g [b, tq, d]`, the weights `P` recomputed:
+    /// `dV = P^T dO`, `dP = dO V^T`, `dS = scale P (dP - rowsum(dP P))`, `dQ = dS K`,
+    /// `dK = dS^T Q`.
+    fn backward_batch(
+        &self,
+        (q, k, v): (&[f32], &[f32], &[f32]),
+        g: &[f32],
+        bias: Option<&[f32]>,
+        bi: usize,
+    ) -> candle_core::Result<[Vec<f32>; 3]> {
+        let AttnGeom { tq, tk, d, hd, .. } = *self;
+        let mut dq = vec![0f32; tq * d];
+        let mut dk = vec![0f32; tk * d];
+        let mut dv = vec![0f32; tk * d];
+        let mut p = vec![0f32; tq * tk];
+        let mut dp = vec![0f32; tq * tk];
+        for h in 0..self.heads {
+            let go = MatRef::rows(g, bi * tq * d + h * hd, tq, hd, d);
+            let (qh, kh, vh) = (
+                self.q(q, bi, h),
+                self.kv(k, self.k_off, bi, h),
+                self.kv(v, self.v_off, bi, h),
+            );
+            self.probs(&mut p, q, k, bias, bi, h)?;
+            let pm = MatRef::rows(&p, 0, tq, tk, tk);
+            crate::gemm::matmul(&mut dv, h * hd, d, false, pm.t(), go, 1).map_err(msg)?;
+            crate::gemm::matmul(&mut dp, 0, tk, false, go, vh.t(), 1).map_err(msg)?;
+            for (drow, prow) in dp.chunks_mut(tk).zip(p.chunks(tk)) {
+                let dot: f32 = drow.iter().zip(prow).map(|(a, b)| a * b).sum();
+                drow.iter_mut()
+                    .zip(prow)
+                    .for_each(|(dv, pv)| *dv = self.scale * pv * (*dv - dot));
+            }
+            let ds = MatRef::rows(&dp, 0, tq, tk, tk);
+            crate::gemm::matmul(&mut dq, h * hd, d, false, ds, kh, 1).map_err(msg)?;
+            crate::gemm::matmul(&mut dk, h * hd, d, false, ds.t(), qh, 1).map_err(msg)?;
+        }
+        Ok([dq, dk, dv])
+    }
+
+    /// [`AttnGeom::backward_batch`] for every batch element, in parallel.
+    fn backward(
+        &self,
+        qkv: (&[f32], &[f32], &[f32]),
+        g: &[f32],
+        bias: Option<&[f32]>,
+    ) -> candle_core::Result<Vec<[Vec<f32>; 3]>> {
+        if g.len() != self.b * self.tq * self.d {
+            return Err(candle_core::Error::Msg(format!(
+                "valuerl-attention-bwd: grad of {} values for [{}, {}, {}]",
+                g.len(),
+                self.b,
+                self.tq,
+                self.d
+            )));
+        }
+        (0..self.b)
+            .into_par_iter()
+            .map(|bi| self.backward_batch(qkv, g, bias, bi))
+            .collect()
+    }
+}
+
+fn msg(e: crate::error::NnError) -> candle_core::Error {
+    candle_core::Error::Msg(e.to_string())
+}
+
+/// Concatenates per-batch row-major blocks (`rows x widths[j]` each) column-wise into one
+/// `[b, rows, sum(widths)]` tensor: the packed gradient of packed projections.
+fn interleave(parts: &[&[Vec<f32>]], rows: usize, shape: Shape) -> candle_core::Result<Tensor> {
+    let widths: Vec<usize> = parts
+        .iter()
+        .map(|p| p.first().map_or(0, |v| v.len() / rows.max(1)))
+        .collect();
+    let width: usize = widths.iter().sum();
+    let b = parts.first().map_or(0, |p| p.len());
+    let mut out = vec![0f32; b * rows * width];
+    out.par_chunks_mut((rows * width).max(1))
+        .enumerate()
+        .for_each(|(bi, o)| {
+            for (i, orow) in o.chunks_mut(width).enumerate() {
+                let mut c = 0;
+                for (part, &w) in parts.iter().zip(&widths) {
+                    orow[c..c + w].copy_from_slice(&part[bi][i * w..(i + 1) * w]);
+                    c += w;
+                }
+            }
+        });
+    Tensor::from_vec(out, shape, &candle_core::Device::Cpu)
+}
+
+/// [`attention`]: separate `q`, `k`, `v` tensors `[b, t, dim]`.
+struct AttentionOp {
+    heads: usize,
+    /// `[b, tk]` additive bias, contiguous.
+    bias: Option<Tensor>,
+}
+
+impl AttentionOp {
+    fn geom(&self, lq: &Layout, lk: &Layout) -> candle_core::Result<AttnGeom> {
+        let (b, tq, d) = lq.shape().dims3()?;
+        let (_, tk, _) = lk.shape().dims3()?;
+        Ok(AttnGeom::new((b, tq, tk, d), self.heads, (d, 0), (d, 0, 0)))
+    }
+}
+
+/// Runs `f` with the bias data, if any.
+fn with_bias<T>(
+    bias: &Option<Tensor>,
+    op: &str,
+    f: impl FnOnce(Option<&[f32]>) -> candle_core::Result<T>,
+) -> candle_core::Result<T> {
+    match bias {
+        Some(b) => {
+            let (s, l) = b.storage_and_layout();
+            f(Some(storage_slice(&s, l, op)?))
+        }
+        None => f(None),
     }
 }
 
@@ -1128,43 +1358,9 @@ impl CustomOp3 for AttentionOp {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = self.name();
-        let (q, k, v) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
-        let (_, dims) = AttnDims::of(l1, l2, self.heads, self.scale)?;
-        let AttnDims {
-            tq,
-            tk,
-            d,
-            hd,
-            heads,
-            ..
-        } = dims;
-        let run = |bias: Option<&[f32]>| -> candle_core::Result<Vec<f32>> {
-            let mut out = vec![0f32; q.len()];
-            out.par_chunks_mut((tq * d).max(1))
-                .enumerate()
-                .try_for_each(|(bi, o)| -> candle_core::Result<()> {
-                    let mut p = vec![0f32; tq * tk];
-                    for h in 0..heads {
-                        dims.probs(&mut p, q, k, bias, bi, h)?;
-                        crate::gemm::matmul(
-                            o,
-                            h * hd,
-                            d,
-                            false,
-                            MatRef::rows(&p, 0, tq, tk, tk),
-                            MatRef::rows(v, bi * tk * d + h * hd, tk, hd, d),
-                            1,
-                        )
-                        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-                    }
-                    Ok(())
-                })?;
-            Ok(out)
-        };
-        let out = match &self.bias {
-            Some(b) => held_data(b, op, |bv| run(Some(bv)))?,
-            None => run(None)?,
-        };
+        let qkv = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
+        let geom = self.geom(l1, l2)?;
+        let out = with_bias(&self.bias, op, |bias| geom.forward(qkv, bias))?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -1176,35 +1372,102 @@ impl CustomOp3 for AttentionOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let op = AttentionBwdOp {
-            heads: self.heads,
-            scale: self.scale,
-            bias: self.bias.clone(),
-            grad: grad.contiguous()?,
-        };
-        let packed = q.apply_op3_no_bwd(k, v, &op)?;
-        let (nq, nk) = (q.elem_count(), k.elem_count());
-        let dq = packed.narrow(0, 0, nq)?.reshape(q.shape())?;
-        let dk = packed.narrow(0, nq, nk)?.reshape(k.shape())?;
-        let dv = packed.narrow(0, nq + nk, nk)?.reshape(v.shape())?;
-        Ok((Some(dq), Some(dk), Some(dv)))
+        let op = "valuerl-attention-bwd";
+        let g = grad.contiguous()?;
+        let (sq, lq) = q.storage_and_layout();
+        let (sk, lk) = k.storage_and_layout();
+        let (sv, lv) = v.storage_and_layout();
+        let (sg, lg) = g.storage_and_layout();
+        let data = (
+            storage_slice(&sq, lq, op)?,
+            storage_slice(&sk, lk, op)?,
+            storage_slice(&sv, lv, op)?,
+        );
+        let geom = self.geom(lq, lk)?;
+        let gd = storage_slice(&sg, lg, op)?;
+        let per = with_bias(&self.bias, op, |bias| geom.backward(data, gd, bias))?;
+        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
+        let (dq, dk, dv) = (part(0), part(1), part(2));
+        Ok((
+            Some(interleave(&[&dq], geom.tq, q.shape().clone())?),
+            Some(interleave(&[&dk], geom.tk, k.shape().clone())?),
+            Some(interleave(&[&dv], geom.tk, v.shape().clone())?),
+        ))
     }
 }
 
-/// Attention backward per batch element and head, from the recomputed weights `P`:
-/// `dV = P^T dO`, `dP = dO V^T`, `dS = scale P (dP - rowsum(dP P))`, `dQ = dS K`,
-/// `dK = dS^T Q`; output packed as `[dq, dk, dv]`.
-struct AttentionBwdOp {
+/// [`self_attention_packed`] (one input `[q | k | v]`) and [`cross_attention_packed`] (inputs
+/// `q` and `[k | v]`).
+struct PackedAttentionOp {
     heads: usize,
-    scale: f32,
+    /// `[b, tk]` additive bias, contiguous.
     bias: Option<Tensor>,
-    /// The incoming gradient `dO [b, tq, dim]`, contiguous.
-    grad: Tensor,
 }
 
-impl CustomOp3 for AttentionBwdOp {
+impl PackedAttentionOp {
+    fn self_geom(&self, l: &Layout) -> candle_core::Result<AttnGeom> {
+        let (b, t, d3) = l.shape().dims3()?;
+        let d = d3 / 3;
+        Ok(AttnGeom::new(
+            (b, t, t, d),
+            self.heads,
+            (d3, 0),
+            (d3, d, 2 * d),
+        ))
+    }
+
+    fn cross_geom(&self, lq: &Layout, lkv: &Layout) -> candle_core::Result<AttnGeom> {
+        let (b, tq, d) = lq.shape().dims3()?;
+        let (_, tk, d2) = lkv.shape().dims3()?;
+        Ok(AttnGeom::new(
+            (b, tq, tk, d),
+            self.heads,
+            (d, 0),
+            (d2, 0, d),
+        ))
+    }
+}
+
+impl CustomOp1 for PackedAttentionOp {
     fn name(&self) -> &'static str {
-        "valuerl-attention-bwd"
+        "valuerl-self-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = CustomOp1::name(self);
+        let x = slice(s, l, op)?;
+        let geom = self.self_geom(l)?;
+        let out = with_bias(&self.bias, op, |bias| geom.forward((x, x, x), bias))?;
+        Ok((CpuStorage::F32(out), Shape::from((geom.b, geom.tq, geom.d))))
+    }
+
+    fn bwd(
+        &self,
+        qkv: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let op = "valuerl-self-attention-bwd";
+        let g = grad.contiguous()?;
+        let (sx, lx) = qkv.storage_and_layout();
+        let (sg, lg) = g.storage_and_layout();
+        let x = storage_slice(&sx, lx, op)?;
+        let geom = self.self_geom(lx)?;
+        let gd = storage_slice(&sg, lg, op)?;
+        let per = with_bias(&self.bias, op, |bias| geom.backward((x, x, x), gd, bias))?;
+        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
+        let (dq, dk, dv) = (part(0), part(1), part(2));
+        Ok(Some(interleave(
+            &[&dq, &dk, &dv],
+            geom.tq,
+            qkv.shape().clone(),
+        )?))
+    }
+}
+
+impl CustomOp2 for PackedAttentionOp {
+    fn name(&self) -> &'static str {
+        "valuerl-cross-attention"
     }
 
     fn cpu_fwd(
@@ -1213,68 +1476,38 @@ impl CustomOp3 for AttentionBwdOp {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let op = self.name();
-        let (q, k, v) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
-        let (_, dims) = AttnDims::of(l1, l2, self.heads, self.scale)?;
-        let AttnDims {
-            tq,
-            tk,
-            d,
-            hd,
-            heads,
-            scale,
-        } = dims;
-        let err = |e: crate::error::NnError| candle_core::Error::Msg(e.to_string());
-        let run = |g: &[f32], bias: Option<&[f32]>| -> candle_core::Result<Vec<f32>> {
-            if g.len() != q.len() {
-                return Err(candle_core::Error::Msg(format!(
-                    "{op}: grad of {} values for q {:?}",
-                    g.len(),
-                    l1.dims()
-                )));
-            }
-            let mut out = vec![0f32; q.len() + 2 * k.len()];
-            let (dq, rest) = out.split_at_mut(q.len());
-            let (dk, dv) = rest.split_at_mut(k.len());
-            dq.par_chunks_mut((tq * d).max(1))
-                .zip(dk.par_chunks_mut((tk * d).max(1)))
-                .zip(dv.par_chunks_mut((tk * d).max(1)))
-                .enumerate()
-                .try_for_each(|(bi, ((dq, dk), dv))| -> candle_core::Result<()> {
-                    let mut p = vec![0f32; tq * tk];
-                    let mut dp = vec![0f32; tq * tk];
-                    for h in 0..heads {
-                        let go = MatRef::rows(g, bi * tq * d + h * hd, tq, hd, d);
-                        let kh = MatRef::rows(k, bi * tk * d + h * hd, tk, hd, d);
-                        let vh = MatRef::rows(v, bi * tk * d + h * hd, tk, hd, d);
-                        let qh = MatRef::rows(q, bi * tq * d + h * hd, tq, hd, d);
-                        dims.probs(&mut p, q, k, bias, bi, h)?;
-                        let pm = MatRef::rows(&p, 0, tq, tk, tk);
-                        crate::gemm::matmul(dv, h * hd, d, false, pm.t(), go, 1).map_err(err)?;
-                        crate::gemm::matmul(&mut dp, 0, tk, false, go, vh.t(), 1).map_err(err)?;
-                        for (drow, prow) in dp.chunks_mut(tk).zip(p.chunks(tk)) {
-                            let dot: f32 = drow.iter().zip(prow).map(|(a, b)| a * b).sum();
-                            drow.iter_mut()
-                                .zip(prow)
-                                .for_each(|(dv, pv)| *dv = scale * pv * (*dv - dot));
-                        }
-                        let ds = MatRef::rows(&dp, 0, tq, tk, tk);
-                        crate::gemm::matmul(dq, h * hd, d, false, ds, kh, 1).map_err(err)?;
-                        crate::gemm::matmul(dk, h * hd, d, false, ds.t(), qh, 1).map_err(err)?;
-                    }
-                    Ok(())
-                })?;
-            Ok(out)
-        };
-        let out = held_data(&self.grad, op, |g| match &self.bias {
-            Some(b) => held_data(b, op, |bv| run(g, Some(bv))),
-            None => run(g, None),
+        let op = CustomOp2::name(self);
+        let (q, kv) = (slice(s1, l1, op)?, slice(s2, l2, op)?);
+        let geom = self.cross_geom(l1, l2)?;
+        let out = with_bias(&self.bias, op, |bias| geom.forward((q, kv, kv), bias))?;
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        kv: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let op = "valuerl-cross-attention-bwd";
+        let g = grad.contiguous()?;
+        let (sq, lq) = q.storage_and_layout();
+        let (skv, lkv) = kv.storage_and_layout();
+        let (sg, lg) = g.storage_and_layout();
+        let (qd, kvd) = (storage_slice(&sq, lq, op)?, storage_slice(&skv, lkv, op)?);
+        let geom = self.cross_geom(lq, lkv)?;
+        let gd = storage_slice(&sg, lg, op)?;
+        let per = with_bias(&self.bias, op, |bias| {
+            geom.backward((qd, kvd, kvd), gd, bias)
         })?;
-        let len = out.len();
-        Ok((CpuStorage::F32(out), Shape::from(len)))
+        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
+        let (dq, dk, dv) = (part(0), part(1), part(2));
+        Ok((
+            Some(interleave(&[&dq], geom.tq, q.shape().clone())?),
+            Some(interleave(&[&dk, &dv], geom.tk, kv.shape().clone())?),
+        ))
     }
 }
 
@@ -1629,6 +1862,32 @@ mod tests {
             },
             2e-3,
         );
+        // The packed variants compute the same values and gradients.
+        let kv = Tensor::cat(&[&k, &v], 2).unwrap();
+        for bias in [None, Some(&bias)] {
+            check_against_composed(
+                &[q.clone(), kv.clone()],
+                &|t| cross_attention_packed(&t[0], &t[1], heads, bias).unwrap(),
+                &|t| {
+                    let (k, v) = (t[1].narrow(2, 0, d).unwrap(), t[1].narrow(2, d, d).unwrap());
+                    composed_attention(&t[0], &k, &v, heads, bias)
+                },
+                1e-4,
+            );
+        }
+        let x = randn(&[b, tk, 3 * d], 33);
+        let self_bias = Some(&bias);
+        check_against_composed(
+            std::slice::from_ref(&x),
+            &|t| self_attention_packed(&t[0], heads, self_bias).unwrap(),
+            &|t| {
+                let part = |i: usize| t[0].narrow(2, i * d, d).unwrap();
+                composed_attention(&part(0), &part(1), &part(2), heads, self_bias)
+            },
+            1e-4,
+        );
+        assert!(self_attention_packed(&q, heads, None).is_err());
+        assert!(cross_attention_packed(&q, &k, heads, None).is_err());
         assert!(attention(&q, &k, &v, 5, None).is_err());
         assert!(attention(&q, &k, &v, heads, Some(&mask.narrow(1, 0, 3).unwrap())).is_err());
     }
