@@ -87,6 +87,15 @@ pub struct ChipConfig {
     /// exact). Proportional, so fine motions stay precise while fast ones scatter, as a real
     /// arm tracks a space-mouse; 0 executes commands exactly.
     pub actuation_noise: f32,
+    /// Standard deviation of an additive wrist-tilt disturbance per step (degrees): the tilt
+    /// axis does not hold its pose exactly and the operator levels it again (their commands
+    /// read the tilt they see). Without it, demonstrations keep the tilt at exactly 0 whenever
+    /// no chip is held, so the data never show how a tilted wrist is levelled and a learned
+    /// policy's small tilt errors integrate into a drift to the ±15° limit (measured: 24 of 30
+    /// BC rollouts on expert data ended at the limit). The injected disturbance is the DART
+    /// remedy for this covariate shift (Laskey et al., 2017): corrections from perturbed
+    /// states appear in the data. 0 holds the tilt exactly.
+    pub tilt_jitter_deg: f32,
 }
 
 impl Default for ChipConfig {
@@ -100,6 +109,7 @@ impl Default for ChipConfig {
             slip_rate: 0.004,
             drop_rate: 0.003,
             actuation_noise: 0.1,
+            tilt_jitter_deg: 0.1,
         }
     }
 }
@@ -924,7 +934,10 @@ impl Env for ChipEnv {
             }
             dyaw *= 1.0 + k * gauss(&mut self.rng);
         }
-        let dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
+        let mut dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
+        if self.cfg.tilt_jitter_deg > 0.0 {
+            dtilt += self.cfg.tilt_jitter_deg * gauss(&mut self.rng);
+        }
         let grip_cmd = action
             .get(5)
             .copied()
