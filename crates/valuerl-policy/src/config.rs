@@ -114,6 +114,14 @@ pub struct PolicyModelConfig {
     pub mlp_ratio: f64,
     /// Sinusoidal features of the noise level.
     pub sigma_features: usize,
+    /// Pass the object state and the actions through `symlog(x) = sign(x) ln(1 + |x|)`
+    /// before z-scoring them (DreamerV3's treatment of inputs and targets of widely varying
+    /// scale, Hafner et al. 2023). A z-score over the whole workspace leaves a 0.3 mm chip
+    /// correction at about 0.05 of an action's standard deviation and a 1 mm alignment error
+    /// at a few hundredths of an object coordinate's, below what a small network resolves;
+    /// symlog keeps millimetres near the goal about as far apart as centimetres far from it.
+    /// Off (plain z-score) in the paper's preset and in checkpoints written before the field.
+    pub symlog: bool,
 }
 
 impl Default for PolicyModelConfig {
@@ -140,6 +148,7 @@ impl Default for PolicyModelConfig {
             head_layers: 3,
             mlp_ratio: 2.0,
             sigma_features: 32,
+            symlog: false,
         }
     }
 }
@@ -319,6 +328,7 @@ impl PolicyConfig {
                 // steps is the first setting that completes chip insertion at all.
                 c.model.horizon = 4;
                 c.model.n_action_steps = 2;
+                c.model.symlog = true;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 c.train.lr = 2e-3;

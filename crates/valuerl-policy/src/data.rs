@@ -235,24 +235,48 @@ pub fn load(roots: &[PathBuf], cfg: &mut PolicyConfig) -> Result<PolicyData, Pol
     Ok(out)
 }
 
-/// Per-dimension z-score statistics.
+/// `sign(x) ln(1 + |x|)`: linear near zero, logarithmic far away (DreamerV3's symlog,
+/// Hafner et al. 2023).
+pub fn symlog(x: f32) -> f32 {
+    x.signum() * x.abs().ln_1p()
+}
+
+/// The inverse of [`symlog`]: `sign(y) (e^|y| - 1)`.
+pub fn symexp(y: f32) -> f32 {
+    y.signum() * y.abs().exp_m1()
+}
+
+/// Per-dimension z-score statistics, optionally of the [`symlog`] of the values.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ZScore {
     /// Means.
     pub mean: Vec<f32>,
     /// Standard deviations (at least 1e-3, so constant dimensions map to 0).
     pub std: Vec<f32>,
+    /// Values pass through [`symlog`] before the z-score (and [`symexp`] after un-scoring);
+    /// the statistics are those of the transformed values.
+    pub symlog: bool,
 }
 
 impl ZScore {
     /// Statistics of `rows` (every row of width `dim`).
     pub fn fit<'a>(rows: impl Iterator<Item = &'a Vec<f32>>, dim: usize) -> Self {
+        Self::fit_with(rows, dim, false)
+    }
+
+    /// Statistics of `rows`, of their [`symlog`] when `symlog`.
+    pub fn fit_with<'a>(
+        rows: impl Iterator<Item = &'a Vec<f32>>,
+        dim: usize,
+        symlog_values: bool,
+    ) -> Self {
         let mut n = 0f64;
         let mut s = vec![0f64; dim];
         let mut s2 = vec![0f64; dim];
         for r in rows {
             n += 1.0;
             for (d, &v) in r.iter().enumerate().take(dim) {
+                let v = if symlog_values { symlog(v) } else { v };
                 s[d] += f64::from(v);
                 s2[d] += f64::from(v) * f64::from(v);
             }
@@ -267,20 +291,31 @@ impl ZScore {
         ZScore {
             mean: mean.into_iter().map(|m| m as f32).collect(),
             std,
+            symlog: symlog_values,
         }
     }
-    /// `(x - mean) / std`.
+    /// `(x - mean) / std` (of `symlog(x)` when [`ZScore::symlog`]).
     pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter()
             .zip(self.mean.iter().zip(&self.std))
-            .map(|(v, (m, s))| (v - m) / s)
+            .map(|(&v, (m, s))| {
+                let v = if self.symlog { symlog(v) } else { v };
+                (v - m) / s
+            })
             .collect()
     }
-    /// `x * std + mean`.
+    /// `x * std + mean` (through [`symexp`] when [`ZScore::symlog`]).
     pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter()
             .zip(self.mean.iter().zip(&self.std))
-            .map(|(v, (m, s))| v * s + m)
+            .map(|(v, (m, s))| {
+                let y = v * s + m;
+                if self.symlog {
+                    symexp(y)
+                } else {
+                    y
+                }
+            })
             .collect()
     }
 }
@@ -297,16 +332,19 @@ pub struct Normalizer {
 }
 
 impl Normalizer {
-    /// Statistics over the episodes `eps` of `data`.
-    pub fn fit(data: &PolicyData, eps: &[usize]) -> Self {
+    /// Statistics over the episodes `eps` of `data`; `symlog` (the model's
+    /// [`crate::config::PolicyModelConfig::symlog`]) scores the object state and the actions
+    /// after [`symlog`].
+    pub fn fit(data: &PolicyData, eps: &[usize], symlog: bool) -> Self {
         let all = || eps.iter().map(|&e| &data.episodes[e]);
         Normalizer {
             state: ZScore::fit(all().flat_map(|e| e.state.iter()), data.state_dim),
-            environment_state: ZScore::fit(
+            environment_state: ZScore::fit_with(
                 all().flat_map(|e| e.environment_state.iter()),
                 data.env_dim,
+                symlog,
             ),
-            action: ZScore::fit(all().flat_map(|e| e.action.iter()), data.action_dim),
+            action: ZScore::fit_with(all().flat_map(|e| e.action.iter()), data.action_dim, symlog),
         }
     }
 }
@@ -537,6 +575,12 @@ mod tests {
         assert_eq!(z.std, vec![1.0, 1e-3]);
         assert_eq!(z.normalize(&[3.0, 5.0]), vec![1.0, 0.0]);
         assert_eq!(z.unnormalize(&[1.0, 0.0]), vec![3.0, 5.0]);
+        // symlog: fine values keep their resolution, large ones are compressed; exact inverse.
+        let rows = [vec![-15.0, 0.3], vec![15.0, -0.3]];
+        let z = ZScore::fit_with(rows.iter(), 2, true);
+        assert!((z.std[0] - 15f32.ln_1p()).abs() < 1e-5);
+        let back = z.unnormalize(&z.normalize(&[4.0, -0.1]));
+        assert!((back[0] - 4.0).abs() < 1e-4 && (back[1] + 0.1).abs() < 1e-5);
     }
 
     #[test]

@@ -178,7 +178,8 @@ pub fn write_normalizer(store: &ParamStore, n: &Normalizer) -> Result<(), Policy
     Ok(())
 }
 
-/// Read the statistics back.
+/// Read the statistics back (the checkpoint stores no [`ZScore::symlog`] flag: it comes
+/// from the model configuration, [`crate::config::PolicyModelConfig::symlog`]).
 pub fn read_normalizer(store: &ParamStore) -> Result<Normalizer, PolicyError> {
     let get = |name: &str| -> Result<Vec<f32>, PolicyError> {
         let v = store
@@ -190,6 +191,7 @@ pub fn read_normalizer(store: &ParamStore) -> Result<Normalizer, PolicyError> {
         Ok(ZScore {
             mean: get(&format!("normalizer.{name}.mean"))?,
             std: get(&format!("normalizer.{name}.std"))?,
+            symlog: false,
         })
     };
     Ok(Normalizer {
@@ -301,13 +303,16 @@ impl Policy {
         Ok(Policy::from_parts(net, store, meta, norm))
     }
 
-    /// A policy from its parts (used by training and tests).
+    /// A policy from its parts (used by training and tests); the normaliser's symlog flags
+    /// are set from the model configuration.
     pub fn from_parts(
         net: ConsistencyNet,
         store: ParamStore,
         meta: PolicyMeta,
-        norm: Normalizer,
+        mut norm: Normalizer,
     ) -> Policy {
+        norm.environment_state.symlog = meta.config.model.symlog;
+        norm.action.symlog = meta.config.model.symlog;
         let device = store.device().clone();
         Policy {
             net,

@@ -200,7 +200,7 @@ pub fn train_from(
             }
             p.normalizer().clone()
         }
-        None => Normalizer::fit(data, &train_eps),
+        None => Normalizer::fit(data, &train_eps, cfg.model.symlog),
     };
     write_normalizer(&store, &norm)?;
     write_normalizer(&ema_store, &norm)?;

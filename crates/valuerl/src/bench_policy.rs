@@ -59,6 +59,7 @@ pub fn random_policy(preset: &str) -> Result<Policy> {
     let z = |d: usize| ZScore {
         mean: vec![0.0; d],
         std: vec![1.0; d],
+        symlog: false,
     };
     let norm = Normalizer {
         state: z(dims.state),
