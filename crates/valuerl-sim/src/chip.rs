@@ -91,8 +91,8 @@ pub struct ChipConfig {
     /// axis does not hold its pose exactly and the operator levels it again (their commands
     /// read the tilt they see). Without it, demonstrations keep the tilt at exactly 0 whenever
     /// no chip is held, so the data never show how a tilted wrist is levelled and a learned
-    /// policy's small tilt errors integrate into a drift to the ±15° limit (measured: 24 of 30
-    /// BC rollouts on expert data ended at the limit). The injected disturbance is the DART
+    /// policy's small tilt errors integrate into a drift to the ±15° limit (measured: 21 of 30
+    /// `tiny` BC rollouts on 200 expert episodes ended there). The injected disturbance is the DART
     /// remedy for this covariate shift (Laskey et al., 2017): corrections from perturbed
     /// states appear in the data. 0 holds the tilt exactly.
     pub tilt_jitter_deg: f32,
