@@ -87,15 +87,6 @@ pub struct ChipConfig {
     /// exact). Proportional, so fine motions stay precise while fast ones scatter, as a real
     /// arm tracks a space-mouse; 0 executes commands exactly.
     pub actuation_noise: f32,
-    /// Standard deviation of an additive wrist-tilt disturbance per step (degrees): the tilt
-    /// axis does not hold its pose exactly and the operator levels it again (their commands
-    /// read the tilt they see). Without it, demonstrations keep the tilt at exactly 0 whenever
-    /// no chip is held, so the data never show how a tilted wrist is levelled and a learned
-    /// policy's small tilt errors integrate into a drift to the ±15° limit (measured: 21 of 30
-    /// `tiny` BC rollouts on 200 expert episodes ended there). The injected disturbance is the DART
-    /// remedy for this covariate shift (Laskey et al., 2017): corrections from perturbed
-    /// states appear in the data. 0 holds the tilt exactly.
-    pub tilt_jitter_deg: f32,
 }
 
 impl Default for ChipConfig {
@@ -109,7 +100,6 @@ impl Default for ChipConfig {
             slip_rate: 0.004,
             drop_rate: 0.003,
             actuation_noise: 0.1,
-            tilt_jitter_deg: 0.1,
         }
     }
 }
@@ -934,10 +924,7 @@ impl Env for ChipEnv {
             }
             dyaw *= 1.0 + k * gauss(&mut self.rng);
         }
-        let mut dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
-        if self.cfg.tilt_jitter_deg > 0.0 {
-            dtilt += self.cfg.tilt_jitter_deg * gauss(&mut self.rng);
-        }
+        let dtilt = a(4).clamp(-MAX_TILT_DEG, MAX_TILT_DEG);
         let grip_cmd = action
             .get(5)
             .copied()
@@ -1137,14 +1124,11 @@ impl ChipOperator {
             let tgt_xy = [goal_c[0] - off[0], goal_c[1] - off[1]];
             let xy_err = dist_xy(w.pcb, [goal_c[0], goal_c[1], 0.0]);
             let aligned = xy_err < 1.0 && yaw_err.abs() < 1.0;
-            // Lower the PCB as it comes into line: the height above the fixture grows with
-            // the remaining misalignment (10 mm per mm or degree beyond the 1 mm / 1° at
-            // which it is released), so every height is a function of errors in view. An
-            // all-or-nothing rule (hover at 70 mm until aligned, then drop) leaves no
-            // demonstration of a low, misaligned PCB being corrected; a `tiny` policy trained
-            // on such data descended and released the PCB 2-6 mm off (needs < 3 mm).
-            let excess = (xy_err - 1.0).max(0.0) + (yaw_err.abs() - 1.0).max(0.0);
-            let z_goal = (FIXTURE_TOP + PCB_HALF[2] + 1.0 - off[2] + 10.0 * excess).min(70.0);
+            let z_goal = if aligned {
+                FIXTURE_TOP + PCB_HALF[2] + 1.0 - off[2]
+            } else {
+                70.0
+            };
             let lifted = w.ee[2] > 60.0 || xy_err < 15.0;
             let target = if lifted {
                 [tgt_xy[0], tgt_xy[1], z_goal]
@@ -1198,24 +1182,9 @@ impl ChipOperator {
         let tol = if careless { 1.5 } else { 0.12 };
         let tilt_ok = careless || (w.chip_tilt - self.noise.tilt).abs() < 0.3;
         if w.chip_bottom() > RIM_Z + 3.0 && (lat > tol || !tilt_ok) {
-            // Fine alignment: small, slow corrections above the rim, lowering the chip
-            // towards 3.5 mm above it as it comes into line (5 mm higher per 0.1 mm or 0.1°
-            // of remaining error, as the PCB's descent above), so the height reflects the
-            // errors in view.
-            let tilt_excess = if careless {
-                0.0
-            } else {
-                ((w.chip_tilt - self.noise.tilt).abs() - 0.3).max(0.0)
-            };
-            let excess = (lat - tol).max(0.0) + tilt_excess;
-            let bottom =
-                (RIM_Z + 3.5 + 50.0 * excess).min(hover - (CHIP_L_MM - GRASP_BELOW_TOP_MM));
-            let z = bottom + (CHIP_L_MM - GRASP_BELOW_TOP_MM);
-            let t = [w.ee[0] + err[0], w.ee[1] + err[1], z];
-            let sp = (lat * 0.8)
-                .clamp(0.2, 3.0)
-                .max((z - w.ee[2]).abs().min(3.0));
-            return Some(self.mv(w, t, sp, 0.0, tilt_goal, 0.0));
+            // Fine alignment: small, slow corrections above the rim.
+            let t = [w.ee[0] + err[0], w.ee[1] + err[1], w.ee[2]];
+            return Some(self.mv(w, t, (lat * 0.8).clamp(0.2, 3.0), 0.0, tilt_goal, 0.0));
         }
         // Descend, still correcting laterally (blocked by the guides once inside the slot).
         let dz = if w.chip_bottom() > RIM_Z + 3.0 {
