@@ -940,7 +940,7 @@ impl CustomOp3 for LinearBwdOp {
             threads,
         )
         .map_err(err)?;
-        if self.with_bias {
+        if self.with_bias && out_dim > 0 {
             let partials: Vec<Vec<f32>> = g
                 .par_chunks(ROW_BLOCK * out_dim.max(1))
                 .map(|blk| {
@@ -981,7 +981,14 @@ pub fn attention(
 ) -> Result<Tensor> {
     let (b, tq, d) = q.dims3()?;
     let (bk, tk, dk) = k.dims3()?;
-    if heads == 0 || d % heads != 0 || k.dims() != v.dims() || bk != b || dk != d {
+    if heads == 0
+        || d == 0
+        || tk == 0
+        || d % heads != 0
+        || k.dims() != v.dims()
+        || bk != b
+        || dk != d
+    {
         return Err(crate::error::NnError::Config(format!(
             "attention with {heads} heads got q {:?}, k {:?}, v {:?}",
             q.dims(),
@@ -1044,7 +1051,7 @@ fn storage_slice<'a>(
 pub fn self_attention_packed(qkv: &Tensor, heads: usize, bias: Option<&Tensor>) -> Result<Tensor> {
     let (b, t, d3) = qkv.dims3()?;
     let d = d3 / 3;
-    if d3 % 3 != 0 || heads == 0 || d % heads != 0 {
+    if d3 % 3 != 0 || d == 0 || t == 0 || heads == 0 || d % heads != 0 {
         return Err(crate::error::NnError::Config(format!(
             "packed self-attention with {heads} heads got qkv {:?}",
             qkv.dims()
@@ -1078,7 +1085,7 @@ pub fn cross_attention_packed(
 ) -> Result<Tensor> {
     let (b, _, d) = q.dims3()?;
     let (bk, tk, d2) = kv.dims3()?;
-    if bk != b || d2 != 2 * d || heads == 0 || d % heads != 0 {
+    if bk != b || d2 != 2 * d || d == 0 || tk == 0 || heads == 0 || d % heads != 0 {
         return Err(crate::error::NnError::Config(format!(
             "packed cross-attention with {heads} heads got q {:?}, kv {:?}",
             q.dims(),
@@ -1889,6 +1896,9 @@ mod tests {
         assert!(self_attention_packed(&q, heads, None).is_err());
         assert!(cross_attention_packed(&q, &k, heads, None).is_err());
         assert!(attention(&q, &k, &v, 5, None).is_err());
+        // No keys: an error, not a panic.
+        let none = Tensor::zeros((b, 0, d), DType::F32, &Device::Cpu).unwrap();
+        assert!(attention(&q, &none, &none, heads, None).is_err());
         assert!(attention(&q, &k, &v, heads, Some(&mask.narrow(1, 0, 3).unwrap())).is_err());
     }
 
