@@ -63,7 +63,7 @@ impl Smoothing {
 }
 
 pub(crate) fn check_savgol(window: usize, order: usize) -> Result<(), String> {
-    if window == 0 || window % 2 == 0 {
+    if window == 0 || window.is_multiple_of(2) {
         return Err(format!(
             "Savitzky-Golay window must be odd and positive, got {window}"
         ));

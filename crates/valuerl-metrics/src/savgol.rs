@@ -75,7 +75,7 @@ pub fn savgol_filter(
         return Ok(Vec::new());
     }
     let mut w = window.min(n);
-    if w % 2 == 0 {
+    if w.is_multiple_of(2) {
         w -= 1;
     }
     let ord = order.min(w - 1);

@@ -26,7 +26,7 @@ pub struct MultiHeadAttention {
 impl MultiHeadAttention {
     /// Attention of width `dim` split into `heads` heads (`dim % heads == 0`).
     pub fn new(mut pb: ParamBuilder<'_>, dim: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || dim % heads != 0 {
+        if heads == 0 || !dim.is_multiple_of(heads) {
             return Err(NnError::Config(format!(
                 "attention dim {dim} must be a positive multiple of heads {heads}"
             )));

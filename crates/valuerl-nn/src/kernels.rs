@@ -331,7 +331,7 @@ impl SoftmaxOp {
         let rows_per_bias = match bias {
             Some(bv) => {
                 let nb = bv.len() / k;
-                if nb == 0 || bv.len() % k != 0 || rows % nb != 0 {
+                if nb == 0 || bv.len() % k != 0 || !rows.is_multiple_of(nb) {
                     return Err(candle_core::Error::Msg(format!(
                         "valuerl-softmax: bias of {} values does not fit {rows} rows of {k}",
                         bv.len()

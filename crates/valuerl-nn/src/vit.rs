@@ -79,13 +79,13 @@ impl VitConfig {
 
     /// Checks the configuration.
     pub fn validate(&self) -> Result<()> {
-        if self.patch == 0 || self.image_size % self.patch != 0 || self.image_size == 0 {
+        if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) || self.image_size == 0 {
             return Err(NnError::Config(format!(
                 "patch {} must divide image_size {}",
                 self.patch, self.image_size
             )));
         }
-        if self.heads == 0 || self.dim % self.heads != 0 || self.channels == 0 {
+        if self.heads == 0 || !self.dim.is_multiple_of(self.heads) || self.channels == 0 {
             return Err(NnError::Config(format!(
                 "heads {} must divide dim {}",
                 self.heads, self.dim

@@ -118,7 +118,7 @@ impl AdapterConfig {
         pos("heads", self.heads)?;
         pos("layers", self.layers)?;
         pos("perceiver_depth", self.perceiver_depth)?;
-        if self.width % self.heads != 0 {
+        if !self.width.is_multiple_of(self.heads) {
             return Err(OnlineError::config(
                 "heads",
                 format!("{} heads do not divide width {}", self.heads, self.width),

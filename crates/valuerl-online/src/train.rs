@@ -410,7 +410,7 @@ fn run_steps(
         opt.set_lr(lr);
         opt.step(&grads)?;
         step += 1;
-        if step % tr.log_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
             let sps = ((step - start) as f64 * tr.batch_size as f64)
                 / t0.elapsed().as_secs_f64().max(1e-9);
             let mut v = serde_json::to_value(parts).unwrap_or_default();
@@ -422,7 +422,7 @@ fn run_steps(
         }
         let control = on_step(step, &parts);
         last = Some(parts);
-        if step % tr.checkpoint_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
             valuerl_nn::save(&store, &out.join("checkpoint/model.safetensors"))?;
             opt.save_state(&out.join("checkpoint/optimizer.safetensors"))?;
             let sp = out.join("checkpoint/state.json");

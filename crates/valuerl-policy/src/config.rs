@@ -369,12 +369,12 @@ impl PolicyConfig {
             "must be in 1..=horizon",
         )?;
         check(
-            m.width > 0 && m.heads > 0 && m.width % m.heads == 0,
+            m.width > 0 && m.heads > 0 && m.width.is_multiple_of(m.heads),
             "model.heads",
             "must divide model.width",
         )?;
         check(
-            m.sigma_features >= 2 && m.sigma_features % 2 == 0,
+            m.sigma_features >= 2 && m.sigma_features.is_multiple_of(2),
             "model.sigma_features",
             "must be even and at least 2",
         )?;

@@ -313,7 +313,7 @@ pub fn train_from(
                 format!("training loss became {loss_v} at step {step}"),
             ));
         }
-        if step % tr.log_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
             let sps = ((step - start) as f64 * tr.batch_size as f64)
                 / t0.elapsed().as_secs_f64().max(1e-9);
             let lc = match &loss_cons {
@@ -330,7 +330,7 @@ pub fn train_from(
             loss: loss_v,
             lr,
         });
-        if (step % tr.val_every.max(1) == 0 || step == tr.steps) && !val_eps.is_empty() {
+        if (step.is_multiple_of(tr.val_every.max(1)) || step == tr.steps) && !val_eps.is_empty() {
             let mse = validate(&net, data, &val_eps, &norm, cfg, &device, step)?;
             log_line(serde_json::json!({"step": step, "val/action_mse": mse}))?;
             if on_event(&Event::Val {
@@ -342,7 +342,7 @@ pub fn train_from(
             }
             last_val = Some(mse);
         }
-        if step % tr.checkpoint_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
             valuerl_nn::save(&store, &out.join("checkpoint/model.safetensors"))?;
             valuerl_nn::save(&ema_store, &out.join("checkpoint/ema.safetensors"))?;
             opt.save_state(&out.join("checkpoint/optimizer.safetensors"))?;

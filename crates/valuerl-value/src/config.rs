@@ -358,7 +358,7 @@ impl ValueConfig {
                 ),
             ));
         }
-        if m.head_heads == 0 || m.vit.dim % m.head_heads != 0 {
+        if m.head_heads == 0 || !m.vit.dim.is_multiple_of(m.head_heads) {
             return Err(ValueError::config(
                 "model.head_heads",
                 format!("{} must divide the width {}", m.head_heads, m.vit.dim),

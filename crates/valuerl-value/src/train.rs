@@ -467,7 +467,7 @@ pub fn train_from(
                 message: format!("training loss became {loss_v} at step {step}"),
             });
         }
-        if step % tr.log_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
             let sps = ((step - start) as f64 * tr.batch_size as f64)
                 / t0.elapsed().as_secs_f64().max(1e-9);
             log_line(
@@ -479,7 +479,7 @@ pub fn train_from(
             loss: loss_v,
             lr,
         });
-        if step % tr.val_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.val_every.max(1)) || step == tr.steps {
             let v = validate(&model, data, feats, &val_eps, cfg, &device, step)?;
             log_line(serde_json::json!({"step": step, "val/loss": v.loss, "val/voc": v.voc}))?;
             if on_event(&Event::Val(v.clone())) == Control::Stop {
@@ -487,7 +487,7 @@ pub fn train_from(
             }
             last_val = Some(v);
         }
-        if step % tr.checkpoint_every.max(1) == 0 || step == tr.steps {
+        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
             save_checkpoint(out, &store, &opt, step)?;
         }
         if control == Control::Stop && step < tr.steps {
