@@ -2,7 +2,9 @@
 //!
 //! candle's fused `candle_nn::ops::softmax_last_dim`, `layer_norm` and `rms_norm` have no
 //! backward pass and silently give zero gradients upstream; everything here is built from
-//! ops that do (`exp`, `sum_keepdim`, `broadcast_*`, `sqrt`, ...).
+//! ops that do (`exp`, `sum_keepdim`, `broadcast_*`, `sqrt`, ...), except that [`softmax`]
+//! over the last dim of an f32 CPU tensor hands over to the fused kernel of
+//! [`crate::kernels`], which has its own backward pass.
 
 use candle_core::{Tensor, D};
 
