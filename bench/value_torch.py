@@ -25,7 +25,7 @@ then STEPS timed passes). Prints one JSON line:
 {"train_samples_per_s", "infer_frames_per_s", "params", "threads", ...}.
 
 Usage: python bench/value_torch.py [--preset short-history|tiny] [--steps N] [--threads N]
-                                   [--model-json JSON]
+                                   [--model-json JSON] [--vit-only N]
 `--model-json` (what `valuerl`'s benchmark passes) is the serialised Rust ModelConfig and
 overrides the preset's built-in mirror of config.rs.
 """
@@ -339,6 +339,10 @@ def main():
     ap.add_argument("--beta2", type=float, default=0.95)
     ap.add_argument("--weight-decay", type=float, default=0.1)
     ap.add_argument("--grad-clip", type=float, default=3.0)
+    ap.add_argument("--vit-only", type=int, default=0, metavar="N",
+                    help="only time the vision encoder's no-grad forward on N random images "
+                         "(compare `cargo run --release -p valuerl-nn --example vit_profile` "
+                         "with VIT_BATCH=N) and print {vit_infer_ms}")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -346,6 +350,19 @@ def main():
     if not m.get("cameras"):
         m["cameras"] = ["scene", "wrist", "closeup"]
     model = ValueEstimator(m)
+    if a.vit_only > 0:
+        s = m["vit"]["image_size"]
+        imgs = torch.rand(a.vit_only, 3, s, s, generator=torch.Generator().manual_seed(2)) * 2 - 1
+        model.eval()
+        with torch.no_grad():
+            model.vision(imgs)
+            t0 = time.perf_counter()
+            for _ in range(a.steps):
+                model.vision(imgs)
+            ms = (time.perf_counter() - t0) / a.steps * 1e3
+        print(json.dumps({"vit_infer_ms": ms, "images": a.vit_only, "threads": a.threads,
+                          "torch": torch.__version__}))
+        return
     params = sum(p.numel() for p in model.parameters())
     print(f"pytorch value estimator ({a.preset}): {params} parameters, {a.threads} threads",
           file=sys.stderr)

@@ -153,10 +153,55 @@ impl TransformerBlock {
 
     /// Shapes: `x: [b, t, dim]`, `mask: [b, t]` (1 = keep) -> `[b, t, dim]`.
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        if crate::mode::in_inference() {
+            if let Some(y) = self.forward_fused_inference(x, mask)? {
+                return Ok(y);
+            }
+        }
         let h = self.layer_norm1.forward(x)?;
         let x = kernels::add_in_place(self.self_attn.forward(&h, &h, mask)?, x)?;
         let h = self.layer_norm2.forward(&x)?;
         kernels::add_in_place(self.mlp.forward(&h)?, &x)
+    }
+}
+
+impl TransformerBlock {
+    /// The whole block as one [`kernels::BlockInference`] call (inference mode, f32 CPU,
+    /// tanh-GELU, biased projections); `None` when that path does not apply.
+    fn forward_fused_inference(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Option<Tensor>> {
+        let (fc1, fc2, act) = self.mlp.parts();
+        let att = &self.self_attn;
+        let (Some(qkv), Some(bo), Some(b1), Some(b2)) = (
+            stack(&[&att.q_proj, &att.k_proj, &att.v_proj])?,
+            att.out_proj.bias(),
+            fc1.bias(),
+            fc2.bias(),
+        ) else {
+            return Ok(None);
+        };
+        if act != Activation::GeluTanh {
+            return Ok(None);
+        }
+        let bias = match mask {
+            Some(m) => {
+                let (b, t) = m.dims2()?;
+                Some(ops::mask_to_bias(m, x.dtype())?.reshape((b, t))?)
+            }
+            None => None,
+        };
+        let blk = kernels::BlockInference {
+            ln1: self.layer_norm1.parts(),
+            qkv: (&qkv.0, &qkv.1),
+            out: (att.out_proj.weight(), bo),
+            ln2: self.layer_norm2.parts(),
+            fc1: (fc1.weight(), b1),
+            fc2: (fc2.weight(), b2),
+            heads: att.heads,
+        };
+        if !blk.applies(x, bias.as_ref()) {
+            return Ok(None);
+        }
+        blk.forward(x, bias.as_ref()).map(Some)
     }
 }
 
@@ -217,6 +262,40 @@ mod tests {
     use super::*;
     use crate::init::ParamStore;
     use candle_core::{DType, Device, IndexOp};
+
+    #[test]
+    fn fused_inference_block_matches_the_layer_path() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(7, &dev);
+        let blk = TransformerBlock::new(s.pp("b"), 16, 4, 40, Activation::GeluTanh).unwrap();
+        let mut rng = crate::init::named_rng(1, "block-test");
+        let x = crate::init::normal_tensor(&mut rng, &[3, 9, 16], &dev, DType::F32).unwrap();
+        let mask = Tensor::new(
+            &[
+                [1f32, 1., 1., 1., 1., 1., 0., 0., 0.],
+                [1.; 9],
+                [1., 0., 0., 0., 0., 0., 0., 0., 0.],
+            ],
+            &dev,
+        )
+        .unwrap();
+        for m in [None, Some(&mask)] {
+            let want = blk.forward(&x, m).unwrap();
+            let fused = crate::mode::inference(|| blk.forward_fused_inference(&x, m)).unwrap();
+            let got = fused.expect("the fused path applies");
+            let d: f32 = (want - got)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert!(d < 1e-5, "{d}");
+        }
+        // Outside inference mode it does not apply.
+        assert!(blk.forward_fused_inference(&x, None).unwrap().is_none());
+    }
 
     #[test]
     fn shapes_and_mask_effect() {

@@ -63,6 +63,11 @@ pub struct LayerNorm {
 }
 
 impl LayerNorm {
+    /// `(weight, bias, eps)`, for the fused kernels.
+    pub(crate) fn parts(&self) -> (&Tensor, &Tensor, f64) {
+        (&self.weight, &self.bias, self.eps)
+    }
+
     /// A layer norm with eps `1e-6`.
     pub fn new(pb: ParamBuilder<'_>, dim: usize) -> Result<Self> {
         Self::with_eps(pb, dim, 1e-6)
@@ -130,6 +135,11 @@ pub struct Mlp {
 }
 
 impl Mlp {
+    /// `(fc1, fc2, activation)`, for the fused kernels.
+    pub(crate) fn parts(&self) -> (&Linear, &Linear, Activation) {
+        (&self.fc1, &self.fc2, self.act)
+    }
+
     /// An MLP `dim -> hidden -> dim`.
     pub fn new(pb: ParamBuilder<'_>, dim: usize, hidden: usize, act: Activation) -> Result<Self> {
         Self::with_out(pb, dim, hidden, dim, act)
