@@ -1,6 +1,9 @@
 //! Fused f32 CPU kernels **with** backward passes: layer norm, softmax over the last dim
-//! (optionally scaled and with an additive per-key bias, as attention needs), and the
-//! tanh-GELU.
+//! (optionally scaled and with an additive per-key bias), linear-with-bias, multi-head
+//! attention (separate or packed `[q|k|v]` / `[k|v]` projections, heads read in place), a
+//! parallel residual add and the tanh-GELU; plus, for inference only, in-place GELU and
+//! residual add and a whole pre-norm transformer block on plain buffers
+//! (`BlockInference`, used by [`crate::TransformerBlock`]). Matmuls go through [`crate::gemm`].
 //!
 //! Why: composed from candle primitives, one layer norm is seven tensor ops (mean,
 //! broadcast-sub, square, mean, add, sqrt, recip, two broadcast-muls, a broadcast-add),
@@ -15,9 +18,9 @@
 //! falls back to the composed primitives (which run on any device and dtype) otherwise, so a
 //! CUDA build stays correct. The backward passes are first-order only (no double backward).
 //!
-//! Determinism: rows are processed independently in blocks of a fixed size, and the only
-//! cross-row reduction (the layer norm's weight and bias gradients) sums per-block partials
-//! in block order, so results do not depend on the number of threads.
+//! Determinism: rows are processed independently in blocks of a fixed size, and the
+//! cross-row reductions (the weight and bias gradients of layer norm and linear) sum
+//! per-block partials in block order, so they do not depend on the number of threads.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
 use rayon::prelude::*;
