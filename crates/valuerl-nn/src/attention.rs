@@ -64,18 +64,7 @@ impl MultiHeadAttention {
                 kv_in.dims()
             )));
         }
-        let bias = match mask {
-            Some(m) => {
-                if m.dims() != [b, tk] {
-                    return Err(NnError::Config(format!(
-                        "attention mask must be [{b}, {tk}], got {:?}",
-                        m.dims()
-                    )));
-                }
-                Some(ops::mask_to_bias(m, q_in.dtype())?.reshape((b, tk))?)
-            }
-            None => None,
-        };
+        let bias = key_bias(mask, b, tk, q_in.dtype())?;
         let bias = bias.as_ref();
         // softmax(q_h k_h^T / sqrt(hd) + bias) v_h per head, fused (with its backward). The
         // projections that read the same input run as one matmul on their stacked weights
@@ -111,6 +100,26 @@ impl MultiHeadAttention {
         let v = self.v_proj.forward(kv_in)?;
         kernels::attention(&q, &k, &v, self.heads, bias)
     }
+}
+
+/// The additive attention bias `[b, tk]` of a keep-mask `[b, tk]` (see
+/// [`ops::mask_to_bias`]); a mask of another shape is an error.
+fn key_bias(
+    mask: Option<&Tensor>,
+    b: usize,
+    tk: usize,
+    dtype: candle_core::DType,
+) -> Result<Option<Tensor>> {
+    let Some(m) = mask else {
+        return Ok(None);
+    };
+    if m.dims() != [b, tk] {
+        return Err(NnError::Config(format!(
+            "attention mask must be [{b}, {tk}], got {:?}",
+            m.dims()
+        )));
+    }
+    Ok(Some(ops::mask_to_bias(m, dtype)?.reshape((b, tk))?))
 }
 
 /// The weights `[n * out, in]` and biases `[n * out]` of linear layers stacked along the
@@ -182,13 +191,8 @@ impl TransformerBlock {
         if act != Activation::GeluTanh {
             return Ok(None);
         }
-        let bias = match mask {
-            Some(m) => {
-                let (b, t) = m.dims2()?;
-                Some(ops::mask_to_bias(m, x.dtype())?.reshape((b, t))?)
-            }
-            None => None,
-        };
+        let (b, t, _) = x.dims3()?;
+        let bias = key_bias(mask, b, t, x.dtype())?;
         let blk = kernels::BlockInference {
             ln1: self.layer_norm1.parts(),
             qkv: (&qkv.0, &qkv.1),
@@ -261,6 +265,7 @@ impl CrossBlock {
 mod tests {
     use super::*;
     use crate::init::ParamStore;
+    use crate::test_util::max_abs_diff;
     use candle_core::{DType, Device, IndexOp};
 
     #[test]
@@ -283,14 +288,7 @@ mod tests {
             let want = blk.forward(&x, m).unwrap();
             let fused = crate::mode::inference(|| blk.forward_fused_inference(&x, m)).unwrap();
             let got = fused.expect("the fused path applies");
-            let d: f32 = (want - got)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let d = max_abs_diff(&want, &got);
             assert!(d < 1e-5, "{d}");
         }
         // Outside inference mode it does not apply.
@@ -316,14 +314,7 @@ mod tests {
             )
             .unwrap();
         let y2 = att.forward(&q, &kv2, Some(&mask)).unwrap();
-        let d: f32 = (y1.i(0).unwrap() - y2.i(0).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let d = max_abs_diff(&y1.i(0).unwrap(), &y2.i(0).unwrap());
         assert!(d < 1e-5, "{d}");
         assert!(MultiHeadAttention::new(s.pp("bad"), 8, 3).is_err());
         let blk = TransformerBlock::new(s.pp("b"), 8, 2, 16, Activation::GeluTanh).unwrap();

@@ -136,6 +136,22 @@ fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
+/// `out = (x - mean) / sqrt(var + eps) * w + b` for every row of `x` (row length `w.len()`),
+/// rows split over the rayon pool.
+fn layer_norm_rows(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], eps: f32) {
+    let d = w.len().max(1);
+    out.par_chunks_mut(ROW_BLOCK * d)
+        .zip(x.par_chunks(ROW_BLOCK * d))
+        .for_each(|(o, xs)| {
+            for (orow, xrow) in o.chunks_mut(d).zip(xs.chunks(d)) {
+                let (mean, rstd) = row_stats(xrow, eps);
+                for k in 0..d {
+                    orow[k] = (xrow[k] - mean) * rstd * w[k] + b[k];
+                }
+            }
+        });
+}
+
 struct LayerNormOp {
     eps: f32,
 }
@@ -165,17 +181,7 @@ impl CustomOp3 for LayerNormOp {
             )));
         }
         let mut out = vec![0f32; x.len()];
-        let eps = self.eps;
-        out.par_chunks_mut(ROW_BLOCK * d)
-            .zip(x.par_chunks(ROW_BLOCK * d))
-            .for_each(|(o, xs)| {
-                for (orow, xrow) in o.chunks_mut(d).zip(xs.chunks(d)) {
-                    let (mean, rstd) = row_stats(xrow, eps);
-                    for k in 0..d {
-                        orow[k] = (xrow[k] - mean) * rstd * w[k] + b[k];
-                    }
-                }
-            });
+        layer_norm_rows(&mut out, x, w, b, self.eps);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -682,15 +688,19 @@ pub fn gelu_tanh_in_place(x: Tensor) -> Result<Tensor> {
 
 struct GeluInPlace;
 
+/// The tanh-GELU applied in place to every value, split over the rayon pool.
+fn gelu_tanh_slice(x: &mut [f32]) {
+    x.par_chunks_mut(ELEM_BLOCK)
+        .for_each(|xs| xs.iter_mut().for_each(|x| *x = gelu_tanh_scalar(*x)));
+}
+
 impl candle_core::InplaceOp1 for GeluInPlace {
     fn name(&self) -> &'static str {
         "valuerl-gelu-tanh-in-place"
     }
 
     fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
-        let x = slice_mut(s, l, self.name())?;
-        x.par_chunks_mut(ELEM_BLOCK)
-            .for_each(|xs| xs.iter_mut().for_each(|x| *x = gelu_tanh_scalar(*x)));
+        gelu_tanh_slice(slice_mut(s, l, self.name())?);
         Ok(())
     }
 }
@@ -793,7 +803,7 @@ impl LinearOp {
             MatRef::rows(w, 0, out_dim, in_dim, in_dim).t(),
             rayon::current_num_threads(),
         )
-        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        .map_err(msg)?;
         let mut dims = lx.dims().to_vec();
         if let Some(last) = dims.last_mut() {
             *last = out_dim;
@@ -922,7 +932,6 @@ impl CustomOp3 for LinearBwdOp {
         let (dw, db) = rest.split_at_mut(out_dim * in_dim);
         let threads = rayon::current_num_threads();
         let gm = MatRef::rows(g, 0, n, out_dim, out_dim);
-        let err = |e: crate::error::NnError| candle_core::Error::Msg(e.to_string());
         crate::gemm::matmul(
             dx,
             0,
@@ -932,7 +941,7 @@ impl CustomOp3 for LinearBwdOp {
             MatRef::rows(w, 0, out_dim, in_dim, in_dim),
             threads,
         )
-        .map_err(err)?;
+        .map_err(msg)?;
         crate::gemm::matmul(
             dw,
             0,
@@ -942,7 +951,7 @@ impl CustomOp3 for LinearBwdOp {
             MatRef::rows(x, 0, n, in_dim, in_dim),
             threads,
         )
-        .map_err(err)?;
+        .map_err(msg)?;
         if self.with_bias && out_dim > 0 {
             let partials: Vec<Vec<f32>> = g
                 .par_chunks(ROW_BLOCK * out_dim.max(1))
@@ -1299,23 +1308,28 @@ fn msg(e: crate::error::NnError) -> candle_core::Error {
     candle_core::Error::Msg(e.to_string())
 }
 
-/// Concatenates per-batch row-major blocks (`rows x widths[j]` each) column-wise into one
-/// `[b, rows, sum(widths)]` tensor: the packed gradient of packed projections.
-fn interleave(parts: &[&[Vec<f32>]], rows: usize, shape: Shape) -> candle_core::Result<Tensor> {
+/// Concatenates, for every batch element `bi`, the row-major blocks `per[bi][j]` (`rows x
+/// width_j`) for `j` in `parts` column-wise into one `[b, rows, sum(width_j)]` tensor: the
+/// gradient of q, k or v alone, or of packed `[q | k | v]` / `[k | v]` projections.
+fn interleave(
+    per: &[[Vec<f32>; 3]],
+    parts: &[usize],
+    rows: usize,
+    shape: Shape,
+) -> candle_core::Result<Tensor> {
     let widths: Vec<usize> = parts
         .iter()
-        .map(|p| p.first().map_or(0, |v| v.len() / rows.max(1)))
+        .map(|&j| per.first().map_or(0, |p| p[j].len() / rows.max(1)))
         .collect();
     let width: usize = widths.iter().sum();
-    let b = parts.first().map_or(0, |p| p.len());
-    let mut out = vec![0f32; b * rows * width];
+    let mut out = vec![0f32; per.len() * rows * width];
     out.par_chunks_mut((rows * width).max(1))
-        .enumerate()
-        .for_each(|(bi, o)| {
-            for (i, orow) in o.chunks_mut(width).enumerate() {
+        .zip(per.par_iter())
+        .for_each(|(o, grads)| {
+            for (i, orow) in o.chunks_mut(width.max(1)).enumerate() {
                 let mut c = 0;
-                for (part, &w) in parts.iter().zip(&widths) {
-                    orow[c..c + w].copy_from_slice(&part[bi][i * w..(i + 1) * w]);
+                for (&j, &w) in parts.iter().zip(&widths) {
+                    orow[c..c + w].copy_from_slice(&grads[j][i * w..(i + 1) * w]);
                     c += w;
                 }
             }
@@ -1396,12 +1410,10 @@ impl CustomOp3 for AttentionOp {
         let geom = self.geom(lq, lk)?;
         let gd = storage_slice(&sg, lg, op)?;
         let per = with_bias(&self.bias, op, |bias| geom.backward(data, gd, bias))?;
-        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
-        let (dq, dk, dv) = (part(0), part(1), part(2));
         Ok((
-            Some(interleave(&[&dq], geom.tq, q.shape().clone())?),
-            Some(interleave(&[&dk], geom.tk, k.shape().clone())?),
-            Some(interleave(&[&dv], geom.tk, v.shape().clone())?),
+            Some(interleave(&per, &[0], geom.tq, q.shape().clone())?),
+            Some(interleave(&per, &[1], geom.tk, k.shape().clone())?),
+            Some(interleave(&per, &[2], geom.tk, v.shape().clone())?),
         ))
     }
 }
@@ -1465,10 +1477,9 @@ impl CustomOp1 for PackedAttentionOp {
         let geom = self.self_geom(lx)?;
         let gd = storage_slice(&sg, lg, op)?;
         let per = with_bias(&self.bias, op, |bias| geom.backward((x, x, x), gd, bias))?;
-        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
-        let (dq, dk, dv) = (part(0), part(1), part(2));
         Ok(Some(interleave(
-            &[&dq, &dk, &dv],
+            &per,
+            &[0, 1, 2],
             geom.tq,
             qkv.shape().clone(),
         )?))
@@ -1512,11 +1523,9 @@ impl CustomOp2 for PackedAttentionOp {
         let per = with_bias(&self.bias, op, |bias| {
             geom.backward((qd, kvd, kvd), gd, bias)
         })?;
-        let part = |j: usize| -> Vec<Vec<f32>> { per.iter().map(|p| p[j].clone()).collect() };
-        let (dq, dk, dv) = (part(0), part(1), part(2));
         Ok((
-            Some(interleave(&[&dq], geom.tq, q.shape().clone())?),
-            Some(interleave(&[&dk, &dv], geom.tk, kv.shape().clone())?),
+            Some(interleave(&per, &[0], geom.tq, q.shape().clone())?),
+            Some(interleave(&per, &[1, 2], geom.tk, kv.shape().clone())?),
         ))
     }
 }
@@ -1623,17 +1632,7 @@ impl BlockInference<'_> {
             )
         };
         let ln = |out: &mut [f32], inp: &[f32], w: &[f32], bb: &[f32], eps: f64| {
-            let eps = eps as f32;
-            out.par_chunks_mut(ROW_BLOCK * d)
-                .zip(inp.par_chunks(ROW_BLOCK * d))
-                .for_each(|(o, xs)| {
-                    for (orow, xrow) in o.chunks_mut(d).zip(xs.chunks(d)) {
-                        let (mean, rstd) = row_stats(xrow, eps);
-                        for k in 0..d {
-                            orow[k] = (xrow[k] - mean) * rstd * w[k] + bb[k];
-                        }
-                    }
-                });
+            layer_norm_rows(out, inp, w, bb, eps as f32)
         };
         let xs = v[0];
         // h = ln1(x)
@@ -1656,8 +1655,7 @@ impl BlockInference<'_> {
         ln(&mut hbuf, &x1, v[7], v[8], self.ln2.2);
         let mut hid = vec![0f32; n * h];
         lin(&mut hid, &hbuf, v[9], v[10], d, h)?;
-        hid.par_chunks_mut(ELEM_BLOCK)
-            .for_each(|c| c.iter_mut().for_each(|x| *x = gelu_tanh_scalar(*x)));
+        gelu_tanh_slice(&mut hid);
         lin(&mut x1, &hid, v[11], v[12], h, d)?;
         Ok(Tensor::from_vec(x1, (b, t, d), &candle_core::Device::Cpu)?)
     }
@@ -1666,20 +1664,8 @@ impl BlockInference<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::max_abs_diff;
     use candle_core::{Device, Var};
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
 
     fn randn(shape: &[usize], seed: u64) -> Tensor {
         let mut rng = crate::init::named_rng(seed, "kernels-test");

@@ -56,3 +56,24 @@ pub use perceiver::{PerceiverConfig, PerceiverResampler, PerceiverVariant};
 pub use rand_chacha::ChaCha8Rng;
 pub use text::{ByteTokenizer, TextConfig, TextEncoder};
 pub use vit::{load_siglip_vision, siglip_vision_config, VisionEncoder, VitConfig};
+
+/// Helpers shared by the unit tests of this crate.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) mod test_util {
+    use candle_core::Tensor;
+
+    /// `max |a - b|` over every entry (same shapes).
+    pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+}

@@ -334,6 +334,7 @@ pub fn load_siglip_vision(
 mod tests {
     use super::*;
     use crate::init::ParamStore;
+    use crate::test_util::max_abs_diff;
     use candle_core::{Device, IndexOp};
 
     #[test]
@@ -394,19 +395,6 @@ mod tests {
     fn rand(shape: &[usize], seed: u64) -> Tensor {
         let mut rng = crate::init::named_rng(seed, "vit-test");
         crate::init::uniform_tensor(&mut rng, shape, -1.0, 1.0, &Device::Cpu, DType::F32).unwrap()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
     }
 
     use candle_core::DType;
