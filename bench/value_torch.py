@@ -12,7 +12,8 @@ the layers of `crates/valuerl-nn` and the training step of `crates/valuerl-value
 * Perceiver resampler (Full: learned queries, per layer q += xattn(ln_q(q), ln_kv(x)),
   q += mlp(ln_mlp(q)), final LN; Bare: one single-head cross-attention);
 * value head: [history tokens, value query] through pre-norm cross blocks (self-attn,
-  cross-attn to [views + view embedding, text], MLP), LN + Linear to the value bins;
+  cross-attn to [views + view embedding, text], MLP), LN + Linear to the value bins; the
+  text encoder runs once per distinct instruction row (as TextEncoder::forward_unique);
 * loss: soft cross-entropy; AdamW (betas and weight decay of the config, eps 1e-8) with
   gradient-norm clipping.
 
@@ -291,7 +292,13 @@ class ValueEstimator(nn.Module):
         vis = self.vision(images.reshape(b * v, c, h, w))
         p = vis.shape[1]
         vis = (vis.view(b, v, p, d) + self.view_embedding.unsqueeze(0)).reshape(b, v * p, d)
-        txt = self.text(text_ids, mask_to_bias(text_mask))
+        # One encoding per distinct instruction row, gathered back (as valuerl's
+        # TextEncoder::forward_unique; every frame of an episode repeats the instruction).
+        rows = torch.cat([text_ids.to(torch.float32), text_mask], 1)
+        _, inverse = torch.unique(rows, dim=0, return_inverse=True)
+        first = torch.zeros(int(inverse.max()) + 1, dtype=torch.long).scatter_(
+            0, inverse, torch.arange(b))
+        txt = self.text(text_ids[first], mask_to_bias(text_mask[first]))[inverse]
         context = torch.cat([vis, txt], 1)
         context_mask = torch.cat([torch.ones(b, v * p, dtype=text_mask.dtype), text_mask], 1)
         query = self.value_query.expand(b, 1, d)

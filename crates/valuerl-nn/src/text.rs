@@ -191,6 +191,47 @@ impl TextEncoder {
         self.final_layer_norm.forward(&x)
     }
 
+    /// [`TextEncoder::forward`] computed once per distinct row of `ids` and gathered back,
+    /// for batches that repeat a text (annotation and value training ask the same
+    /// instruction for every frame of an episode). Rows are encoded independently, so the
+    /// result equals `forward` on the whole batch (up to the matmul's rounding for a
+    /// different row count); gradients reach the shared rows through the gather.
+    ///
+    /// Shapes: `ids: [b, t]` u32, `mask: [b, t]` -> `[b, t, dim]`.
+    pub fn forward_unique(&self, ids: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        // A row is its ids and its mask (as bits), so rows differing only in padding differ.
+        let mut rows = ids.to_vec2::<u32>()?;
+        if let Some(m) = mask {
+            let m = m.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            for (r, mr) in rows.iter_mut().zip(m) {
+                r.extend(mr.into_iter().map(f32::to_bits));
+            }
+        }
+        let mut first: Vec<u32> = Vec::new();
+        let mut index: Vec<u32> = Vec::with_capacity(rows.len());
+        for (i, r) in rows.iter().enumerate() {
+            match first.iter().position(|&j| rows[j as usize] == *r) {
+                Some(u) => index.push(u as u32),
+                None => {
+                    index.push(first.len() as u32);
+                    first.push(i as u32);
+                }
+            }
+        }
+        if first.len() == rows.len() {
+            return self.forward(ids, mask);
+        }
+        let u = first.len();
+        let pick = Tensor::from_vec(first, u, ids.device())?;
+        let gather = Tensor::from_vec(index, rows.len(), ids.device())?;
+        let m = match mask {
+            Some(m) => Some(m.index_select(&pick, 0)?),
+            None => None,
+        };
+        let h = self.forward(&ids.index_select(&pick, 0)?, m.as_ref())?;
+        Ok(h.index_select(&gather, 0)?)
+    }
+
     /// Tokenizes and encodes: `[b, t, dim]` plus the mask `[b, t]`.
     pub fn encode(&self, texts: &[&str]) -> Result<(Tensor, Tensor)> {
         let (ids, mask) = self.tokenize(texts)?;
@@ -252,5 +293,46 @@ mod tests {
                 assert!((x - y).abs() < 1e-4);
             }
         }
+    }
+
+    #[test]
+    fn forward_unique_equals_forward_and_passes_gradients() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(6, &dev);
+        let cfg = TextConfig {
+            dim: 16,
+            heads: 2,
+            depth: 1,
+            max_len: 16,
+            ..TextConfig::default()
+        };
+        let enc = TextEncoder::new(s.pp("text"), &cfg).unwrap();
+        let texts = ["pick", "place it", "pick", "pick", "place it"];
+        let (ids, mask) = enc.tokenize(&texts).unwrap();
+        let full = enc.forward(&ids, Some(&mask)).unwrap();
+        let uniq = enc.forward_unique(&ids, Some(&mask)).unwrap();
+        assert_eq!(full.dims(), uniq.dims());
+        let d = crate::test_util::max_abs_diff(&full, &uniq);
+        assert!(d < 1e-5, "max |forward - forward_unique| = {d}");
+        // Every parameter still gets a gradient through the gather.
+        let g = uniq.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, var) in s.named_trainable() {
+            let gv = g.get(var.as_tensor()).expect(&name);
+            let n = gv
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(n > 0.0, "{name} got no gradient");
+        }
+        // All rows distinct: the plain path.
+        let (ids2, mask2) = enc.tokenize(&["a", "b"]).unwrap();
+        let d2 = crate::test_util::max_abs_diff(
+            &enc.forward(&ids2, Some(&mask2)).unwrap(),
+            &enc.forward_unique(&ids2, Some(&mask2)).unwrap(),
+        );
+        assert_eq!(d2, 0.0);
     }
 }

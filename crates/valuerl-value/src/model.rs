@@ -254,7 +254,8 @@ impl ValueEstimator {
         let vis = vis
             .broadcast_add(&self.view_embedding.unsqueeze(0)?)?
             .reshape((b, v * p, d))?;
-        let txt = self.text.forward(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
+        // One encoding per distinct instruction (every frame of an episode repeats it).
+        let txt = self.text.forward_unique(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
         let context = Tensor::cat(&[&vis, &txt], 1)?;
         let vis_mask = Tensor::ones((b, v * p), x.text_mask.dtype(), x.text_mask.device())?;
         let context_mask = Tensor::cat(&[&vis_mask, &x.text_mask], 1)?;

@@ -1,0 +1,67 @@
+//! Where the value estimator's annotation forward spends its time (profiling aid): the
+//! default model (`short-history`, or the preset named by `VALUE_PRESET`) on random inputs of
+//! a real batch's shapes (three cameras, the preset's history frames, the chip instruction),
+//! timed in inference mode. `infer` runs only the timed loop (`VALUE_PASSES` passes, for
+//! `perf record`).
+//! `cargo run --release -p valuerl-value --example value_profile [infer]`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+use rand::Rng;
+use std::time::Instant;
+use valuerl_core::rng::stream_rng;
+use valuerl_nn::{Device, Tensor};
+use valuerl_value::config::ValueConfig;
+use valuerl_value::model::{decode, Inputs};
+
+fn main() {
+    let preset = std::env::var("VALUE_PRESET").unwrap_or_else(|_| "short-history".into());
+    let b: usize = std::env::var("VALUE_BATCH")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(32);
+    let mut cfg = ValueConfig::preset(&preset).unwrap();
+    cfg.model.cameras = vec!["scene".into(), "wrist".into(), "closeup".into()];
+    cfg.model.history_camera = "scene".into();
+    let (model, _store) = valuerl_value::train::build(&cfg, &Device::Cpu).unwrap();
+    let dev = Device::Cpu;
+    let s = cfg.model.vit.image_size;
+    let v = cfg.model.cameras.len();
+    let k = cfg.model.history.len();
+    let mut rng = stream_rng(1);
+    let mut px = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
+    let images = Tensor::from_vec(px(b * v * 3 * s * s), (b, v, 3, s, s), &dev).unwrap();
+    let history =
+        (k > 0).then(|| Tensor::from_vec(px(b * k * 3 * s * s), (b, k, 3, s, s), &dev).unwrap());
+    let texts = vec!["Insert the chip into the slot of the PCB."; b];
+    let (text_ids, text_mask) = model.tokenize(&texts).unwrap();
+    let x = Inputs {
+        images,
+        history,
+        text_ids,
+        text_mask,
+    };
+    let pass = || valuerl_nn::inference(|| decode(&model.forward(&x)?)).unwrap();
+    let n = if std::env::args().nth(1).as_deref() == Some("infer") {
+        std::env::var("VALUE_PASSES")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(60)
+    } else {
+        pass();
+        10
+    };
+    let t0 = Instant::now();
+    for _ in 0..n {
+        std::hint::black_box(pass());
+    }
+    let dt = t0.elapsed().as_secs_f64() / n as f64;
+    println!(
+        "{preset}: {:.1} ms per batch of {b} ({:.0} frames/s)",
+        dt * 1e3,
+        b as f64 / dt
+    );
+}
