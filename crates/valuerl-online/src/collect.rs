@@ -95,6 +95,7 @@ pub fn collect(
             SimOptions::default().image_size
         },
         render: true,
+        actuation_noise: None,
     };
     let spec = valuerl_sim::task::spec(task, &opts);
     let name = stream(task, round);

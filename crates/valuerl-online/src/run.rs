@@ -209,6 +209,10 @@ pub struct RoundSummary {
     pub successes: usize,
     /// Evaluation episodes.
     pub episodes: usize,
+    /// Subgoals completed in that evaluation, mean and 95% interval
+    /// ([`EvalReport::subgoals_completed`]); absent in summaries written before the field.
+    #[serde(default)]
+    pub subgoals_completed: Option<(f64, (f64, f64))>,
     /// The round's rollout collection (none for round 0).
     pub collected: Option<CollectSummary>,
     /// Fraction of the labelled online frames that are High (`D_on+`), value-guided variants.
@@ -310,6 +314,7 @@ pub fn evaluate_online(
         let opts = SimOptions {
             image_size,
             render: uses_images || i < record,
+            actuation_noise: None,
         };
         let meta = RolloutMeta {
             episode_index: i,
@@ -461,6 +466,7 @@ pub fn run_online(
         success_ci95: r0.success_ci95,
         successes: r0.successes,
         episodes: r0.episodes,
+        subgoals_completed: r0.subgoals_completed(),
         collected: None,
         online_high_fraction: None,
         gate_means: None,
@@ -712,6 +718,7 @@ pub fn run_online(
             success_ci95: r.success_ci95,
             successes: r.successes,
             episodes: r.episodes,
+            subgoals_completed: r.subgoals_completed(),
             collected: Some(collected),
             online_high_fraction: high_fraction,
             gate_means,

@@ -122,6 +122,14 @@ pub struct PolicyModelConfig {
     /// symlog keeps millimetres near the goal about as far apart as centimetres far from it.
     /// Off (plain z-score) in the paper's preset and in checkpoints written before the field.
     pub symlog: bool,
+    /// Add the masked mean of the context tokens to every action token of the head (as the
+    /// noise-level embedding is added), a direct path from the prompt and the state to the
+    /// actions besides cross-attention. With the small low-dimensional networks, the quality
+    /// prompt reached the actions too weakly through attention alone: on 200 chip
+    /// demonstrations (100 expert, 100 average / novice, ideal labels) VG-Strict succeeded
+    /// 0/30 without it and 4/30 with it. Off in the paper's preset and in checkpoints written
+    /// before the field.
+    pub context_to_actions: bool,
 }
 
 impl Default for PolicyModelConfig {
@@ -149,6 +157,7 @@ impl Default for PolicyModelConfig {
             mlp_ratio: 2.0,
             sigma_features: 32,
             symlog: false,
+            context_to_actions: false,
         }
     }
 }
@@ -301,6 +310,7 @@ impl PolicyConfig {
                 c.model.use_images = false;
                 c.model.use_environment_state = true;
                 c.model.pool_text = true;
+                c.model.context_to_actions = true;
                 c.model.text.depth = 1;
                 c.model.text.dim = 64;
                 c.model.text.heads = 2;
@@ -329,6 +339,7 @@ impl PolicyConfig {
                 c.model.horizon = 4;
                 c.model.n_action_steps = 2;
                 c.model.symlog = true;
+                c.model.context_to_actions = true;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 c.train.lr = 2e-3;

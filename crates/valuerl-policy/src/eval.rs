@@ -124,6 +124,29 @@ pub struct EvalReport {
     pub per_episode: Vec<EpisodeResult>,
 }
 
+impl EvalReport {
+    /// Subgoals completed: the mean over episodes of the furthest stage reached (0: the first
+    /// subgoal never completed; a success ends at the last stage), with its 95% normal
+    /// interval `mean +- 1.96 sd / sqrt(n)`. A finer measure than success that still ranks
+    /// policies when few succeed. `None` without episodes.
+    pub fn subgoals_completed(&self) -> Option<(f64, (f64, f64))> {
+        mean_ci95(self.per_episode.iter().map(|e| e.final_stage as f64))
+    }
+}
+
+/// Mean and 95% normal interval of `xs` (sample standard deviation; zero width for one value).
+pub fn mean_ci95(xs: impl Iterator<Item = f64>) -> Option<(f64, (f64, f64))> {
+    let xs: Vec<f64> = xs.collect();
+    if xs.is_empty() {
+        return None;
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let half = 1.96 * (var / n).sqrt();
+    Some((mean, (mean - half, mean + half)))
+}
+
 /// Uniform random actions within bounds; chunks of one action.
 #[derive(Debug, Clone)]
 pub struct RandomAgent {
@@ -208,6 +231,7 @@ pub fn evaluate(
         let opts = SimOptions {
             image_size,
             render: uses_images || i < cfg.record,
+            actuation_noise: None,
         };
         let seeds = episode_seeds(cfg.seed, task.name(), i as u64);
         let meta = |op: &str| RolloutMeta {

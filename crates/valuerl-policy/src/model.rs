@@ -272,6 +272,10 @@ impl ConsistencyNet {
             .forward(x)?
             .broadcast_add(&pos)?
             .broadcast_add(&emb.reshape((b, 1, self.cfg.model.width))?)?;
+        if self.cfg.model.context_to_actions {
+            let pooled = valuerl_nn::text::masked_mean_pool(context, mask)?; // [b, width]
+            t = t.broadcast_add(&pooled.unsqueeze(1)?)?;
+        }
         for blk in &self.head {
             t = blk.forward(&t, context, None, Some(mask))?;
         }

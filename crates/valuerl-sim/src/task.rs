@@ -30,6 +30,9 @@ pub enum TaskError {
     /// An unsupported image size.
     #[error("image size {0} is not supported (expected 64, 96 or 128)")]
     ImageSize(u32),
+    /// An actuation noise outside `[0, 2]` or not finite.
+    #[error("actuation noise {0}: expected a finite value in [0, 2]")]
+    ActuationNoise(f32),
     /// A bad operator mix.
     #[error("operator mix {0:?}: {1}")]
     Mix(String, String),
@@ -66,6 +69,13 @@ pub struct SimOptions {
     pub image_size: u32,
     /// Render camera views.
     pub render: bool,
+    /// Chip insertion's arm tracking error ([`ChipConfig::actuation_noise`]) instead of the
+    /// task's default: demonstrations recorded under a larger one are DART-style perturbed
+    /// demonstrations (Laskey et al. 2017), where the operator's commands are recorded while
+    /// the executed motion strays, so the data show recoveries from the states a learned
+    /// policy drifts into. `None`: the task's own. Block disassembly's arms execute commands
+    /// exactly and ignore it.
+    pub actuation_noise: Option<f32>,
 }
 
 impl Default for SimOptions {
@@ -73,6 +83,7 @@ impl Default for SimOptions {
         SimOptions {
             image_size: 64,
             render: true,
+            actuation_noise: None,
         }
     }
 }
@@ -82,6 +93,11 @@ impl SimOptions {
     pub fn validate(&self) -> Result<(), TaskError> {
         if ![64, 96, 128].contains(&self.image_size) {
             return Err(TaskError::ImageSize(self.image_size));
+        }
+        if let Some(k) = self.actuation_noise {
+            if !(k.is_finite() && (0.0..=2.0).contains(&k)) {
+                return Err(TaskError::ActuationNoise(k));
+            }
         }
         Ok(())
     }
@@ -186,10 +202,12 @@ pub fn action_bounds(task: Task) -> Vec<(f32, f32)> {
 }
 
 fn chip_cfg(o: &SimOptions) -> ChipConfig {
+    let d = ChipConfig::default();
     ChipConfig {
         image_size: o.image_size,
         render: o.render,
-        ..ChipConfig::default()
+        actuation_noise: o.actuation_noise.unwrap_or(d.actuation_noise),
+        ..d
     }
 }
 

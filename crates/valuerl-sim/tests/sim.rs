@@ -84,3 +84,42 @@ fn block_profiles_success_rates() {
     assert!(se >= 198, "expert succeeded in {se}/200");
     assert!(sn <= 180, "novice succeeded in {sn}/200");
 }
+
+/// `SimOptions::actuation_noise` reaches chip insertion's dynamics: `Some(default)` records
+/// exactly the default demonstrations, a larger value records the same commands' first step
+/// but executes them with a different tracking error, and bad values are rejected.
+#[test]
+fn demonstration_actuation_noise_override() {
+    use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
+    let mix: OperatorMix = "expert=1.0".parse().unwrap();
+    let base = SimOptions {
+        render: false,
+        ..SimOptions::default()
+    };
+    let same = SimOptions {
+        actuation_noise: Some(ChipConfig::default().actuation_noise),
+        ..base.clone()
+    };
+    let perturbed = SimOptions {
+        actuation_noise: Some(0.6),
+        ..base.clone()
+    };
+    let a = demonstration(Task::ChipInsertion, &base, 3, 0, &mix, None);
+    let b = demonstration(Task::ChipInsertion, &same, 3, 0, &mix, None);
+    let c = demonstration(Task::ChipInsertion, &perturbed, 3, 0, &mix, None);
+    let states = |e: &valuerl_core::Episode| -> Vec<Vec<f32>> {
+        e.frames.iter().map(|f| f.state.clone()).collect()
+    };
+    assert_eq!(states(&a), states(&b));
+    assert_ne!(states(&a), states(&c));
+    // The first frame (before any motion) is the same layout.
+    assert_eq!(a.frames[0].state, c.frames[0].state);
+    for bad in [f32::NAN, -0.1, 3.0] {
+        let o = SimOptions {
+            actuation_noise: Some(bad),
+            ..base.clone()
+        };
+        assert!(o.validate().is_err(), "{bad} accepted");
+    }
+    assert!(perturbed.validate().is_ok());
+}

@@ -233,6 +233,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 threads,
                 image_size: size,
                 overwrite: true,
+                actuation_noise: None,
             };
             let t0 = Instant::now();
             let root = crate::dataset::generate(&args, false)?;

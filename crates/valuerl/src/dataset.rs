@@ -48,6 +48,10 @@ pub struct GenerateArgs {
     /// Replace an existing dataset at --out.
     #[arg(long)]
     pub overwrite: bool,
+    /// Chip insertion's arm tracking error while recording (the task's default, 0.1, when
+    /// not given); a larger one records DART-style perturbed demonstrations.
+    #[arg(long)]
+    pub actuation_noise: Option<f32>,
 }
 
 #[derive(Args, Debug)]
@@ -102,6 +106,7 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
     let opts = SimOptions {
         image_size: a.image_size,
         render: true,
+        actuation_noise: a.actuation_noise,
     };
     opts.validate()?;
     let spec = valuerl_sim::task::spec(task, &opts);

@@ -55,6 +55,12 @@ pub struct StudyConfig {
     pub episodes: Vec<usize>,
     /// Operator mix of the demonstrations.
     pub mix: String,
+    /// Chip insertion's arm tracking error while the demonstrations are recorded (`None`: the
+    /// task's own, 0.1). A larger one gives DART-style perturbed demonstrations (Laskey et al.
+    /// 2017): the operators' commands are recorded while the executed motion strays, so the
+    /// data cover the states a learned policy drifts into and show the way back. Evaluation and
+    /// the online rounds always run the task's own dynamics.
+    pub demo_actuation_noise: Option<f32>,
     /// Value-estimator preset (`tiny`, `short-history`, ...); the history mode is set per variant.
     pub value_preset: String,
     /// Value training steps.
@@ -93,14 +99,15 @@ impl Default for StudyConfig {
             seed: 0,
             tasks: vec!["chip-insertion".into()],
             episodes: vec![60, 200],
-            mix: "expert=0.2,average=0.5,novice=0.3".into(),
+            mix: "expert=0.4,average=0.4,novice=0.2".into(),
+            demo_actuation_noise: Some(0.6),
             value_preset: "tiny".into(),
             value_steps: 1200,
             t_max: 1000.0,
             c_fail: 500.0,
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
-            policy_steps: 2000,
+            policy_steps: 6000,
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
@@ -291,7 +298,7 @@ pub fn run(a: RunArgs) -> Result<()> {
             // The env spec is part of the inputs: a change of the task's observation layout
             // (e.g. new object-state fields) invalidates the data and everything downstream.
             let spec = valuerl_sim::task::spec(task.parse()?, &valuerl_sim::SimOptions::default());
-            let inputs = (task, n, &cfg.mix, cfg.seed, &spec);
+            let inputs = (task, n, &cfg.mix, cfg.seed, &spec, cfg.demo_actuation_noise);
             let ds = dir.join("dataset");
             let fp = r.unit("generate", &dir, &inputs, || {
                 let g = crate::dataset::GenerateArgs {
@@ -304,6 +311,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     threads: 0,
                     image_size: 64,
                     overwrite: true,
+                    actuation_noise: cfg.demo_actuation_noise,
                 };
                 crate::dataset::generate(&g, true).map(|_| ())
             })?;
@@ -702,4 +710,19 @@ fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<Vec<LabelRow>> {
         .into_iter()
         .map(|(p, c)| (task.to_string(), h.to_string(), p, c))
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn built_in_default_is_configs_quick_and_every_preset_parses() {
+        assert_eq!(read_config(None).unwrap(), StudyConfig::default());
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        for name in ["smoke", "quick", "paper"] {
+            let c = read_config(Some(&dir.join(format!("{name}.toml")))).unwrap();
+            assert!(!c.episodes.is_empty(), "{name}");
+        }
+    }
 }

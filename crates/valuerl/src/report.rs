@@ -35,15 +35,29 @@ fn size_header(episodes: &[usize]) -> String {
 
 /// Mean furthest stage over a report's episodes with a 95% normal interval.
 fn progress(r: &EvalReport) -> String {
-    let xs: Vec<f64> = r.per_episode.iter().map(|e| e.final_stage as f64).collect();
-    let n = xs.len() as f64;
-    if xs.is_empty() {
-        return "-".into();
+    progress_cell(r.subgoals_completed())
+}
+
+/// Subgoals completed `mean [lo, hi]`.
+fn progress_cell(p: Option<(f64, (f64, f64))>) -> String {
+    match p {
+        Some((m, (lo, hi))) => format!("{m:.2} [{lo:.2}, {hi:.2}]"),
+        None => "-".into(),
     }
-    let mean = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    let half = 1.96 * (var / n).sqrt();
-    format!("{mean:.2} [{:.2}, {:.2}]", mean - half, mean + half)
+}
+
+/// The secondary verdict of a finding, on subgoals completed (intervals compared as for
+/// success), with both cells.
+fn progress_verdict(a: Option<(f64, (f64, f64))>, b: Option<(f64, (f64, f64))>) -> String {
+    match (a, b) {
+        (Some((_, ia)), Some((_, ib))) => format!(
+            "{} ({} vs {})",
+            verdict_of(ia, ib),
+            progress_cell(a),
+            progress_cell(b)
+        ),
+        _ => "no evaluation".into(),
+    }
 }
 
 fn opt(v: Option<f64>, scale: f64, digits: usize) -> String {
@@ -142,7 +156,19 @@ fn online_section(
         let mut row = format!("| {} |", s.variant.name());
         let mut pts = Vec::new();
         for r in &s.rounds {
-            let _ = write!(row, " {} |", round_pct(r));
+            match r.subgoals_completed {
+                Some(p) => {
+                    let _ = write!(
+                        row,
+                        " {}<br>subgoals {} |",
+                        round_pct(r),
+                        progress_cell(Some(p))
+                    );
+                }
+                None => {
+                    let _ = write!(row, " {} |", round_pct(r));
+                }
+            }
             pts.push((r.round as f64, r.success_rate));
         }
         let (human, frames) = s
@@ -191,10 +217,11 @@ fn online_section(
         (Some(a), Some(b)) => {
             let v = verdict_of(a.success_ci95, b.success_ci95);
             findings.push(format!(
-                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {})",
+                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {}); by subgoals completed (secondary): {}",
                 a.round,
                 round_pct(a),
-                round_pct(b)
+                round_pct(b),
+                progress_verdict(a.subgoals_completed, b.subgoals_completed)
             ));
         }
         _ => findings.push(format!(
@@ -325,7 +352,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             best.unwrap_or_else(|| "-".into())
         ));
         // Rank correlation of each metric with downstream success across history variants.
-        let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64)> = Vec::new();
+        let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> = Vec::new();
         for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
             let v = match h.as_str() {
                 "short" => "vg-strict",
@@ -334,18 +361,19 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 _ => continue,
             };
             if let Some(r) = find(task, largest, v) {
-                pairs.push((m, r.success_rate));
+                pairs.push((m, r.success_rate, r.subgoals_completed().map(|p| p.0)));
             }
         }
         let _ = writeln!(
             md,
-            "Spearman rank correlation of each reliability metric with downstream success across the {} history \
-             variants with a downstream policy (seed {}; {} evaluation episodes each):\n",
+            "Spearman rank correlation of each reliability metric with downstream success (and, secondary, subgoals \
+             completed) across the {} history variants with a downstream policy (seed {}; {} evaluation episodes each):\n",
             pairs.len(),
             cfg.seed,
             cfg.eval_episodes
         );
         let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+        let subgoals: Option<Vec<f64>> = pairs.iter().map(|p| p.2).collect();
         let metric_cols: [(&str, MetricOf); 6] = [
             ("MOR", |m| m.mor),
             ("Bump Ratio", |m| m.bump_ratio),
@@ -354,22 +382,28 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             ("Error Slope", |m| m.error_slope_frames),
             ("VOC", |m| m.voc_spearman),
         ];
-        let mut cells = Vec::new();
-        for (name, get) in metric_cols {
-            let xs: Option<Vec<f64>> = pairs.iter().map(|p| get(p.0)).collect();
-            let cell = match xs {
-                _ if pairs.len() < 3 => "needs 3 variants".to_string(),
-                _ if success.windows(2).all(|w| w[0] == w[1]) => {
-                    "undefined (equal success)".to_string()
-                }
-                Some(xs) => valuerl_metrics::spearman(&xs, &success)
-                    .map(|r| format!("{r:+.2}"))
-                    .unwrap_or_else(|| "undefined".into()),
-                None => "metric missing".into(),
-            };
-            cells.push(format!("{name}: {cell}"));
+        // One line per downstream measure: success, then subgoals completed (secondary).
+        let downstream: [(&str, Option<&Vec<f64>>); 2] =
+            [("success", Some(&success)), ("subgoals", subgoals.as_ref())];
+        for (what, ys) in downstream {
+            let mut cells = Vec::new();
+            for (name, get) in metric_cols {
+                let xs: Option<Vec<f64>> = pairs.iter().map(|p| get(p.0)).collect();
+                let cell = match (xs, ys) {
+                    _ if pairs.len() < 3 => "needs 3 variants".to_string(),
+                    (_, None) => format!("no {what} figures"),
+                    (_, Some(ys)) if ys.windows(2).all(|w| w[0] == w[1]) => {
+                        format!("undefined (equal {what})")
+                    }
+                    (Some(xs), Some(ys)) => valuerl_metrics::spearman(&xs, ys)
+                        .map(|r| format!("{r:+.2}"))
+                        .unwrap_or_else(|| "undefined".into()),
+                    (None, _) => "metric missing".into(),
+                };
+                cells.push(format!("{name}: {cell}"));
+            }
+            let _ = writeln!(md, "With downstream {what}: {}\n", cells.join("; "));
         }
-        let _ = writeln!(md, "{}\n", cells.join("; "));
         // Figure 5.
         let _ = writeln!(
             md,
@@ -411,10 +445,11 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         if let (Some(vg), Some(bc)) = (find(task, largest, "vg-strict"), find(task, largest, "bc"))
         {
             findings.push(format!(
-                "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {})",
+                "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {}); by subgoals completed (secondary): {}",
                 verdict(vg, bc),
                 pct(vg),
-                pct(bc)
+                pct(bc),
+                progress_verdict(vg.subgoals_completed(), bc.subgoals_completed())
             ));
         }
         let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
@@ -426,11 +461,21 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         ) {
             let g0 = a0.success_rate - b0.success_rate;
             let g1 = a1.success_rate - b1.success_rate;
+            let mean = |r: &EvalReport| r.subgoals_completed().map_or(0.0, |p| p.0);
+            let (p0, p1) = (mean(a0) - mean(b0), mean(a1) - mean(b1));
+            let grows = |lo: f64, hi: f64| {
+                if largest > smallest && hi > lo {
+                    "holds"
+                } else {
+                    "does not hold"
+                }
+            };
             findings.push(format!(
-                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; no interval on the gap)",
-                if largest > smallest && g1 > g0 { "holds" } else { "does not hold" },
+                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; no interval on the gap); by subgoals completed (secondary): {} (gap {p0:+.2} at {smallest}, {p1:+.2} at {largest})",
+                grows(g0, g1),
                 100.0 * g0,
-                100.0 * g1
+                100.0 * g1,
+                grows(p0, p1)
             ));
         }
         // Progress: subgoals completed, which still ranks policies when few succeed.

@@ -967,7 +967,9 @@ fn smoke_study_runs_end_to_end() {
         "Value curves",
         "Gate trace",
         "Spearman rank correlation",
+        "With downstream subgoals",
         "## Findings",
+        "by subgoals completed (secondary)",
         "Time per stage",
         "Paper",
     ] {
