@@ -16,7 +16,19 @@ use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
 /// Write `n` demonstrations of `task` to `dir`, with a synthetic `quality` column (High on
 /// expert episodes, Low on novice ones, Medium otherwise) so value-guided variants can load it.
 fn dataset(dir: &Path, task: Task, n: usize, mix: &str, seed: u64) -> PathBuf {
-    let opts = SimOptions::default();
+    dataset_with(dir, task, n, mix, seed, &SimOptions::default())
+}
+
+/// [`dataset`] recorded with `opts` (e.g. DART-style perturbed demonstrations).
+fn dataset_with(
+    dir: &Path,
+    task: Task,
+    n: usize,
+    mix: &str,
+    seed: u64,
+    opts: &SimOptions,
+) -> PathBuf {
+    let opts = opts.clone();
     let spec = valuerl_sim::task::spec(task, &opts);
     let mix: OperatorMix = mix.parse().unwrap();
     let mut w = DatasetWriter::create(dir, &spec, false).unwrap();
@@ -243,11 +255,13 @@ fn evaluation_is_deterministic_across_thread_counts() {
     assert_eq!(random.successes, 0, "random actions solved chip insertion");
 }
 
-/// Trains the `tiny` BC policy on 300 generated expert demonstrations and checks it beats
-/// random actions over 30 layouts (issue 5's acceptance test). Slow (139 s in a
-/// release build on the 2-core dev machine; observed 2/30 against 0/30, interval 2-21%); run with `VALUERL_POLICY_SUCCESS_TEST=1 cargo test --release -p
-/// valuerl-policy --test policy trained_policy`. `VALUERL_POLICY_TEST_STEPS` overrides the
-/// 4000 steps, `VALUERL_POLICY_TEST_EPISODES` the 300 demonstrations.
+/// Trains the `tiny` BC policy on 200 generated (DART-style perturbed) expert demonstrations
+/// and checks that it beats random actions over 30 layouts with the lower end of its 95%
+/// interval (issue 5's acceptance test). Slow (89 s in a release build on the 2-core dev
+/// machine; observed 9/30, interval 17-48%, against 0/30); run with
+/// `VALUERL_POLICY_SUCCESS_TEST=1 cargo test --release -p valuerl-policy --test policy
+/// trained_policy`. `VALUERL_POLICY_TEST_STEPS` overrides the 6000 steps,
+/// `VALUERL_POLICY_TEST_EPISODES` the 200 demonstrations.
 #[test]
 fn trained_policy_beats_random_actions() {
     if std::env::var_os("VALUERL_POLICY_SUCCESS_TEST").is_none() {
@@ -263,15 +277,23 @@ fn trained_policy_beats_random_actions() {
             .unwrap_or(d)
     };
     let dir = tempfile::tempdir().unwrap();
-    let root = dataset(
+    // DART-style perturbed expert demonstrations (60% tracking error while recording, the
+    // evaluation runs the task's own 10%), the quick study's setting: with them, 200 episodes
+    // and 6000 steps gave 9/30 on another seed's data; unperturbed, 300 episodes and 4000
+    // steps gave 1/30.
+    let root = dataset_with(
         &dir.path().join("ds"),
         Task::ChipInsertion,
-        env_num("VALUERL_POLICY_TEST_EPISODES", 300),
+        env_num("VALUERL_POLICY_TEST_EPISODES", 200),
         "expert=1",
         6,
+        &SimOptions {
+            actuation_noise: Some(0.6),
+            ..SimOptions::default()
+        },
     );
     let mut cfg = tiny(Variant::Bc);
-    cfg.train.steps = env_num("VALUERL_POLICY_TEST_STEPS", 4000) as u64;
+    cfg.train.steps = env_num("VALUERL_POLICY_TEST_STEPS", 6000) as u64;
     let data = load(&[root], &mut cfg).unwrap();
     let run = dir.path().join("run");
     train(&cfg, &data, &run, false, &mut go).unwrap();
@@ -289,9 +311,10 @@ fn trained_policy_beats_random_actions() {
         policy.success_rate, policy.success_ci95, policy.failure_groups, random.success_rate
     );
     assert!(
-        policy.success_rate > random.success_rate,
-        "policy {} <= random {}",
+        policy.success_ci95.0 > random.success_rate,
+        "policy {} (interval {:?}) does not beat random {}",
         policy.success_rate,
+        policy.success_ci95,
         random.success_rate
     );
 }
