@@ -139,6 +139,7 @@ class ConsistencyNet(nn.Module):
         hidden = max(int(round(w * a.mlp_ratio)), 1)
         self.width, self.horizon, self.action_dim = w, a.horizon, a.action_dim
         self.pool_text, self.sigma_half = a.pool_text, a.sigma_features // 2
+        self.context_to_actions = bool(a.context_to_actions)
         # Same modules and parameter shapes as ConsistencyNet::new (names follow Rust's).
         self.env_proj = linear(a.env_dim, w) if a.env_dim > 0 else None
         self.text = TextEncoder(a.text_dim, a.text_depth, a.text_heads, a.mlp_ratio,
@@ -191,6 +192,9 @@ class ConsistencyNet(nn.Module):
         c_in = 1.0 / math.sqrt(sigma * sigma + sd2)
         emb = self.sigma_mlp(self.sigma_features(sigma))  # [1, W]
         t = self.action_in(x * c_in) + self.step_pos[: x.shape[1]] + emb.view(1, 1, self.width)
+        if self.context_to_actions:  # model.context_to_actions: + masked mean of the context
+            keep = (bias.view(bias.shape[0], -1) == 0).to(ctx.dtype).unsqueeze(2)  # [b, T, 1]
+            t = t + ((ctx * keep).sum(1) / keep.sum(1).clamp(min=1.0)).unsqueeze(1)
         for blk in self.head:
             t = blk(t, None, ctx, bias)  # head tokens unmasked (x_mask None), context masked
         f = self.action_out(self.head_norm(t))
@@ -234,6 +238,7 @@ def main():
         ("text-max-len", int, 96, None), ("horizon", int, 16, None), ("action-dim", int, 6, None),
         ("state-dim", int, 6, None), ("env-dim", int, 21, "0 = no object-state token"),
         ("sigma-features", int, 32, None), ("ddim-steps", int, 10, "k of the DDIM sampler"),
+        ("context-to-actions", int, 1, "1: add the pooled context to the action tokens"),
         ("calls", int, 100, "timed calls per sampler"),
         ("warmup", int, 10, "untimed calls per sampler first"),
         ("prompt", str, "Insert the chip into the slot of the PCB. Quality: High", None),

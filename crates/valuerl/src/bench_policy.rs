@@ -135,6 +135,10 @@ pub fn run(
                 ("--text-max-len", m.text.max_len.to_string()),
                 ("--horizon", m.horizon.to_string()),
                 ("--env-dim", dims.env.to_string()),
+                (
+                    "--context-to-actions",
+                    u8::from(m.context_to_actions).to_string(),
+                ),
                 ("--prompt", format!("{INSTRUCTION} Quality: High")),
             ],
         )?;
