@@ -1,11 +1,20 @@
-//! How well a trained policy's first action fits the demonstrations, per action dimension
-//! and per phase (diagnostic): R^2 of the one-step prediction against the recorded action on
-//! every `k`-th frame. `cargo run --release --example policy_fit -- <policy-dir> <dataset> [k]`.
+//! How well a trained chip-insertion policy's first action fits the demonstrations, per action
+//! dimension and per phase (diagnostic): R^2 and regression slope of the one-step prediction
+//! against the recorded action on every `k`-th frame. Phases come from the object state:
+//! carrying the PCB, holding the chip more than 5 mm from the slot (coarse) or within it
+//! (fine), everything else. A good fit here with failures in closed loop points at drift into
+//! states the demonstrations never show (what DART-style perturbed demonstrations address).
+//! `cargo run --release --example policy_fit -- <policy-dir> <dataset> [k]`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
 use valuerl_core::Observation;
 use valuerl_policy::policy::Policy;
+use valuerl_sim::chip::ENV_STATE_NAMES;
+
+fn idx(name: &str) -> usize {
+    ENV_STATE_NAMES.iter().position(|n| *n == name).unwrap()
+}
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -15,7 +24,10 @@ fn main() {
     let mut cfg = policy.meta().config.clone();
     let data = valuerl_policy::data::load(&[root], &mut cfg).unwrap();
     policy.reset(0);
-    // phase -> per-dim (sum pred*target etc.)
+    let (pcb_held, pcb_mounted, chip_held) =
+        (idx("pcb_held"), idx("pcb_mounted"), idx("chip_held"));
+    let (to_slot_x, to_slot_y) = (idx("chip_to_slot_x_mm"), idx("chip_to_slot_y_mm"));
+    // Per phase and action dimension: (predictions, recorded actions).
     let phases = ["carry-pcb", "chip-coarse", "chip-fine", "other"];
     let mut acc: Vec<Vec<(Vec<f64>, Vec<f64>)>> = vec![vec![(vec![], vec![]); 6]; 4];
     for ep in &data.episodes {
@@ -29,10 +41,10 @@ fn main() {
             let chunk = policy
                 .predict_action_chunk(&obs, &ep.meta.instruction)
                 .unwrap();
-            let ph = if e[4] > 0.5 && e[5] < 0.5 {
+            let ph = if e[pcb_held] > 0.5 && e[pcb_mounted] < 0.5 {
                 0
-            } else if e[10] > 0.5 && e[5] > 0.5 {
-                if e[24].abs() < 5.0 && e[25].abs() < 5.0 {
+            } else if e[chip_held] > 0.5 && e[pcb_mounted] > 0.5 {
+                if e[to_slot_x].abs() < 5.0 && e[to_slot_y].abs() < 5.0 {
                     2
                 } else {
                     1

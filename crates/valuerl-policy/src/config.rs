@@ -126,9 +126,10 @@ pub struct PolicyModelConfig {
     /// noise-level embedding is added), a direct path from the prompt and the state to the
     /// actions besides cross-attention. With the small low-dimensional networks, the quality
     /// prompt reached the actions too weakly through attention alone: on 200 chip
-    /// demonstrations (100 expert, 100 average / novice, ideal labels) VG-Strict succeeded
-    /// 0/30 without it and 4/30 with it. Off in the paper's preset and in checkpoints written
-    /// before the field.
+    /// demonstrations (100 expert, 100 average / novice, ideal labels, `tiny`, 6000 steps)
+    /// VG-Strict succeeded 0/30 without it, 2/30 with it (4/30 adding the prompt token
+    /// alone), BC 0/30 either way. Off in the paper's preset and in checkpoints written before
+    /// the field.
     pub context_to_actions: bool,
 }
 

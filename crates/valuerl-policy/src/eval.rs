@@ -135,7 +135,7 @@ impl EvalReport {
 }
 
 /// Mean and 95% normal interval of `xs` (sample standard deviation; zero width for one value).
-pub fn mean_ci95(xs: impl Iterator<Item = f64>) -> Option<(f64, (f64, f64))> {
+fn mean_ci95(xs: impl Iterator<Item = f64>) -> Option<(f64, (f64, f64))> {
     let xs: Vec<f64> = xs.collect();
     if xs.is_empty() {
         return None;

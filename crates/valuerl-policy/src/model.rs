@@ -254,7 +254,9 @@ impl ConsistencyNet {
     }
 
     /// The raw network output `F`. Shapes: `x: [b, H, A]`, `sigmas: b` values,
-    /// `context: [b, T, width]`, `mask: [b, T]` -> `[b, H, A]`.
+    /// `context: [b, T, width]`, `mask: [b, T]` -> `[b, H, A]`. Action tokens: the projected
+    /// noisy actions + step position + noise-level embedding (+ the masked mean of the context
+    /// under `context_to_actions`), then the cross-attention head.
     fn raw(
         &self,
         x: &Tensor,
