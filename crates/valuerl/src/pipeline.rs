@@ -98,7 +98,7 @@ impl Default for StudyConfig {
         StudyConfig {
             seed: 0,
             tasks: vec!["chip-insertion".into()],
-            episodes: vec![60, 200],
+            episodes: vec![100, 400],
             mix: "expert=0.4,average=0.4,novice=0.2".into(),
             demo_actuation_noise: Some(0.6),
             value_preset: "tiny".into(),
@@ -111,7 +111,7 @@ impl Default for StudyConfig {
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
-            eval_episodes: 30,
+            eval_episodes: 50,
             online_variants: ["online-strict", "online-soft", "online-nh", "dagger"]
                 .map(String::from)
                 .to_vec(),

@@ -463,8 +463,10 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             let g1 = a1.success_rate - b1.success_rate;
             let mean = |r: &EvalReport| r.subgoals_completed().map_or(0.0, |p| p.0);
             let (p0, p1) = (mean(a0) - mean(b0), mean(a1) - mean(b1));
-            let grows = |lo: f64, hi: f64| {
-                if largest > smallest && hi > lo {
+            // The gap grows when it is larger at the larger size and value guidance is ahead
+            // there (a negative gap that shrinks is not a growing advantage).
+            let grows = |g_small: f64, g_large: f64| {
+                if largest > smallest && g_large > g_small && g_large > 0.0 {
                     "holds"
                 } else {
                     "does not hold"
