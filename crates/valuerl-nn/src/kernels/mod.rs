@@ -1,0 +1,125 @@
+//! Fused f32 CPU kernels **with** backward passes: layer norm, softmax over the last dim
+//! (optionally scaled and with an additive per-key bias), linear-with-bias, multi-head
+//! attention (separate or packed `[q|k|v]` / `[k|v]` projections, heads read in place), a
+//! parallel residual add and the tanh-GELU; plus, for inference only, in-place GELU and
+//! residual add and a whole pre-norm transformer block on plain buffers
+//! (`BlockInference`, used by [`crate::TransformerBlock`]). Matmuls go through [`crate::gemm`].
+//!
+//! Layout: `norm` (layer norm), `softmax`, `elementwise` (GELU, residual add, in-place ops),
+//! `linear`, `attention` (including the shared `AttnGeom`), `block` (`BlockInference`),
+//! `tests`; this file holds the shared row helpers (`exp_fast`, `softmax_row`, storage access).
+//!
+//! Why: composed from candle primitives, one layer norm is seven tensor ops (mean,
+//! broadcast-sub, square, mean, add, sqrt, recip, two broadcast-muls, a broadcast-add),
+//! each allocating and sweeping the whole activation, and autograd doubles that. On the value
+//! estimator's ViT 75-85 % of a forward pass went to such non-matmul work (BENCHMARKS.md).
+//! candle's own fused `layer_norm` / `softmax_last_dim` are no way out: they have no backward
+//! pass and silently zero the gradients upstream. The ops here do one pass forward and one
+//! pass backward per row, and register their backward with candle's autograd through
+//! [`candle_core::CustomOp1`] / [`CustomOp2`] / [`CustomOp3`]`::bwd`.
+//!
+//! Each public function takes the fused path for contiguous-able f32 tensors on the CPU and
+//! falls back to the composed primitives (which run on any device and dtype) otherwise, so a
+//! CUDA build stays correct. The backward passes are first-order only (no double backward).
+//!
+//! Determinism: rows are processed independently in blocks of a fixed size, and the
+//! cross-row reductions (the weight and bias gradients of layer norm and linear) sum
+//! per-block partials in block order, so they do not depend on the number of threads.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor, D};
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::gemm::MatRef;
+
+/// Rows per parallel task and per partial sum. Fixed, so sums never depend on the thread
+/// count.
+pub(super) const ROW_BLOCK: usize = 32;
+
+/// `exp(x)` in plain arithmetic that the compiler vectorises (libm's `expf` is a scalar call
+/// per element and was the largest non-matmul cost of attention and GELU in `perf`):
+/// `exp(x) = 2^n exp(r)` with `n = round(x / ln 2)` (by the 1.5 * 2^23 rounding trick),
+/// `r = x - n ln 2` (split in two constants for accuracy) and a degree-6 Taylor polynomial
+/// on `|r| <= ln2 / 2` (truncation error below 2e-7 relative). Inputs below -87 give exactly
+/// 0 (so masked attention keys get exactly zero weight), inputs above 88 are clamped.
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
+    let xc = x.clamp(-87.0, 88.0);
+    let t = xc * LOG2E + ROUND;
+    let n = t - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // `t`'s low mantissa bits hold the integer `n` (t = 1.5 * 2^23 + n), so `2^n` is built
+    // with integer ops only; an `as i32` cast would stop vectorisation (it saturates).
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000 - 127) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        p * scale
+    }
+}
+
+/// In-place `row = exp(row - max(row)) / sum`, the numerically safe softmax of one row.
+#[inline]
+pub(super) fn softmax_row(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
+    let sum: f32 = row.iter().sum();
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+pub(super) fn fused_ok(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
+}
+
+pub(super) fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: f32 storage expected"
+        )));
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: contiguous input expected"
+        )));
+    };
+    Ok(&v[a..b])
+}
+
+pub(super) fn last_dim(l: &Layout, op: &str) -> candle_core::Result<usize> {
+    match l.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => Err(candle_core::Error::Msg(format!(
+            "{op}: input needs a non-empty last dim, got {:?}",
+            l.dims()
+        ))),
+    }
+}
+
+mod attention;
+mod block;
+mod elementwise;
+mod linear;
+mod norm;
+mod softmax;
+#[cfg(test)]
+mod tests;
+
+// Every kernel module sees the others' helpers through these (`use super::*` in each).
+use {attention::*, elementwise::*, norm::*};
+
+pub use attention::{attention, cross_attention_packed, self_attention_packed};
+pub(crate) use block::BlockInference;
+pub use elementwise::{add, add_in_place, gelu_tanh, gelu_tanh_in_place, GeluTanhOp};
+pub use linear::linear;
+pub use norm::{layer_norm, layer_norm_composed};
+pub use softmax::{attention_softmax, softmax_last_dim};
