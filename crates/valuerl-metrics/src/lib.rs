@@ -38,8 +38,8 @@ pub use report::{
 pub use savgol::{savgol_filter, smooth};
 pub use segments::{analyze_error_segment, ReferenceUsed, SegmentAnalysis};
 pub use stats::{
-    auroc, average_ranks, kendall_tau_b, least_squares_line, least_squares_slope, mean, pearson,
-    spearman, wilson_interval,
+    auroc, average_ranks, kendall_tau_b, least_squares_line, least_squares_slope, mean,
+    mean_normal_interval, pearson, spearman, wilson_interval,
 };
 
 /// Value-Order Correlation (GVL) of one curve: Spearman rank correlation of

@@ -215,9 +215,29 @@ pub fn wilson_interval(successes: u64, n: u64, z: f64) -> Result<(f64, f64), Met
     ))
 }
 
+/// Mean of `x` with its normal interval `mean ± z·sd/sqrt(n)` (sample standard deviation;
+/// zero width for a single value): `(mean, (low, high))`; `z = 1.96` gives 95 %. `None` for
+/// an empty slice.
+pub fn mean_normal_interval(x: &[f64], z: f64) -> Option<(f64, (f64, f64))> {
+    let m = mean(x)?;
+    let n = x.len() as f64;
+    let var = x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let half = z * (var / n).sqrt();
+    Some((m, (m - half, m + half)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mean_normal_interval_hand_computed() {
+        // [1, 2, 3]: mean 2, sample sd 1, half width 1.96 / sqrt(3) = 1.131607...
+        let (m, (lo, hi)) = mean_normal_interval(&[1.0, 2.0, 3.0], 1.96).unwrap();
+        assert!(close(m, 2.0) && close(hi - m, 1.96 / 3f64.sqrt()) && close(m - lo, hi - m));
+        assert_eq!(mean_normal_interval(&[4.0], 1.96), Some((4.0, (4.0, 4.0))));
+        assert_eq!(mean_normal_interval(&[], 1.96), None);
+    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-12

@@ -130,21 +130,13 @@ impl EvalReport {
     /// interval `mean +- 1.96 sd / sqrt(n)`. A finer measure than success that still ranks
     /// policies when few succeed. `None` without episodes.
     pub fn subgoals_completed(&self) -> Option<(f64, (f64, f64))> {
-        mean_ci95(self.per_episode.iter().map(|e| e.final_stage as f64))
+        let stages: Vec<f64> = self
+            .per_episode
+            .iter()
+            .map(|e| e.final_stage as f64)
+            .collect();
+        valuerl_metrics::mean_normal_interval(&stages, 1.96)
     }
-}
-
-/// Mean and 95% normal interval of `xs` (sample standard deviation; zero width for one value).
-fn mean_ci95(xs: impl Iterator<Item = f64>) -> Option<(f64, (f64, f64))> {
-    let xs: Vec<f64> = xs.collect();
-    if xs.is_empty() {
-        return None;
-    }
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    let half = 1.96 * (var / n).sqrt();
-    Some((mean, (mean - half, mean + half)))
 }
 
 /// Uniform random actions within bounds; chunks of one action.

@@ -28,12 +28,11 @@ fn dataset_with(
     seed: u64,
     opts: &SimOptions,
 ) -> PathBuf {
-    let opts = opts.clone();
-    let spec = valuerl_sim::task::spec(task, &opts);
+    let spec = valuerl_sim::task::spec(task, opts);
     let mix: OperatorMix = mix.parse().unwrap();
     let mut w = DatasetWriter::create(dir, &spec, false).unwrap();
     for i in 0..n {
-        let ep = demonstration(task, &opts, seed, i, &mix, None);
+        let ep = demonstration(task, opts, seed, i, &mix, None);
         w.append(&encode_episode(ep).unwrap()).unwrap();
     }
     let root = w.finish().unwrap().root;

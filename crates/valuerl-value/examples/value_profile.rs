@@ -10,10 +10,9 @@
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-use rand::Rng;
 use std::time::Instant;
 use valuerl_core::rng::stream_rng;
-use valuerl_nn::{Device, Tensor};
+use valuerl_nn::Device;
 use valuerl_value::config::ValueConfig;
 use valuerl_value::model::{decode, Inputs};
 
@@ -27,23 +26,15 @@ fn main() {
     cfg.model.cameras = vec!["scene".into(), "wrist".into(), "closeup".into()];
     cfg.model.history_camera = "scene".into();
     let (model, _store) = valuerl_value::train::build(&cfg, &Device::Cpu).unwrap();
-    let dev = Device::Cpu;
-    let s = cfg.model.vit.image_size;
-    let v = cfg.model.cameras.len();
-    let k = cfg.model.history.len();
     let mut rng = stream_rng(1);
-    let mut px = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
-    let images = Tensor::from_vec(px(b * v * 3 * s * s), (b, v, 3, s, s), &dev).unwrap();
-    let history =
-        (k > 0).then(|| Tensor::from_vec(px(b * k * 3 * s * s), (b, k, 3, s, s), &dev).unwrap());
-    let texts = vec!["Insert the chip into the slot of the PCB."; b];
-    let (text_ids, text_mask) = model.tokenize(&texts).unwrap();
-    let x = Inputs {
-        images,
-        history,
-        text_ids,
-        text_mask,
-    };
+    let x = Inputs::random(
+        &model,
+        &cfg.model,
+        b,
+        "Insert the chip into the slot of the PCB.",
+        &mut rng,
+    )
+    .unwrap();
     let pass = || valuerl_nn::inference(|| decode(&model.forward(&x)?)).unwrap();
     let n = if std::env::args().nth(1).as_deref() == Some("infer") {
         std::env::var("VALUE_PASSES")

@@ -50,6 +50,43 @@ pub struct Inputs {
     pub text_mask: Tensor,
 }
 
+impl Inputs {
+    /// A batch of `b` random inputs of a real batch's shapes for `model` (benchmarks and
+    /// profiling): pixels uniform in `[-1, 1)` for the `model.cameras` current views and the
+    /// history frames (drawn in that order from `rng`), and `instruction` tokenized for every
+    /// sample. Shapes as [`Inputs`]' fields, `S = model.vit.image_size`.
+    pub fn random(
+        model: &ValueEstimator,
+        cfg: &ModelConfig,
+        b: usize,
+        instruction: &str,
+        rng: &mut impl rand::Rng,
+    ) -> Result<Self, ValueError> {
+        let dev = valuerl_nn::Device::Cpu;
+        let s = cfg.vit.image_size;
+        let (v, k) = (cfg.cameras.len(), cfg.history.len());
+        let mut px =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
+        let images = Tensor::from_vec(px(b * v * 3 * s * s), (b, v, 3, s, s), &dev)?;
+        let history = if k == 0 {
+            None
+        } else {
+            Some(Tensor::from_vec(
+                px(b * k * 3 * s * s),
+                (b, k, 3, s, s),
+                &dev,
+            )?)
+        };
+        let (text_ids, text_mask) = model.tokenize(&vec![instruction; b])?;
+        Ok(Inputs {
+            images,
+            history,
+            text_ids,
+            text_mask,
+        })
+    }
+}
+
 impl ValueEstimator {
     /// Build the estimator for `n_views` cameras, its parameters created in `pb`. Only for
     /// the default backbone trained from scratch; a pretrained one is built (and its weights

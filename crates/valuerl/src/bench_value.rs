@@ -15,44 +15,13 @@ use std::time::Instant;
 use valuerl_core::rng::stream_rng;
 use valuerl_nn::{clip_grad_norm, AdamW, Device, Tensor};
 use valuerl_value::config::ValueConfig;
-use valuerl_value::model::{decode, soft_cross_entropy, Inputs, ValueEstimator};
+use valuerl_value::model::{decode, soft_cross_entropy, Inputs};
 
 /// Samples per training step.
 pub const TRAIN_BATCH: usize = 16;
 /// Frames per annotation forward pass.
 pub const INFER_BATCH: usize = 32;
 const INSTRUCTION: &str = "Insert the chip into the slot of the PCB.";
-
-fn random_inputs(
-    model: &ValueEstimator,
-    cfg: &ValueConfig,
-    b: usize,
-    rng: &mut impl Rng,
-) -> Result<Inputs> {
-    let dev = Device::Cpu;
-    let s = cfg.model.vit.image_size;
-    let v = cfg.model.cameras.len();
-    let k = cfg.model.history.len();
-    let mut px = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
-    let images = Tensor::from_vec(px(b * v * 3 * s * s), (b, v, 3, s, s), &dev)?;
-    let history = if k == 0 {
-        None
-    } else {
-        Some(Tensor::from_vec(
-            px(b * k * 3 * s * s),
-            (b, k, 3, s, s),
-            &dev,
-        )?)
-    };
-    let texts = vec![INSTRUCTION; b];
-    let (text_ids, text_mask) = model.tokenize(&texts)?;
-    Ok(Inputs {
-        images,
-        history,
-        text_ids,
-        text_mask,
-    })
-}
 
 /// Runs the reference script `bench/<script>` with `py` (offline) and returns the JSON object
 /// it prints as its last stdout line.
@@ -107,7 +76,7 @@ pub fn run(
     let mut opt = AdamW::new(&store, tr.adamw())?;
     let vars = store.trainable_vars();
     let mut rng = stream_rng(0x0062_656e_6368);
-    let x = random_inputs(&model, &cfg, TRAIN_BATCH, &mut rng)?;
+    let x = Inputs::random(&model, &cfg.model, TRAIN_BATCH, INSTRUCTION, &mut rng)?;
     let bins = cfg.model.bins;
     let mut t: Vec<f32> = (0..TRAIN_BATCH * bins).map(|_| rng.gen::<f32>()).collect();
     for row in t.chunks_mut(bins) {
@@ -134,7 +103,7 @@ pub fn run(
     if !loss.is_finite() {
         return Err(anyhow!("training loss became {loss}"));
     }
-    let xi = random_inputs(&model, &cfg, INFER_BATCH, &mut rng)?;
+    let xi = Inputs::random(&model, &cfg.model, INFER_BATCH, INSTRUCTION, &mut rng)?;
     std::hint::black_box(valuerl_nn::inference(|| decode(&model.forward(&xi)?))?);
     let t0 = Instant::now();
     for _ in 0..steps {

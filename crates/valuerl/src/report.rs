@@ -156,19 +156,11 @@ fn online_section(
         let mut row = format!("| {} |", s.variant.name());
         let mut pts = Vec::new();
         for r in &s.rounds {
-            match r.subgoals_completed {
-                Some(p) => {
-                    let _ = write!(
-                        row,
-                        " {}<br>subgoals {} |",
-                        round_pct(r),
-                        progress_cell(Some(p))
-                    );
-                }
-                None => {
-                    let _ = write!(row, " {} |", round_pct(r));
-                }
-            }
+            let subgoals = r
+                .subgoals_completed
+                .map(|p| format!("<br>subgoals {}", progress_cell(Some(p))))
+                .unwrap_or_default();
+            let _ = write!(row, " {}{subgoals} |", round_pct(r));
             pts.push((r.round as f64, r.success_rate));
         }
         let (human, frames) = s
