@@ -6,9 +6,14 @@ use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int64Type, UInt64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder,
+};
+use parquet::arrow::ProjectionMask;
+use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use valuerl_core::{Episode, EpisodeMeta, EpisodeSeeds, ErrorSegment, Frame, Image};
 
 /// A dataset opened for reading: its `info.json`, tasks and per-episode metadata. Frames are
@@ -24,6 +29,7 @@ pub struct Dataset {
     /// Per-episode metadata (ground truth where the dataset has valuerl's columns).
     pub episodes: Vec<EpisodeMeta>,
     pub(crate) files: Vec<PathBuf>,
+    footers: FooterCache,
 }
 
 /// Per-frame columns of one episode.
@@ -38,15 +44,11 @@ pub struct FrameColumns {
 }
 
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
-    read_parquet_episode(path, None)
+    read_parquet_episode(path, None, &|_| true, &FooterCache::default())
 }
 
-/// Read a data file, only the row groups that can hold `episode` when given: row groups whose
-/// `episode_index` statistics exclude it are skipped (valuerl writes one row group per
-/// episode, so reading one episode no longer decodes the whole file; files without statistics
-/// are read whole). Callers still filter rows by `episode_index`.
-fn read_parquet_episode(path: &Path, episode: Option<i64>) -> Result<Vec<RecordBatch>, DataError> {
-    let file = File::open(path).map_err(|e| {
+fn open_file(path: &Path) -> Result<File, DataError> {
+    File::open(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             DataError::Missing {
                 path: path.to_path_buf(),
@@ -57,20 +59,89 @@ fn read_parquet_episode(path: &Path, episode: Option<i64>) -> Result<Vec<RecordB
                 source: e,
             }
         }
-    })?;
-    let mut builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(DataError::pq(path))?;
+    })
+}
+
+/// A data file's parsed footer, with the size and modification time it was read at.
+#[derive(Debug, Clone)]
+struct Footer {
+    len: u64,
+    modified: Option<std::time::SystemTime>,
+    meta: ArrowReaderMetadata,
+}
+
+/// Parsed parquet footers of a dataset's data files, shared by the clones of a [`Dataset`].
+///
+/// valuerl writes one row group per episode, so a footer holds a column chunk description per
+/// episode and column; parsing it for every episode read made reading all episodes of a
+/// 400-episode file quadratic (6.5 s for 13 MB). An entry is used only while the file's size
+/// and modification time are those it was parsed at, so a file rewritten under an open
+/// dataset (new columns) is read afresh.
+#[derive(Debug, Clone, Default)]
+struct FooterCache(Arc<Mutex<HashMap<PathBuf, Footer>>>);
+
+impl FooterCache {
+    fn get(&self, path: &Path, file: &File) -> Result<ArrowReaderMetadata, DataError> {
+        let stat = file.metadata().map_err(|e| DataError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        let (len, modified) = (stat.len(), stat.modified().ok());
+        let mut map = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(f) = map.get(path) {
+            if f.len == len && f.modified == modified && modified.is_some() {
+                return Ok(f.meta.clone());
+            }
+        }
+        let meta = ArrowReaderMetadata::load(file, ArrowReaderOptions::default())
+            .map_err(DataError::pq(path))?;
+        map.insert(
+            path.to_path_buf(),
+            Footer {
+                len,
+                modified,
+                meta: meta.clone(),
+            },
+        );
+        Ok(meta)
+    }
+}
+
+/// Read a data file, only the row groups that can hold `episode` when given: row groups whose
+/// `episode_index` statistics exclude it are skipped (valuerl writes one row group per
+/// episode, so reading one episode no longer decodes the whole file; files without statistics
+/// are read whole), and only the top-level columns whose name passes `keep`. Callers still
+/// filter rows by `episode_index`.
+fn read_parquet_episode(
+    path: &Path,
+    episode: Option<i64>,
+    keep: &dyn Fn(&str) -> bool,
+    footers: &FooterCache,
+) -> Result<Vec<RecordBatch>, DataError> {
+    let file = open_file(path)?;
+    let meta = footers.get(path, &file)?;
+    let mut builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta);
+    let pq = builder.metadata().clone();
+    let schema = pq.file_metadata().schema_descr();
+    let roots: Vec<usize> = schema
+        .root_schema()
+        .get_fields()
+        .iter()
+        .enumerate()
+        .filter(|(_, f)| keep(f.name()))
+        .map(|(i, _)| i)
+        .collect();
+    if roots.len() < schema.root_schema().get_fields().len() {
+        builder = builder.with_projection(ProjectionMask::roots(schema, roots));
+    }
     if let Some(e) = episode {
-        let meta = builder.metadata().clone();
-        let col = meta
-            .file_metadata()
-            .schema_descr()
+        let col = schema
             .columns()
             .iter()
             .position(|c| c.path().string() == "episode_index");
         if let Some(col) = col {
-            let keep: Vec<usize> = (0..meta.num_row_groups())
-                .filter(|&g| match meta.row_group(g).column(col).statistics() {
+            let keep: Vec<usize> = (0..pq.num_row_groups())
+                .filter(|&g| match pq.row_group(g).column(col).statistics() {
                     Some(parquet::file::statistics::Statistics::Int64(st)) => {
                         match (st.min_opt(), st.max_opt()) {
                             (Some(lo), Some(hi)) => *lo <= e && e <= *hi,
@@ -327,6 +398,7 @@ impl Dataset {
             tasks,
             episodes,
             files,
+            footers: FooterCache::default(),
         })
     }
 
@@ -630,8 +702,9 @@ impl Dataset {
             .and_then(|f| f.shape.first().copied())
             .unwrap_or(0);
         let image_keys = self.info.image_keys();
+        let keep = |n: &str| load_images || !image_keys.iter().any(|k| k == n);
         let mut frames = Vec::new();
-        for b in read_parquet_episode(path, Some(e as i64))? {
+        for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| ep[r] == e as i64).collect();
             if rows.is_empty() {
@@ -743,8 +816,9 @@ impl Dataset {
                 path: self.root.join("meta/info.json"),
                 field: name.to_string(),
             })?;
+        let keep = |n: &str| n == "episode_index" || n == name;
         let mut out = Vec::new();
-        for b in read_parquet_episode(path, Some(e as i64))? {
+        for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let rows = float_rows(column(&b, path, name)?, path, name, dim)?;
             for (r, row) in rows.into_iter().enumerate() {
@@ -767,8 +841,9 @@ impl Dataset {
     pub fn frame_column_f64(&self, e: usize, name: &str) -> Result<Vec<f64>, DataError> {
         let pos = self.position(e)?;
         let path = &self.files[pos];
+        let keep = |n: &str| n == "episode_index" || n == name;
         let mut out = Vec::new();
-        for b in read_parquet_episode(path, Some(e as i64))? {
+        for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let col = column(&b, path, name)?;
             let vals: Vec<f64> = match col.data_type() {

@@ -760,3 +760,35 @@ fn vector_frame_columns_round_trip_and_keep_every_other_column() {
     let err = ds.frame_column_vec(0, "nope").unwrap_err().to_string();
     assert!(err.contains("nope"), "{err}");
 }
+
+#[test]
+fn an_open_dataset_reads_columns_added_after_it_was_opened() {
+    use std::collections::BTreeMap;
+    use valuerl_data::{add_frame_columns, ColumnValues};
+    let (_tmp, root) = chip_dataset();
+    let ds = Dataset::open(&root).unwrap();
+    // Every episode read once, so the data files' footers are cached by this handle.
+    let before: Vec<_> = (0..ds.len())
+        .map(|e| ds.episode(e, true).unwrap())
+        .collect();
+    assert!(ds.frame_column_f64(0, "score").is_err());
+    let mut scores = BTreeMap::new();
+    for m in &ds.episodes {
+        let v: Vec<i64> = (0..m.length as i64)
+            .map(|t| t * 10 + m.episode_index as i64)
+            .collect();
+        scores.insert(m.episode_index, v);
+    }
+    add_frame_columns(
+        &ds,
+        &[("score".to_string(), ColumnValues::I64(scores.clone()))],
+    )
+    .unwrap();
+    // The rewritten files are read afresh through the same handle, not with stale footers.
+    for (e, m) in ds.episodes.iter().enumerate() {
+        let got = ds.frame_column_f64(e, "score").unwrap();
+        let want: Vec<f64> = scores[&m.episode_index].iter().map(|&v| v as f64).collect();
+        assert_eq!(got, want);
+        assert_eq!(ds.episode(e, true).unwrap(), before[e]);
+    }
+}

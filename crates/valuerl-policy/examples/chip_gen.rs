@@ -14,8 +14,13 @@ fn main() {
     let mix: OperatorMix = args[3].parse().unwrap();
     let seed: u64 = args[4].parse().unwrap();
     let render = args.get(5).is_some_and(|s| s == "render");
+    // `CHIP_GEN_ACTUATION_NOISE`: DART-style perturbed demonstrations (as `--actuation-noise`).
+    let actuation_noise = std::env::var("CHIP_GEN_ACTUATION_NOISE")
+        .ok()
+        .map(|s| s.parse().unwrap());
     let opts = SimOptions {
         render,
+        actuation_noise,
         ..SimOptions::default()
     };
     let task = Task::ChipInsertion;

@@ -1,13 +1,29 @@
 //! Pieces every subcommand shares: progress bars and JSON config overrides.
 
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde::{de::DeserializeOwned, Serialize};
 use std::path::Path;
+use std::sync::OnceLock;
+
+/// Every progress bar of the process draws through this one, so that bars of work running
+/// at once (`valuerl run --jobs`) stack instead of overwriting each other.
+fn multi() -> &'static MultiProgress {
+    static MULTI: OnceLock<MultiProgress> = OnceLock::new();
+    MULTI.get_or_init(MultiProgress::new)
+}
+
+/// Print a line to stderr above the progress bars (plainly when stderr is not a terminal).
+pub fn note(line: impl AsRef<str>) {
+    let m = multi();
+    if m.is_hidden() || m.println(line.as_ref()).is_err() {
+        eprintln!("{}", line.as_ref());
+    }
+}
 
 /// A progress bar with position, rate and ETA.
 pub fn bar(len: u64, what: &str) -> ProgressBar {
-    let b = ProgressBar::new(len);
+    let b = multi().add(ProgressBar::new(len));
     b.set_style(
         ProgressStyle::with_template(&format!(
             "{{spinner}} {what} [{{bar:30}}] {{pos}}/{{len}} ({{per_sec}}, ETA {{eta}}) {{msg}}"

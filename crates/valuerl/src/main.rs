@@ -105,6 +105,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
                 .then(|| a.run_dir.join("config.toml")),
             out: a.run_dir,
             from: Some("report".into()),
+            jobs: 0,
         }),
         Command::Bench(a) => bench::run(a),
     }

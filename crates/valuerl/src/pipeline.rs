@@ -40,6 +40,10 @@ pub struct RunArgs {
     /// online, report).
     #[arg(long)]
     pub from: Option<String>,
+    /// Independent trainings (policy variants) run at once, each on cores / jobs threads
+    /// (0 = one per core). The results do not depend on it.
+    #[arg(long, default_value_t = 0)]
+    pub jobs: usize,
 }
 
 /// The study's configuration (`configs/*.toml`); every field documented, defaults = `quick`.
@@ -150,16 +154,48 @@ struct Runner {
     timings: std::collections::BTreeMap<String, f64>,
 }
 
+/// The work of a pending unit, to run on another thread.
+type Job<'a> = Box<dyn FnOnce() -> Result<()> + Send + 'a>;
+
+/// A unit of work that [`Runner::prepare`] found still to do.
+struct Pending {
+    stage: &'static str,
+    dir: PathBuf,
+    fingerprint: String,
+}
+
 impl Runner {
     /// Run `f` in `dir` unless it is done with the same fingerprint (and its stage is not
     /// forced). Returns the fingerprint.
     fn unit(
         &mut self,
-        stage: &str,
+        stage: &'static str,
         dir: &Path,
         inputs: &impl Serialize,
         f: impl FnOnce() -> Result<()>,
     ) -> Result<String> {
+        match self.prepare(stage, dir, inputs)? {
+            Ok(fp) => Ok(fp),
+            Err(p) => {
+                let t0 = Instant::now();
+                f()?;
+                let seconds = t0.elapsed().as_secs_f64();
+                *self.timings.entry(stage.into()).or_insert(0.0) += seconds;
+                self.finish(&p, seconds)?;
+                Ok(p.fingerprint)
+            }
+        }
+    }
+
+    /// `Ok(fingerprint)` when the unit in `dir` is done with these inputs (its recorded time
+    /// is added to the stage's); otherwise the unit's directory is made ready to run (emptied
+    /// when its inputs changed, kept to resume from when they did not) and `Err(Pending)`.
+    fn prepare(
+        &mut self,
+        stage: &'static str,
+        dir: &Path,
+        inputs: &impl Serialize,
+    ) -> Result<std::result::Result<String, Pending>> {
         let fp = fingerprint(inputs);
         let done_path = dir.join("done.json");
         let forced = STAGES.iter().position(|s| *s == stage).unwrap_or(0) >= self.force_from;
@@ -168,7 +204,7 @@ impl Runner {
                 if let Ok(d) = serde_json::from_str::<Done>(&text) {
                     if d.fingerprint == fp {
                         *self.timings.entry(stage.into()).or_insert(0.0) += d.seconds;
-                        return Ok(fp);
+                        return Ok(Ok(fp));
                     }
                 }
             }
@@ -182,24 +218,94 @@ impl Runner {
         }
         std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
         std::fs::write(&started, &fp).with_context(|| format!("{}", started.display()))?;
-        eprintln!(
+        crate::common::note(format!(
             "[{stage}] {}",
             dir.strip_prefix(&self.root).unwrap_or(dir).display()
-        );
-        let t0 = Instant::now();
-        f()?;
-        let seconds = t0.elapsed().as_secs_f64();
-        *self.timings.entry(stage.into()).or_insert(0.0) += seconds;
+        ));
+        Ok(Err(Pending {
+            stage,
+            dir: dir.to_path_buf(),
+            fingerprint: fp,
+        }))
+    }
+
+    /// Mark `p` done, `seconds` being its share of the stage's wall time.
+    fn finish(&mut self, p: &Pending, seconds: f64) -> Result<()> {
+        let done_path = p.dir.join("done.json");
         let tmp = done_path.with_extension("json.tmp");
         std::fs::write(
             &tmp,
             serde_json::to_vec(&Done {
-                fingerprint: fp.clone(),
+                fingerprint: p.fingerprint.clone(),
                 seconds,
             })?,
         )?;
         std::fs::rename(&tmp, &done_path)?;
-        Ok(fp)
+        Ok(())
+    }
+
+    /// Run independent pending units `jobs` at a time, each on its own rayon pool of
+    /// `threads` threads (results do not depend on the thread count: the tensor kernels split
+    /// work, never reductions, across threads). Every unit runs even when another fails; the
+    /// finished ones are marked done (so a rerun resumes at the failed ones) and the first
+    /// error is returned. The stage's time is the wall time; each unit records its share of
+    /// it, proportional to its own duration, so a rerun that skips them all reports the same
+    /// stage time.
+    fn run_parallel(
+        &mut self,
+        units: Vec<(Pending, Job<'_>)>,
+        jobs: usize,
+        threads: usize,
+    ) -> Result<()> {
+        let Some(stage) = units.first().map(|(p, _)| p.stage) else {
+            return Ok(());
+        };
+        let t0 = Instant::now();
+        let (pending, work): (Vec<Pending>, Vec<_>) = units.into_iter().unzip();
+        // A stack, so reversed: the units start in their given order.
+        let queue = std::sync::Mutex::new(work.into_iter().enumerate().rev().collect::<Vec<_>>());
+        let results = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|scope| -> Result<()> {
+            let mut workers = Vec::new();
+            for _ in 0..jobs.max(1) {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads.max(1))
+                    .build()?;
+                let (queue, results) = (&queue, &results);
+                workers.push(scope.spawn(move || loop {
+                    let next = queue.lock().unwrap_or_else(|e| e.into_inner()).pop();
+                    let Some((i, f)) = next else { break };
+                    let t = Instant::now();
+                    let r = pool.install(f);
+                    let secs = t.elapsed().as_secs_f64();
+                    results
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .push((i, secs, r));
+                }));
+            }
+            for w in workers {
+                if w.join().is_err() {
+                    bail!("a {stage} worker thread panicked");
+                }
+            }
+            Ok(())
+        })?;
+        let wall = t0.elapsed().as_secs_f64();
+        let mut results = results.into_inner().unwrap_or_else(|e| e.into_inner());
+        results.sort_by_key(|(i, ..)| *i);
+        let busy: f64 = results.iter().map(|(_, s, _)| s).sum::<f64>().max(1e-9);
+        *self.timings.entry(stage.into()).or_insert(0.0) += wall;
+        let mut first_err = None;
+        for (i, secs, r) in results {
+            match r {
+                Ok(()) => self.finish(&pending[i], wall * secs / busy)?,
+                Err(e) => {
+                    first_err.get_or_insert(e.context(format!("{}", pending[i].dir.display())));
+                }
+            }
+        }
+        first_err.map_or(Ok(()), Err)
     }
 }
 
@@ -281,6 +387,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         timings: Default::default(),
     };
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = if a.jobs == 0 { cores } else { a.jobs };
+    let threads_per_job = (cores / jobs).max(1);
     let mut results = StudyResults {
         config: cfg.clone(),
         metrics: Vec::new(),
@@ -444,6 +553,9 @@ pub fn run(a: RunArgs) -> Result<()> {
             threads: 0,
             ..EvalConfig::default()
         };
+        // The trainings are independent: run them `jobs` at a time (each on its own threads).
+        let mut trainings = Vec::new();
+        let mut policies = Vec::new();
         for &n in &cfg.episodes {
             for v in &cfg.variants {
                 let (h, column) = match v.as_str() {
@@ -458,32 +570,40 @@ pub fn run(a: RunArgs) -> Result<()> {
                 };
                 let dir = root.join(format!("policy/{task}/n{n}-{v}"));
                 let inputs = (afp, v, &cfg.policy_preset, cfg.policy_steps, cfg.seed);
-                let ds = root.join(format!("annotated/{task}/n{n}-{h}/dataset"));
-                let pfp = r.unit("policy", &dir, &inputs, || {
-                    crate::policy::train(&PolicyTrainArgs {
-                        dataset: vec![ds.clone()],
-                        variant: v.clone(),
-                        quality_column: Some(column.into()),
-                        preset: cfg.policy_preset.clone(),
-                        config: None,
-                        steps: Some(cfg.policy_steps),
-                        seed: Some(cfg.seed),
-                        out: dir.join("model"),
-                        resume: true,
-                    })
-                    .map(|_| ())
-                })?;
-                let edir = root.join(format!("eval/{task}/n{n}-{v}"));
-                let model = dir.join("model");
-                r.unit("eval", &edir, &(pfp, &ecfg), || {
-                    let rep = eval_subject(&EvalSubject::Policy(model.clone()), &ecfg, None)?;
-                    std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
-                    Ok(())
-                })?;
-                let rep: EvalReport =
-                    serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
-                results.evals.push((task.clone(), n, v.clone(), rep));
+                let pfp = match r.prepare("policy", &dir, &inputs)? {
+                    Ok(fp) => fp,
+                    Err(pending) => {
+                        let fp = pending.fingerprint.clone();
+                        let args = PolicyTrainArgs {
+                            dataset: vec![root.join(format!("annotated/{task}/n{n}-{h}/dataset"))],
+                            variant: v.clone(),
+                            quality_column: Some(column.into()),
+                            preset: cfg.policy_preset.clone(),
+                            config: None,
+                            steps: Some(cfg.policy_steps),
+                            seed: Some(cfg.seed),
+                            out: dir.join("model"),
+                            resume: true,
+                        };
+                        let job: Job = Box::new(move || crate::policy::train(&args).map(|_| ()));
+                        trainings.push((pending, job));
+                        fp
+                    }
+                };
+                policies.push((n, v.clone(), dir, pfp));
             }
+        }
+        r.run_parallel(trainings, jobs, threads_per_job)?;
+        for (n, v, dir, pfp) in policies {
+            let edir = root.join(format!("eval/{task}/n{n}-{v}"));
+            let model = dir.join("model");
+            r.unit("eval", &edir, &(pfp, &ecfg), || {
+                let rep = eval_subject(&EvalSubject::Policy(model.clone()), &ecfg, None)?;
+                std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
+                Ok(())
+            })?;
+            let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
+            results.evals.push((task.clone(), n, v, rep));
         }
         for (name, subject) in [
             ("random", EvalSubject::Random),
@@ -512,6 +632,9 @@ pub fn run(a: RunArgs) -> Result<()> {
             )
             .unwrap_or_default();
             let offline = root.join(format!("annotated/{task}/n{largest}-short/dataset"));
+            // The online variants are independent: run them `jobs` at a time too.
+            let mut runs = Vec::new();
+            let mut dirs = Vec::new();
             for v in &cfg.online_variants {
                 let value = match v.as_str() {
                     "online-strict" | "online-soft" => Some("short"),
@@ -552,7 +675,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     eval_episodes: Some(cfg.eval_episodes),
                     adapter_steps: Some(cfg.online_steps),
                     seed: Some(cfg.seed),
-                    threads: Some(0),
+                    threads: Some(threads_per_job),
                     preset: "paper".into(),
                     config: None,
                     out: dir.join("run"),
@@ -560,31 +683,39 @@ pub fn run(a: RunArgs) -> Result<()> {
                 let steps = cfg.online_steps;
                 let vsteps = cfg.online_value_steps;
                 let eval_seed = ecfg.seed;
-                r.unit("online", &dir, &inputs, || {
-                    let over = dir.join("override.json");
-                    std::fs::write(
-                        &over,
-                        serde_json::to_vec(&serde_json::json!({
-                            "dagger_steps": steps,
-                            "value_steps": vsteps,
-                            "eval_seed": eval_seed,
-                        }))?,
-                    )?;
-                    let mut a = args.clone();
-                    a.config = Some(over);
-                    if crate::online::online_run(&a)?.is_none() {
-                        bail!("online run {} stopped early", a.out.display());
-                    }
-                    if v == "online-strict" {
-                        crate::online::gate_plot(&crate::online::GatePlotArgs {
-                            run: a.out.clone(),
-                            round: None,
-                            episode: 0,
-                            out: dir.join("gate.png"),
-                        })?;
-                    }
-                    Ok(())
-                })?;
+                if let Err(pending) = r.prepare("online", &dir, &inputs)? {
+                    let (dir, v) = (dir.clone(), v.clone());
+                    let job: Job = Box::new(move || {
+                        let over = dir.join("override.json");
+                        std::fs::write(
+                            &over,
+                            serde_json::to_vec(&serde_json::json!({
+                                "dagger_steps": steps,
+                                "value_steps": vsteps,
+                                "eval_seed": eval_seed,
+                            }))?,
+                        )?;
+                        let mut a = args;
+                        a.config = Some(over);
+                        if crate::online::online_run(&a)?.is_none() {
+                            bail!("online run {} stopped early", a.out.display());
+                        }
+                        if v == "online-strict" {
+                            crate::online::gate_plot(&crate::online::GatePlotArgs {
+                                run: a.out.clone(),
+                                round: None,
+                                episode: 0,
+                                out: dir.join("gate.png"),
+                            })?;
+                        }
+                        Ok(())
+                    });
+                    runs.push((pending, job));
+                }
+                dirs.push(dir);
+            }
+            r.run_parallel(runs, jobs, threads_per_job)?;
+            for dir in dirs {
                 let s: valuerl_online::OnlineSummary = serde_json::from_slice(
                     &std::fs::read(dir.join("run/summary.json"))
                         .with_context(|| format!("{}", dir.display()))?,

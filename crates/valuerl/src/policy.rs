@@ -118,7 +118,7 @@ pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
     let mut cfg = train_config(a)?;
     let data = valuerl_policy::data::load(&a.dataset, &mut cfg)?;
     let frames: usize = data.episodes.iter().map(|e| e.action.len()).sum();
-    eprintln!(
+    crate::common::note(format!(
         "policy {}: {} episodes, {frames} frames; action {} / state {} / object state {} / {} cameras",
         cfg.variant,
         data.episodes.len(),
@@ -126,7 +126,7 @@ pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
         data.state_dim,
         data.env_dim,
         data.cameras.len()
-    );
+    ));
     let pb = bar(cfg.train.steps, "train policy");
     pb.set_message("samples/s in log");
     let mut on_event = |e: &Event| {
@@ -147,14 +147,14 @@ pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
     };
     let out = valuerl_policy::train(&cfg, &data, &a.out, a.resume, &mut on_event)?;
     pb.finish_and_clear();
-    eprintln!(
+    crate::common::note(format!(
         "trained {} steps -> {}{}",
         out.steps,
         a.out.display(),
         out.val_action_mse
             .map(|m| format!(" (val one-step action MSE {m:.4})"))
             .unwrap_or_default()
-    );
+    ));
     Ok(out)
 }
 
