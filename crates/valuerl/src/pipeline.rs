@@ -81,8 +81,13 @@ pub struct StudyConfig {
     pub policy_preset: String,
     /// Policy training steps.
     pub policy_steps: u64,
-    /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh).
+    /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh), trained at the largest data
+    /// size (Table 1's downstream column and the offline comparison read them there).
     pub variants: Vec<String>,
+    /// The variants also trained at the smaller data sizes (Figure 5's scaling curves);
+    /// `None`: every variant at every size. A subset of `variants`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scaling_variants: Option<Vec<String>>,
     /// Evaluation episodes per policy.
     pub eval_episodes: usize,
     /// Online variants (online-strict, online-soft, online-nh, dagger); empty skips stage 4.
@@ -111,11 +116,12 @@ impl Default for StudyConfig {
             c_fail: 500.0,
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
-            policy_steps: 6000,
+            policy_steps: 20000,
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
-            eval_episodes: 50,
+            scaling_variants: Some(["bc", "vg-strict"].map(String::from).to_vec()),
+            eval_episodes: 200,
             online_variants: ["online-strict", "online-soft", "online-nh", "dagger"]
                 .map(String::from)
                 .to_vec(),
@@ -329,18 +335,31 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
 
 /// Read a study config (TOML); `None` gives the default.
 pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
-    let Some(p) = path else {
+    let (cfg, name): (StudyConfig, String) = match path {
         // The built-in default is configs/quick.toml, compiled in.
-        return toml::from_str(include_str!("../../../configs/quick.toml"))
-            .context("built-in configs/quick.toml");
+        None => (
+            toml::from_str(include_str!("../../../configs/quick.toml"))
+                .context("built-in configs/quick.toml")?,
+            "built-in configs/quick.toml".into(),
+        ),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+            (
+                toml::from_str(&text).with_context(|| format!("{}", p.display()))?,
+                p.display().to_string(),
+            )
+        }
     };
-    let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-    let cfg: StudyConfig = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
     if cfg.episodes.is_empty() || cfg.tasks.is_empty() || cfg.histories.is_empty() {
-        bail!(
-            "{}: tasks, episodes and histories must not be empty",
-            p.display()
-        );
+        bail!("{name}: tasks, episodes and histories must not be empty");
+    }
+    if let Some(bad) = cfg
+        .scaling_variants
+        .iter()
+        .flatten()
+        .find(|v| !cfg.variants.contains(v))
+    {
+        bail!("{name}: scaling_variants names {bad:?}, which is not in variants");
     }
     Ok(cfg)
 }
@@ -558,6 +577,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         let mut policies = Vec::new();
         for &n in &cfg.episodes {
             for v in &cfg.variants {
+                let scaled = cfg.scaling_variants.as_ref().is_none_or(|s| s.contains(v));
+                if n != largest && !scaled {
+                    continue;
+                }
                 let (h, column) = match v.as_str() {
                     "bc" | "vg-strict" => ("short", "quality"),
                     "vg-soft" => ("short", "quality_soft"),
@@ -855,5 +878,18 @@ mod tests {
             let c = read_config(Some(&dir.join(format!("{name}.toml")))).unwrap();
             assert!(!c.episodes.is_empty(), "{name}");
         }
+        // scaling_variants must name trained variants.
+        let p = std::env::temp_dir().join(format!("valuerl-scaling-{}.toml", std::process::id()));
+        std::fs::write(
+            &p,
+            "variants = [\"bc\"]\nscaling_variants = [\"vg-strict\"]\n",
+        )
+        .unwrap();
+        let err = read_config(Some(&p)).unwrap_err().to_string();
+        let _ = std::fs::remove_file(&p);
+        assert!(
+            err.contains("scaling_variants") && err.contains("vg-strict"),
+            "{err}"
+        );
     }
 }
