@@ -28,7 +28,10 @@ fn dataset_with(
     seed: u64,
     opts: &SimOptions,
 ) -> PathBuf {
-    let spec = valuerl_sim::task::spec(task, opts);
+    let mut spec = valuerl_sim::task::spec(task, opts);
+    if !opts.render {
+        spec.cameras.clear();
+    }
     let mix: OperatorMix = mix.parse().unwrap();
     let mut w = DatasetWriter::create(dir, &spec, false).unwrap();
     for i in 0..n {
@@ -315,5 +318,80 @@ fn trained_policy_beats_random_actions() {
         policy.success_rate,
         policy.success_ci95,
         random.success_rate
+    );
+}
+
+/// The paper's mechanism with ideal labels (High on expert episodes, Medium on average, Low
+/// on novice ones): on the quick study's mixed data (400 episodes, 40% expert, DART-style
+/// perturbed), VG-Strict conditioned on High succeeds more often than BC on the same data,
+/// with the two 95% intervals apart. Measured (seed 0, 30000 steps, 200 layouts): VG-Strict
+/// 65% [58, 71] vs BC 27% [21, 34]; at 6000 steps both were near 0. About 4 minutes on 2
+/// cores (the two trainings run at once), so gated:
+/// `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
+/// quality_conditioning`.
+#[test]
+fn quality_conditioning_beats_bc_on_mixed_data() {
+    if std::env::var_os("VALUERL_POLICY_QUALITY_TEST").is_none() {
+        eprintln!(
+            "quality_conditioning_beats_bc_on_mixed_data: skipped (set VALUERL_POLICY_QUALITY_TEST=1)"
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset_with(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        400,
+        "expert=0.4,average=0.4,novice=0.2",
+        0,
+        &SimOptions {
+            actuation_noise: Some(0.6),
+            render: false,
+            ..SimOptions::default()
+        },
+    );
+    let ecfg = EvalConfig {
+        task: Task::ChipInsertion,
+        episodes: 200,
+        seed: 1,
+        threads: 2,
+        ..EvalConfig::default()
+    };
+    let runs: Vec<PathBuf> = std::thread::scope(|s| {
+        let handles: Vec<_> = [Variant::Bc, Variant::VgStrict]
+            .into_iter()
+            .map(|v| {
+                let (root, dir) = (root.clone(), dir.path().to_path_buf());
+                s.spawn(move || {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(1)
+                        .build()
+                        .unwrap();
+                    pool.install(|| {
+                        let mut cfg = tiny(v);
+                        cfg.train.steps = 30_000;
+                        let data = load(&[root], &mut cfg).unwrap();
+                        let run = dir.join(v.name());
+                        train(&cfg, &data, &run, false, &mut go).unwrap();
+                        run
+                    })
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let (bc, _) = evaluate(&EvalSubject::Policy(runs[0].clone()), &ecfg, &|_| {}).unwrap();
+    let (vg, _) = evaluate(&EvalSubject::Policy(runs[1].clone()), &ecfg, &|_| {}).unwrap();
+    eprintln!(
+        "BC {:.3} {:?}, VG-Strict {:.3} {:?}",
+        bc.success_rate, bc.success_ci95, vg.success_rate, vg.success_ci95
+    );
+    assert!(
+        vg.success_ci95.0 > bc.success_ci95.1,
+        "VG-Strict {} {:?} is not ahead of BC {} {:?}",
+        vg.success_rate,
+        vg.success_ci95,
+        bc.success_rate,
+        bc.success_ci95
     );
 }

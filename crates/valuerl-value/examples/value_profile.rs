@@ -14,7 +14,7 @@ use std::time::Instant;
 use valuerl_core::rng::stream_rng;
 use valuerl_nn::Device;
 use valuerl_value::config::ValueConfig;
-use valuerl_value::model::{decode, Inputs};
+use valuerl_value::model::Inputs;
 
 fn main() {
     let preset = std::env::var("VALUE_PRESET").unwrap_or_else(|_| "short-history".into());
@@ -35,7 +35,7 @@ fn main() {
         &mut rng,
     )
     .unwrap();
-    let pass = || valuerl_nn::inference(|| decode(&model.forward(&x)?)).unwrap();
+    let pass = || model.infer(&x).unwrap();
     let n = if std::env::args().nth(1).as_deref() == Some("infer") {
         std::env::var("VALUE_PASSES")
             .ok()

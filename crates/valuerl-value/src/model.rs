@@ -87,7 +87,79 @@ impl Inputs {
     }
 }
 
+impl Inputs {
+    /// Rows `start .. start + len` of the batch (every field narrowed along dimension 0).
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Self, ValueError> {
+        Ok(Inputs {
+            images: self.images.narrow(0, start, len)?,
+            history: self
+                .history
+                .as_ref()
+                .map(|h| h.narrow(0, start, len))
+                .transpose()?,
+            text_ids: self.text_ids.narrow(0, start, len)?,
+            text_mask: self.text_mask.narrow(0, start, len)?,
+        })
+    }
+}
+
 impl ValueEstimator {
+    /// Decoded values of a batch without gradients (annotation, validation VOC, benchmarks):
+    /// `decode(forward(x))` in inference mode, the batch split into one row block per thread
+    /// of the current rayon pool, each block run on a one-thread pool of its own, all at once.
+    ///
+    /// At these tensor sizes splitting every op across threads costs more than it gains (a
+    /// `512 x 128 x 128` matmul: 144 GFLOP/s on one thread, 94 on two), while independent row
+    /// blocks keep both cores busy without a hand-off per op. Samples are independent, so the
+    /// values equal `decode(forward(x))` of the whole batch up to the matmul's rounding for a
+    /// different row count.
+    ///
+    /// Shape: `x` as [`Inputs`] with `b` rows -> `b` values in `[0, 1]`.
+    pub fn infer(&self, x: &Inputs) -> Result<Vec<f64>, ValueError> {
+        let b = x.images.dim(0)?;
+        let parts = rayon::current_num_threads().clamp(1, b.max(1));
+        if parts == 1 {
+            return valuerl_nn::inference(|| decode(&self.forward(x)?));
+        }
+        let blocks: Vec<Inputs> = (0..parts)
+            .map(|i| {
+                let (lo, hi) = (i * b / parts, (i + 1) * b / parts);
+                x.narrow(lo, hi - lo)
+            })
+            .collect::<Result<_, _>>()?;
+        let pools: Vec<rayon::ThreadPool> = (0..parts)
+            .map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build())
+            .collect::<Result<_, _>>()
+            .map_err(|e| ValueError::config("threads", format!("thread pool: {e}")))?;
+        let results: Vec<Result<Vec<f64>, ValueError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = blocks
+                .iter()
+                .zip(&pools)
+                .map(|(blk, pool)| {
+                    scope.spawn(move || {
+                        pool.install(|| valuerl_nn::inference(|| decode(&self.forward(blk)?)))
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(ValueError::config(
+                            "threads",
+                            "an inference thread panicked",
+                        ))
+                    })
+                })
+                .collect()
+        });
+        let mut out = Vec::with_capacity(b);
+        for r in results {
+            out.extend(r?);
+        }
+        Ok(out)
+    }
+
     /// Build the estimator for `n_views` cameras, its parameters created in `pb`. Only for
     /// the default backbone trained from scratch; a pretrained one is built (and its weights
     /// loaded) by [`crate::train::build`].
@@ -288,9 +360,7 @@ impl ValueEstimator {
         let d = self.cfg.vit.dim;
         let vis = self.encode_views(&x.images, "images")?; // [b, V, P, d]
         let p = vis.dim(2)?;
-        let vis = vis
-            .broadcast_add(&self.view_embedding.unsqueeze(0)?)?
-            .reshape((b, v * p, d))?;
+        let vis = add_slot_embedding(&vis, &self.view_embedding)?.reshape((b, v * p, d))?;
         // One encoding per distinct instruction (every frame of an episode repeats it).
         let txt = self.text.forward_unique(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
         let context = Tensor::cat(&[&vis, &txt], 1)?;
@@ -300,9 +370,7 @@ impl ValueEstimator {
         let mut suffix = match (&x.history, &self.perceiver, &self.history_time_embedding) {
             (Some(hist), Some(perc), Some(time)) => {
                 let k = hist.dim(1)?;
-                let hv = self
-                    .encode_views(hist, "history")?
-                    .broadcast_add(&time.unsqueeze(0)?)?
+                let hv = add_slot_embedding(&self.encode_views(hist, "history")?, time)?
                     .reshape((b, k * p, d))?;
                 let tokens = perc.forward(&hv, None)?; // [b, n_q, d]
                 Tensor::cat(&[&tokens, &query], 1)?
@@ -322,6 +390,18 @@ impl ValueEstimator {
         let q = suffix.narrow(1, last, 1)?.squeeze(1)?; // [b, d]
         Ok(self.head_out.forward(&self.head_norm.forward(&q)?)?)
     }
+}
+
+/// `x + e` for per-slot embeddings (one per view or history slot, the same for every patch).
+///
+/// Shapes: `x [b, n, P, d]`, `e [n, 1, d]` -> `[b, n, P, d]`. The embedding is materialised
+/// as `[1, n, P, d]` first, so the add broadcasts whole contiguous blocks over the batch
+/// (candle's fast path); broadcasting it over `P` inside every block ran element by element
+/// (8% of an annotation forward). Gradients reach `e` through the broadcast.
+fn add_slot_embedding(x: &Tensor, e: &Tensor) -> Result<Tensor, ValueError> {
+    let (_, n, p, d) = x.dims4()?;
+    let full = e.broadcast_as((n, p, d))?.contiguous()?.unsqueeze(0)?;
+    Ok(x.broadcast_add(&full)?)
 }
 
 /// `log_softmax` over the last dimension, composed from primitive ops so it has a backward
@@ -404,6 +484,29 @@ mod tests {
         let mut c = ValueConfig::preset("tiny").unwrap();
         c.model.history = history;
         c
+    }
+
+    #[test]
+    fn infer_on_row_blocks_equals_the_whole_batch() {
+        let cfg = tiny(HistoryMode::Offset(5));
+        let mut store = ParamStore::new(4, &Device::Cpu);
+        let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
+        let x = inputs(&m, 5, 2, 1, 3);
+        let whole = valuerl_nn::inference(|| decode(&m.forward(&x).unwrap())).unwrap();
+        for threads in [1, 2, 3, 8] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let got = pool.install(|| m.infer(&x)).unwrap();
+            assert_eq!(got.len(), 5, "{threads} threads");
+            for (a, b) in got.iter().zip(&whole) {
+                assert!((a - b).abs() < 1e-5, "{threads} threads: {a} vs {b}");
+            }
+        }
+        let block = x.narrow(1, 3).unwrap();
+        assert_eq!(block.images.dims()[0], 3);
+        assert_eq!(block.text_ids.dims()[0], 3);
     }
 
     #[test]

@@ -222,8 +222,8 @@ pub fn predict_with(
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(cfg.annotate.batch_size.max(1)) {
         let (x, _, _) = batch_with(data, features, chunk, cfg, &|t| model.tokenize(t), device)?;
-        // No gradients needed: fused kernels.
-        out.extend(valuerl_nn::inference(|| decode(&model.forward(&x)?))?);
+        // No gradients needed: fused kernels, one row block per thread.
+        out.extend(model.infer(&x)?);
     }
     Ok(out)
 }

@@ -6,7 +6,8 @@
 //! (`scene`, `wrist`, `closeup`), the preset's history frames of `scene`, and the
 //! chip-insertion instruction. A training step is forward, soft cross-entropy, backward,
 //! gradient-norm clipping and an AdamW step (batch 16, 2 warm-up steps, then `steps` timed
-//! ones); an annotation pass is forward + decode (batch 32, one warm-up pass, then `steps`
+//! ones); an annotation pass is `ValueEstimator::infer`, forward + decode as annotation runs it
+//! (batch 32 split into one row block per thread; one warm-up pass, then `steps`
 //! timed ones).
 
 use anyhow::{anyhow, Context, Result};
@@ -15,7 +16,7 @@ use std::time::Instant;
 use valuerl_core::rng::stream_rng;
 use valuerl_nn::{clip_grad_norm, AdamW, Device, Tensor};
 use valuerl_value::config::ValueConfig;
-use valuerl_value::model::{decode, soft_cross_entropy, Inputs};
+use valuerl_value::model::{soft_cross_entropy, Inputs};
 
 /// Samples per training step.
 pub const TRAIN_BATCH: usize = 16;
@@ -104,10 +105,10 @@ pub fn run(
         return Err(anyhow!("training loss became {loss}"));
     }
     let xi = Inputs::random(&model, &cfg.model, INFER_BATCH, INSTRUCTION, &mut rng)?;
-    std::hint::black_box(valuerl_nn::inference(|| decode(&model.forward(&xi)?))?);
+    std::hint::black_box(model.infer(&xi)?);
     let t0 = Instant::now();
     for _ in 0..steps {
-        let v = valuerl_nn::inference(|| decode(&model.forward(&xi)?))?;
+        let v = model.infer(&xi)?;
         debug_assert_eq!(v.len(), INFER_BATCH);
         std::hint::black_box(v);
     }

@@ -84,9 +84,10 @@ pub struct StudyConfig {
     /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh), trained at the largest data
     /// size (Table 1's downstream column and the offline comparison read them there).
     pub variants: Vec<String>,
-    /// The variants also trained at the smaller data sizes (Figure 5's scaling curves);
-    /// `None`: every variant at every size. A subset of `variants`.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// The variants also trained at the smaller data sizes (Figure 5's scaling curves), a
+    /// subset of `variants`; left out of a config file (unlike the other fields, which take
+    /// `quick`'s values): every variant at every size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scaling_variants: Option<Vec<String>>,
     /// Evaluation episodes per policy.
     pub eval_episodes: usize,
@@ -250,35 +251,33 @@ impl Runner {
         Ok(())
     }
 
-    /// Run independent pending units `jobs` at a time, each on its own rayon pool of
-    /// `threads` threads (results do not depend on the thread count: the tensor kernels split
+    /// Run independent pending units `jobs` at a time, each on its own rayon pool sharing the
+    /// cores evenly (results do not depend on the thread count: the tensor kernels split
     /// work, never reductions, across threads). Every unit runs even when another fails; the
     /// finished ones are marked done (so a rerun resumes at the failed ones) and the first
     /// error is returned. The stage's time is the wall time; each unit records its share of
     /// it, proportional to its own duration, so a rerun that skips them all reports the same
     /// stage time.
-    fn run_parallel(
-        &mut self,
-        units: Vec<(Pending, Job<'_>)>,
-        jobs: usize,
-        threads: usize,
-    ) -> Result<()> {
+    fn run_parallel(&mut self, units: Vec<(Pending, Job<'_>)>, jobs: usize) -> Result<()> {
         let Some(stage) = units.first().map(|(p, _)| p.stage) else {
             return Ok(());
         };
+        let workers = jobs.clamp(1, units.len());
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = (cores / workers).max(1);
         let t0 = Instant::now();
         let (pending, work): (Vec<Pending>, Vec<_>) = units.into_iter().unzip();
         // A stack, so reversed: the units start in their given order.
         let queue = std::sync::Mutex::new(work.into_iter().enumerate().rev().collect::<Vec<_>>());
         let results = std::sync::Mutex::new(Vec::new());
         std::thread::scope(|scope| -> Result<()> {
-            let mut workers = Vec::new();
-            for _ in 0..jobs.max(1) {
+            let mut handles = Vec::new();
+            for _ in 0..workers {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads.max(1))
                     .build()?;
                 let (queue, results) = (&queue, &results);
-                workers.push(scope.spawn(move || loop {
+                handles.push(scope.spawn(move || loop {
                     let next = queue.lock().unwrap_or_else(|e| e.into_inner()).pop();
                     let Some((i, f)) = next else { break };
                     let t = Instant::now();
@@ -290,8 +289,8 @@ impl Runner {
                         .push((i, secs, r));
                 }));
             }
-            for w in workers {
-                if w.join().is_err() {
+            for h in handles {
+                if h.join().is_err() {
                     bail!("a {stage} worker thread panicked");
                 }
             }
@@ -406,9 +405,10 @@ pub fn run(a: RunArgs) -> Result<()> {
         timings: Default::default(),
     };
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let jobs = if a.jobs == 0 { cores } else { a.jobs };
-    let threads_per_job = (cores / jobs).max(1);
+    let jobs = match a.jobs {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        j => j,
+    };
     let mut results = StudyResults {
         config: cfg.clone(),
         metrics: Vec::new(),
@@ -448,6 +448,9 @@ pub fn run(a: RunArgs) -> Result<()> {
         let big = root.join(format!("data/{task}-{largest}/dataset"));
         // 2. Value estimators of the history ablation.
         let mut value_fp = std::collections::BTreeMap::new();
+        // One at a time: each holds the decoded images of the largest dataset (about 4 GB at
+        // 400 episodes), so running them at once would multiply the memory.
+        let mut trainings = Vec::new();
         for h in &cfg.histories {
             let dir = root.join(format!("value/{task}/{h}"));
             let inputs = (
@@ -460,29 +463,37 @@ pub fn run(a: RunArgs) -> Result<()> {
                 cfg.seed,
             );
             let mode = history_mode(h)?;
-            let fp = r.unit("value", &dir, &inputs, || {
-                let over = dir.join("override.json");
-                std::fs::write(
-                    &over,
-                    serde_json::to_vec(
-                        &serde_json::json!({"target": {"t_max": cfg.t_max, "c_fail": cfg.c_fail}}),
-                    )?,
-                )?;
-                crate::value::run(ValueCmd::Train(ValueTrainArgs {
-                    dataset: vec![big.clone()],
-                    ratio: None,
-                    preset: cfg.value_preset.clone(),
-                    config: Some(over),
-                    history: Some(mode.into()),
-                    backbone: None,
-                    steps: Some(cfg.value_steps),
-                    seed: Some(cfg.seed),
-                    out: dir.join("model"),
-                    resume: dir.join("model/checkpoint/state.json").exists(),
-                }))
-            })?;
-            value_fp.insert(h.clone(), fp);
+            match r.prepare("value", &dir, &inputs)? {
+                Ok(fp) => {
+                    value_fp.insert(h.clone(), fp);
+                }
+                Err(pending) => {
+                    value_fp.insert(h.clone(), pending.fingerprint.clone());
+                    let (big, preset) = (big.clone(), cfg.value_preset.clone());
+                    let target =
+                        serde_json::json!({"target": {"t_max": cfg.t_max, "c_fail": cfg.c_fail}});
+                    let (steps, seed) = (cfg.value_steps, cfg.seed);
+                    let job: Job = Box::new(move || {
+                        let over = dir.join("override.json");
+                        std::fs::write(&over, serde_json::to_vec(&target)?)?;
+                        crate::value::run(ValueCmd::Train(ValueTrainArgs {
+                            dataset: vec![big],
+                            ratio: None,
+                            preset,
+                            config: Some(over),
+                            history: Some(mode.into()),
+                            backbone: None,
+                            steps: Some(steps),
+                            seed: Some(seed),
+                            out: dir.join("model"),
+                            resume: dir.join("model/checkpoint/state.json").exists(),
+                        }))
+                    });
+                    trainings.push((pending, job));
+                }
+            }
         }
+        r.run_parallel(trainings, 1)?;
         // 3. Annotated + labelled copies: every size for the histories the policies use
         //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all.
         let mut ann_fp = std::collections::BTreeMap::new();
@@ -616,7 +627,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 policies.push((n, v.clone(), dir, pfp));
             }
         }
-        r.run_parallel(trainings, jobs, threads_per_job)?;
+        r.run_parallel(trainings, jobs)?;
         for (n, v, dir, pfp) in policies {
             let edir = root.join(format!("eval/{task}/n{n}-{v}"));
             let model = dir.join("model");
@@ -698,7 +709,8 @@ pub fn run(a: RunArgs) -> Result<()> {
                     eval_episodes: Some(cfg.eval_episodes),
                     adapter_steps: Some(cfg.online_steps),
                     seed: Some(cfg.seed),
-                    threads: Some(threads_per_job),
+                    // Set to the job's share of the cores when it runs.
+                    threads: None,
                     preset: "paper".into(),
                     config: None,
                     out: dir.join("run"),
@@ -720,6 +732,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                         )?;
                         let mut a = args;
                         a.config = Some(over);
+                        a.threads = Some(rayon::current_num_threads());
                         if crate::online::online_run(&a)?.is_none() {
                             bail!("online run {} stopped early", a.out.display());
                         }
@@ -737,7 +750,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 }
                 dirs.push(dir);
             }
-            r.run_parallel(runs, jobs, threads_per_job)?;
+            r.run_parallel(runs, jobs)?;
             for dir in dirs {
                 let s: valuerl_online::OnlineSummary = serde_json::from_slice(
                     &std::fs::read(dir.join("run/summary.json"))

@@ -178,7 +178,7 @@ fn train(a: TrainArgs) -> Result<()> {
         .iter()
         .map(|d| d.episodes.iter().map(|e| e.views.len()).sum::<usize>())
         .sum();
-    eprintln!(
+    crate::common::note(format!(
         "training {} ({} history, {} backbone) on {} episodes / {frames} frames, {} steps of {}",
         a.preset,
         cfg.model.history,
@@ -186,7 +186,7 @@ fn train(a: TrainArgs) -> Result<()> {
         data.iter().map(|d| d.episodes.len()).sum::<usize>(),
         cfg.train.steps,
         cfg.train.batch_size
-    );
+    ));
     let pb = bar(cfg.train.steps, "train");
     pb.set_message("samples/s");
     let batch = cfg.train.batch_size as u64;
