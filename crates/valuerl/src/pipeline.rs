@@ -40,8 +40,9 @@ pub struct RunArgs {
     /// online, report).
     #[arg(long)]
     pub from: Option<String>,
-    /// Independent trainings (policy variants) run at once, each on cores / jobs threads
-    /// (0 = one per core). The results do not depend on it.
+    /// Policy trainings run at once, each on cores / jobs threads (0 = one per core). The
+    /// results do not depend on it. The value trainings and online runs, which hold a
+    /// dataset's images, always run one at a time.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
 }
@@ -218,9 +219,11 @@ impl Runner {
         }
         let _ = std::fs::remove_file(&done_path);
         // An interrupted unit with the same inputs resumes from what it left (training
-        // checkpoints); one whose inputs changed starts from an empty directory.
+        // checkpoints); one whose inputs changed, or that `--from` forces, starts from an
+        // empty directory (resuming a finished training would redo nothing).
         let started = dir.join("started.json");
-        if std::fs::read_to_string(&started).ok().as_deref() != Some(fp.as_str()) && dir.exists() {
+        let same = std::fs::read_to_string(&started).ok().as_deref() == Some(fp.as_str());
+        if (forced || !same) && dir.exists() {
             std::fs::remove_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
         }
         std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
@@ -666,7 +669,8 @@ pub fn run(a: RunArgs) -> Result<()> {
             )
             .unwrap_or_default();
             let offline = root.join(format!("annotated/{task}/n{largest}-short/dataset"));
-            // The online variants are independent: run them `jobs` at a time too.
+            // One at a time, like the value stage: each online run holds the offline dataset's
+            // images for value fine-tuning (two at once peaked at 9.5 GB at 400 episodes).
             let mut runs = Vec::new();
             let mut dirs = Vec::new();
             for v in &cfg.online_variants {
@@ -750,7 +754,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 }
                 dirs.push(dir);
             }
-            r.run_parallel(runs, jobs)?;
+            r.run_parallel(runs, 1)?;
             for dir in dirs {
                 let s: valuerl_online::OnlineSummary = serde_json::from_slice(
                     &std::fs::read(dir.join("run/summary.json"))

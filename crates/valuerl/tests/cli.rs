@@ -1007,7 +1007,10 @@ fn smoke_study_runs_end_to_end() {
         "{stderr}"
     );
     assert_eq!(std::fs::read(&done).unwrap(), before);
-    // --from eval redoes only the evaluations and the report.
+    // --from eval redoes the evaluations, the online rounds and the report from scratch (the
+    // forced units' directories are emptied, not resumed), and no training before them.
+    let marker = run.join("online/chip-insertion/dagger/run/marker");
+    std::fs::write(&marker, b"left by the test").unwrap();
     let out = valuerl(&[
         "run",
         "--config",
@@ -1019,9 +1022,19 @@ fn smoke_study_runs_end_to_end() {
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
-        out.status.success() && stderr.contains("[eval]") && !stderr.contains("[policy]"),
+        out.status.success()
+            && stderr.contains("[eval]")
+            && stderr.contains("[online]")
+            && !stderr.contains("[policy]"),
         "{stderr}"
     );
+    assert!(
+        !marker.exists(),
+        "the forced online unit was resumed, not redone"
+    );
+    assert!(run
+        .join("online/chip-insertion/dagger/run/summary.json")
+        .exists());
     std::fs::remove_file(run.join("report/report.md")).unwrap();
     ok(&["report", s(&run)]);
     assert!(run.join("report/report.md").exists());
