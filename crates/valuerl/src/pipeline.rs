@@ -9,8 +9,10 @@
 //!
 //! Each unit of work lives in its own directory under the run with a `done.json` holding the
 //! fingerprint of its resolved inputs (config section + upstream fingerprints) and its wall
-//! time; a rerun skips units whose fingerprint matches, and `--from STAGE` redoes that stage
-//! and every later one; the online runs resume at their round units.
+//! time; a rerun skips units whose fingerprint matches and resumes an interrupted one (the
+//! online runs at their round units), and `--from STAGE` redoes that stage and every later
+//! one from empty directories. The policy trainings run `--jobs` at a time, each on its own
+//! rayon pool (two small trainings on one core each beat one on two cores).
 
 use crate::policy::{eval_subject, TrainArgs as PolicyTrainArgs};
 use crate::quality::{LabelArgs, QualityCmd};
