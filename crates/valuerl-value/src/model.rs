@@ -87,6 +87,9 @@ impl Inputs {
     }
 }
 
+/// Most rows per block of [`ValueEstimator::infer`].
+pub const INFER_BLOCK_ROWS: usize = 16;
+
 impl Inputs {
     /// Rows `start .. start + len` of the batch (every field narrowed along dimension 0).
     pub fn narrow(&self, start: usize, len: usize) -> Result<Self, ValueError> {
@@ -104,21 +107,22 @@ impl Inputs {
 }
 
 impl ValueEstimator {
-    /// Decoded values of a batch without gradients (annotation, validation VOC, benchmarks):
-    /// `decode(forward(x))` in inference mode, the batch split into one row block per thread
-    /// of the current rayon pool, each block run on a one-thread pool of its own, all at once.
+    /// Decoded values of a batch without gradients (annotation, benchmarks): `decode(forward)`
+    /// in inference mode on row blocks of the batch, run at once on the current rayon pool's
+    /// threads, each block on a one-thread pool of its own.
     ///
     /// At these tensor sizes splitting every op across threads costs more than it gains (a
     /// `512 x 128 x 128` matmul: 144 GFLOP/s on one thread, 94 on two), while independent row
-    /// blocks keep both cores busy without a hand-off per op. Samples are independent, so the
-    /// values equal `decode(forward(x))` of the whole batch up to the matmul's rounding for a
-    /// different row count.
+    /// blocks keep the cores busy without a hand-off per op. The blocks depend only on `b`
+    /// (`max(2, ceil(b / INFER_BLOCK_ROWS))` even blocks), never on the thread count, so the
+    /// values are the same on any machine; they equal `decode(forward(x))` of the whole batch
+    /// up to the matmul's rounding for a different row count.
     ///
     /// Shape: `x` as [`Inputs`] with `b` rows -> `b` values in `[0, 1]`.
     pub fn infer(&self, x: &Inputs) -> Result<Vec<f64>, ValueError> {
         let b = x.images.dim(0)?;
-        let parts = rayon::current_num_threads().clamp(1, b.max(1));
-        if parts == 1 {
+        let parts = b.div_ceil(INFER_BLOCK_ROWS).max(2).min(b);
+        if parts <= 1 {
             return valuerl_nn::inference(|| decode(&self.forward(x)?));
         }
         let blocks: Vec<Inputs> = (0..parts)
@@ -127,35 +131,54 @@ impl ValueEstimator {
                 x.narrow(lo, hi - lo)
             })
             .collect::<Result<_, _>>()?;
-        let pools: Vec<rayon::ThreadPool> = (0..parts)
+        let workers = rayon::current_num_threads().clamp(1, parts);
+        let pools: Vec<rayon::ThreadPool> = (0..workers)
             .map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build())
             .collect::<Result<_, _>>()
             .map_err(|e| ValueError::config("threads", format!("thread pool: {e}")))?;
-        let results: Vec<Result<Vec<f64>, ValueError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = blocks
+        // Worker `w` takes blocks w, w + workers, ...
+        let mut results: Vec<Option<Result<Vec<f64>, ValueError>>> =
+            (0..parts).map(|_| None).collect();
+        let mut panicked = false;
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = pools
                 .iter()
-                .zip(&pools)
-                .map(|(blk, pool)| {
+                .enumerate()
+                .map(|(w, pool)| {
+                    let blocks = &blocks;
                     scope.spawn(move || {
-                        pool.install(|| valuerl_nn::inference(|| decode(&self.forward(blk)?)))
+                        (w..parts)
+                            .step_by(workers)
+                            .map(|i| {
+                                let r = pool.install(|| {
+                                    valuerl_nn::inference(|| decode(&self.forward(&blocks[i])?))
+                                });
+                                (i, r)
+                            })
+                            .collect::<Vec<_>>()
                     })
                 })
                 .collect();
-            handles
-                .into_iter()
-                .map(|h| {
-                    h.join().unwrap_or_else(|_| {
-                        Err(ValueError::config(
-                            "threads",
-                            "an inference thread panicked",
-                        ))
-                    })
-                })
-                .collect()
+            for h in handles {
+                match h.join() {
+                    Ok(done) => {
+                        for (i, r) in done {
+                            results[i] = Some(r);
+                        }
+                    }
+                    Err(_) => panicked = true,
+                }
+            }
         });
+        if panicked {
+            return Err(ValueError::config(
+                "threads",
+                "an inference thread panicked",
+            ));
+        }
         let mut out = Vec::with_capacity(b);
         for r in results {
-            out.extend(r?);
+            out.extend(r.ok_or_else(|| ValueError::config("threads", "a block was not run"))??);
         }
         Ok(out)
     }
@@ -491,19 +514,29 @@ mod tests {
         let cfg = tiny(HistoryMode::Offset(5));
         let mut store = ParamStore::new(4, &Device::Cpu);
         let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
-        let x = inputs(&m, 5, 2, 1, 3);
-        let whole = valuerl_nn::inference(|| decode(&m.forward(&x).unwrap())).unwrap();
-        for threads in [1, 2, 3, 8] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let got = pool.install(|| m.infer(&x)).unwrap();
-            assert_eq!(got.len(), 5, "{threads} threads");
-            for (a, b) in got.iter().zip(&whole) {
-                assert!((a - b).abs() < 1e-5, "{threads} threads: {a} vs {b}");
+        // 40 rows: three blocks; 5 rows: two; 1 row: the whole batch.
+        for b in [40, 5, 1] {
+            let x = inputs(&m, b, 2, 1, 3);
+            let whole = valuerl_nn::inference(|| decode(&m.forward(&x).unwrap())).unwrap();
+            let mut first: Option<Vec<f64>> = None;
+            for threads in [1, 2, 3, 8] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let got = pool.install(|| m.infer(&x)).unwrap();
+                assert_eq!(got.len(), b, "{threads} threads");
+                for (a, w) in got.iter().zip(&whole) {
+                    assert!((a - w).abs() < 1e-5, "{threads} threads: {a} vs {w}");
+                }
+                // Bit for bit the same at every thread count.
+                match &first {
+                    None => first = Some(got),
+                    Some(f) => assert_eq!(f, &got, "{b} rows, {threads} threads"),
+                }
             }
         }
+        let x = inputs(&m, 5, 2, 1, 3);
         let block = x.narrow(1, 3).unwrap();
         assert_eq!(block.images.dims()[0], 3);
         assert_eq!(block.text_ids.dims()[0], 3);

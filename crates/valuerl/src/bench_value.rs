@@ -7,7 +7,7 @@
 //! chip-insertion instruction. A training step is forward, soft cross-entropy, backward,
 //! gradient-norm clipping and an AdamW step (batch 16, 2 warm-up steps, then `steps` timed
 //! ones); an annotation pass is `ValueEstimator::infer`, forward + decode as annotation runs it
-//! (batch 32 split into one row block per thread; one warm-up pass, then `steps`
+//! (batch 32 in two row blocks run at once; one warm-up pass, then `steps`
 //! timed ones).
 
 use anyhow::{anyhow, Context, Result};
