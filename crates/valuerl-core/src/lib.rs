@@ -17,5 +17,5 @@ pub use env::{
 };
 pub use episode::{AnnotationError, Episode, EpisodeMeta, ErrorSegment, Frame, OperatorProfile};
 pub use rng::{episode_seeds, stream_rng, EpisodeSeeds, Stream};
-pub use runner::{rollout, run_indexed, RolloutMeta};
+pub use runner::{rollout, run_indexed, run_on_pools, PoolJob, RolloutMeta};
 pub use stats::FeatureStats;

@@ -38,6 +38,65 @@ where
     }
 }
 
+/// A job for [`run_on_pools`].
+pub type PoolJob<'a, T> = Box<dyn FnOnce() -> T + Send + 'a>;
+
+/// Run `jobs` at most `workers` at a time, each installed on a rayon pool of `threads`
+/// threads of its own (so the tensor ops inside a job split over that pool, not the
+/// caller's), and return their results in the given order. Jobs start in order, each worker
+/// taking the next one when it is free. Where the OS refuses a pool's threads, that worker
+/// runs its jobs on its own thread. `Err` carries the payload of a job's panic (the other
+/// workers finish first).
+pub fn run_on_pools<T: Send>(
+    jobs: Vec<PoolJob<'_, T>>,
+    workers: usize,
+    threads: usize,
+) -> std::thread::Result<Vec<T>> {
+    let n = jobs.len();
+    // A stack, so reversed: `pop` hands the jobs out in their given order.
+    let queue = std::sync::Mutex::new(jobs.into_iter().enumerate().rev().collect::<Vec<_>>());
+    let mut out: Vec<Option<T>> = (0..n).map(|_| None).collect();
+    let mut panicked = None;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers.clamp(1, n.max(1)))
+            .map(|_| {
+                let queue = &queue;
+                scope.spawn(move || {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads.max(1))
+                        .build()
+                        .ok();
+                    let mut done = Vec::new();
+                    loop {
+                        let next = queue.lock().unwrap_or_else(|e| e.into_inner()).pop();
+                        let Some((i, job)) = next else { break };
+                        let r = match &pool {
+                            Some(p) => p.install(job),
+                            None => job(),
+                        };
+                        done.push((i, r));
+                    }
+                    done
+                })
+            })
+            .collect();
+        for h in handles {
+            match h.join() {
+                Ok(done) => {
+                    for (i, r) in done {
+                        out[i] = Some(r);
+                    }
+                }
+                Err(panic) => panicked = Some(panic),
+            }
+        }
+    });
+    match panicked {
+        Some(p) => Err(p),
+        None => Ok(out.into_iter().flatten().collect()),
+    }
+}
+
 /// What to record about an episode besides its frames.
 #[derive(Debug, Clone)]
 pub struct RolloutMeta {
@@ -157,6 +216,23 @@ pub fn rollout<E: Env, A: Agent<E> + ?Sized>(
 mod tests {
     use super::*;
     use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn run_on_pools_keeps_the_order_and_gives_each_job_its_pool() {
+        for (workers, threads) in [(1, 1), (2, 1), (3, 2), (9, 1)] {
+            let jobs: Vec<PoolJob<'_, (usize, usize)>> = (0..7usize)
+                .map(|i| Box::new(move || (i * i, rayon::current_num_threads())) as PoolJob<'_, _>)
+                .collect();
+            let got = run_on_pools(jobs, workers, threads).unwrap();
+            let want: Vec<(usize, usize)> = (0..7).map(|i| (i * i, threads)).collect();
+            assert_eq!(got, want, "{workers} workers x {threads} threads");
+        }
+        assert!(run_on_pools(Vec::<PoolJob<'_, u8>>::new(), 2, 1)
+            .unwrap()
+            .is_empty());
+        let boom: Vec<PoolJob<'_, u8>> = vec![Box::new(|| 1), Box::new(|| panic!("boom"))];
+        assert!(run_on_pools(boom, 2, 1).is_err());
+    }
 
     #[test]
     fn run_indexed_is_ordered_for_any_thread_count() {

@@ -357,29 +357,22 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
         threads: 2,
         ..EvalConfig::default()
     };
-    let runs: Vec<PathBuf> = std::thread::scope(|s| {
-        let handles: Vec<_> = [Variant::Bc, Variant::VgStrict]
-            .into_iter()
-            .map(|v| {
-                let (root, dir) = (root.clone(), dir.path().to_path_buf());
-                s.spawn(move || {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(1)
-                        .build()
-                        .unwrap();
-                    pool.install(|| {
-                        let mut cfg = tiny(v);
-                        cfg.train.steps = 30_000;
-                        let data = load(&[root], &mut cfg).unwrap();
-                        let run = dir.join(v.name());
-                        train(&cfg, &data, &run, false, &mut go).unwrap();
-                        run
-                    })
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap()).collect()
-    });
+    // The two trainings at once, each on one thread (as `valuerl run` trains policies).
+    let jobs: Vec<valuerl_core::PoolJob<'_, PathBuf>> = [Variant::Bc, Variant::VgStrict]
+        .into_iter()
+        .map(|v| {
+            let root = root.clone();
+            let run = dir.path().join(v.name());
+            Box::new(move || {
+                let mut cfg = tiny(v);
+                cfg.train.steps = 30_000;
+                let data = load(&[root], &mut cfg).unwrap();
+                train(&cfg, &data, &run, false, &mut go).unwrap();
+                run
+            }) as valuerl_core::PoolJob<'_, _>
+        })
+        .collect();
+    let runs = valuerl_core::run_on_pools(jobs, 2, 1).unwrap();
     let (bc, _) = evaluate(&EvalSubject::Policy(runs[0].clone()), &ecfg, &|_| {}).unwrap();
     let (vg, _) = evaluate(&EvalSubject::Policy(runs[1].clone()), &ecfg, &|_| {}).unwrap();
     eprintln!(

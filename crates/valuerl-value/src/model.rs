@@ -131,54 +131,18 @@ impl ValueEstimator {
                 x.narrow(lo, hi - lo)
             })
             .collect::<Result<_, _>>()?;
-        let workers = rayon::current_num_threads().clamp(1, parts);
-        let pools: Vec<rayon::ThreadPool> = (0..workers)
-            .map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build())
-            .collect::<Result<_, _>>()
-            .map_err(|e| ValueError::config("threads", format!("thread pool: {e}")))?;
-        // Worker `w` takes blocks w, w + workers, ...
-        let mut results: Vec<Option<Result<Vec<f64>, ValueError>>> =
-            (0..parts).map(|_| None).collect();
-        let mut panicked = false;
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = pools
-                .iter()
-                .enumerate()
-                .map(|(w, pool)| {
-                    let blocks = &blocks;
-                    scope.spawn(move || {
-                        (w..parts)
-                            .step_by(workers)
-                            .map(|i| {
-                                let r = pool.install(|| {
-                                    valuerl_nn::inference(|| decode(&self.forward(&blocks[i])?))
-                                });
-                                (i, r)
-                            })
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            for h in handles {
-                match h.join() {
-                    Ok(done) => {
-                        for (i, r) in done {
-                            results[i] = Some(r);
-                        }
-                    }
-                    Err(_) => panicked = true,
-                }
-            }
-        });
-        if panicked {
-            return Err(ValueError::config(
-                "threads",
-                "an inference thread panicked",
-            ));
-        }
+        let jobs: Vec<valuerl_core::PoolJob<'_, Result<Vec<f64>, ValueError>>> = blocks
+            .iter()
+            .map(|blk| {
+                Box::new(move || valuerl_nn::inference(|| decode(&self.forward(blk)?)))
+                    as valuerl_core::PoolJob<'_, _>
+            })
+            .collect();
+        let results = valuerl_core::run_on_pools(jobs, rayon::current_num_threads(), 1)
+            .map_err(|_| ValueError::config("threads", "an inference thread panicked"))?;
         let mut out = Vec::with_capacity(b);
         for r in results {
-            out.extend(r.ok_or_else(|| ValueError::config("threads", "a block was not run"))??);
+            out.extend(r?);
         }
         Ok(out)
     }

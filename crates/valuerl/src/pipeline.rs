@@ -272,42 +272,25 @@ impl Runner {
         let threads = (cores / workers).max(1);
         let t0 = Instant::now();
         let (pending, work): (Vec<Pending>, Vec<_>) = units.into_iter().unzip();
-        // A stack, so reversed: the units start in their given order.
-        let queue = std::sync::Mutex::new(work.into_iter().enumerate().rev().collect::<Vec<_>>());
-        let results = std::sync::Mutex::new(Vec::new());
-        std::thread::scope(|scope| -> Result<()> {
-            let mut handles = Vec::new();
-            for _ in 0..workers {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads.max(1))
-                    .build()?;
-                let (queue, results) = (&queue, &results);
-                handles.push(scope.spawn(move || loop {
-                    let next = queue.lock().unwrap_or_else(|e| e.into_inner()).pop();
-                    let Some((i, f)) = next else { break };
+        // Each job times itself, for its share of the wall time.
+        let timed: Vec<valuerl_core::PoolJob<'_, (f64, Result<()>)>> = work
+            .into_iter()
+            .map(|f| {
+                Box::new(move || {
                     let t = Instant::now();
-                    let r = pool.install(f);
-                    let secs = t.elapsed().as_secs_f64();
-                    results
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .push((i, secs, r));
-                }));
-            }
-            for h in handles {
-                if h.join().is_err() {
-                    bail!("a {stage} worker thread panicked");
-                }
-            }
-            Ok(())
-        })?;
+                    let r = f();
+                    (t.elapsed().as_secs_f64(), r)
+                }) as valuerl_core::PoolJob<'_, _>
+            })
+            .collect();
+        let Ok(results) = valuerl_core::run_on_pools(timed, workers, threads) else {
+            bail!("a {stage} worker thread panicked");
+        };
         let wall = t0.elapsed().as_secs_f64();
-        let mut results = results.into_inner().unwrap_or_else(|e| e.into_inner());
-        results.sort_by_key(|(i, ..)| *i);
-        let busy: f64 = results.iter().map(|(_, s, _)| s).sum::<f64>().max(1e-9);
+        let busy: f64 = results.iter().map(|(s, _)| s).sum::<f64>().max(1e-9);
         *self.timings.entry(stage.into()).or_insert(0.0) += wall;
         let mut first_err = None;
-        for (i, secs, r) in results {
+        for (i, (secs, r)) in results.into_iter().enumerate() {
             match r {
                 Ok(()) => self.finish(&pending[i], wall * secs / busy)?,
                 Err(e) => {
