@@ -178,34 +178,48 @@ impl TransformerBlock {
     /// The whole block as one [`kernels::BlockInference`] call (inference mode, f32 CPU,
     /// tanh-GELU, biased projections); `None` when that path does not apply.
     fn forward_fused_inference(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Option<Tensor>> {
-        let (fc1, fc2, act) = self.mlp.parts();
-        let att = &self.self_attn;
-        let (Some(qkv), Some(bo), Some(b1), Some(b2)) = (
-            stack(&[&att.q_proj, &att.k_proj, &att.v_proj])?,
-            att.out_proj.bias(),
-            fc1.bias(),
-            fc2.bias(),
-        ) else {
+        let Some(qkv) = self.stacked_qkv()? else {
             return Ok(None);
         };
-        if act != Activation::GeluTanh {
+        let Some(blk) = self.inference_parts(&qkv) else {
             return Ok(None);
-        }
+        };
         let (b, t, _) = x.dims3()?;
         let bias = key_bias(mask, b, t, x.dtype())?;
-        let blk = kernels::BlockInference {
-            ln1: self.layer_norm1.parts(),
-            qkv: (&qkv.0, &qkv.1),
-            out: (att.out_proj.weight(), bo),
-            ln2: self.layer_norm2.parts(),
-            fc1: (fc1.weight(), b1),
-            fc2: (fc2.weight(), b2),
-            heads: att.heads,
-        };
         if !blk.applies(x, bias.as_ref()) {
             return Ok(None);
         }
         blk.forward(x, bias.as_ref()).map(Some)
+    }
+
+    /// The `[q | k | v]` projection weight `[3d, d]` and bias `[3d]` stacked, for
+    /// [`TransformerBlock::inference_parts`]; `None` if a projection has no bias.
+    pub(crate) fn stacked_qkv(&self) -> Result<Option<(Tensor, Tensor)>> {
+        let att = &self.self_attn;
+        stack(&[&att.q_proj, &att.k_proj, &att.v_proj])
+    }
+
+    /// The block as a [`kernels::BlockInference`] over `qkv` (from
+    /// [`TransformerBlock::stacked_qkv`]); `None` unless the MLP is tanh-GELU and every
+    /// layer has a bias.
+    pub(crate) fn inference_parts<'a>(
+        &'a self,
+        qkv: &'a (Tensor, Tensor),
+    ) -> Option<kernels::BlockInference<'a>> {
+        let (fc1, fc2, act) = self.mlp.parts();
+        let att = &self.self_attn;
+        if act != Activation::GeluTanh {
+            return None;
+        }
+        Some(kernels::BlockInference {
+            ln1: self.layer_norm1.parts(),
+            qkv: (&qkv.0, &qkv.1),
+            out: (att.out_proj.weight(), att.out_proj.bias()?),
+            ln2: self.layer_norm2.parts(),
+            fc1: (fc1.weight(), fc1.bias()?),
+            fc2: (fc2.weight(), fc2.bias()?),
+            heads: att.heads,
+        })
     }
 }
 
@@ -284,9 +298,21 @@ mod tests {
             &dev,
         )
         .unwrap();
-        for m in [None, Some(&mask)] {
-            let want = blk.forward(&x, m).unwrap();
-            let fused = crate::mode::inference(|| blk.forward_fused_inference(&x, m)).unwrap();
+        // 40 elements of 9 tokens span two chunks of `kernels::CHUNK_ROWS` rows; every
+        // element keeps its first `1 + i % 9` tokens.
+        let big = crate::init::normal_tensor(&mut rng, &[40, 9, 16], &dev, DType::F32).unwrap();
+        let keep: Vec<f32> = (0..40)
+            .flat_map(|i| (0..9).map(move |j| if j <= i % 9 { 1.0 } else { 0.0 }))
+            .collect();
+        let big_mask = Tensor::from_vec(keep, (40, 9), &dev).unwrap();
+        for (x, m) in [
+            (&x, None),
+            (&x, Some(&mask)),
+            (&big, None),
+            (&big, Some(&big_mask)),
+        ] {
+            let want = blk.forward(x, m).unwrap();
+            let fused = crate::mode::inference(|| blk.forward_fused_inference(x, m)).unwrap();
             let got = fused.expect("the fused path applies");
             let d = max_abs_diff(&want, &got);
             assert!(d < 1e-5, "{d}");

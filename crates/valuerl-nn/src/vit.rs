@@ -26,6 +26,7 @@ use crate::attention::TransformerBlock;
 use crate::checkpoint::{load_frozen_mapped, tensor_shapes, LoadReport, UpstreamKey};
 use crate::error::{NnError, Result};
 use crate::init::{Init, ParamBuilder, ParamStore};
+use crate::kernels;
 use crate::layers::{Activation, LayerNorm, Linear};
 
 /// Configuration of a [`VisionEncoder`].
@@ -184,6 +185,11 @@ impl VisionEncoder {
             )));
         }
         let patches = patchify(images, self.cfg.patch)?;
+        if crate::mode::in_inference() {
+            if let Some(y) = self.forward_fused_inference(&patches)? {
+                return Ok(y);
+            }
+        }
         let mut x = self
             .patch_embedding
             .forward(&patches)?
@@ -192,6 +198,42 @@ impl VisionEncoder {
             x = layer.forward(&x, None)?;
         }
         self.post_layernorm.forward(&x)
+    }
+}
+
+impl VisionEncoder {
+    /// The whole encoder as one [`kernels::EncoderInference`] call (inference mode, f32 CPU,
+    /// every block on its fused path); `None` when that path does not apply.
+    ///
+    /// Shape: `patches [n, P, c * p * p]` -> `[n, P, dim]`.
+    fn forward_fused_inference(&self, patches: &Tensor) -> Result<Option<Tensor>> {
+        let Some(bias) = self.patch_embedding.bias() else {
+            return Ok(None);
+        };
+        let mut qkv = Vec::with_capacity(self.layers.len());
+        for layer in &self.layers {
+            match layer.stacked_qkv()? {
+                Some(w) => qkv.push(w),
+                None => return Ok(None),
+            }
+        }
+        let mut blocks = Vec::with_capacity(self.layers.len());
+        for (layer, w) in self.layers.iter().zip(&qkv) {
+            match layer.inference_parts(w) {
+                Some(blk) => blocks.push(blk),
+                None => return Ok(None),
+            }
+        }
+        let enc = kernels::EncoderInference {
+            patch: (self.patch_embedding.weight(), bias),
+            position: &self.position_embedding,
+            blocks,
+            post_ln: self.post_layernorm.parts(),
+        };
+        if !enc.applies(patches) {
+            return Ok(None);
+        }
+        enc.forward(patches).map(Some)
     }
 }
 
@@ -358,6 +400,47 @@ mod tests {
             })
             .collect();
         assert_eq!(p1, want);
+    }
+
+    #[test]
+    fn fused_inference_matches_the_layer_path() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(5, &dev);
+        let cfg = VitConfig {
+            image_size: 16,
+            patch: 4,
+            dim: 16,
+            depth: 2,
+            heads: 4,
+            ..VitConfig::default()
+        };
+        let vit = VisionEncoder::new(s.pp("vision"), &cfg).unwrap();
+        let mut rng = crate::init::named_rng(3, "vit-fused-test");
+        let img = |n: usize, rng: &mut _| {
+            crate::init::normal_tensor(rng, &[n, 3, 16, 16], &dev, candle_core::DType::F32).unwrap()
+        };
+        // 21 images of 16 patches span two chunks of `kernels::CHUNK_ROWS` rows.
+        let (a, b) = (img(3, &mut rng), img(21, &mut rng));
+        let patches = patchify(&a, 4).unwrap();
+        assert!(vit.forward_fused_inference(&patches).unwrap().is_none());
+        let want_a = vit.forward(&a).unwrap();
+        let want_b = vit.forward(&b).unwrap();
+        // Twice each, batches of two sizes interleaved, so pooled work buffers left by one
+        // call (other contents, other lengths) are reused by the next.
+        for _ in 0..2 {
+            for (x, want) in [(&a, &want_a), (&b, &want_b)] {
+                let p = patchify(x, 4).unwrap();
+                let got = crate::mode::inference(|| vit.forward_fused_inference(&p))
+                    .unwrap()
+                    .expect("the fused path applies");
+                assert_eq!(got.dims(), want.dims());
+                let d = crate::test_util::max_abs_diff(want, &got);
+                assert!(d < 1e-5, "{d}");
+                // `forward` in inference mode takes that path.
+                let via = crate::mode::inference(|| vit.forward(x)).unwrap();
+                assert_eq!(crate::test_util::max_abs_diff(&via, &got), 0.0);
+            }
+        }
     }
 
     #[test]

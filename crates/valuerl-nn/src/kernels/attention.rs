@@ -223,16 +223,7 @@ impl AttnGeom {
         let kh = self.kv(k, self.k_off, bi, h);
         crate::gemm::matmul(p, 0, tk, false, self.q(q, bi, h), kh.t(), 1).map_err(msg)?;
         let brow = bias.map(|bv| &bv[bi * tk..(bi + 1) * tk]);
-        for row in p.chunks_mut(tk) {
-            match brow {
-                Some(br) => row
-                    .iter_mut()
-                    .zip(br)
-                    .for_each(|(v, b)| *v = self.scale * *v + b),
-                None => row.iter_mut().for_each(|v| *v *= self.scale),
-            }
-            softmax_row(row);
-        }
+        super::simd::scaled_softmax_rows_in_place(p, tk, self.scale, brow);
         Ok(())
     }
 
@@ -261,10 +252,30 @@ impl AttnGeom {
         bias: Option<&[f32]>,
     ) -> candle_core::Result<Vec<f32>> {
         let mut out = vec![0f32; self.b * self.tq * self.d];
+        self.forward_into(&mut out, qkv, bias)?;
+        Ok(out)
+    }
+
+    /// [`AttnGeom::forward`] into `out [b * tq * d]`, every element of which it writes
+    /// (each head's columns of every row), so `out` may hold anything before.
+    pub(super) fn forward_into(
+        &self,
+        out: &mut [f32],
+        qkv: (&[f32], &[f32], &[f32]),
+        bias: Option<&[f32]>,
+    ) -> candle_core::Result<()> {
+        if out.len() != self.b * self.tq * self.d {
+            return Err(candle_core::Error::Msg(format!(
+                "attention output of {} values for [{}, {}, {}]",
+                out.len(),
+                self.b,
+                self.tq,
+                self.d
+            )));
+        }
         out.par_chunks_mut((self.tq * self.d).max(1))
             .enumerate()
-            .try_for_each(|(bi, o)| self.forward_batch(o, qkv, bias, bi))?;
-        Ok(out)
+            .try_for_each(|(bi, o)| self.forward_batch(o, qkv, bias, bi))
     }
 
     /// Gradients `(dq [tq * d], dk [tk * d], dv [tk * d])` (row-major) of batch element `bi`
@@ -296,7 +307,7 @@ impl AttnGeom {
             crate::gemm::matmul(&mut dv, h * hd, d, false, pm.t(), go, 1).map_err(msg)?;
             crate::gemm::matmul(&mut dp, 0, tk, false, go, vh.t(), 1).map_err(msg)?;
             for (drow, prow) in dp.chunks_mut(tk).zip(p.chunks(tk)) {
-                let dot: f32 = drow.iter().zip(prow).map(|(a, b)| a * b).sum();
+                let dot = dot_lanes(drow, prow);
                 drow.iter_mut()
                     .zip(prow)
                     .for_each(|(dv, pv)| *dv = self.scale * pv * (*dv - dot));

@@ -1,5 +1,6 @@
 //! A whole pre-norm transformer block on plain buffers, inference only (`BlockInference`).
 
+use super::scratch::Scratch;
 use super::*;
 
 /// One pre-norm transformer block, `x + attn(ln1(x))` then `+ mlp(ln2(.))`, computed on plain
@@ -37,57 +38,88 @@ impl BlockInference<'_> {
     /// Shapes: `x: [b, t, d]`, `bias: [b, t]` -> `[b, t, d]`.
     pub fn forward(&self, x: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
         let (b, t, d) = x.dims3()?;
+        check_bias(bias, b, t)?;
+        let mut xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let bias = bias
+            .map(|m| m.flatten_all()?.to_vec1::<f32>())
+            .transpose()?;
+        self.apply(&mut xs, (b, t, d), bias.as_deref())?;
+        Ok(Tensor::from_vec(xs, (b, t, d), &candle_core::Device::Cpu)?)
+    }
+
+    /// The block applied in place to the residual stream `x [b * t * d]` (row-major
+    /// `[b, t, d]`), with the additive key bias `bias [b * t]`; the work buffers come from
+    /// the [`Scratch`] pool.
+    pub(crate) fn apply(
+        &self,
+        x: &mut [f32],
+        (b, t, d): (usize, usize, usize),
+        bias: Option<&[f32]>,
+    ) -> Result<()> {
         let (h, _) = self.fc1.0.dims2()?;
-        if self.heads == 0 || d == 0 || t == 0 || h == 0 || !d.is_multiple_of(self.heads) {
+        if self.heads == 0
+            || d == 0
+            || t == 0
+            || h == 0
+            || !d.is_multiple_of(self.heads)
+            || x.len() != b * t * d
+            || bias.is_some_and(|m| m.len() != b * t)
+        {
             return Err(crate::error::NnError::Config(format!(
-                "transformer block with {} heads got {:?}",
+                "transformer block of width {d} with {} heads got {} values for [{b}, {t}, {d}]{}",
                 self.heads,
-                x.dims()
+                x.len(),
+                bias.map(|m| format!(" and a bias of {}", m.len()))
+                    .unwrap_or_default()
             )));
         }
-        check_bias(bias, b, t)?;
-        let x = x.contiguous()?;
-        let bias = bias.map(Tensor::contiguous).transpose()?;
         let op = "valuerl-block";
-        fn guard(
-            t: &Tensor,
-        ) -> (
-            std::sync::RwLockReadGuard<'_, candle_core::Storage>,
-            &Layout,
-        ) {
-            t.storage_and_layout()
-        }
         let g = [
-            guard(&x),
-            guard(self.ln1.0),
-            guard(self.ln1.1),
-            guard(self.qkv.0),
-            guard(self.qkv.1),
-            guard(self.out.0),
-            guard(self.out.1),
-            guard(self.ln2.0),
-            guard(self.ln2.1),
-            guard(self.fc1.0),
-            guard(self.fc1.1),
-            guard(self.fc2.0),
-            guard(self.fc2.1),
-        ];
+            self.ln1.0, self.ln1.1, self.qkv.0, self.qkv.1, self.out.0, self.out.1, self.ln2.0,
+            self.ln2.1, self.fc1.0, self.fc1.1, self.fc2.0, self.fc2.1,
+        ]
+        .map(Tensor::storage_and_layout);
         let mut v = Vec::with_capacity(g.len());
         for (s, l) in &g {
             v.push(storage_slice(s, l, op)?);
         }
-        let bg = bias.as_ref().map(guard);
-        let bv = match &bg {
-            Some((s, l)) => Some(storage_slice(s, l, op)?),
-            None => None,
-        };
+        // Attention mixes tokens only within a batch element, so the whole block runs chunk
+        // by chunk of whole elements: every work buffer of a chunk stays in the core's L2
+        // cache between the ops, and the chunks run in parallel (each op on one thread).
+        let per = (CHUNK_ROWS / t).max(1);
+        x.par_chunks_mut(per * t * d)
+            .enumerate()
+            .try_for_each(|(ci, xc)| {
+                let bc = xc.len() / (t * d);
+                let bias = bias.map(|m| &m[ci * per * t..(ci * per + bc) * t]);
+                self.apply_chunk(xc, (bc, t, d, h), bias, &v)
+            })
+    }
+
+    /// [`BlockInference::apply`] on one chunk `x [b * t * d]` of whole batch elements, the
+    /// weights' slices in `v` (`ln1 w, b, qkv w, b, out w, b, ln2 w, b, fc1 w, b, fc2 w, b`).
+    fn apply_chunk(
+        &self,
+        x: &mut [f32],
+        (b, t, d, h): (usize, usize, usize, usize),
+        bias: Option<&[f32]>,
+        v: &[&[f32]],
+    ) -> Result<()> {
         let n = b * t;
-        let threads = rayon::current_num_threads();
-        let lin = |out: &mut Vec<f32>, inp: &[f32], w: &[f32], bias: &[f32], k: usize, m: usize| {
-            // out (already holding the rows to accumulate onto) += bias + inp @ w^T
-            out.par_chunks_mut(ROW_BLOCK * m).for_each(|blk| {
-                blk.chunks_mut(m)
-                    .for_each(|r| r.iter_mut().zip(bias).for_each(|(o, b)| *o += b))
+        // out = (residual ? out : 0) + bias + inp @ w^T
+        let lin = |out: &mut [f32],
+                   residual: bool,
+                   inp: &[f32],
+                   w: &[f32],
+                   bias: &[f32],
+                   k: usize,
+                   m: usize| {
+            out.chunks_mut(m).for_each(|r| {
+                if residual {
+                    r.iter_mut().zip(bias).for_each(|(o, b)| *o += b)
+                } else {
+                    r.copy_from_slice(bias)
+                }
             });
             crate::gemm::matmul(
                 out,
@@ -96,35 +128,122 @@ impl BlockInference<'_> {
                 true,
                 MatRef::rows(inp, 0, n, k, k),
                 MatRef::rows(w, 0, m, k, k).t(),
-                threads,
+                1,
             )
         };
         let ln = |out: &mut [f32], inp: &[f32], w: &[f32], bb: &[f32], eps: f64| {
-            layer_norm_rows(out, inp, w, bb, eps as f32)
+            super::simd::layer_norm_rows_seq(out, inp, w, bb, eps as f32)
         };
-        let xs = v[0];
         // h = ln1(x)
-        let mut hbuf = vec![0f32; n * d];
-        ln(&mut hbuf, xs, v[1], v[2], self.ln1.2);
+        let mut hbuf = Scratch::for_overwrite(n * d);
+        ln(&mut hbuf, x, v[0], v[1], self.ln1.2);
         // qkv = h Wqkv^T + bqkv
-        let mut qkv = vec![0f32; n * 3 * d];
-        lin(&mut qkv, &hbuf, v[3], v[4], d, 3 * d)?;
+        let mut qkv = Scratch::for_overwrite(n * 3 * d);
+        lin(&mut qkv, false, &hbuf, v[2], v[3], d, 3 * d)?;
         // a = attention(qkv)
         let geom = AttnGeom::new((b, t, t, d), self.heads, (3 * d, 0), (3 * d, d, 2 * d));
-        let a = geom
-            .forward((&qkv, &qkv, &qkv), bv)
+        let mut a = Scratch::for_overwrite(n * d);
+        geom.forward_into(&mut a, (&qkv, &qkv, &qkv), bias)
             .map_err(crate::error::NnError::from)?;
         drop(qkv);
-        // x1 = x + a Wo^T + bo
-        let mut x1 = xs.to_vec();
-        lin(&mut x1, &a, v[5], v[6], d, d)?;
+        // x += a Wo^T + bo
+        lin(x, true, &a, v[4], v[5], d, d)?;
         drop(a);
-        // h = ln2(x1); m = gelu(h W1^T + b1); out = x1 + m W2^T + b2
-        ln(&mut hbuf, &x1, v[7], v[8], self.ln2.2);
-        let mut hid = vec![0f32; n * h];
-        lin(&mut hid, &hbuf, v[9], v[10], d, h)?;
-        gelu_tanh_slice(&mut hid);
-        lin(&mut x1, &hid, v[11], v[12], h, d)?;
-        Ok(Tensor::from_vec(x1, (b, t, d), &candle_core::Device::Cpu)?)
+        // h = ln2(x); m = gelu(h W1^T + b1); x += m W2^T + b2
+        ln(&mut hbuf, x, v[6], v[7], self.ln2.2);
+        let mut hid = Scratch::for_overwrite(n * h);
+        lin(&mut hid, false, &hbuf, v[8], v[9], d, h)?;
+        super::simd::gelu_tanh_in_place(&mut hid);
+        lin(x, true, &hid, v[10], v[11], h, d)?;
+        Ok(())
+    }
+}
+
+/// Rows (tokens) per chunk of [`BlockInference::apply`]: about 1 MB of work buffers at width
+/// 128, inside a core's L2 cache. Fixed, so results never depend on the thread count.
+pub(crate) const CHUNK_ROWS: usize = 256;
+
+/// A SigLIP-style ViT ([`crate::VisionEncoder`]) on plain buffers, inference only: the patch
+/// embedding with the bias and the position embedding folded into its product, the blocks
+/// applied in place to one residual buffer, the final layer norm; one output tensor per call
+/// instead of several per block. Same maths as the layer-by-layer path (tested against it).
+pub(crate) struct EncoderInference<'a> {
+    /// Patch embedding weight `[d, c * p * p]` and bias `[d]`.
+    pub patch: (&'a Tensor, &'a Tensor),
+    /// Position embedding `[P, d]`.
+    pub position: &'a Tensor,
+    /// The transformer blocks.
+    pub blocks: Vec<BlockInference<'a>>,
+    /// The final layer norm.
+    pub post_ln: (&'a Tensor, &'a Tensor, f64),
+}
+
+impl EncoderInference<'_> {
+    /// Whether every tensor is f32 on the CPU and every block's path applies.
+    pub fn applies(&self, patches: &Tensor) -> bool {
+        let ts = [
+            patches,
+            self.patch.0,
+            self.patch.1,
+            self.position,
+            self.post_ln.0,
+            self.post_ln.1,
+        ];
+        crate::mode::in_inference()
+            && fused_ok(&ts)
+            && self.blocks.iter().all(|blk| blk.applies(patches, None))
+    }
+
+    /// Shapes: `patches [n, P, c * p * p]` (see [`crate::vit::patchify`]) -> `[n, P, d]`.
+    pub fn forward(&self, patches: &Tensor) -> Result<Tensor> {
+        let (n, p, k) = patches.dims3()?;
+        let (d, wk) = self.patch.0.dims2()?;
+        if wk != k || self.position.dims() != [p, d] || self.patch.1.dims() != [d] {
+            return Err(crate::error::NnError::Config(format!(
+                "vision encoder with patch weight {:?}, bias {:?} and position embedding {:?} got patches {:?}",
+                self.patch.0.dims(),
+                self.patch.1.dims(),
+                self.position.dims(),
+                patches.dims()
+            )));
+        }
+        let patches = patches.contiguous()?;
+        let op = "valuerl-vit";
+        let rows = n * p;
+        let mut x = Scratch::for_overwrite(rows * d);
+        {
+            let g = [&patches, self.patch.0, self.patch.1, self.position]
+                .map(Tensor::storage_and_layout);
+            let mut v = Vec::with_capacity(g.len());
+            for (s, l) in &g {
+                v.push(storage_slice(s, l, op)?);
+            }
+            // x = (bias + patches W^T) + pos, rounded as the layer path rounds it (the linear
+            // kernel accumulates the product onto the bias rows, then the position add).
+            x.par_chunks_mut(ROW_BLOCK * d)
+                .for_each(|blk| blk.chunks_mut(d).for_each(|row| row.copy_from_slice(v[2])));
+            crate::gemm::matmul(
+                &mut x,
+                0,
+                d,
+                true,
+                MatRef::rows(v[0], 0, rows, k, k),
+                MatRef::rows(v[1], 0, d, k, k).t(),
+                rayon::current_num_threads(),
+            )?;
+            x.par_chunks_mut(p * d)
+                .for_each(|img| img.iter_mut().zip(v[3]).for_each(|(o, pos)| *o += pos));
+        }
+        for blk in &self.blocks {
+            blk.apply(&mut x, (n, p, d), None)?;
+        }
+        let g = [self.post_ln.0, self.post_ln.1].map(Tensor::storage_and_layout);
+        let (w, bb) = (
+            storage_slice(&g[0].0, g[0].1, op)?,
+            storage_slice(&g[1].0, g[1].1, op)?,
+        );
+        let mut out = vec![0f32; rows * d];
+        layer_norm_rows(&mut out, &x, w, bb, self.post_ln.2 as f32);
+        Ok(Tensor::from_vec(out, (n, p, d), &candle_core::Device::Cpu)?)
     }
 }

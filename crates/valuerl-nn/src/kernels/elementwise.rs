@@ -11,7 +11,7 @@ pub(super) const ELEM_BLOCK: usize = 16 * 1024;
 /// `tanh(u)` as `1 - 2 / (exp(2u) + 1)` with [`exp_fast`] (libm's `tanhf` goes through
 /// `expm1f` and was 15 % of a one-step policy call in `perf`). Saturates correctly at both
 /// ends.
-#[inline]
+#[inline(always)]
 pub(super) fn tanh_fast(u: f32) -> f32 {
     1.0 - 2.0 / (exp_fast(2.0 * u) + 1.0)
 }
@@ -49,11 +49,7 @@ impl CustomOp1 for GeluTanhOp {
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(ELEM_BLOCK)
             .zip(x.par_chunks(ELEM_BLOCK))
-            .for_each(|(o, xs)| {
-                o.iter_mut()
-                    .zip(xs)
-                    .for_each(|(o, &x)| *o = gelu_tanh_scalar(x))
-            });
+            .for_each(|(o, xs)| super::simd::gelu_tanh_into(o, xs));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -218,7 +214,7 @@ pub(super) struct GeluInPlace;
 /// The tanh-GELU applied in place to every value, split over the rayon pool.
 pub(super) fn gelu_tanh_slice(x: &mut [f32]) {
     x.par_chunks_mut(ELEM_BLOCK)
-        .for_each(|xs| xs.iter_mut().for_each(|x| *x = gelu_tanh_scalar(*x)));
+        .for_each(super::simd::gelu_tanh_in_place);
 }
 
 impl candle_core::InplaceOp1 for GeluInPlace {

@@ -66,12 +66,80 @@ pub fn exp_fast(x: f32) -> f32 {
     }
 }
 
+/// Lanes of the row reductions ([`sum_lanes`], [`dot_lanes`], [`max_lanes`]).
+const LANES: usize = 16;
+
+/// `step(acc[i], x[j])` folded over `LANES` independent accumulators (lane `j % LANES` takes
+/// element `j`), then the lanes combined pairwise with `combine`. A plain `iter().sum()` of
+/// f32 is one serial chain of dependent adds (the compiler may not reorder them), which made
+/// the row reductions of layer norm and softmax a large share of an annotation forward;
+/// independent lanes vectorise. The order is fixed by the row length alone.
+#[inline(always)]
+pub(super) fn fold_lanes(
+    x: &[f32],
+    init: f32,
+    step: impl Fn(f32, f32) -> f32,
+    combine: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let mut acc = [init; LANES];
+    let chunks = x.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a = step(*a, *v);
+        }
+    }
+    for (a, v) in acc.iter_mut().zip(rest) {
+        *a = step(*a, *v);
+    }
+    let mut w = LANES;
+    while w > 1 {
+        w /= 2;
+        for i in 0..w {
+            acc[i] = combine(acc[i], acc[i + w]);
+        }
+    }
+    acc[0]
+}
+
+/// `sum(x)` in [`LANES`] lanes (see [`fold_lanes`]).
+#[inline(always)]
+pub(super) fn sum_lanes(x: &[f32]) -> f32 {
+    fold_lanes(x, 0.0, |a, v| a + v, |a, b| a + b)
+}
+
+/// `max(x)` in [`LANES`] lanes; `-inf` for an empty row.
+#[inline(always)]
+pub(super) fn max_lanes(x: &[f32]) -> f32 {
+    let max = |a: f32, v: f32| if v > a { v } else { a };
+    fold_lanes(x, f32::NEG_INFINITY, max, max)
+}
+
+/// `sum(a * b)` over the common length, in [`LANES`] lanes.
+#[inline(always)]
+pub(super) fn dot_lanes(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for ((s, u), v) in acc.iter_mut().zip(x).zip(y) {
+            *s += u * v;
+        }
+    }
+    for ((s, u), v) in acc.iter_mut().zip(ra).zip(rb) {
+        *s += u * v;
+    }
+    sum_lanes(&acc)
+}
+
 /// In-place `row = exp(row - max(row)) / sum`, the numerically safe softmax of one row.
-#[inline]
+#[inline(always)]
 pub(super) fn softmax_row(row: &mut [f32]) {
-    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let max = max_lanes(row);
     row.iter_mut().for_each(|v| *v = exp_fast(*v - max));
-    let sum: f32 = row.iter().sum();
+    let sum = sum_lanes(row);
     let inv = 1.0 / sum;
     row.iter_mut().for_each(|v| *v *= inv);
 }
@@ -110,15 +178,17 @@ mod block;
 mod elementwise;
 mod linear;
 mod norm;
+mod scratch;
+mod simd;
 mod softmax;
 #[cfg(test)]
 mod tests;
 
 // Every kernel module sees the others' helpers through these (`use super::*` in each).
-use {attention::*, elementwise::*, norm::*};
+use {attention::*, norm::*};
 
 pub use attention::{attention, cross_attention_packed, self_attention_packed};
-pub(crate) use block::BlockInference;
+pub(crate) use block::{BlockInference, EncoderInference};
 pub use elementwise::{add, add_in_place, gelu_tanh, gelu_tanh_in_place, GeluTanhOp};
 pub use linear::linear;
 pub use norm::{layer_norm, layer_norm_composed};

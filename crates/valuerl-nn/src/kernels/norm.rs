@@ -25,11 +25,11 @@ pub fn layer_norm_composed(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64)
 }
 
 /// Mean and `1 / sqrt(var + eps)` of one row (two passes, for accuracy).
-#[inline]
+#[inline(always)]
 pub(super) fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let mean = sum_lanes(row) / n;
+    let var = fold_lanes(row, 0.0, |a, v| a + (v - mean) * (v - mean), |a, b| a + b) / n;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
@@ -39,14 +39,16 @@ pub(super) fn layer_norm_rows(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], 
     let d = w.len().max(1);
     out.par_chunks_mut(ROW_BLOCK * d)
         .zip(x.par_chunks(ROW_BLOCK * d))
-        .for_each(|(o, xs)| {
-            for (orow, xrow) in o.chunks_mut(d).zip(xs.chunks(d)) {
-                let (mean, rstd) = row_stats(xrow, eps);
-                for k in 0..d {
-                    orow[k] = (xrow[k] - mean) * rstd * w[k] + b[k];
-                }
-            }
-        });
+        .for_each(|(o, xs)| super::simd::layer_norm_rows_seq(o, xs, w, b, eps));
+}
+
+/// One row of [`layer_norm_rows`]: `out = (x - mean) * rstd * w + b`.
+#[inline(always)]
+pub(super) fn layer_norm_row(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], eps: f32) {
+    let (mean, rstd) = row_stats(x, eps);
+    for (((o, xv), wv), bv) in out.iter_mut().zip(x).zip(w).zip(b) {
+        *o = (xv - mean) * rstd * wv + bv;
+    }
 }
 
 pub(super) struct LayerNormOp {

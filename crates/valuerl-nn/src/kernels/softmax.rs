@@ -180,7 +180,7 @@ impl CustomOp2 for SoftmaxBwdOp {
             .zip(s.par_chunks(ROW_BLOCK * k).zip(g.par_chunks(ROW_BLOCK * k)))
             .for_each(|(o, (ss, gs))| {
                 for (orow, (srow, grow)) in o.chunks_mut(k).zip(ss.chunks(k).zip(gs.chunks(k))) {
-                    let dot: f32 = srow.iter().zip(grow).map(|(a, b)| a * b).sum();
+                    let dot = dot_lanes(srow, grow);
                     for j in 0..k {
                         orow[j] = scale * srow[j] * (grow[j] - dot);
                     }

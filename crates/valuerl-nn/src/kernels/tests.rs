@@ -435,3 +435,31 @@ fn results_do_not_depend_on_thread_count() {
         .install(run);
     assert_eq!(one, three);
 }
+
+#[test]
+fn lane_reductions_match_plain_ones() {
+    // Lengths below, at and above the lane count, and not multiples of it.
+    for n in [0usize, 1, 5, 16, 17, 64, 100, 129] {
+        let x: Vec<f32> = (0..n).map(|i| ((i * 7919) % 23) as f32 - 11.5).collect();
+        let y: Vec<f32> = (0..n).map(|i| ((i * 104_729) % 13) as f32 * 0.25).collect();
+        // Small integers and quarters: every partial sum is exact in f32, so any order agrees.
+        assert_eq!(sum_lanes(&x), x.iter().sum::<f32>(), "n = {n}");
+        let dot: f32 = x.iter().zip(&y).map(|(a, b)| a * b).sum();
+        assert_eq!(dot_lanes(&x, &y), dot, "n = {n}");
+        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!(max_lanes(&x), max, "n = {n}");
+    }
+    // The softmax of a row still sums to one and keeps the order.
+    let mut row: Vec<f32> = (0..70).map(|i| (i as f32 * 0.37).sin() * 4.0).collect();
+    let arg = row
+        .iter()
+        .enumerate()
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |b, (i, &v)| if v > b.1 { (i, v) } else { b },
+        )
+        .0;
+    softmax_row(&mut row);
+    assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    assert!(row.iter().all(|&p| p <= row[arg]));
+}
