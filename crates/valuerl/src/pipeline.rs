@@ -367,6 +367,9 @@ pub struct StudyResults {
     pub evals: Vec<(String, usize, String, EvalReport)>,
     /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
     pub labels: Vec<LabelRow>,
+    /// The same histograms per subgoal stage (`"{index} {name}"` in the third field).
+    #[serde(default)]
+    pub labels_by_stage: Vec<LabelRow>,
     /// Per task and online variant: the rounds' evaluations.
     #[serde(default)]
     pub online: Vec<(String, valuerl_online::OnlineSummary)>,
@@ -403,6 +406,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         metric_ci: Vec::new(),
         evals: Vec::new(),
         labels: Vec::new(),
+        labels_by_stage: Vec::new(),
         online: Vec::new(),
         timings: Default::default(),
     };
@@ -557,11 +561,13 @@ pub fn run(a: RunArgs) -> Result<()> {
             results
                 .metric_ci
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
-            results.labels.extend(label_histogram(
+            let (by_operator, by_stage) = label_histogram(
                 task,
                 h,
                 &root.join(format!("annotated/{task}/n{largest}-{h}/dataset")),
-            )?);
+            )?;
+            results.labels.extend(by_operator);
+            results.labels_by_stage.extend(by_stage);
         }
         // 5-6. Policies per data size and variant, and their evaluation.
         let ecfg = EvalConfig {
@@ -847,25 +853,38 @@ fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
     }
 }
 
-/// Strict-label counts per operator profile of an annotated dataset.
-fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<Vec<LabelRow>> {
+/// Strict-label counts of an annotated dataset per operator profile, and per subgoal stage
+/// (`"{index} {name}"`, from the frames' `subgoal_index` and the episodes' stage names).
+fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<(Vec<LabelRow>, Vec<LabelRow>)> {
     let d = valuerl_data::Dataset::open(ds)?;
     let mut by: std::collections::BTreeMap<String, [usize; 3]> = Default::default();
+    let mut by_stage: std::collections::BTreeMap<usize, (String, [usize; 3])> = Default::default();
     for m in &d.episodes {
         let q = d.frame_column_f64(m.episode_index, "quality")?;
+        let stage = d.frame_column_f64(m.episode_index, "subgoal_index")?;
         let e = by
             .entry(m.operator.clone().unwrap_or_else(|| "unknown".into()))
             .or_default();
-        for v in q {
-            if (0.0..=2.0).contains(&v) {
-                e[v as usize] += 1;
+        for (&v, &s) in q.iter().zip(&stage) {
+            if !(0.0..=2.0).contains(&v) {
+                continue;
+            }
+            e[v as usize] += 1;
+            if s >= 0.0 && s.fract() == 0.0 {
+                let s = s as usize;
+                let name = m.stage_names.get(s).cloned().unwrap_or_default();
+                by_stage
+                    .entry(s)
+                    .or_insert_with(|| (format!("{s} {name}").trim_end().to_string(), [0; 3]))
+                    .1[v as usize] += 1;
             }
         }
     }
-    Ok(by
-        .into_iter()
-        .map(|(p, c)| (task.to_string(), h.to_string(), p, c))
-        .collect())
+    let row = |g: String, c: [usize; 3]| (task.to_string(), h.to_string(), g, c);
+    Ok((
+        by.into_iter().map(|(p, c)| row(p, c)).collect(),
+        by_stage.into_values().map(|(g, c)| row(g, c)).collect(),
+    ))
 }
 
 #[cfg(test)]

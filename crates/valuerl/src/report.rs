@@ -2,7 +2,7 @@
 //! results: the paper's Table 1 / Figure 5 / Table 2 analogues with 95% Wilson intervals, a
 //! verdict per finding computed from the intervals (never tuned), and the time per stage.
 
-use crate::pipeline::StudyResults;
+use crate::pipeline::{LabelRow, StudyResults};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -530,6 +530,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
             }
         }
+        label_stage_section(&mut md, task, &cfg.histories, res);
         let _ = writeln!(
             md,
             "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
@@ -566,4 +567,74 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     std::fs::write(&tmp, serde_json::to_vec_pretty(&json)?)?;
     std::fs::rename(&tmp, dir.join("report.json"))?;
     Ok(())
+}
+
+/// The share of High frames of `c` (`[Low, Medium, High]` counts), in percent.
+fn high_share(c: &[usize; 3]) -> f64 {
+    let n: usize = c.iter().sum();
+    if n == 0 {
+        0.0
+    } else {
+        100.0 * c[2] as f64 / n as f64
+    }
+}
+
+/// The strict labels per subgoal stage, and per history whether the High share varies more
+/// across stages than across operators (labels that follow the stage rather than the
+/// operator's skill; a policy asked for High then has few High examples in the stages where
+/// the share is low).
+fn label_stage_section(md: &mut String, task: &str, histories: &[String], res: &StudyResults) {
+    if !res.labels_by_stage.iter().any(|(t, ..)| t == task) {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\n### Strict labels by subgoal stage (largest dataset)\n\n| history | stage | Low | Medium | High | High share |\n| --- | --- | --- | --- | --- | --- |"
+    );
+    for (t, h, g, c) in &res.labels_by_stage {
+        if t == task {
+            let _ = writeln!(
+                md,
+                "| {h} | {g} | {} | {} | {} | {:.0}% |",
+                c[0],
+                c[1],
+                c[2],
+                high_share(c)
+            );
+        }
+    }
+    let _ = writeln!(md);
+    // A High share with its group's name.
+    type Share<'a> = (f64, &'a str);
+    // (min, max) of the High share over `rows` of history `h`.
+    fn spread<'a>(rows: &'a [LabelRow], task: &str, h: &str) -> Option<(Share<'a>, Share<'a>)> {
+        rows.iter()
+            .filter(|(t, hh, _, c)| t == task && hh == h && c.iter().sum::<usize>() > 0)
+            .map(|(_, _, g, c)| (high_share(c), g.as_str()))
+            .fold(None, |acc, x| match acc {
+                None => Some((x, x)),
+                Some((lo, hi)) => Some((
+                    if x.0 < lo.0 { x } else { lo },
+                    if x.0 > hi.0 { x } else { hi },
+                )),
+            })
+    }
+    for h in histories {
+        let (Some((slo, shi)), Some((olo, ohi))) = (
+            spread(&res.labels_by_stage, task, h),
+            spread(&res.labels, task, h),
+        ) else {
+            continue;
+        };
+        let follows = if shi.0 - slo.0 > ohi.0 - olo.0 {
+            "more across stages than across operators: the labels follow the stage more than the operator"
+        } else {
+            "more across operators than across stages"
+        };
+        let _ = writeln!(
+            md,
+            "- {h} history: High share {:.0}% ({}) to {:.0}% ({}) by stage, {:.0}% ({}) to {:.0}% ({}) by operator; it varies {follows}.",
+            slo.0, slo.1, shi.0, shi.1, olo.0, olo.1, ohi.0, ohi.1
+        );
+    }
 }

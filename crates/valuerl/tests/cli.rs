@@ -963,6 +963,8 @@ fn smoke_study_runs_end_to_end() {
         "Figure 5 analogue",
         "Failure breakdown",
         "label histograms",
+        "Strict labels by subgoal stage",
+        "by operator; it varies",
         "Figure 6 / Table 2 analogue",
         "Value curves",
         "Gate trace",
@@ -980,6 +982,10 @@ fn smoke_study_runs_end_to_end() {
     assert_eq!(json["metrics"].as_array().unwrap().len(), 3);
     // 2 sizes x 5 variants + random + scripted expert.
     assert_eq!(json["evals"].as_array().unwrap().len(), 12);
+    // Per history, one row per subgoal stage reached, named after it.
+    let stages = json["labels_by_stage"].as_array().unwrap();
+    assert!(!stages.is_empty());
+    assert!(stages.iter().any(|r| r[2] == "0 grasp PCB"), "{stages:?}");
     assert!(run
         .join("report/chip-insertion_offline_success.png")
         .exists());
