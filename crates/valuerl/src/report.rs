@@ -451,25 +451,45 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             find(task, largest, "vg-strict"),
             find(task, largest, "bc"),
         ) {
-            let g0 = a0.success_rate - b0.success_rate;
-            let g1 = a1.success_rate - b1.success_rate;
-            let mean = |r: &EvalReport| r.subgoals_completed().map_or(0.0, |p| p.0);
-            let (p0, p1) = (mean(a0) - mean(b0), mean(a1) - mean(b1));
-            // The gap grows when it is larger at the larger size and value guidance is ahead
-            // there (a negative gap that shrinks is not a growing advantage).
-            let grows = |g_small: f64, g_large: f64| {
-                if largest > smallest && g_large > g_small && g_large > 0.0 {
-                    "holds"
-                } else {
-                    "does not hold"
-                }
+            // Each gap's variance under the normal approximation (independent evaluations):
+            // a proportion's p (1 - p) / n, a mean's from its 95% normal interval.
+            let var_rate = |r: &EvalReport| {
+                let p = r.success_rate;
+                p * (1.0 - p) / r.episodes.max(1) as f64
             };
+            let var_mean = |r: &EvalReport| {
+                r.subgoals_completed()
+                    .map_or(0.0, |(_, (lo, hi))| ((hi - lo) / (2.0 * 1.96)).powi(2))
+            };
+            let mean = |r: &EvalReport| r.subgoals_completed().map_or(0.0, |p| p.0);
+            let rate_gap = [
+                (
+                    a0.success_rate - b0.success_rate,
+                    var_rate(a0) + var_rate(b0),
+                ),
+                (
+                    a1.success_rate - b1.success_rate,
+                    var_rate(a1) + var_rate(b1),
+                ),
+            ];
+            let mean_gap = [
+                (mean(a0) - mean(b0), var_mean(a0) + var_mean(b0)),
+                (mean(a1) - mean(b1), var_mean(a1) + var_mean(b1)),
+            ];
             findings.push(format!(
-                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; no interval on the gap); by subgoals completed (secondary): {} (gap {p0:+.2} at {smallest}, {p1:+.2} at {largest})",
-                grows(g0, g1),
-                100.0 * g0,
-                100.0 * g1,
-                grows(p0, p1)
+                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
+                gap_growth_verdict(rate_gap, largest > smallest),
+                100.0 * rate_gap[0].0,
+                100.0 * rate_gap[1].0,
+                100.0 * growth(rate_gap).0,
+                100.0 * growth(rate_gap).1 .0,
+                100.0 * growth(rate_gap).1 .1,
+                gap_growth_verdict(mean_gap, largest > smallest),
+                mean_gap[0].0,
+                mean_gap[1].0,
+                growth(mean_gap).0,
+                growth(mean_gap).1 .0,
+                growth(mean_gap).1 .1,
             ));
         }
         // Progress: subgoals completed, which still ranks policies when few succeed.
@@ -635,6 +655,68 @@ fn label_stage_section(md: &mut String, task: &str, histories: &[String], res: &
             md,
             "- {h} history: High share {:.0}% ({}) to {:.0}% ({}) by stage, {:.0}% ({}) to {:.0}% ({}) by operator; it varies {follows}.",
             slo.0, slo.1, shi.0, shi.1, olo.0, olo.1, ohi.0, ohi.1
+        );
+    }
+}
+
+/// The growth `g_large - g_small` of a gap from `[(g_small, var), (g_large, var)]`, with its
+/// 95% normal interval (the two sizes' evaluations are independent, so the variances add).
+fn growth(gaps: [(f64, f64); 2]) -> (f64, (f64, f64)) {
+    let d = gaps[1].0 - gaps[0].0;
+    let half = 1.96 * (gaps[0].1 + gaps[1].1).sqrt();
+    (d, (d - half, d + half))
+}
+
+/// Whether the value-guided gap grows with data: `holds` when the growth's 95% interval lies
+/// above zero and value guidance is ahead at the larger size (a negative gap that shrinks is
+/// no growing advantage), `does not hold` when the interval lies at or below zero or the gap
+/// at the larger size is not positive, else `inconclusive`.
+fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> &'static str {
+    let (_, (lo, hi)) = growth(gaps);
+    if !sizes_differ {
+        "does not hold"
+    } else if lo > 0.0 && gaps[1].0 > 0.0 {
+        "holds"
+    } else if hi <= 0.0 || gaps[1].0 <= 0.0 {
+        "does not hold"
+    } else {
+        "inconclusive (interval spans zero)"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gap_growth_needs_its_interval_above_zero() {
+        // 200 trials per policy: gaps +0 and +1 points (rates near 10%) are noise.
+        let v = |p: f64| 2.0 * p * (1.0 - p) / 200.0;
+        assert_eq!(
+            gap_growth_verdict([(0.0, v(0.1)), (0.01, v(0.1))], true),
+            "inconclusive (interval spans zero)"
+        );
+        // +0 -> +30 points at the same variance: the interval is about +-8.3 points.
+        assert_eq!(
+            gap_growth_verdict([(0.0, v(0.1)), (0.3, v(0.1))], true),
+            "holds"
+        );
+        let (d, (lo, hi)) = growth([(0.0, v(0.1)), (0.3, v(0.1))]);
+        assert!(
+            (d - 0.3).abs() < 1e-12 && (hi - lo - 2.0 * 1.96 * (2.0 * v(0.1)).sqrt()).abs() < 1e-12
+        );
+        // A gap that stays negative, or clearly shrinks, does not hold.
+        assert_eq!(
+            gap_growth_verdict([(-0.3, v(0.1)), (-0.05, v(0.1))], true),
+            "does not hold"
+        );
+        assert_eq!(
+            gap_growth_verdict([(0.3, v(0.1)), (0.0, v(0.1))], true),
+            "does not hold"
+        );
+        assert_eq!(
+            gap_growth_verdict([(0.0, 0.0), (0.3, 0.0)], false),
+            "does not hold"
         );
     }
 }
