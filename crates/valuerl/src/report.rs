@@ -476,20 +476,22 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 (mean(a0) - mean(b0), var_mean(a0) + var_mean(b0)),
                 (mean(a1) - mean(b1), var_mean(a1) + var_mean(b1)),
             ];
+            let (rg, (rlo, rhi)) = growth(rate_gap);
+            let (mg, (mlo, mhi)) = growth(mean_gap);
             findings.push(format!(
                 "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
                 gap_growth_verdict(rate_gap, largest > smallest),
                 100.0 * rate_gap[0].0,
                 100.0 * rate_gap[1].0,
-                100.0 * growth(rate_gap).0,
-                100.0 * growth(rate_gap).1 .0,
-                100.0 * growth(rate_gap).1 .1,
+                100.0 * rg,
+                100.0 * rlo,
+                100.0 * rhi,
                 gap_growth_verdict(mean_gap, largest > smallest),
                 mean_gap[0].0,
                 mean_gap[1].0,
-                growth(mean_gap).0,
-                growth(mean_gap).1 .0,
-                growth(mean_gap).1 .1,
+                mg,
+                mlo,
+                mhi,
             ));
         }
         // Progress: subgoals completed, which still ranks policies when few succeed.

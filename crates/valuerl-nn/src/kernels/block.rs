@@ -79,10 +79,7 @@ impl BlockInference<'_> {
             self.ln2.1, self.fc1.0, self.fc1.1, self.fc2.0, self.fc2.1,
         ]
         .map(Tensor::storage_and_layout);
-        let mut v = Vec::with_capacity(g.len());
-        for (s, l) in &g {
-            v.push(storage_slice(s, l, op)?);
-        }
+        let v = slices(&g, op)?;
         // Attention mixes tokens only within a batch element, so the whole block runs chunk
         // by chunk of whole elements: every work buffer of a chunk stays in the core's L2
         // cache between the ops, and the chunks run in parallel (each op on one thread).
@@ -106,30 +103,8 @@ impl BlockInference<'_> {
         v: &[&[f32]],
     ) -> Result<()> {
         let n = b * t;
-        // out = (residual ? out : 0) + bias + inp @ w^T
-        let lin = |out: &mut [f32],
-                   residual: bool,
-                   inp: &[f32],
-                   w: &[f32],
-                   bias: &[f32],
-                   k: usize,
-                   m: usize| {
-            out.chunks_mut(m).for_each(|r| {
-                if residual {
-                    r.iter_mut().zip(bias).for_each(|(o, b)| *o += b)
-                } else {
-                    r.copy_from_slice(bias)
-                }
-            });
-            crate::gemm::matmul(
-                out,
-                0,
-                m,
-                true,
-                MatRef::rows(inp, 0, n, k, k),
-                MatRef::rows(w, 0, m, k, k).t(),
-                1,
-            )
+        let lin = |out: &mut [f32], residual, inp: &[f32], w, bias, k, m| {
+            biased_matmul(out, residual, inp, w, bias, (n, k, m), 1)
         };
         let ln = |out: &mut [f32], inp: &[f32], w: &[f32], bb: &[f32], eps: f64| {
             super::simd::layer_norm_rows_seq(out, inp, w, bb, eps as f32)
@@ -157,6 +132,51 @@ impl BlockInference<'_> {
         lin(x, true, &hid, v[10], v[11], h, d)?;
         Ok(())
     }
+}
+
+/// The slices of the tensors whose storage guards are `g` (see [`storage_slice`]).
+fn slices<'a>(
+    g: &'a [(
+        std::sync::RwLockReadGuard<'_, candle_core::Storage>,
+        &Layout,
+    )],
+    op: &str,
+) -> Result<Vec<&'a [f32]>> {
+    let mut v = Vec::with_capacity(g.len());
+    for (s, l) in g {
+        v.push(storage_slice(s, l, op)?);
+    }
+    Ok(v)
+}
+
+/// `out = (residual ? out : 0) + bias + inp @ w^T` for the `n` rows of `inp [n, k]`, with
+/// `w [m, k]` and `out [n, m]`: the rows start as the bias (or get it added), then the
+/// product is accumulated onto them, as the linear kernel rounds it.
+fn biased_matmul(
+    out: &mut [f32],
+    residual: bool,
+    inp: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    (n, k, m): (usize, usize, usize),
+    threads: usize,
+) -> Result<()> {
+    out.chunks_mut(m).for_each(|r| {
+        if residual {
+            r.iter_mut().zip(bias).for_each(|(o, b)| *o += b)
+        } else {
+            r.copy_from_slice(bias)
+        }
+    });
+    crate::gemm::matmul(
+        out,
+        0,
+        m,
+        true,
+        MatRef::rows(inp, 0, n, k, k),
+        MatRef::rows(w, 0, m, k, k).t(),
+        threads,
+    )
 }
 
 /// Rows (tokens) per chunk of [`BlockInference::apply`]: about 1 MB of work buffers at width
@@ -214,23 +234,11 @@ impl EncoderInference<'_> {
         {
             let g = [&patches, self.patch.0, self.patch.1, self.position]
                 .map(Tensor::storage_and_layout);
-            let mut v = Vec::with_capacity(g.len());
-            for (s, l) in &g {
-                v.push(storage_slice(s, l, op)?);
-            }
+            let v = slices(&g, op)?;
             // x = (bias + patches W^T) + pos, rounded as the layer path rounds it (the linear
             // kernel accumulates the product onto the bias rows, then the position add).
-            x.par_chunks_mut(ROW_BLOCK * d)
-                .for_each(|blk| blk.chunks_mut(d).for_each(|row| row.copy_from_slice(v[2])));
-            crate::gemm::matmul(
-                &mut x,
-                0,
-                d,
-                true,
-                MatRef::rows(v[0], 0, rows, k, k),
-                MatRef::rows(v[1], 0, d, k, k).t(),
-                rayon::current_num_threads(),
-            )?;
+            let threads = rayon::current_num_threads();
+            biased_matmul(&mut x, false, v[0], v[1], v[2], (rows, k, d), threads)?;
             x.par_chunks_mut(p * d)
                 .for_each(|img| img.iter_mut().zip(v[3]).for_each(|(o, pos)| *o += pos));
         }
@@ -238,12 +246,9 @@ impl EncoderInference<'_> {
             blk.apply(&mut x, (n, p, d), None)?;
         }
         let g = [self.post_ln.0, self.post_ln.1].map(Tensor::storage_and_layout);
-        let (w, bb) = (
-            storage_slice(&g[0].0, g[0].1, op)?,
-            storage_slice(&g[1].0, g[1].1, op)?,
-        );
+        let v = slices(&g, op)?;
         let mut out = vec![0f32; rows * d];
-        layer_norm_rows(&mut out, &x, w, bb, self.post_ln.2 as f32);
+        layer_norm_rows(&mut out, &x, v[0], v[1], self.post_ln.2 as f32);
         Ok(Tensor::from_vec(out, (n, p, d), &candle_core::Device::Cpu)?)
     }
 }
