@@ -11,6 +11,7 @@ mod metrics;
 mod online;
 mod pipeline;
 mod policy;
+mod pool;
 mod quality;
 mod report;
 mod value;

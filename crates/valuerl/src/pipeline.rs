@@ -84,6 +84,11 @@ pub struct StudyConfig {
     pub policy_preset: String,
     /// Policy training steps.
     pub policy_steps: u64,
+    /// Training seeds per policy (replicates): replicate `k` trains with `seed + k` (its
+    /// directory gets a `-s{k}` suffix from `k = 1` on), every replicate is evaluated on the
+    /// same layouts and the report pools them, its intervals then covering the seeds' spread
+    /// as well as the evaluation's (see `pool.rs`). The online rounds start from replicate 0.
+    pub policy_seeds: usize,
     /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh), trained at the largest data
     /// size (Table 1's downstream column and the offline comparison read them there).
     pub variants: Vec<String>,
@@ -121,6 +126,7 @@ impl Default for StudyConfig {
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
             policy_steps: 20000,
+            policy_seeds: 1,
             variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
@@ -340,6 +346,9 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
     if cfg.episodes.is_empty() || cfg.tasks.is_empty() || cfg.histories.is_empty() {
         bail!("{name}: tasks, episodes and histories must not be empty");
     }
+    if cfg.policy_seeds == 0 {
+        bail!("{name}: policy_seeds must be at least 1");
+    }
     if let Some(bad) = cfg
         .scaling_variants
         .iter()
@@ -354,6 +363,21 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
 /// `(task, history, operator profile, [Low, Medium, High] frame counts)`.
 pub type LabelRow = (String, String, String, [usize; 3]);
 
+/// One evaluation of the study.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalRow {
+    /// Task.
+    pub task: String,
+    /// Demonstration episodes the policy was trained on (0 for the scripted references).
+    pub episodes: usize,
+    /// Policy variant, or `random` / `scripted-expert`.
+    pub subject: String,
+    /// The policy's training seed (`None` for the references).
+    pub policy_seed: Option<u64>,
+    /// The evaluation.
+    pub report: EvalReport,
+}
+
 /// Everything the report needs, written as `report/report.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StudyResults {
@@ -363,8 +387,8 @@ pub struct StudyResults {
     pub metrics: Vec<(String, String, valuerl_metrics::MetricsReport)>,
     /// Per task: history variant -> 95% bootstrap intervals of the headline metrics.
     pub metric_ci: Vec<(String, String, MetricCi)>,
-    /// Per task, data size and subject: the evaluation.
-    pub evals: Vec<(String, usize, String, EvalReport)>,
+    /// Every evaluation: per task, data size, subject and training seed.
+    pub evals: Vec<EvalRow>,
     /// Per task, history variant: label histogram of the largest dataset (strict), per profile.
     pub labels: Vec<LabelRow>,
     /// The same histograms per subgoal stage (`"{index} {name}"` in the third field).
@@ -596,34 +620,41 @@ pub fn run(a: RunArgs) -> Result<()> {
                 let Some(afp) = ann_fp.get(&(h.to_string(), n)) else {
                     bail!("variant {v} needs the {h:?} history variant in `histories`");
                 };
-                let dir = root.join(format!("policy/{task}/n{n}-{v}"));
-                let inputs = (afp, v, &cfg.policy_preset, cfg.policy_steps, cfg.seed);
-                let pfp = match r.prepare("policy", &dir, &inputs)? {
-                    Ok(fp) => fp,
-                    Err(pending) => {
-                        let fp = pending.fingerprint.clone();
-                        let args = PolicyTrainArgs {
-                            dataset: vec![root.join(format!("annotated/{task}/n{n}-{h}/dataset"))],
-                            variant: v.clone(),
-                            quality_column: Some(column.into()),
-                            preset: cfg.policy_preset.clone(),
-                            config: None,
-                            steps: Some(cfg.policy_steps),
-                            seed: Some(cfg.seed),
-                            out: dir.join("model"),
-                            resume: true,
-                        };
-                        let job: Job = Box::new(move || crate::policy::train(&args).map(|_| ()));
-                        trainings.push((pending, job));
-                        fp
-                    }
-                };
-                policies.push((n, v.clone(), dir, pfp));
+                for k in 0..cfg.policy_seeds {
+                    let seed = cfg.seed.wrapping_add(k as u64);
+                    let name = replicate_name(n, v, k);
+                    let dir = root.join(format!("policy/{task}/{name}"));
+                    let inputs = (afp, v, &cfg.policy_preset, cfg.policy_steps, seed);
+                    let pfp = match r.prepare("policy", &dir, &inputs)? {
+                        Ok(fp) => fp,
+                        Err(pending) => {
+                            let fp = pending.fingerprint.clone();
+                            let args = PolicyTrainArgs {
+                                dataset: vec![
+                                    root.join(format!("annotated/{task}/n{n}-{h}/dataset"))
+                                ],
+                                variant: v.clone(),
+                                quality_column: Some(column.into()),
+                                preset: cfg.policy_preset.clone(),
+                                config: None,
+                                steps: Some(cfg.policy_steps),
+                                seed: Some(seed),
+                                out: dir.join("model"),
+                                resume: true,
+                            };
+                            let job: Job =
+                                Box::new(move || crate::policy::train(&args).map(|_| ()));
+                            trainings.push((pending, job));
+                            fp
+                        }
+                    };
+                    policies.push((n, v.clone(), seed, name, dir, pfp));
+                }
             }
         }
         r.run_parallel(trainings, jobs)?;
-        for (n, v, dir, pfp) in policies {
-            let edir = root.join(format!("eval/{task}/n{n}-{v}"));
+        for (n, v, seed, name, dir, pfp) in policies {
+            let edir = root.join(format!("eval/{task}/{name}"));
             let model = dir.join("model");
             r.unit("eval", &edir, &(pfp, &ecfg), || {
                 let rep = eval_subject(&EvalSubject::Policy(model.clone()), &ecfg, None)?;
@@ -631,7 +662,13 @@ pub fn run(a: RunArgs) -> Result<()> {
                 Ok(())
             })?;
             let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
-            results.evals.push((task.clone(), n, v, rep));
+            results.evals.push(EvalRow {
+                task: task.clone(),
+                episodes: n,
+                subject: v,
+                policy_seed: Some(seed),
+                report: rep,
+            });
         }
         for (name, subject) in [
             ("random", EvalSubject::Random),
@@ -647,7 +684,13 @@ pub fn run(a: RunArgs) -> Result<()> {
                 Ok(())
             })?;
             let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
-            results.evals.push((task.clone(), 0, name.into(), rep));
+            results.evals.push(EvalRow {
+                task: task.clone(),
+                episodes: 0,
+                subject: name.into(),
+                policy_seed: None,
+                report: rep,
+            });
         }
         // 7. Online rounds from VG-Strict at the largest size (the paper starts from it).
         if !cfg.online_variants.is_empty() {
@@ -782,7 +825,18 @@ pub struct MetricCi {
     pub voc_spearman: Option<(f64, f64)>,
 }
 
-fn seed_for(seed: u64, what: &str) -> u64 {
+/// The directory name of replicate `k` of variant `v` at `n` episodes: `n{n}-{v}` for the
+/// first (so a single-seed run keeps its layout), `n{n}-{v}-s{k}` after.
+fn replicate_name(n: usize, v: &str, k: usize) -> String {
+    if k == 0 {
+        format!("n{n}-{v}")
+    } else {
+        format!("n{n}-{v}-s{k}")
+    }
+}
+
+/// A seed for one named draw of the run (`what` names it).
+pub(crate) fn seed_for(seed: u64, what: &str) -> u64 {
     valuerl_core::rng::mix64(seed ^ valuerl_core::rng::fnv1a(what))
 }
 

@@ -3,10 +3,11 @@
 //! verdict per finding computed from the intervals (never tuned), and the time per stage.
 
 use crate::pipeline::{LabelRow, StudyResults};
+use crate::pool::Pooled;
 use anyhow::{Context, Result};
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
-use valuerl_policy::EvalReport;
 
 /// `rate% [lo, hi] (successes/episodes)`.
 fn success_cell(rate: f64, ci: (f64, f64), successes: usize, episodes: usize) -> String {
@@ -18,8 +19,25 @@ fn success_cell(rate: f64, ci: (f64, f64), successes: usize, episodes: usize) ->
     )
 }
 
-fn pct(r: &EvalReport) -> String {
-    success_cell(r.success_rate, r.success_ci95, r.successes, r.episodes)
+/// A pooled success cell: as [`success_cell`] for one seed; with several, the per-seed rates
+/// follow the counts (`(72/600; seeds 0/1/2: 11/14/9%)`).
+fn pct(p: &Pooled) -> String {
+    let cell = success_cell(p.rate, p.ci, p.successes, p.episodes);
+    if !p.seeded() {
+        return cell;
+    }
+    let seeds: Vec<String> = p.seeds().iter().map(u64::to_string).collect();
+    let rates: Vec<String> = p
+        .per_seed
+        .iter()
+        .map(|(_, r)| format!("{:.0}", 100.0 * r))
+        .collect();
+    format!(
+        "{}; seeds {}: {}%)",
+        cell.trim_end_matches(')'),
+        seeds.join("/"),
+        rates.join("/")
+    )
 }
 
 /// The header and separator rows of a table with one column per dataset size.
@@ -33,9 +51,9 @@ fn size_header(episodes: &[usize]) -> String {
     format!("{head}\n{sep}")
 }
 
-/// Mean furthest stage over a report's episodes with a 95% normal interval.
-fn progress(r: &EvalReport) -> String {
-    progress_cell(r.subgoals_completed())
+/// Mean furthest stage over a subject's episodes with its 95% interval.
+fn progress(p: &Pooled) -> String {
+    progress_cell(p.subgoals_ci())
 }
 
 /// Subgoals completed `mean [lo, hi]`.
@@ -46,15 +64,23 @@ fn progress_cell(p: Option<(f64, (f64, f64))>) -> String {
     }
 }
 
-/// The secondary verdict of a finding, on subgoals completed (intervals compared as for
-/// success), with both cells.
-fn progress_verdict(a: Option<(f64, (f64, f64))>, b: Option<(f64, (f64, f64))>) -> String {
+/// Subgoals completed: `(mean, 95% interval, variance of the mean)`.
+type Subgoals = Option<(f64, (f64, f64), f64)>;
+
+/// The variance of a mean from its 95% normal interval `m +- 1.96 sd`.
+fn var_of_ci((lo, hi): (f64, f64)) -> f64 {
+    ((hi - lo) / (2.0 * 1.96)).powi(2)
+}
+
+/// The secondary verdict of a finding, on subgoals completed (the difference's interval, as
+/// for success), with both cells.
+fn progress_verdict(a: Subgoals, b: Subgoals) -> String {
     match (a, b) {
-        (Some((_, ia)), Some((_, ib))) => format!(
+        (Some((ma, ia, va)), Some((mb, ib, vb))) => format!(
             "{} ({} vs {})",
-            verdict_of(ia, ib),
-            progress_cell(a),
-            progress_cell(b)
+            difference_verdict((ma, va), (mb, vb), 1.0, 2),
+            progress_cell(Some((ma, ia))),
+            progress_cell(Some((mb, ib)))
         ),
         _ => "no evaluation".into(),
     }
@@ -83,21 +109,34 @@ fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) ->
     }
 }
 
-/// `a` beats `b` when `a`'s interval lies above `b`'s; the reverse is "does not hold"; an
-/// overlap is "inconclusive".
-fn verdict(a: &EvalReport, b: &EvalReport) -> &'static str {
-    verdict_of(a.success_ci95, b.success_ci95)
-}
-
-/// [`verdict`] on two success intervals.
-fn verdict_of(a: (f64, f64), b: (f64, f64)) -> &'static str {
-    if a.0 > b.1 {
+/// Whether `a` beats `b`, each given as `(estimate, variance of the estimate)`: `holds` when
+/// the 95% normal interval of the difference `a - b` lies above zero (the evaluations are
+/// independent, so the variances add), `does not hold (reversed)` when it lies below, else
+/// `inconclusive`; followed by the difference and its interval, times `scale` (100: points).
+fn difference_verdict(a: (f64, f64), b: (f64, f64), scale: f64, digits: usize) -> String {
+    let d = a.0 - b.0;
+    let half = 1.96 * (a.1 + b.1).sqrt();
+    let v = if d - half > 0.0 {
         "holds"
-    } else if b.0 > a.1 {
+    } else if d + half < 0.0 {
         "does not hold (reversed)"
     } else {
-        "inconclusive (intervals overlap)"
-    }
+        "inconclusive (the difference's interval spans zero)"
+    };
+    format!(
+        "{v}, difference {:+.*} [{:+.*}, {:+.*}]",
+        digits,
+        scale * d,
+        digits,
+        scale * (d - half),
+        digits,
+        scale * (d + half)
+    )
+}
+
+/// [`difference_verdict`] on two subjects' success rates, in points.
+fn verdict(a: &Pooled, b: &Pooled) -> String {
+    difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0)
 }
 
 fn round_pct(r: &valuerl_online::run::RoundSummary) -> String {
@@ -131,7 +170,8 @@ fn online_section(
     let rounds = runs.iter().map(|s| s.rounds.len()).max().unwrap_or(0);
     let _ = writeln!(
         md,
-        "Every variant starts from the VG-Strict policy of the largest data size (round 0) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening.\n",
+        "Every variant starts from the VG-Strict policy of the largest data size (round 0; training seed {}) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening. Intervals are 95% Wilson intervals over evaluation episodes (one online run per variant).\n",
+        res.config.seed,
         runs[0].eval_seed,
         runs[0]
             .rounds
@@ -207,13 +247,20 @@ fn online_section(
     };
     match (last("online-strict"), last("dagger")) {
         (Some(a), Some(b)) => {
-            let v = verdict_of(a.success_ci95, b.success_ci95);
+            let est = |r: &valuerl_online::run::RoundSummary| {
+                let p = r.success_rate;
+                (p, p * (1.0 - p) / r.episodes.max(1) as f64)
+            };
+            let sub = |r: &valuerl_online::run::RoundSummary| -> Subgoals {
+                r.subgoals_completed.map(|(m, ci)| (m, ci, var_of_ci(ci)))
+            };
+            let v = difference_verdict(est(a), est(b), 100.0, 0);
             findings.push(format!(
                 "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {}); by subgoals completed (secondary): {}",
                 a.round,
                 round_pct(a),
                 round_pct(b),
-                progress_verdict(a.subgoals_completed, b.subgoals_completed)
+                progress_verdict(sub(a), sub(b))
             ));
         }
         _ => findings.push(format!(
@@ -230,14 +277,31 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     let cfg = &res.config;
     let mut md = String::new();
     let _ = writeln!(md, "# valuerl study report\n");
+    let seeds = policy_seeds(cfg);
+    let intervals = if cfg.policy_seeds > 1 {
+        format!(
+            "Each policy is trained with {} seeds ({seeds}), every one evaluated on the same layouts; \
+             a policy's success is pooled over them, with a 95% two-level percentile-bootstrap \
+             interval (seeds drawn with replacement, then each drawn seed's episodes; {} resamples, \
+             seeded), which with this few seeds still understates the seed-to-seed spread: the \
+             per-seed rates follow each cell. The references' intervals are 95% Wilson intervals \
+             over evaluation episodes",
+            cfg.policy_seeds,
+            crate::pool::RESAMPLES
+        )
+    } else {
+        format!(
+            "Each policy is trained once (seed {seeds}); success intervals are 95% Wilson intervals \
+             over evaluation episodes and do not cover the training seed's variation"
+        )
+    };
     let _ = writeln!(
         md,
         "Seed {} (every stage derives its draws from it); tasks {:?}; dataset sizes {:?} episodes \
          (mix {}); value preset `{}` ({} steps, T_max {} frames, C_fail {}); policy preset `{}` \
          ({} steps); {} evaluation episodes per policy, on the same layouts for every subject. \
-         Success intervals are 95% Wilson intervals over evaluation episodes; reliability metrics \
-         come with 95% percentile-bootstrap intervals over the largest dataset's episodes (200 \
-         resamples, seeded).\n",
+         {intervals}. Reliability metrics come with 95% percentile-bootstrap intervals over the \
+         largest dataset's episodes (200 resamples, seeded).\n",
         cfg.seed,
         cfg.tasks,
         cfg.episodes,
@@ -251,12 +315,8 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         cfg.eval_episodes
     );
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
-    let find = |task: &str, n: usize, v: &str| {
-        res.evals
-            .iter()
-            .find(|(t, k, s, _)| t == task && *k == n && s == v)
-            .map(|x| &x.3)
-    };
+    let pooled = pool_evals(res);
+    let find = |task: &str, n: usize, v: &str| pooled.get(&(task.to_string(), n, v.to_string()));
     let mut findings = Vec::new();
     for task in &cfg.tasks {
         let _ = writeln!(md, "## {task}\n");
@@ -353,15 +413,17 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 _ => continue,
             };
             if let Some(r) = find(task, largest, v) {
-                pairs.push((m, r.success_rate, r.subgoals_completed().map(|p| p.0)));
+                pairs.push((m, r.rate, r.subgoals_ci().map(|p| p.0)));
             }
         }
         let _ = writeln!(
             md,
             "Spearman rank correlation of each reliability metric with downstream success (and, secondary, subgoals \
-             completed) across the {} history variants with a downstream policy (seed {}; {} evaluation episodes each):\n",
+             completed) across the {} history variants with a downstream policy ({} training seed{} each: {seeds}; \
+             {} evaluation episodes per seed):\n",
             pairs.len(),
-            cfg.seed,
+            cfg.policy_seeds,
+            if cfg.policy_seeds == 1 { "" } else { "s" },
             cfg.eval_episodes
         );
         let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
@@ -415,7 +477,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 match find(task, n, v) {
                     Some(r) => {
                         let _ = write!(row, " {} |", pct(r));
-                        pts.push((n as f64, r.success_rate));
+                        pts.push((n as f64, r.rate));
                     }
                     None => row.push_str(" - |"),
                 }
@@ -441,7 +503,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 verdict(vg, bc),
                 pct(vg),
                 pct(bc),
-                progress_verdict(vg.subgoals_completed(), bc.subgoals_completed())
+                progress_verdict(vg.subgoals, bc.subgoals)
             ));
         }
         let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
@@ -452,25 +514,12 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             find(task, largest, "bc"),
         ) {
             // Each gap's variance under the normal approximation (independent evaluations):
-            // a proportion's p (1 - p) / n, a mean's from its 95% normal interval.
-            let var_rate = |r: &EvalReport| {
-                let p = r.success_rate;
-                p * (1.0 - p) / r.episodes.max(1) as f64
-            };
-            let var_mean = |r: &EvalReport| {
-                r.subgoals_completed()
-                    .map_or(0.0, |(_, (lo, hi))| ((hi - lo) / (2.0 * 1.96)).powi(2))
-            };
-            let mean = |r: &EvalReport| r.subgoals_completed().map_or(0.0, |p| p.0);
+            // a success rate's and a mean's from their pooling (binomial or bootstrap).
+            let var_mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.2);
+            let mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.0);
             let rate_gap = [
-                (
-                    a0.success_rate - b0.success_rate,
-                    var_rate(a0) + var_rate(b0),
-                ),
-                (
-                    a1.success_rate - b1.success_rate,
-                    var_rate(a1) + var_rate(b1),
-                ),
+                (a0.rate - b0.rate, a0.var + b0.var),
+                (a1.rate - b1.rate, a1.var + b1.var),
             ];
             let mean_gap = [
                 (mean(a0) - mean(b0), var_mean(a0) + var_mean(b0)),
@@ -497,7 +546,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         // Progress: subgoals completed, which still ranks policies when few succeed.
         let _ = writeln!(
             md,
-            "### Subgoals completed (mean over evaluation episodes, 95% normal interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
+            "### Subgoals completed (mean over evaluation episodes, 95% interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
         );
         let _ = writeln!(md, "{}", size_header(&cfg.episodes));
         for v in cfg
@@ -529,12 +578,16 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             md,
             "| subject | failures by group | by final stage |\n| --- | --- | --- |"
         );
-        for (t, n, v, r) in &res.evals {
-            if t == task && (*n == largest || *n == 0) {
+        for e in &res.evals {
+            if e.task == *task && (e.episodes == largest || e.episodes == 0) {
+                let who = match e.policy_seed {
+                    Some(s) if cfg.policy_seeds > 1 => format!("{} (seed {s})", e.subject),
+                    _ => e.subject.clone(),
+                };
                 let _ = writeln!(
                     md,
-                    "| {v} | {:?} | {:?} |",
-                    r.failure_groups, r.failures_by_stage
+                    "| {who} | {:?} | {:?} |",
+                    e.report.failure_groups, e.report.failures_by_stage
                 );
             }
         }
@@ -589,6 +642,39 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     std::fs::write(&tmp, serde_json::to_vec_pretty(&json)?)?;
     std::fs::rename(&tmp, dir.join("report.json"))?;
     Ok(())
+}
+
+/// The training seeds of the policies, as the report lists them (`0`, `0/1/2`).
+fn policy_seeds(cfg: &crate::pipeline::StudyConfig) -> String {
+    (0..cfg.policy_seeds)
+        .map(|k| cfg.seed.wrapping_add(k as u64).to_string())
+        .collect::<Vec<_>>()
+        .join("/")
+}
+
+/// `(task, demonstration episodes, subject)`.
+type SubjectKey = (String, usize, String);
+
+/// Every subject's evaluations pooled over its training seeds, by `(task, episodes, subject)`;
+/// each pooling's bootstrap is seeded from the run seed and the subject.
+fn pool_evals(res: &StudyResults) -> BTreeMap<SubjectKey, Pooled> {
+    let mut groups: BTreeMap<SubjectKey, Vec<(Option<u64>, &valuerl_policy::EvalReport)>> =
+        BTreeMap::new();
+    for e in &res.evals {
+        groups
+            .entry((e.task.clone(), e.episodes, e.subject.clone()))
+            .or_default()
+            .push((e.policy_seed, &e.report));
+    }
+    groups
+        .into_iter()
+        .filter_map(|(key, mut reports)| {
+            reports.sort_by_key(|r| r.0);
+            let what = format!("report/{}/n{}-{}", key.0, key.1, key.2);
+            let seed = crate::pipeline::seed_for(res.config.seed, &what);
+            Pooled::of(&reports, seed).map(|p| (key, p))
+        })
+        .collect()
 }
 
 /// The share of High frames of `c` (`[Low, Medium, High]` counts), in percent.
@@ -689,6 +775,21 @@ fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> &'static str
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_difference_holds_only_when_its_interval_clears_zero() {
+        // 200 trials each at 14% vs 5%: difference +9 points, sd sqrt(.14*.86/200 +
+        // .05*.95/200) = 2.9 points, so the interval is about [+3, +15].
+        let e = |p: f64| (p, p * (1.0 - p) / 200.0);
+        let v = difference_verdict(e(0.14), e(0.05), 100.0, 0);
+        assert_eq!(v, "holds, difference +9 [+3, +15]");
+        assert!(difference_verdict(e(0.05), e(0.14), 100.0, 0).starts_with("does not hold"));
+        // 12% vs 11%: noise.
+        assert!(difference_verdict(e(0.12), e(0.11), 100.0, 0).starts_with("inconclusive"));
+        // Two intervals that overlap can still give a difference clear of zero: 20% [15, 26]
+        // vs 12% [8, 17] (Wilson) overlap, but the difference is +8 [+1, +15].
+        assert!(difference_verdict(e(0.20), e(0.12), 100.0, 0).starts_with("holds"));
+    }
 
     #[test]
     fn gap_growth_needs_its_interval_above_zero() {

@@ -980,8 +980,18 @@ fn smoke_study_runs_end_to_end() {
     let json: Value =
         serde_json::from_slice(&std::fs::read(run.join("report/report.json")).unwrap()).unwrap();
     assert_eq!(json["metrics"].as_array().unwrap().len(), 3);
-    // 2 sizes x 5 variants + random + scripted expert.
-    assert_eq!(json["evals"].as_array().unwrap().len(), 12);
+    // 2 sizes x 5 variants x 2 training seeds + random + scripted expert.
+    let evals = json["evals"].as_array().unwrap();
+    assert_eq!(evals.len(), 22);
+    assert!(evals
+        .iter()
+        .any(|e| e["subject"] == "vg-strict" && e["policy_seed"] == 1));
+    assert!(run
+        .join("policy/chip-insertion/n12-vg-strict-s1/model")
+        .exists());
+    // The success cells pool both seeds and list each one's rate.
+    assert!(md.contains("two-level percentile-bootstrap"), "{md}");
+    assert!(md.contains("; seeds 0/1: "), "{md}");
     // Per history, one row per subgoal stage reached, named after it.
     let stages = json["labels_by_stage"].as_array().unwrap();
     assert!(!stages.is_empty());
