@@ -52,6 +52,125 @@ struct Slot {
     v: Tensor,
 }
 
+/// One step's constants in f32, rounded as candle rounds a tensor-scalar operation's
+/// operands (`Tensor * x` is `affine(x, 0)`, `x` cast with `T::from_f64`), so the fused
+/// update below reproduces the tensor expression in [`AdamW::step`] bit for bit.
+struct AdamConsts {
+    b1: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    inv_bc1: f32,
+    inv_bc2: f32,
+    eps: f32,
+    decay: f32,
+    lr: f32,
+}
+
+impl AdamConsts {
+    fn new(c: &AdamWConfig, bc1: f64, bc2: f64) -> Self {
+        AdamConsts {
+            b1: c.beta1 as f32,
+            one_minus_b1: (1.0 - c.beta1) as f32,
+            b2: c.beta2 as f32,
+            one_minus_b2: (1.0 - c.beta2) as f32,
+            inv_bc1: (1.0 / bc1) as f32,
+            inv_bc2: (1.0 / bc2) as f32,
+            eps: c.eps as f32,
+            decay: (1.0 - c.lr * c.weight_decay) as f32,
+            lr: c.lr as f32,
+        }
+    }
+}
+
+impl Slot {
+    /// The update as tensor operations (any dtype and device); `bc1`, `bc2` are the bias
+    /// corrections `1 - b^t`.
+    fn tensor_step(&mut self, g: &Tensor, c: &AdamWConfig, bc1: f64, bc2: f64) -> Result<()> {
+        let AdamWConfig {
+            lr,
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = *c;
+        let g = g.detach();
+        let p = self.var.as_detached_tensor();
+        let m = ((&self.m * beta1)? + (&g * (1.0 - beta1))?)?;
+        let v = ((&self.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
+        let denom = ((&v / bc2)?.sqrt()? + eps)?;
+        let upd = ((&m / bc1)? / denom)?;
+        let p_new = ((p * (1.0 - lr * weight_decay))? - (upd * lr)?)?;
+        self.var.set(&p_new)?;
+        self.m = m;
+        self.v = v;
+        Ok(())
+    }
+
+    /// The update of an f32 CPU parameter on plain buffers: one pass instead of thirteen
+    /// tensor operations (each allocating), with the same f32 operations in the same order
+    /// (the `+ 0.0` are the affine maps' additions), so the weights are identical. Returns
+    /// `false`, doing nothing, for other dtypes and devices.
+    fn fused_step(&mut self, g: &Tensor, k: &AdamConsts) -> Result<bool> {
+        let p = self.var.as_tensor();
+        let f32_cpu = |t: &Tensor| t.dtype() == candle_core::DType::F32 && t.device().is_cpu();
+        if !(f32_cpu(p) && f32_cpu(g) && f32_cpu(&self.m) && f32_cpu(&self.v)) {
+            return Ok(false);
+        }
+        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>());
+        let (g, mut pv, mut m, mut v) = (flat(g)?, flat(p)?, flat(&self.m)?, flat(&self.v)?);
+        if g.len() != pv.len() {
+            return Err(NnError::Config(format!(
+                "AdamW: parameter {} has {} values but its gradient {}",
+                self.name,
+                pv.len(),
+                g.len()
+            )));
+        }
+        for (((p, m), v), &g) in pv.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
+            *m = (*m * k.b1 + 0.0) + (g * k.one_minus_b1 + 0.0);
+            *v = (*v * k.b2 + 0.0) + (g * g * k.one_minus_b2 + 0.0);
+            let denom = (*v * k.inv_bc2 + 0.0).sqrt() * 1.0 + k.eps;
+            let upd = (*m * k.inv_bc1 + 0.0) / denom;
+            *p = (*p * k.decay + 0.0) - (upd * k.lr + 0.0);
+        }
+        let shape = p.shape().clone();
+        let device = p.device().clone();
+        self.var
+            .set(&Tensor::from_vec(pv, shape.clone(), &device)?)?;
+        self.m = Tensor::from_vec(m, shape.clone(), &device)?;
+        self.v = Tensor::from_vec(v, shape, &device)?;
+        Ok(true)
+    }
+}
+
+/// The exponential moving average `ema = decay * ema + (1 - decay) * student` of one
+/// parameter, written into `ema`. For f32 CPU tensors on plain buffers (one pass, the tensor
+/// expression's f32 operations in its order, so the values are the same); otherwise as that
+/// tensor expression. Shapes must match.
+pub fn ema_into(ema: &Var, student: &Tensor, decay: f64) -> Result<()> {
+    let e = ema.as_tensor();
+    if e.shape() != student.shape() {
+        return Err(NnError::Config(format!(
+            "EMA: shapes {:?} and {:?} differ",
+            e.dims(),
+            student.dims()
+        )));
+    }
+    let f32_cpu = |t: &Tensor| t.dtype() == candle_core::DType::F32 && t.device().is_cpu();
+    if !(f32_cpu(e) && f32_cpu(student)) {
+        let new = ((e * decay)? + (student * (1.0 - decay))?)?;
+        return Ok(ema.set(&new.detach())?);
+    }
+    let (d, od) = (decay as f32, (1.0 - decay) as f32);
+    let mut ev = e.flatten_all()?.to_vec1::<f32>()?;
+    let sv = student.flatten_all()?.to_vec1::<f32>()?;
+    for (e, &s) in ev.iter_mut().zip(&sv) {
+        *e = (*e * d + 0.0) + (s * od + 0.0);
+    }
+    Ok(ema.set(&Tensor::from_vec(ev, e.shape().clone(), e.device())?)?)
+}
+
 /// AdamW over a fixed list of named parameters.
 ///
 /// Per step `t` (starting at 1), for each parameter with a gradient `g`:
@@ -117,29 +236,16 @@ impl AdamW {
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
-        let AdamWConfig {
-            lr,
-            beta1,
-            beta2,
-            eps,
-            weight_decay,
-        } = self.cfg;
-        let bc1 = 1.0 - beta1.powi(t);
-        let bc2 = 1.0 - beta2.powi(t);
+        let bc1 = 1.0 - self.cfg.beta1.powi(t);
+        let bc2 = 1.0 - self.cfg.beta2.powi(t);
+        let consts = AdamConsts::new(&self.cfg, bc1, bc2);
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
-            let g = g.detach();
-            let p = slot.var.as_detached_tensor();
-            let m = ((&slot.m * beta1)? + (&g * (1.0 - beta1))?)?;
-            let v = ((&slot.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
-            let denom = ((&v / bc2)?.sqrt()? + eps)?;
-            let upd = ((&m / bc1)? / denom)?;
-            let p_new = ((p * (1.0 - lr * weight_decay))? - (upd * lr)?)?;
-            slot.var.set(&p_new)?;
-            slot.m = m;
-            slot.v = v;
+            if !slot.fused_step(g, &consts)? {
+                slot.tensor_step(g, &self.cfg, bc1, bc2)?;
+            }
         }
         Ok(())
     }
@@ -313,6 +419,89 @@ mod tests {
         // 1/4 of the decay: 0.1 + 0.9 * 0.5 * (1 + cos(pi/4)).
         let want = 0.1 + 0.9 * 0.5 * (1.0 + std::f64::consts::FRAC_1_SQRT_2);
         assert!((s.lr(5) - want).abs() < 1e-12);
+    }
+
+    #[test]
+    fn fused_f32_step_equals_the_tensor_expression_bit_for_bit() {
+        // Random parameters and gradients over 5 steps (bias corrections change each step),
+        // lr and weight decay as in training; both paths from the same state.
+        let dev = Device::Cpu;
+        let mut rng = crate::init::named_rng(7, "adamw-test");
+        let mut draw = |n: usize, s: f32| -> Tensor {
+            let v: Vec<f32> = (0..n)
+                .map(|_| s * (rand::Rng::gen::<f32>(&mut rng) - 0.5))
+                .collect();
+            Tensor::from_vec(v, (n / 3, 3), &dev).unwrap()
+        };
+        let cfg = AdamWConfig {
+            lr: 2e-3,
+            weight_decay: 0.01,
+            ..AdamWConfig::default()
+        };
+        let p0 = draw(99, 2.0);
+        let mk = |p: &Tensor| Slot {
+            name: "w".into(),
+            var: Var::from_tensor(p).unwrap(),
+            m: p.zeros_like().unwrap(),
+            v: p.zeros_like().unwrap(),
+        };
+        let (mut fused, mut plain) = (mk(&p0), mk(&p0));
+        for t in 1..=5 {
+            let g = draw(99, 1e-2 * t as f32);
+            let bc1 = 1.0 - cfg.beta1.powi(t);
+            let bc2 = 1.0 - cfg.beta2.powi(t);
+            assert!(fused
+                .fused_step(&g, &AdamConsts::new(&cfg, bc1, bc2))
+                .unwrap());
+            plain.tensor_step(&g, &cfg, bc1, bc2).unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect()
+            };
+            assert_eq!(bits(fused.var.as_tensor()), bits(plain.var.as_tensor()));
+            assert_eq!(bits(&fused.m), bits(&plain.m));
+            assert_eq!(bits(&fused.v), bits(&plain.v));
+        }
+        // Other dtypes take the tensor path.
+        let p64 = p0.to_dtype(candle_core::DType::F64).unwrap();
+        let mut s64 = mk(&p64);
+        let g64 = p64.ones_like().unwrap();
+        assert!(!s64
+            .fused_step(&g64, &AdamConsts::new(&cfg, 0.1, 0.001))
+            .unwrap());
+    }
+
+    #[test]
+    fn ema_into_equals_its_tensor_expression() {
+        let dev = Device::Cpu;
+        let e0 = Tensor::from_vec(vec![3.0f32, -1.5, 0.1, 7.25], (2, 2), &dev).unwrap();
+        let s = Tensor::from_vec(vec![1.0f32, 2.0, -0.3, 1e-3], (2, 2), &dev).unwrap();
+        let ema = Var::from_tensor(&e0).unwrap();
+        ema_into(&ema, &s, 0.95).unwrap();
+        let want = ((&e0 * 0.95).unwrap() + (&s * 0.05).unwrap()).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(ema.as_tensor()), bits(&want));
+        // 0.95 * 3 + 0.05 * 1 = 2.9
+        assert!(
+            (ema.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()[0]
+                - 2.9)
+                .abs()
+                < 1e-6
+        );
+        let wrong = Tensor::zeros(3, candle_core::DType::F32, &dev).unwrap();
+        assert!(ema_into(&ema, &wrong, 0.9).is_err());
     }
 
     #[test]

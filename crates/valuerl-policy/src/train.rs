@@ -100,8 +100,7 @@ pub fn consistency_loss(
 pub fn ema_update(ema: &ParamStore, student: &ParamStore, decay: f64) -> Result<(), PolicyError> {
     for (name, var) in student.named_trainable() {
         if let Some(e) = ema.get(&name) {
-            let new = ((e.as_tensor() * decay)? + (var.as_tensor() * (1.0 - decay))?)?;
-            e.set(&new.detach())?;
+            valuerl_nn::optim::ema_into(e, var.as_tensor(), decay)?;
         }
     }
     Ok(())
