@@ -84,7 +84,7 @@ pub struct StudyConfig {
     pub policy_preset: String,
     /// Policy training steps.
     pub policy_steps: u64,
-    /// Training seeds per policy (replicates): replicate `k` trains with `seed + k` (its
+    /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
     /// directory gets a `-s{k}` suffix from `k = 1` on), every replicate is evaluated on the
     /// same layouts and the report pools them, its intervals then covering the seeds' spread
     /// as well as the evaluation's (see `pool.rs`). The online rounds start from replicate 0.
@@ -126,8 +126,8 @@ impl Default for StudyConfig {
             histories: vec!["none".into(), "short".into(), "long".into()],
             policy_preset: "tiny".into(),
             policy_steps: 20000,
-            policy_seeds: 1,
-            variants: ["bc", "vg-soft", "vg-strict", "vg-nh", "vg-lh"]
+            policy_seeds: 2,
+            variants: ["bc", "vg-strict", "vg-nh", "vg-lh"]
                 .map(String::from)
                 .to_vec(),
             scaling_variants: Some(["bc", "vg-strict"].map(String::from).to_vec()),
@@ -961,10 +961,13 @@ mod tests {
         )
         .unwrap();
         let err = read_config(Some(&p)).unwrap_err().to_string();
-        let _ = std::fs::remove_file(&p);
         assert!(
             err.contains("scaling_variants") && err.contains("vg-strict"),
             "{err}"
         );
+        std::fs::write(&p, "policy_seeds = 0\n").unwrap();
+        let err = read_config(Some(&p)).unwrap_err().to_string();
+        let _ = std::fs::remove_file(&p);
+        assert!(err.contains("policy_seeds"), "{err}");
     }
 }
