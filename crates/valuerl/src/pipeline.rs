@@ -363,6 +363,21 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
 /// `(task, history, operator profile, [Low, Medium, High] frame counts)`.
 pub type LabelRow = (String, String, String, [usize; 3]);
 
+/// Strict label counts of one subgoal stage and operator profile (largest dataset).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageOperatorRow {
+    /// Task.
+    pub task: String,
+    /// History variant of the value estimator that labelled the data.
+    pub history: String,
+    /// `"{index} {name}"` of the stage.
+    pub stage: String,
+    /// Operator profile.
+    pub operator: String,
+    /// `[Low, Medium, High]` frames.
+    pub counts: [usize; 3],
+}
+
 /// One evaluation of the study.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EvalRow {
@@ -394,6 +409,9 @@ pub struct StudyResults {
     /// The same histograms per subgoal stage (`"{index} {name}"` in the third field).
     #[serde(default)]
     pub labels_by_stage: Vec<LabelRow>,
+    /// The same per subgoal stage and operator profile.
+    #[serde(default)]
+    pub labels_by_stage_operator: Vec<StageOperatorRow>,
     /// Per task and online variant: the rounds' evaluations.
     #[serde(default)]
     pub online: Vec<(String, valuerl_online::OnlineSummary)>,
@@ -431,6 +449,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         evals: Vec::new(),
         labels: Vec::new(),
         labels_by_stage: Vec::new(),
+        labels_by_stage_operator: Vec::new(),
         online: Vec::new(),
         timings: Default::default(),
     };
@@ -585,13 +604,16 @@ pub fn run(a: RunArgs) -> Result<()> {
             results
                 .metric_ci
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
-            let (by_operator, by_stage) = label_histogram(
+            let counts = label_histogram(
                 task,
                 h,
                 &root.join(format!("annotated/{task}/n{largest}-{h}/dataset")),
             )?;
-            results.labels.extend(by_operator);
-            results.labels_by_stage.extend(by_stage);
+            results.labels.extend(counts.by_operator);
+            results.labels_by_stage.extend(counts.by_stage);
+            results
+                .labels_by_stage_operator
+                .extend(counts.by_stage_operator);
         }
         // 5-6. Policies per data size and variant, and their evaluation.
         let ecfg = EvalConfig {
@@ -909,16 +931,18 @@ fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
 
 /// Strict-label counts of an annotated dataset per operator profile, and per subgoal stage
 /// (`"{index} {name}"`, from the frames' `subgoal_index` and the episodes' stage names).
-fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<(Vec<LabelRow>, Vec<LabelRow>)> {
+/// The strict label counts of an annotated dataset: per operator profile, per subgoal stage,
+/// and per stage and operator.
+fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<LabelCounts> {
     let d = valuerl_data::Dataset::open(ds)?;
     let mut by: std::collections::BTreeMap<String, [usize; 3]> = Default::default();
     let mut by_stage: std::collections::BTreeMap<usize, (String, [usize; 3])> = Default::default();
+    let mut by_both: std::collections::BTreeMap<(usize, String), [usize; 3]> = Default::default();
     for m in &d.episodes {
         let q = d.frame_column_f64(m.episode_index, "quality")?;
         let stage = d.frame_column_f64(m.episode_index, "subgoal_index")?;
-        let e = by
-            .entry(m.operator.clone().unwrap_or_else(|| "unknown".into()))
-            .or_default();
+        let operator = m.operator.clone().unwrap_or_else(|| "unknown".into());
+        let e = by.entry(operator.clone()).or_default();
         for (&v, &s) in q.iter().zip(&stage) {
             if !(0.0..=2.0).contains(&v) {
                 continue;
@@ -931,14 +955,33 @@ fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<(Vec<LabelRow>, Vec
                     .entry(s)
                     .or_insert_with(|| (format!("{s} {name}").trim_end().to_string(), [0; 3]))
                     .1[v as usize] += 1;
+                by_both.entry((s, operator.clone())).or_default()[v as usize] += 1;
             }
         }
     }
     let row = |g: String, c: [usize; 3]| (task.to_string(), h.to_string(), g, c);
-    Ok((
-        by.into_iter().map(|(p, c)| row(p, c)).collect(),
-        by_stage.into_values().map(|(g, c)| row(g, c)).collect(),
-    ))
+    let both = by_both
+        .into_iter()
+        .map(|((s, operator), counts)| StageOperatorRow {
+            task: task.to_string(),
+            history: h.to_string(),
+            stage: by_stage.get(&s).map(|x| x.0.clone()).unwrap_or_default(),
+            operator,
+            counts,
+        })
+        .collect();
+    Ok(LabelCounts {
+        by_operator: by.into_iter().map(|(p, c)| row(p, c)).collect(),
+        by_stage: by_stage.into_values().map(|(g, c)| row(g, c)).collect(),
+        by_stage_operator: both,
+    })
+}
+
+/// What [`label_histogram`] counts.
+struct LabelCounts {
+    by_operator: Vec<LabelRow>,
+    by_stage: Vec<LabelRow>,
+    by_stage_operator: Vec<StageOperatorRow>,
 }
 
 #[cfg(test)]

@@ -745,6 +745,82 @@ fn label_stage_section(md: &mut String, task: &str, histories: &[String], res: &
             slo.0, slo.1, shi.0, shi.1, olo.0, olo.1, ohi.0, ohi.1
         );
     }
+    stage_operator_section(md, task, histories, res);
+}
+
+/// High shares per stage and operator: whether the labels rank the operators within a stage,
+/// where a stage-following label cannot hide it.
+fn stage_operator_section(md: &mut String, task: &str, histories: &[String], res: &StudyResults) {
+    let rows: Vec<&crate::pipeline::StageOperatorRow> = res
+        .labels_by_stage_operator
+        .iter()
+        .filter(|r| r.task == task)
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    // Operators: the scripted profiles from best to worst, then any others by name.
+    let mut operators: Vec<&str> = rows.iter().map(|r| r.operator.as_str()).collect();
+    operators.sort_by_key(|o| {
+        let rank = ["expert", "average", "novice"].iter().position(|p| p == o);
+        (rank.unwrap_or(3), o.to_string())
+    });
+    operators.dedup();
+    let _ = writeln!(
+        md,
+        "\n### Strict labels within each stage, by operator (High share, frames)\n"
+    );
+    let mut head = "| history | stage |".to_string();
+    let mut sep = "| --- | --- |".to_string();
+    for o in &operators {
+        let _ = write!(head, " {o} |");
+        sep.push_str(" --- |");
+    }
+    let _ = writeln!(md, "{head}\n{sep}");
+    let share = |h: &str, stage: &str, o: &str| {
+        rows.iter()
+            .find(|r| r.history == h && r.stage == stage && r.operator == o)
+            .map(|r| (high_share(&r.counts), r.counts.iter().sum::<usize>()))
+    };
+    let mut summaries = Vec::new();
+    for h in histories {
+        let mut stages: Vec<&str> = rows
+            .iter()
+            .filter(|r| &r.history == h)
+            .map(|r| r.stage.as_str())
+            .collect();
+        stages.dedup();
+        let (mut above, mut compared, mut diff) = (0usize, 0usize, 0.0);
+        for stage in &stages {
+            let mut row = format!("| {h} | {stage} |");
+            for o in &operators {
+                match share(h, stage, o) {
+                    Some((p, n)) => {
+                        let _ = write!(row, " {p:.0}% ({n}) |");
+                    }
+                    None => row.push_str(" - |"),
+                }
+            }
+            let _ = writeln!(md, "{row}");
+            if let (Some((e, _)), Some((n, _))) =
+                (share(h, stage, "expert"), share(h, stage, "novice"))
+            {
+                compared += 1;
+                above += usize::from(e > n);
+                diff += e - n;
+            }
+        }
+        if compared > 0 {
+            summaries.push(format!(
+                "- {h} history: the expert's High share is above the novice's in {above} of {compared} stages (by {:+.0} points on average over stages).",
+                diff / compared as f64
+            ));
+        }
+    }
+    let _ = writeln!(md);
+    for line in summaries {
+        let _ = writeln!(md, "{line}");
+    }
 }
 
 /// The growth `g_large - g_small` of a gap from `[(g_small, var), (g_large, var)]`, with its

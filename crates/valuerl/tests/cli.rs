@@ -965,6 +965,7 @@ fn smoke_study_runs_end_to_end() {
         "label histograms",
         "Strict labels by subgoal stage",
         "by operator; it varies",
+        "Strict labels within each stage, by operator",
         "Figure 6 / Table 2 analogue",
         "Value curves",
         "Gate trace",
