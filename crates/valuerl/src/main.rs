@@ -107,6 +107,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             out: a.run_dir,
             from: Some("report".into()),
             jobs: 0,
+            report_only: true,
         }),
         Command::Bench(a) => bench::run(a),
     }

@@ -47,6 +47,10 @@ pub struct RunArgs {
     /// dataset's images, always run one at a time.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
+    /// `valuerl report`: only rewrite the report; a unit that is not finished (never run, or
+    /// its inputs changed) is an error instead of being run.
+    #[arg(skip)]
+    pub report_only: bool,
 }
 
 /// The study's configuration (`configs/*.toml`); every field documented, defaults = `quick`.
@@ -109,6 +113,10 @@ pub struct StudyConfig {
     pub online_steps: u64,
     /// Value fine-tuning steps per round.
     pub online_value_steps: u64,
+    /// Online runs per variant (replicates, at most `policy_seeds`): replicate `k` starts from
+    /// VG-Strict's replicate `k` with seed `seed + k` (directory suffix `-s{k}` from `k = 1` on);
+    /// the report pools them per round as it pools the offline policies.
+    pub online_seeds: usize,
 }
 
 impl Default for StudyConfig {
@@ -139,6 +147,7 @@ impl Default for StudyConfig {
             online_rollouts: 20,
             online_steps: 600,
             online_value_steps: 200,
+            online_seeds: 2,
         }
     }
 }
@@ -167,6 +176,8 @@ struct Done {
 struct Runner {
     root: PathBuf,
     force_from: usize,
+    /// Refuse to run units (`valuerl report`).
+    report_only: bool,
     timings: std::collections::BTreeMap<String, f64>,
 }
 
@@ -224,6 +235,15 @@ impl Runner {
                     }
                 }
             }
+        }
+        if self.report_only {
+            bail!(
+                "{} is not finished with this run's config (never run, interrupted, or its \
+                 inputs changed): `valuerl report` only rewrites the report; finish the run \
+                 with `valuerl run --out {}` first",
+                dir.display(),
+                self.root.display()
+            );
         }
         let _ = std::fs::remove_file(&done_path);
         // An interrupted unit with the same inputs resumes from what it left (training
@@ -349,6 +369,14 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
     if cfg.policy_seeds == 0 {
         bail!("{name}: policy_seeds must be at least 1");
     }
+    if cfg.online_seeds == 0 || cfg.online_seeds > cfg.policy_seeds {
+        bail!(
+            "{name}: online_seeds is {} but must be from 1 to policy_seeds ({}): each online \
+             replicate starts from its own VG-Strict replicate",
+            cfg.online_seeds,
+            cfg.policy_seeds
+        );
+    }
     if let Some(bad) = cfg
         .scaling_variants
         .iter()
@@ -376,6 +404,21 @@ pub struct StageOperatorRow {
     pub operator: String,
     /// `[Low, Medium, High]` frames.
     pub counts: [usize; 3],
+}
+
+/// The evaluation of one round of one online run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OnlineEvalRow {
+    /// Task.
+    pub task: String,
+    /// Online variant.
+    pub variant: String,
+    /// The run's seed (`seed + k` for replicate `k`).
+    pub seed: u64,
+    /// Round (0: the base policy).
+    pub round: usize,
+    /// The evaluation.
+    pub report: EvalReport,
 }
 
 /// One evaluation of the study.
@@ -412,9 +455,12 @@ pub struct StudyResults {
     /// The same per subgoal stage and operator profile.
     #[serde(default)]
     pub labels_by_stage_operator: Vec<StageOperatorRow>,
-    /// Per task and online variant: the rounds' evaluations.
+    /// Per task, online variant and replicate: the run's summary.
     #[serde(default)]
     pub online: Vec<(String, valuerl_online::OnlineSummary)>,
+    /// Every online round's evaluation, with its episodes (for pooling replicates).
+    #[serde(default)]
+    pub online_evals: Vec<OnlineEvalRow>,
     /// Seconds per stage.
     pub timings: std::collections::BTreeMap<String, f64>,
 }
@@ -431,8 +477,11 @@ pub fn run(a: RunArgs) -> Result<()> {
     let root = a.out.clone();
     std::fs::create_dir_all(&root).with_context(|| format!("{}", root.display()))?;
     // The resolved config, so `valuerl report RUN` and reruns see exactly what ran.
-    std::fs::write(root.join("config.toml"), toml::to_string(&cfg)?)?;
+    if !a.report_only {
+        std::fs::write(root.join("config.toml"), toml::to_string(&cfg)?)?;
+    }
     let mut r = Runner {
+        report_only: a.report_only,
         root: root.clone(),
         force_from,
         timings: Default::default(),
@@ -450,6 +499,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         labels: Vec::new(),
         labels_by_stage: Vec::new(),
         labels_by_stage_operator: Vec::new(),
+        online_evals: Vec::new(),
         online: Vec::new(),
         timings: Default::default(),
     };
@@ -714,108 +764,130 @@ pub fn run(a: RunArgs) -> Result<()> {
                 report: rep,
             });
         }
-        // 7. Online rounds from VG-Strict at the largest size (the paper starts from it).
+        // 7. Online rounds from VG-Strict at the largest size (the paper starts from it), one
+        // run per variant and online replicate, each from its own VG-Strict replicate.
         if !cfg.online_variants.is_empty() {
-            let base = root.join(format!("policy/{task}/n{largest}-vg-strict/model"));
-            if !base.join("policy.json").exists() {
-                bail!("online_variants need the vg-strict policy variant");
-            }
-            let pfp = std::fs::read_to_string(
-                root.join(format!("policy/{task}/n{largest}-vg-strict/done.json")),
-            )
-            .unwrap_or_default();
             let offline = root.join(format!("annotated/{task}/n{largest}-short/dataset"));
             // One at a time, like the value stage: each online run holds the offline dataset's
             // images for value fine-tuning (two at once peaked at 9.5 GB at 400 episodes).
             let mut runs = Vec::new();
             let mut dirs = Vec::new();
-            for v in &cfg.online_variants {
-                let value = match v.as_str() {
-                    "online-strict" | "online-soft" => Some("short"),
-                    "online-nh" => Some("none"),
-                    "dagger" => None,
-                    other => bail!("online_variants: unknown {other:?}"),
-                };
-                let value_dir = match value {
-                    Some(h) => {
-                        if !cfg.histories.iter().any(|x| x == h) {
-                            bail!("online variant {v} needs the {h:?} history variant");
-                        }
-                        Some(root.join(format!("value/{task}/{h}/model")))
-                    }
-                    None => None,
-                };
-                let vfp = value.map(|h| value_fp[h].clone());
-                let dir = root.join(format!("online/{task}/{v}"));
-                let inputs = (
-                    &pfp,
-                    &vfp,
-                    v,
-                    cfg.online_rounds,
-                    cfg.online_rollouts,
-                    cfg.online_steps,
-                    cfg.online_value_steps,
-                    cfg.eval_episodes,
-                    cfg.seed,
-                );
-                let args = crate::online::RunArgs {
-                    policy: base.clone(),
-                    value: value_dir,
-                    offline: vec![offline.clone()],
-                    task: task.clone(),
-                    rounds: Some(cfg.online_rounds),
-                    rollouts_per_round: Some(cfg.online_rollouts),
-                    variant: v.clone(),
-                    eval_episodes: Some(cfg.eval_episodes),
-                    adapter_steps: Some(cfg.online_steps),
-                    seed: Some(cfg.seed),
-                    // Set to the job's share of the cores when it runs.
-                    threads: None,
-                    preset: "paper".into(),
-                    config: None,
-                    out: dir.join("run"),
-                };
-                let steps = cfg.online_steps;
-                let vsteps = cfg.online_value_steps;
-                let eval_seed = ecfg.seed;
-                if let Err(pending) = r.prepare("online", &dir, &inputs)? {
-                    let (dir, v) = (dir.clone(), v.clone());
-                    let job: Job = Box::new(move || {
-                        let over = dir.join("override.json");
-                        std::fs::write(
-                            &over,
-                            serde_json::to_vec(&serde_json::json!({
-                                "dagger_steps": steps,
-                                "value_steps": vsteps,
-                                "eval_seed": eval_seed,
-                            }))?,
-                        )?;
-                        let mut a = args;
-                        a.config = Some(over);
-                        a.threads = Some(rayon::current_num_threads());
-                        if crate::online::online_run(&a)?.is_none() {
-                            bail!("online run {} stopped early", a.out.display());
-                        }
-                        if v == "online-strict" {
-                            crate::online::gate_plot(&crate::online::GatePlotArgs {
-                                run: a.out.clone(),
-                                round: None,
-                                episode: 0,
-                                out: dir.join("gate.png"),
-                            })?;
-                        }
-                        Ok(())
-                    });
-                    runs.push((pending, job));
+            for k in 0..cfg.online_seeds {
+                let seed = cfg.seed.wrapping_add(k as u64);
+                let base_dir = root.join(format!(
+                    "policy/{task}/{}",
+                    replicate_name(largest, "vg-strict", k)
+                ));
+                let base = base_dir.join("model");
+                if !base.join("policy.json").exists() {
+                    bail!("online_variants need the vg-strict policy variant");
                 }
-                dirs.push(dir);
+                let pfp = std::fs::read_to_string(base_dir.join("done.json")).unwrap_or_default();
+                for v in &cfg.online_variants {
+                    let value = match v.as_str() {
+                        "online-strict" | "online-soft" => Some("short"),
+                        "online-nh" => Some("none"),
+                        "dagger" => None,
+                        other => bail!("online_variants: unknown {other:?}"),
+                    };
+                    let value_dir = match value {
+                        Some(h) => {
+                            if !cfg.histories.iter().any(|x| x == h) {
+                                bail!("online variant {v} needs the {h:?} history variant");
+                            }
+                            Some(root.join(format!("value/{task}/{h}/model")))
+                        }
+                        None => None,
+                    };
+                    let vfp = value.map(|h| value_fp[h].clone());
+                    let dir = root.join(format!("online/{task}/{}", replicate(v, k)));
+                    let inputs = (
+                        &pfp,
+                        &vfp,
+                        v,
+                        cfg.online_rounds,
+                        cfg.online_rollouts,
+                        cfg.online_steps,
+                        cfg.online_value_steps,
+                        cfg.eval_episodes,
+                        seed,
+                    );
+                    let args = crate::online::RunArgs {
+                        policy: base.clone(),
+                        value: value_dir,
+                        offline: vec![offline.clone()],
+                        task: task.clone(),
+                        rounds: Some(cfg.online_rounds),
+                        rollouts_per_round: Some(cfg.online_rollouts),
+                        variant: v.clone(),
+                        eval_episodes: Some(cfg.eval_episodes),
+                        adapter_steps: Some(cfg.online_steps),
+                        seed: Some(seed),
+                        // Set to the job's share of the cores when it runs.
+                        threads: None,
+                        preset: "paper".into(),
+                        config: None,
+                        out: dir.join("run"),
+                    };
+                    let steps = cfg.online_steps;
+                    let vsteps = cfg.online_value_steps;
+                    let eval_seed = ecfg.seed;
+                    // The gate trace of Online-Strict's first replicate.
+                    let gate = v == "online-strict" && k == 0;
+                    if let Err(pending) = r.prepare("online", &dir, &inputs)? {
+                        let dir = dir.clone();
+                        let job: Job = Box::new(move || {
+                            let over = dir.join("override.json");
+                            std::fs::write(
+                                &over,
+                                serde_json::to_vec(&serde_json::json!({
+                                    "dagger_steps": steps,
+                                    "value_steps": vsteps,
+                                    "eval_seed": eval_seed,
+                                }))?,
+                            )?;
+                            let mut a = args;
+                            a.config = Some(over);
+                            a.threads = Some(rayon::current_num_threads());
+                            if crate::online::online_run(&a)?.is_none() {
+                                bail!("online run {} stopped early", a.out.display());
+                            }
+                            if gate {
+                                crate::online::gate_plot(&crate::online::GatePlotArgs {
+                                    run: a.out.clone(),
+                                    round: None,
+                                    episode: 0,
+                                    out: dir.join("gate.png"),
+                                })?;
+                            }
+                            Ok(())
+                        });
+                        runs.push((pending, job));
+                    }
+                    dirs.push(dir);
+                }
             }
             r.run_parallel(runs, 1)?;
             for dir in dirs {
+                let run = dir.join("run");
                 let s: valuerl_online::OnlineSummary = serde_json::from_slice(
-                    &std::fs::read(dir.join("run/summary.json"))
+                    &std::fs::read(run.join("summary.json"))
                         .with_context(|| format!("{}", dir.display()))?,
                 )?;
+                for round in &s.rounds {
+                    let path = run.join(format!("round-{}/eval.json", round.round));
+                    let report: EvalReport = serde_json::from_slice(
+                        &std::fs::read(&path).with_context(|| format!("{}", path.display()))?,
+                    )
+                    .with_context(|| format!("{}", path.display()))?;
+                    results.online_evals.push(OnlineEvalRow {
+                        task: task.clone(),
+                        variant: s.variant.name().to_string(),
+                        seed: s.seed,
+                        round: round.round,
+                        report,
+                    });
+                }
                 results.online.push((task.clone(), s));
             }
         }
@@ -850,10 +922,15 @@ pub struct MetricCi {
 /// The directory name of replicate `k` of variant `v` at `n` episodes: `n{n}-{v}` for the
 /// first (so a single-seed run keeps its layout), `n{n}-{v}-s{k}` after.
 fn replicate_name(n: usize, v: &str, k: usize) -> String {
+    format!("n{n}-{}", replicate(v, k))
+}
+
+/// `name` for replicate 0, `name-s{k}` for replicate `k`.
+fn replicate(name: &str, k: usize) -> String {
     if k == 0 {
-        format!("n{n}-{v}")
+        name.to_string()
     } else {
-        format!("n{n}-{v}-s{k}")
+        format!("{name}-s{k}")
     }
 }
 

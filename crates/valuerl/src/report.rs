@@ -67,11 +67,6 @@ fn progress_cell(p: Option<(f64, (f64, f64))>) -> String {
 /// Subgoals completed: `(mean, 95% interval, variance of the mean)`.
 type Subgoals = Option<(f64, (f64, f64), f64)>;
 
-/// The variance of a mean from its 95% normal interval `m +- 1.96 sd`.
-fn var_of_ci((lo, hi): (f64, f64)) -> f64 {
-    ((hi - lo) / (2.0 * 1.96)).powi(2)
-}
-
 /// The secondary verdict of a finding, on subgoals completed (the difference's interval, as
 /// for success), with both cells.
 fn progress_verdict(a: Subgoals, b: Subgoals) -> String {
@@ -139,12 +134,9 @@ fn verdict(a: &Pooled, b: &Pooled) -> String {
     difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0)
 }
 
-fn round_pct(r: &valuerl_online::run::RoundSummary) -> String {
-    success_cell(r.success_rate, r.success_ci95, r.successes, r.episodes)
-}
-
-/// Figure 6 / Table 2 analogue: success per round of each online variant, the gate trace
-/// and the finding "online value-guided improvement beats DAgger".
+/// Figure 6 / Table 2 analogue: success per round of each online variant (pooled over its
+/// online replicates), the gate trace and the finding "online value-guided improvement beats
+/// DAgger".
 fn online_section(
     md: &mut String,
     findings: &mut Vec<String>,
@@ -154,6 +146,7 @@ fn online_section(
     res: &StudyResults,
 ) -> Result<()> {
     let _ = writeln!(md, "### Figure 6 / Table 2 analogue: online improvement\n");
+    let cfg = &res.config;
     let runs: Vec<&valuerl_online::OnlineSummary> = res
         .online
         .iter()
@@ -168,10 +161,27 @@ fn online_section(
         return Ok(());
     }
     let rounds = runs.iter().map(|s| s.rounds.len()).max().unwrap_or(0);
+    let seeds: Vec<String> = (0..cfg.online_seeds)
+        .map(|k| cfg.seed.wrapping_add(k as u64).to_string())
+        .collect();
+    let replicates = if cfg.online_seeds > 1 {
+        format!(
+            "{} online runs per variant (seeds {}), run k from VG-Strict's training replicate k; \
+             each round's success is pooled over them with the offline policies' two-level \
+             bootstrap interval",
+            cfg.online_seeds,
+            seeds.join("/")
+        )
+    } else {
+        format!(
+            "One online run per variant (seed {}), from VG-Strict's training seed {}; intervals \
+             are 95% Wilson intervals over evaluation episodes",
+            cfg.seed, cfg.seed
+        )
+    };
     let _ = writeln!(
         md,
-        "Every variant starts from the VG-Strict policy of the largest data size (round 0; training seed {}) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening. Intervals are 95% Wilson intervals over evaluation episodes (one online run per variant).\n",
-        res.config.seed,
+        "Every variant starts from the VG-Strict policy of the largest data size (round 0) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening. {replicates}.\n",
         runs[0].eval_seed,
         runs[0]
             .rounds
@@ -179,6 +189,22 @@ fn online_section(
             .and_then(|r| r.collected.as_ref())
             .map_or(0, |c| c.rollouts)
     );
+    // A variant's round, pooled over its replicates.
+    let pooled = |v: &str, round: usize| -> Option<Pooled> {
+        let mut reports: Vec<(Option<u64>, &valuerl_policy::EvalReport)> = res
+            .online_evals
+            .iter()
+            .filter(|e| e.task == task && e.variant == v && e.round == round)
+            .map(|e| (Some(e.seed), &e.report))
+            .collect();
+        reports.sort_by_key(|r| r.0);
+        // Round 0 is the same base policies for every variant: the same resamples.
+        let what = match round {
+            0 => format!("report/{task}/online/round-0"),
+            _ => format!("report/{task}/online/{v}/round-{round}"),
+        };
+        Pooled::of(&reports, crate::pipeline::seed_for(cfg.seed, &what))
+    };
     let mut head = "| variant |".to_string();
     let mut sep = "| --- |".to_string();
     for k in 0..rounds {
@@ -192,37 +218,55 @@ fn online_section(
         "success rate",
     );
     chart.y_range = Some((0.0, 1.0));
+    let mut variants: Vec<&str> = Vec::new();
     for s in &runs {
-        let mut row = format!("| {} |", s.variant.name());
-        let mut pts = Vec::new();
-        for r in &s.rounds {
-            let subgoals = r
-                .subgoals_completed
-                .map(|p| format!("<br>subgoals {}", progress_cell(Some(p))))
-                .unwrap_or_default();
-            let _ = write!(row, " {}{subgoals} |", round_pct(r));
-            pts.push((r.round as f64, r.success_rate));
+        if !variants.contains(&s.variant.name()) {
+            variants.push(s.variant.name());
         }
-        let (human, frames) = s
-            .rounds
+    }
+    for v in &variants {
+        let mut row = format!("| {v} |");
+        let mut pts = Vec::new();
+        for round in 0..rounds {
+            match pooled(v, round) {
+                Some(p) => {
+                    let subgoals = p
+                        .subgoals_ci()
+                        .map(|x| format!("<br>subgoals {}", progress_cell(Some(x))))
+                        .unwrap_or_default();
+                    let _ = write!(row, " {}{subgoals} |", pct(&p));
+                    pts.push((round as f64, p.rate));
+                }
+                None => row.push_str(" - |"),
+            }
+        }
+        let mine: Vec<&&valuerl_online::OnlineSummary> =
+            runs.iter().filter(|s| s.variant.name() == *v).collect();
+        let (human, frames) = mine
             .iter()
+            .flat_map(|s| s.rounds.iter())
             .filter_map(|r| r.collected.as_ref())
             .fold((0, 0), |(h, f), c| {
                 (h + c.intervention_frames, f + c.frames)
             });
-        let high = s
-            .rounds
-            .last()
-            .and_then(|r| r.online_high_fraction)
-            .map_or("-".to_string(), |f| format!("{:.0}%", 100.0 * f));
+        let highs: Vec<f64> = mine
+            .iter()
+            .filter_map(|s| s.rounds.last().and_then(|r| r.online_high_fraction))
+            .collect();
+        let high = if highs.is_empty() {
+            "-".to_string()
+        } else {
+            format!(
+                "{:.0}%",
+                100.0 * highs.iter().sum::<f64>() / highs.len() as f64
+            )
+        };
         let _ = writeln!(
             md,
             "{row} {:.0}% | {high} |",
             100.0 * human as f64 / frames.max(1) as f64
         );
-        chart
-            .series
-            .push(valuerl_plot::Series::line(s.variant.name(), pts));
+        chart.series.push(valuerl_plot::Series::line(*v, pts));
     }
     let png = dir.join(format!("{task}_online_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
@@ -233,34 +277,23 @@ fn online_section(
         std::fs::copy(&gate, &dst).with_context(|| format!("{}", gate.display()))?;
         let _ = writeln!(
             md,
-            "Gate trace of Online-Strict's last adapter over evaluation episode 0 (Figure 7 analogue):\n\n![gate]({task}_gate.png)\n"
+            "Gate trace of Online-Strict's last adapter (seed {}) over evaluation episode 0 (Figure 7 analogue):\n\n![gate]({task}_gate.png)\n",
+            cfg.seed
         );
     }
     let _ = writeln!(
         md,
         "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
     );
-    let last = |name: &str| {
-        runs.iter()
-            .find(|s| s.variant.name() == name)
-            .and_then(|s| s.rounds.last())
-    };
-    match (last("online-strict"), last("dagger")) {
-        (Some(a), Some(b)) => {
-            let est = |r: &valuerl_online::run::RoundSummary| {
-                let p = r.success_rate;
-                (p, p * (1.0 - p) / r.episodes.max(1) as f64)
-            };
-            let sub = |r: &valuerl_online::run::RoundSummary| -> Subgoals {
-                r.subgoals_completed.map(|(m, ci)| (m, ci, var_of_ci(ci)))
-            };
-            let v = difference_verdict(est(a), est(b), 100.0, 0);
+    let last = rounds.saturating_sub(1);
+    match (pooled("online-strict", last), pooled("dagger", last)) {
+        (Some(a), Some(b)) if rounds > 0 => {
             findings.push(format!(
-                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {}: {v} ({} vs {}); by subgoals completed (secondary): {}",
-                a.round,
-                round_pct(a),
-                round_pct(b),
-                progress_verdict(sub(a), sub(b))
+                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {last}: {} ({} vs {}); by subgoals completed (secondary): {}",
+                verdict(&a, &b),
+                pct(&a),
+                pct(&b),
+                progress_verdict(a.subgoals, b.subgoals)
             ));
         }
         _ => findings.push(format!(

@@ -1001,8 +1001,15 @@ fn smoke_study_runs_end_to_end() {
         .join("report/chip-insertion_offline_success.png")
         .exists());
     // Stage 4: every online variant ran its round from VG-Strict, with the gate trace.
+    // Two online runs per variant (online_seeds = 2), the second from VG-Strict's second seed.
     let online = json["online"].as_array().unwrap();
-    assert_eq!(online.len(), 4);
+    assert_eq!(online.len(), 8);
+    assert!(run
+        .join("online/chip-insertion/dagger-s1/run/summary.json")
+        .exists());
+    // Every round of every run is kept with its episodes: 8 runs x (round 0 + 1 round).
+    assert_eq!(json["online_evals"].as_array().unwrap().len(), 16);
+    assert!(md.contains("2 online runs per variant (seeds 0/1)"), "{md}");
     for o in online {
         assert_eq!(o[1]["rounds"].as_array().unwrap().len(), 2, "{o}");
     }
@@ -1055,6 +1062,22 @@ fn smoke_study_runs_end_to_end() {
     std::fs::remove_file(run.join("report/report.md")).unwrap();
     ok(&["report", s(&run)]);
     assert!(run.join("report/report.md").exists());
+    // `valuerl report` never trains: with a config whose units are not finished it fails,
+    // naming the unit, and leaves the run as it was.
+    let cfg_path = run.join("config.toml");
+    let cfg_text = std::fs::read_to_string(&cfg_path).unwrap();
+    std::fs::write(
+        &cfg_path,
+        cfg_text.replace("policy_steps = 30", "policy_steps = 31"),
+    )
+    .unwrap();
+    let e = fails(&["report", s(&run)]);
+    assert!(e.contains("not finished") && e.contains("policy"), "{e}");
+    assert_eq!(std::fs::read(&done).unwrap(), before);
+    assert!(std::fs::read_to_string(&cfg_path)
+        .unwrap()
+        .contains("policy_steps = 31"));
+    std::fs::write(&cfg_path, cfg_text).unwrap();
     let e = fails(&[
         "run",
         "--config",
