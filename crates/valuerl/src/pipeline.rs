@@ -2,10 +2,10 @@
 //! (datasets per task and data size), `value` (one estimator per history variant, trained on
 //! the largest dataset), `annotate` (copies of each dataset annotated by the estimators the
 //! policy variants need, then labelled strict and soft), `metrics` (reliability metrics of each
-//! history variant), `policy` (BC, VG-Soft, VG-Strict, VG-NH per data size), `eval` (every
-//! policy plus random and scripted-expert references), `online` (rounds of online
-//! improvement from the VG-Strict policy of the largest data size for each online variant,
-//! then the gate trace of Online-Strict) and `report`.
+//! history variant), `policy` (BC, VG-Soft, VG-Strict, VG-NH per data size and training
+//! seed), `eval` (every policy plus random and scripted-expert references), `online` (rounds
+//! of online improvement from the VG-Strict policies of the largest data size for each online
+//! variant and online seed, then the gate trace of Online-Strict) and `report`.
 //!
 //! Each unit of work lives in its own directory under the run with a `done.json` holding the
 //! fingerprint of its resolved inputs (config section + upstream fingerprints) and its wall
@@ -91,7 +91,8 @@ pub struct StudyConfig {
     /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
     /// directory gets a `-s{k}` suffix from `k = 1` on), every replicate is evaluated on the
     /// same layouts and the report pools them, its intervals then covering the seeds' spread
-    /// as well as the evaluation's (see `pool.rs`). The online rounds start from replicate 0.
+    /// as well as the evaluation's (see `pool.rs`). The online runs start from VG-Strict's
+    /// replicates (`online_seeds`).
     pub policy_seeds: usize,
     /// Policy variants (bc, vg-soft, vg-strict, vg-nh, vg-lh), trained at the largest data
     /// size (Table 1's downstream column and the offline comparison read them there).
