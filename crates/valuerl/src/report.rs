@@ -1,6 +1,7 @@
 //! The study report (`report/report.md`, `report/report.json`, PNG plots) from a run's
-//! results: the paper's Table 1 / Figure 5 / Table 2 analogues with 95% Wilson intervals, a
-//! verdict per finding computed from the intervals (never tuned), and the time per stage.
+//! results: the paper's Table 1 / Figure 5 / Table 2 analogues with 95% intervals (Wilson for
+//! one seed, the pooled seeds' bootstrap for several: `pool.rs`), a verdict per finding
+//! computed from the intervals (never tuned), and the time per stage.
 
 use crate::pipeline::{LabelRow, StudyResults};
 use crate::pool::Pooled;
@@ -105,8 +106,9 @@ fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) ->
 }
 
 /// Whether `a` beats `b`, each given as `(estimate, variance of the estimate)`: `holds` when
-/// the 95% normal interval of the difference `a - b` lies above zero (the evaluations are
-/// independent, so the variances add), `does not hold (reversed)` when it lies below, else
+/// the 95% normal interval of the difference `a - b` lies above zero (the variances add, as
+/// for independent evaluations; the subjects share layouts, so with outcomes correlated across
+/// them this is conservative), `does not hold (reversed)` when it lies below, else
 /// `inconclusive`; followed by the difference and its interval, times `scale` (100: points).
 fn difference_verdict(a: (f64, f64), b: (f64, f64), scale: f64, digits: usize) -> String {
     let d = a.0 - b.0;
