@@ -113,12 +113,15 @@ impl Slot {
     /// `false`, doing nothing, for other dtypes and devices.
     fn fused_step(&mut self, g: &Tensor, k: &AdamConsts) -> Result<bool> {
         let p = self.var.as_tensor();
-        let f32_cpu = |t: &Tensor| t.dtype() == candle_core::DType::F32 && t.device().is_cpu();
-        if !(f32_cpu(p) && f32_cpu(g) && f32_cpu(&self.m) && f32_cpu(&self.v)) {
+        if ![p, g, &self.m, &self.v].into_iter().all(f32_cpu) {
             return Ok(false);
         }
-        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<f32>());
-        let (g, mut pv, mut m, mut v) = (flat(g)?, flat(p)?, flat(&self.m)?, flat(&self.v)?);
+        let (g, mut pv, mut m, mut v) = (
+            f32_values(g)?,
+            f32_values(p)?,
+            f32_values(&self.m)?,
+            f32_values(&self.v)?,
+        );
         if g.len() != pv.len() {
             return Err(NnError::Config(format!(
                 "AdamW: parameter {} has {} values but its gradient {}",
@@ -144,6 +147,16 @@ impl Slot {
     }
 }
 
+/// Whether `t` is an f32 tensor on the CPU (the fused updates' case).
+fn f32_cpu(t: &Tensor) -> bool {
+    t.dtype() == candle_core::DType::F32 && t.device().is_cpu()
+}
+
+/// The values of an f32 tensor of any shape and layout, row-major.
+fn f32_values(t: &Tensor) -> Result<Vec<f32>> {
+    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+}
+
 /// The exponential moving average `ema = decay * ema + (1 - decay) * student` of one
 /// parameter, written into `ema`. For f32 CPU tensors on plain buffers (one pass, the tensor
 /// expression's f32 operations in its order, so the values are the same); otherwise as that
@@ -157,14 +170,13 @@ pub fn ema_into(ema: &Var, student: &Tensor, decay: f64) -> Result<()> {
             student.dims()
         )));
     }
-    let f32_cpu = |t: &Tensor| t.dtype() == candle_core::DType::F32 && t.device().is_cpu();
     if !(f32_cpu(e) && f32_cpu(student)) {
         let new = ((e * decay)? + (student * (1.0 - decay))?)?;
         return Ok(ema.set(&new.detach())?);
     }
     let (d, od) = (decay as f32, (1.0 - decay) as f32);
-    let mut ev = e.flatten_all()?.to_vec1::<f32>()?;
-    let sv = student.flatten_all()?.to_vec1::<f32>()?;
+    let mut ev = f32_values(e)?;
+    let sv = f32_values(student)?;
     for (e, &s) in ev.iter_mut().zip(&sv) {
         *e = (*e * d + 0.0) + (s * od + 0.0);
     }
@@ -421,6 +433,11 @@ mod tests {
         assert!((s.lr(5) - want).abs() < 1e-12);
     }
 
+    /// The bit patterns of an f32 tensor's values.
+    fn bits(t: &Tensor) -> Vec<u32> {
+        f32_values(t).unwrap().iter().map(|x| x.to_bits()).collect()
+    }
+
     #[test]
     fn fused_f32_step_equals_the_tensor_expression_bit_for_bit() {
         // Random parameters and gradients over 5 steps (bias corrections change each step),
@@ -454,15 +471,6 @@ mod tests {
                 .fused_step(&g, &AdamConsts::new(&cfg, bc1, bc2))
                 .unwrap());
             plain.tensor_step(&g, &cfg, bc1, bc2).unwrap();
-            let bits = |t: &Tensor| -> Vec<u32> {
-                t.flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-                    .iter()
-                    .map(|x| x.to_bits())
-                    .collect()
-            };
             assert_eq!(bits(fused.var.as_tensor()), bits(plain.var.as_tensor()));
             assert_eq!(bits(&fused.m), bits(&plain.m));
             assert_eq!(bits(&fused.v), bits(&plain.v));
@@ -484,10 +492,6 @@ mod tests {
         let ema = Var::from_tensor(&e0).unwrap();
         ema_into(&ema, &s, 0.95).unwrap();
         let want = ((&e0 * 0.95).unwrap() + (&s * 0.05).unwrap()).unwrap();
-        let bits = |t: &Tensor| -> Vec<u32> {
-            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            v.iter().map(|x| x.to_bits()).collect()
-        };
         assert_eq!(bits(ema.as_tensor()), bits(&want));
         // 0.95 * 3 + 0.05 * 1 = 2.9
         assert!(

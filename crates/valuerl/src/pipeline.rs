@@ -153,6 +153,13 @@ impl Default for StudyConfig {
     }
 }
 
+impl StudyConfig {
+    /// The seeds of `n` replicates: replicate `k` runs with `seed + k`.
+    pub fn replicate_seeds(&self, n: usize) -> Vec<u64> {
+        (0..n as u64).map(|k| self.seed.wrapping_add(k)).collect()
+    }
+}
+
 fn history_mode(h: &str) -> Result<&'static str> {
     Ok(match h {
         "none" => "none",
@@ -693,8 +700,11 @@ pub fn run(a: RunArgs) -> Result<()> {
                 let Some(afp) = ann_fp.get(&(h.to_string(), n)) else {
                     bail!("variant {v} needs the {h:?} history variant in `histories`");
                 };
-                for k in 0..cfg.policy_seeds {
-                    let seed = cfg.seed.wrapping_add(k as u64);
+                for (k, seed) in cfg
+                    .replicate_seeds(cfg.policy_seeds)
+                    .into_iter()
+                    .enumerate()
+                {
                     let name = replicate_name(n, v, k);
                     let dir = root.join(format!("policy/{task}/{name}"));
                     let inputs = (afp, v, &cfg.policy_preset, cfg.policy_steps, seed);
@@ -773,8 +783,11 @@ pub fn run(a: RunArgs) -> Result<()> {
             // images for value fine-tuning (two at once peaked at 9.5 GB at 400 episodes).
             let mut runs = Vec::new();
             let mut dirs = Vec::new();
-            for k in 0..cfg.online_seeds {
-                let seed = cfg.seed.wrapping_add(k as u64);
+            for (k, seed) in cfg
+                .replicate_seeds(cfg.online_seeds)
+                .into_iter()
+                .enumerate()
+            {
                 let base_dir = root.join(format!(
                     "policy/{task}/{}",
                     replicate_name(largest, "vg-strict", k)
@@ -1012,45 +1025,59 @@ fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
 /// The strict label counts of an annotated dataset: per operator profile, per subgoal stage,
 /// and per stage and operator.
 fn label_histogram(task: &str, h: &str, ds: &Path) -> Result<LabelCounts> {
+    use std::collections::BTreeMap;
     let d = valuerl_data::Dataset::open(ds)?;
-    let mut by: std::collections::BTreeMap<String, [usize; 3]> = Default::default();
-    let mut by_stage: std::collections::BTreeMap<usize, (String, [usize; 3])> = Default::default();
-    let mut by_both: std::collections::BTreeMap<(usize, String), [usize; 3]> = Default::default();
+    let mut by: BTreeMap<String, [usize; 3]> = Default::default();
+    // Counts per (stage, operator); the per-stage counts are their sums. A stage is named
+    // `"{index} {name}"` after the first episode that reaches it.
+    let mut by_both: BTreeMap<(usize, String), [usize; 3]> = Default::default();
+    let mut names: BTreeMap<usize, String> = Default::default();
+    let add = |to: &mut [usize; 3], c: &[usize; 3]| to.iter_mut().zip(c).for_each(|(t, c)| *t += c);
     for m in &d.episodes {
         let q = d.frame_column_f64(m.episode_index, "quality")?;
         let stage = d.frame_column_f64(m.episode_index, "subgoal_index")?;
         let operator = m.operator.clone().unwrap_or_else(|| "unknown".into());
         let e = by.entry(operator.clone()).or_default();
+        let mut stages: BTreeMap<usize, [usize; 3]> = Default::default();
         for (&v, &s) in q.iter().zip(&stage) {
             if !(0.0..=2.0).contains(&v) {
                 continue;
             }
             e[v as usize] += 1;
             if s >= 0.0 && s.fract() == 0.0 {
-                let s = s as usize;
-                let name = m.stage_names.get(s).cloned().unwrap_or_default();
-                by_stage
-                    .entry(s)
-                    .or_insert_with(|| (format!("{s} {name}").trim_end().to_string(), [0; 3]))
-                    .1[v as usize] += 1;
-                by_both.entry((s, operator.clone())).or_default()[v as usize] += 1;
+                stages.entry(s as usize).or_default()[v as usize] += 1;
             }
         }
+        for (s, c) in stages {
+            names.entry(s).or_insert_with(|| {
+                let name = m.stage_names.get(s).map_or("", String::as_str);
+                format!("{s} {name}").trim_end().to_string()
+            });
+            add(by_both.entry((s, operator.clone())).or_default(), &c);
+        }
     }
+    let mut by_stage: BTreeMap<usize, [usize; 3]> = Default::default();
+    for ((s, _), c) in &by_both {
+        add(by_stage.entry(*s).or_default(), c);
+    }
+    let stage_name = |s: usize| names.get(&s).cloned().unwrap_or_default();
     let row = |g: String, c: [usize; 3]| (task.to_string(), h.to_string(), g, c);
     let both = by_both
         .into_iter()
         .map(|((s, operator), counts)| StageOperatorRow {
             task: task.to_string(),
             history: h.to_string(),
-            stage: by_stage.get(&s).map(|x| x.0.clone()).unwrap_or_default(),
+            stage: stage_name(s),
             operator,
             counts,
         })
         .collect();
     Ok(LabelCounts {
         by_operator: by.into_iter().map(|(p, c)| row(p, c)).collect(),
-        by_stage: by_stage.into_values().map(|(g, c)| row(g, c)).collect(),
+        by_stage: by_stage
+            .into_iter()
+            .map(|(s, c)| row(stage_name(s), c))
+            .collect(),
         by_stage_operator: both,
     })
 }

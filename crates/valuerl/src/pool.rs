@@ -38,9 +38,12 @@ pub struct Pooled {
 }
 
 impl Pooled {
-    /// Pools `reports` (one per training seed, in seed order); `seed` seeds the bootstrap.
-    /// `None` when `reports` is empty.
-    pub fn of(reports: &[(Option<u64>, &EvalReport)], seed: u64) -> Option<Pooled> {
+    /// Pools `reports` (one per training seed, any order: they are put in seed order, so the
+    /// bootstrap draws them alike); `seed` seeds the bootstrap. `None` when `reports` is
+    /// empty.
+    pub fn of(mut reports: Vec<(Option<u64>, &EvalReport)>, seed: u64) -> Option<Pooled> {
+        reports.sort_by_key(|r| r.0);
+        let reports = reports.as_slice();
         let per_seed: Vec<(Option<u64>, f64)> =
             reports.iter().map(|(s, r)| (*s, r.success_rate)).collect();
         let successes: usize = reports.iter().map(|(_, r)| r.successes).sum();
@@ -195,7 +198,7 @@ mod tests {
     #[test]
     fn one_seed_keeps_the_evaluations_own_intervals() {
         let r = report(20, 100);
-        let p = Pooled::of(&[(Some(0), &r)], 1).unwrap();
+        let p = Pooled::of(vec![(Some(0), &r)], 1).unwrap();
         assert_eq!(
             (p.rate, p.ci, p.successes, p.episodes),
             (0.2, r.success_ci95, 20, 100)
@@ -203,7 +206,7 @@ mod tests {
         assert!((p.var - 0.2 * 0.8 / 100.0).abs() < 1e-15);
         assert_eq!(p.subgoals_ci(), r.subgoals_completed());
         assert!(!p.seeded());
-        assert!(Pooled::of(&[], 1).is_none());
+        assert!(Pooled::of(Vec::new(), 1).is_none());
     }
 
     #[test]
@@ -211,7 +214,7 @@ mod tests {
         // Two seeds that agree: the interval is about the pooled binomial one (400 trials,
         // p = 0.2: sd 0.02, so roughly +-0.04).
         let (a, b) = (report(40, 200), report(40, 200));
-        let same = Pooled::of(&[(Some(0), &a), (Some(1), &b)], 3).unwrap();
+        let same = Pooled::of(vec![(Some(0), &a), (Some(1), &b)], 3).unwrap();
         assert_eq!((same.successes, same.episodes, same.rate), (80, 400, 0.2));
         assert!(same.ci.0 < 0.2 && same.ci.1 > 0.2);
         assert!(same.ci.1 - same.ci.0 < 0.12, "{:?}", same.ci);
@@ -219,7 +222,7 @@ mod tests {
         // Two seeds 30 points apart at the same pooled rate: a much wider interval that
         // reaches towards each seed's own rate, and a larger variance.
         let (c, d) = (report(10, 200), report(70, 200));
-        let apart = Pooled::of(&[(Some(0), &c), (Some(1), &d)], 3).unwrap();
+        let apart = Pooled::of(vec![(Some(0), &c), (Some(1), &d)], 3).unwrap();
         assert_eq!(apart.rate, 0.2);
         assert!(apart.ci.0 < 0.1 && apart.ci.1 > 0.3, "{:?}", apart.ci);
         assert!(apart.var > 4.0 * same.var);
@@ -231,7 +234,7 @@ mod tests {
         );
         // Seeded: the same inputs give the same interval.
         assert_eq!(
-            Pooled::of(&[(Some(0), &c), (Some(1), &d)], 3).unwrap(),
+            Pooled::of(vec![(Some(0), &c), (Some(1), &d)], 3).unwrap(),
             apart
         );
     }

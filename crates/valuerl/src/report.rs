@@ -27,7 +27,6 @@ fn pct(p: &Pooled) -> String {
     if !p.seeded() {
         return cell;
     }
-    let seeds: Vec<String> = p.seeds().iter().map(u64::to_string).collect();
     let rates: Vec<String> = p
         .per_seed
         .iter()
@@ -36,7 +35,7 @@ fn pct(p: &Pooled) -> String {
     format!(
         "{}; seeds {}: {}%)",
         cell.trim_end_matches(')'),
-        seeds.join("/"),
+        seed_list(&p.seeds()),
         rates.join("/")
     )
 }
@@ -163,16 +162,13 @@ fn online_section(
         return Ok(());
     }
     let rounds = runs.iter().map(|s| s.rounds.len()).max().unwrap_or(0);
-    let seeds: Vec<String> = (0..cfg.online_seeds)
-        .map(|k| cfg.seed.wrapping_add(k as u64).to_string())
-        .collect();
     let replicates = if cfg.online_seeds > 1 {
         format!(
             "{} online runs per variant (seeds {}), run k from VG-Strict's training replicate k; \
              each round's success is pooled over them with the offline policies' two-level \
              bootstrap interval",
             cfg.online_seeds,
-            seeds.join("/")
+            seed_list(&cfg.replicate_seeds(cfg.online_seeds))
         )
     } else {
         format!(
@@ -193,19 +189,18 @@ fn online_section(
     );
     // A variant's round, pooled over its replicates.
     let pooled = |v: &str, round: usize| -> Option<Pooled> {
-        let mut reports: Vec<(Option<u64>, &valuerl_policy::EvalReport)> = res
+        let reports: Vec<(Option<u64>, &valuerl_policy::EvalReport)> = res
             .online_evals
             .iter()
             .filter(|e| e.task == task && e.variant == v && e.round == round)
             .map(|e| (Some(e.seed), &e.report))
             .collect();
-        reports.sort_by_key(|r| r.0);
         // Round 0 is the same base policies for every variant: the same resamples.
         let what = match round {
             0 => format!("report/{task}/online/round-0"),
             _ => format!("report/{task}/online/{v}/round-{round}"),
         };
-        Pooled::of(&reports, crate::pipeline::seed_for(cfg.seed, &what))
+        Pooled::of(reports, crate::pipeline::seed_for(cfg.seed, &what))
     };
     let mut head = "| variant |".to_string();
     let mut sep = "| --- |".to_string();
@@ -312,7 +307,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     let cfg = &res.config;
     let mut md = String::new();
     let _ = writeln!(md, "# valuerl study report\n");
-    let seeds = policy_seeds(cfg);
+    let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
     let intervals = if cfg.policy_seeds > 1 {
         format!(
             "Each policy is trained with {} seeds ({seeds}), every one evaluated on the same layouts; \
@@ -679,10 +674,11 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     Ok(())
 }
 
-/// The training seeds of the policies, as the report lists them (`0`, `0/1/2`).
-fn policy_seeds(cfg: &crate::pipeline::StudyConfig) -> String {
-    (0..cfg.policy_seeds)
-        .map(|k| cfg.seed.wrapping_add(k as u64).to_string())
+/// Seeds as the report lists them (`0`, `0/1/2`).
+fn seed_list(seeds: &[u64]) -> String {
+    seeds
+        .iter()
+        .map(u64::to_string)
         .collect::<Vec<_>>()
         .join("/")
 }
@@ -703,11 +699,10 @@ fn pool_evals(res: &StudyResults) -> BTreeMap<SubjectKey, Pooled> {
     }
     groups
         .into_iter()
-        .filter_map(|(key, mut reports)| {
-            reports.sort_by_key(|r| r.0);
+        .filter_map(|(key, reports)| {
             let what = format!("report/{}/n{}-{}", key.0, key.1, key.2);
             let seed = crate::pipeline::seed_for(res.config.seed, &what);
-            Pooled::of(&reports, seed).map(|p| (key, p))
+            Pooled::of(reports, seed).map(|p| (key, p))
         })
         .collect()
 }

@@ -245,6 +245,17 @@ impl AttnGeom {
         Ok(())
     }
 
+    /// An error naming `what` unless `len` is the `[b, tq, d]` of the output.
+    fn check_btd(&self, len: usize, what: &str) -> candle_core::Result<()> {
+        if len == self.b * self.tq * self.d {
+            return Ok(());
+        }
+        Err(candle_core::Error::Msg(format!(
+            "{what} of {len} values for [{}, {}, {}]",
+            self.b, self.tq, self.d
+        )))
+    }
+
     /// The whole output `[b, tq, d]`, batch elements in parallel.
     pub(super) fn forward(
         &self,
@@ -264,15 +275,7 @@ impl AttnGeom {
         qkv: (&[f32], &[f32], &[f32]),
         bias: Option<&[f32]>,
     ) -> candle_core::Result<()> {
-        if out.len() != self.b * self.tq * self.d {
-            return Err(candle_core::Error::Msg(format!(
-                "attention output of {} values for [{}, {}, {}]",
-                out.len(),
-                self.b,
-                self.tq,
-                self.d
-            )));
-        }
+        self.check_btd(out.len(), "attention output")?;
         out.par_chunks_mut((self.tq * self.d).max(1))
             .enumerate()
             .try_for_each(|(bi, o)| self.forward_batch(o, qkv, bias, bi))
@@ -326,15 +329,7 @@ impl AttnGeom {
         g: &[f32],
         bias: Option<&[f32]>,
     ) -> candle_core::Result<Vec<[Vec<f32>; 3]>> {
-        if g.len() != self.b * self.tq * self.d {
-            return Err(candle_core::Error::Msg(format!(
-                "valuerl-attention-bwd: grad of {} values for [{}, {}, {}]",
-                g.len(),
-                self.b,
-                self.tq,
-                self.d
-            )));
-        }
+        self.check_btd(g.len(), "valuerl-attention-bwd: grad")?;
         (0..self.b)
             .into_par_iter()
             .map(|bi| self.backward_batch(qkv, g, bias, bi))
