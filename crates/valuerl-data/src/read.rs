@@ -342,10 +342,26 @@ fn decode_image(
 ) -> Result<Image, DataError> {
     let img = image::load_from_memory(bytes)
         .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
-    let rgb = img.to_rgb8();
+    let rgb = img.into_rgb8();
     let (w, h) = rgb.dimensions();
+    check_declared(path, name, shape, h, w)?;
+    Ok(Image {
+        width: w,
+        height: h,
+        rgb: rgb.into_raw(),
+    })
+}
+
+/// An image `h x w` against a feature's declared shape: channel-last `(h, w, c)` or
+/// channel-first `(c, h, w)` (any other rank declares nothing to check).
+fn check_declared(
+    path: &Path,
+    name: &str,
+    shape: &[usize],
+    h: u32,
+    w: u32,
+) -> Result<(), DataError> {
     if shape.len() == 3 {
-        // Channel-last (h, w, c) or channel-first (c, h, w) declared shapes.
         let (eh, ew) = if shape[2] == 3 {
             (shape[0], shape[1])
         } else {
@@ -359,11 +375,104 @@ fn decode_image(
             ));
         }
     }
-    Ok(Image {
-        width: w,
-        height: h,
-        rgb: rgb.into_raw(),
-    })
+    Ok(())
+}
+
+/// One camera image as stored in a data file (PNG or JPEG bytes), decoded on demand.
+///
+/// Holding a data set this way costs its file size in memory (a 400-episode chip-insertion
+/// set: ~90 MB) instead of its decoded pixels (~4 GB), and lets a trainer decode only the
+/// frames a batch draws. Its header (format and size) was read and checked against the
+/// feature's declared shape when it was loaded; the pixels are checked when decoded.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EncodedImage {
+    /// Width in pixels (from the header).
+    pub width: u32,
+    /// Height in pixels (from the header).
+    pub height: u32,
+    /// The encoded bytes, as in the data file.
+    pub bytes: Vec<u8>,
+}
+
+impl EncodedImage {
+    /// Read the header of `bytes` (the `name` column of the data file `path`), checked
+    /// against the declared `shape`.
+    pub fn new(
+        bytes: Vec<u8>,
+        path: &Path,
+        name: &str,
+        shape: &[usize],
+    ) -> Result<Self, DataError> {
+        let (w, h) = image::ImageReader::new(std::io::Cursor::new(&bytes))
+            .with_guessed_format()
+            .map_err(|e| DataError::invalid(path, name, format!("cannot read image: {e}")))?
+            .into_dimensions()
+            .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
+        check_declared(path, name, shape, h, w)?;
+        Ok(EncodedImage {
+            width: w,
+            height: h,
+            bytes,
+        })
+    }
+
+    /// Decode to RGB8; `path` and `name` (where it was read from) go into the error. The
+    /// decoded size must be the header's.
+    pub fn decode(&self, path: &Path, name: &str) -> Result<Image, DataError> {
+        let img = decode_image(&self.bytes, path, name, &[])?;
+        if img.width != self.width || img.height != self.height {
+            return Err(DataError::invalid(
+                path,
+                name,
+                format!(
+                    "image decodes to {}x{} but its header says {}x{}",
+                    img.height, img.width, self.height, self.width
+                ),
+            ));
+        }
+        Ok(img)
+    }
+}
+
+/// The encoded image bytes of `rows` of the image column `key` of batch `b` (a
+/// `struct<bytes, path>` column, as lerobot writes it); a null or missing value names the
+/// file, the column and the row.
+fn image_bytes<'a>(
+    b: &'a RecordBatch,
+    path: &Path,
+    key: &str,
+    rows: &[usize],
+) -> Result<Vec<&'a [u8]>, DataError> {
+    let col = column(b, path, key)?;
+    let s = col.as_struct_opt().ok_or_else(|| {
+        DataError::invalid(
+            path,
+            key,
+            format!("expected struct<bytes, path>, found {}", col.data_type()),
+        )
+    })?;
+    let bytes = s
+        .column_by_name("bytes")
+        .ok_or_else(|| DataError::MissingField {
+            path: path.to_path_buf(),
+            field: format!("{key}.bytes"),
+        })?;
+    let bin = bytes
+        .as_binary_opt::<i32>()
+        .ok_or_else(|| DataError::invalid(path, key, "bytes is not binary"))?;
+    rows.iter()
+        .map(|&r| {
+            if bin.is_null(r) {
+                Err(DataError::invalid(
+                    path,
+                    key,
+                    format!("row {r} has no image bytes"),
+                ))
+            } else {
+                Ok(bin.value(r))
+            }
+        })
+        .collect()
 }
 
 /// Tasks, episode metadata and the data file of each episode.
@@ -737,38 +846,10 @@ impl Dataset {
                 .transpose()?;
             let mut imgs: Vec<Vec<Image>> = vec![Vec::new(); rows.len()];
             if load_images {
-                // serde_json's map sorts the features by name, so take the cameras in the
-                // order of the data columns (the writer's camera order, as in lerobot).
-                let mut image_keys = image_keys.clone();
-                image_keys.sort_by_key(|k| b.schema().index_of(k).unwrap_or(usize::MAX));
-                for key in &image_keys {
+                for key in &self.image_columns(&b) {
                     let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
-                    let col = column(&b, path, key)?;
-                    let s = col.as_struct_opt().ok_or_else(|| {
-                        DataError::invalid(
-                            path,
-                            key,
-                            format!("expected struct<bytes, path>, found {}", col.data_type()),
-                        )
-                    })?;
-                    let bytes =
-                        s.column_by_name("bytes")
-                            .ok_or_else(|| DataError::MissingField {
-                                path: path.clone(),
-                                field: format!("{key}.bytes"),
-                            })?;
-                    let bin = bytes
-                        .as_binary_opt::<i32>()
-                        .ok_or_else(|| DataError::invalid(path, key, "bytes is not binary"))?;
-                    for (k, &r) in rows.iter().enumerate() {
-                        if bin.is_null(r) {
-                            return Err(DataError::invalid(
-                                path,
-                                key,
-                                format!("row {r} has no image bytes"),
-                            ));
-                        }
-                        imgs[k].push(decode_image(bin.value(r), path, key, &shape)?);
+                    for (k, bytes) in image_bytes(&b, path, key, &rows)?.into_iter().enumerate() {
+                        imgs[k].push(decode_image(bytes, path, key, &shape)?);
                     }
                 }
             }
@@ -798,6 +879,50 @@ impl Dataset {
             ));
         }
         Ok(Episode { meta, frames })
+    }
+}
+
+impl Dataset {
+    /// The image features in the order of the data columns of `b` (the writer's camera
+    /// order, as in lerobot; serde_json's map sorts the features by name).
+    fn image_columns(&self, b: &RecordBatch) -> Vec<String> {
+        let mut keys = self.info.image_keys();
+        keys.sort_by_key(|k| b.schema().index_of(k).unwrap_or(usize::MAX));
+        keys
+    }
+
+    /// The images of episode `e`, still encoded: `[frame][camera]`, cameras in the order of
+    /// [`Frame::images`] from [`Dataset::episode`]. Reads only the image columns.
+    pub fn episode_images(&self, e: usize) -> Result<Vec<Vec<EncodedImage>>, DataError> {
+        let pos = self.position(e)?;
+        let length = self.episodes[pos].length;
+        let path = &self.files[pos];
+        let image_keys = self.info.image_keys();
+        let keep = |n: &str| n == "episode_index" || image_keys.iter().any(|k| k == n);
+        let mut out = Vec::with_capacity(length);
+        for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
+            let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
+            let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| ep[r] == e as i64).collect();
+            let mut imgs: Vec<Vec<EncodedImage>> = vec![Vec::new(); rows.len()];
+            for key in &self.image_columns(&b) {
+                let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
+                for (k, bytes) in image_bytes(&b, path, key, &rows)?.into_iter().enumerate() {
+                    imgs[k].push(EncodedImage::new(bytes.to_vec(), path, key, &shape)?);
+                }
+            }
+            out.extend(imgs);
+        }
+        if out.len() != length {
+            return Err(DataError::invalid(
+                path,
+                "episode_index",
+                format!(
+                    "episode {e} has {} rows but its metadata says length {length}",
+                    out.len()
+                ),
+            ));
+        }
+        Ok(out)
     }
 }
 
@@ -880,5 +1005,68 @@ impl Dataset {
             }
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A 4 x 2 RGB PNG with distinct pixels.
+    fn png() -> Vec<u8> {
+        let img =
+            image::RgbImage::from_fn(4, 2, |x, y| image::Rgb([x as u8 * 60, y as u8 * 90, 7]));
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn encoded_image_reads_the_header_and_decodes_to_the_pixels() {
+        let p = Path::new("ds/data.parquet");
+        let e = EncodedImage::new(png(), p, "observation.images.scene", &[2, 4, 3]).unwrap();
+        assert_eq!((e.width, e.height), (4, 2));
+        let d = e.decode(p, "observation.images.scene").unwrap();
+        assert_eq!((d.width, d.height), (4, 2));
+        // Pixel (x 3, y 1), row-major RGB.
+        assert_eq!(&d.rgb[(4 + 3) * 3..(4 + 3) * 3 + 3], &[180, 90, 7]);
+        // Channel-first declared shapes are checked too.
+        assert!(EncodedImage::new(png(), p, "k", &[3, 2, 4]).is_ok());
+    }
+
+    #[test]
+    fn encoded_image_errors_name_the_file_and_the_column() {
+        let p = Path::new("ds/data/file-000.parquet");
+        let key = "observation.images.wrist";
+        let msg = EncodedImage::new(png(), p, key, &[64, 64, 3])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("file-000.parquet") && msg.contains(key),
+            "{msg}"
+        );
+        assert!(msg.contains("2x4") && msg.contains("[64, 64, 3]"), "{msg}");
+        let msg = EncodedImage::new(b"not an image".to_vec(), p, key, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("file-000.parquet") && msg.contains(key),
+            "{msg}"
+        );
+        // A good header over damaged pixel data loads, and its decode fails naming both.
+        let mut bad = png();
+        let n = bad.len();
+        let idat = bad.windows(4).position(|w| w == b"IDAT").unwrap() + 4;
+        for b in &mut bad[idat..n - 12] {
+            *b ^= 0x5a;
+        }
+        let e = EncodedImage::new(bad, p, key, &[2, 4, 3]).unwrap();
+        let msg = e.decode(p, key).unwrap_err().to_string();
+        assert!(
+            msg.contains("file-000.parquet") && msg.contains(key),
+            "{msg}"
+        );
+        assert!(msg.contains("cannot decode image"), "{msg}");
     }
 }

@@ -144,6 +144,18 @@ fn round_trip_preserves_frames_images_and_metadata() {
                 }
             }
             back.validate().unwrap();
+            // The images kept encoded decode to the same pixels, camera for camera.
+            let enc = ds.episode_images(e).unwrap();
+            assert_eq!(enc.len(), o.frames.len());
+            let keys = ["scene", "wrist", "closeup"].map(|c| format!("observation.images.{c}"));
+            for (t, (views, f)) in enc.iter().zip(&o.frames).enumerate() {
+                assert_eq!(views.len(), f.images.len());
+                for (c, (v, fi)) in views.iter().zip(&f.images).enumerate() {
+                    assert_eq!((v.width, v.height), (fi.width, fi.height));
+                    let d = v.decode(&root, &keys[c]).unwrap();
+                    assert!(d.rgb == fi.rgb, "episode {e} frame {t} camera {c}: pixels");
+                }
+            }
             // Without images, everything but the images is the same.
             let lean = ds.episode(e, false).unwrap();
             assert!(lean.frames.iter().all(|f| f.images.is_empty()));
@@ -459,6 +471,8 @@ fn corrupt_data_parquet_errors_naming_the_file() {
         std::fs::write(&data, &bytes).unwrap();
         let ds = Dataset::open(&root).unwrap();
         let msg = expect_err(what, || ds.episode(0, true));
+        assert!(msg.contains("file-000.parquet"), "{what}: {msg}");
+        let msg = expect_err(what, || ds.episode_images(0));
         assert!(msg.contains("file-000.parquet"), "{what}: {msg}");
         let msg = expect_err(what, || ds.frame_column_f64(0, "next.reward"));
         assert!(msg.contains("file-000.parquet"), "{what}: {msg}");

@@ -17,16 +17,17 @@ use crate::targets::{hl_gauss, remaining_time, value_target};
 use rand::Rng;
 use std::path::{Path, PathBuf};
 use valuerl_core::EpisodeMeta;
-use valuerl_data::Dataset;
+use valuerl_data::{Dataset, EncodedImage};
 use valuerl_nn::{Device, Tensor};
 
-/// One episode's frames (RGB8, height x width x 3, one buffer per camera) and targets.
+/// One episode's frames (one image per camera, kept encoded as in the data file and decoded
+/// when a batch draws the frame) and targets.
 #[derive(Debug, Clone)]
 pub struct LoadedEpisode {
     /// Ground truth.
     pub meta: EpisodeMeta,
-    /// `views[t][c]`: camera `c` of frame `t`.
-    pub views: Vec<Vec<Vec<u8>>>,
+    /// `views[t][c]`: camera `c` of frame `t`, `image_size` square (checked on load).
+    pub views: Vec<Vec<EncodedImage>>,
     /// Value target `v*_t` (appendix A).
     pub targets: Vec<f32>,
 }
@@ -121,11 +122,11 @@ pub fn load_episode(
     }
     let root = &ds.root;
     let size = cfg.model.vit.image_size;
-    let ep = ds.episode(m.episode_index, true)?;
-    let mut views = Vec::with_capacity(ep.frames.len());
-    for (t, f) in ep.frames.into_iter().enumerate() {
+    let frames = ds.episode_images(m.episode_index)?;
+    let mut views = Vec::with_capacity(frames.len());
+    for (t, f) in frames.into_iter().enumerate() {
         let mut per = Vec::with_capacity(idx.len());
-        let mut images: Vec<Option<valuerl_core::Image>> = f.images.into_iter().map(Some).collect();
+        let mut images: Vec<Option<EncodedImage>> = f.into_iter().map(Some).collect();
         for &i in idx {
             let img = images
                 .get_mut(i)
@@ -143,7 +144,7 @@ pub fn load_episode(
                     ),
                 });
             }
-            per.push(img.rgb);
+            per.push(img);
         }
         views.push(per);
     }
@@ -290,8 +291,22 @@ pub fn draw_samples(
         .collect()
 }
 
-pub(crate) fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
-    // HWC u8 -> CHW, SigLIP normalisation to [-1, 1].
+/// Decode `view` (camera `camera` of the data set at `root`) and append it as CHW floats
+/// with SigLIP normalisation to `[-1, 1]`.
+pub(crate) fn push_view(
+    out: &mut Vec<f32>,
+    view: &EncodedImage,
+    root: &Path,
+    camera: &str,
+    size: usize,
+) -> Result<(), ValueError> {
+    let img = view.decode(root, &format!("observation.images.{camera}"))?;
+    push_image(out, &img.rgb, size);
+    Ok(())
+}
+
+fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
+    // HWC u8 -> CHW.
     for c in 0..3 {
         for i in 0..size * size {
             out.push(f32::from(rgb[i * 3 + c]) / 127.5 - 1.0);
@@ -343,11 +358,18 @@ pub fn batch_with(
         let d = &data[s.dataset];
         let ep = &d.episodes[s.episode];
         for c in 0..v {
-            push_image(&mut img, &ep.views[s.frame][c], size);
+            push_view(
+                &mut img,
+                &ep.views[s.frame][c],
+                &d.root,
+                &d.cameras[c],
+                size,
+            )?;
         }
         for &o in &offsets {
             let t = s.frame.saturating_sub(o);
-            push_image(&mut hist, &ep.views[t][d.history_view], size);
+            let h = d.history_view;
+            push_view(&mut hist, &ep.views[t][h], &d.root, &d.cameras[h], size)?;
         }
         texts.push(ep.meta.instruction.as_str());
         let y = ep.targets[s.frame];

@@ -18,7 +18,7 @@
 //! `fingerprint` hashes the tower's loaded weights (names, shapes, values), its resolved
 //! architecture, the input image size and the feature format, so another checkpoint, prefix,
 //! image size or resize rule never reads stale features. `stream` hashes the camera's frames
-//! (every pixel, the frame count and the image size), so the entry is keyed by content: a
+//! as stored (every encoded image byte, the frame count and the image size), so the entry is keyed by content: a
 //! regenerated dataset at the same path misses, and a copy of a dataset (the pipeline's
 //! `annotated/` copies) hits. Each file's metadata also records the dataset root, episode
 //! index and camera it was first computed for. Files are written atomically (a temporary
@@ -26,7 +26,7 @@
 //! and replaced.
 
 use crate::backbone::{Hasher, Tower};
-use crate::data::{push_image, LoadedDataset, LoadedEpisode, Sample};
+use crate::data::{push_view, LoadedDataset, LoadedEpisode, Sample};
 use crate::error::ValueError;
 use crate::model::ValueEstimator;
 use serde::{Deserialize, Serialize};
@@ -144,7 +144,7 @@ fn stream_key(ep: &LoadedEpisode, camera: usize, size: usize) -> String {
     h.u64(ep.views.len() as u64);
     h.u64(size as u64);
     for f in &ep.views {
-        h.bytes(&f[camera]);
+        h.bytes(&f[camera].bytes);
     }
     h.hex()
 }
@@ -199,6 +199,12 @@ pub fn episode_features(
     }
     let mut out = Vec::with_capacity(n_cams);
     for c in 0..n_cams {
+        let camera = model
+            .config()
+            .cameras
+            .get(c)
+            .cloned()
+            .unwrap_or_else(|| c.to_string());
         let key = stream_key(ep, c, size);
         let path = dir.as_ref().map(|d| d.join(format!("{key}.safetensors")));
         if let Some(t) = path.as_deref().and_then(|p| read_cached(p, ep.views.len())) {
@@ -211,7 +217,7 @@ pub fn episode_features(
         for chunk in ep.views.chunks(f.encode_batch) {
             let mut px = Vec::with_capacity(chunk.len() * 3 * size * size);
             for frame in chunk {
-                push_image(&mut px, &frame[c], size);
+                push_view(&mut px, &frame[c], root, &camera, size)?;
             }
             let x = Tensor::from_vec(px, (chunk.len(), 3, size, size), &Device::Cpu)?;
             parts.push(model.encode_frames(&x)?);
@@ -226,15 +232,7 @@ pub fn episode_features(
                     "episode_index".to_string(),
                     ep.meta.episode_index.to_string(),
                 ),
-                (
-                    "camera".to_string(),
-                    model
-                        .config()
-                        .cameras
-                        .get(c)
-                        .cloned()
-                        .unwrap_or_else(|| c.to_string()),
-                ),
+                ("camera".to_string(), camera.clone()),
                 ("frames".to_string(), ep.views.len().to_string()),
             ]);
             valuerl_nn::checkpoint::write_tensors(p, &[("features".to_string(), t.clone())], meta)?;
