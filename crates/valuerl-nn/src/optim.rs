@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{read_tensors, write_tensors};
@@ -107,60 +107,151 @@ impl Slot {
         Ok(())
     }
 
-    /// The update of an f32 CPU parameter on plain buffers: one pass instead of thirteen
+    /// The update of an f32 CPU parameter in place: three passes over the parameter's,
+    /// moments' and gradient's own buffers (no copy, no allocation) instead of thirteen
     /// tensor operations (each allocating), with the same f32 operations in the same order
     /// (the `+ 0.0` are the affine maps' additions), so the weights are identical. Returns
-    /// `false`, doing nothing, for other dtypes and devices.
+    /// `false`, doing nothing, for other dtypes, devices and non-contiguous layouts.
     fn fused_step(&mut self, g: &Tensor, k: &AdamConsts) -> Result<bool> {
         let p = self.var.as_tensor();
-        if ![p, g, &self.m, &self.v].into_iter().all(f32_cpu) {
+        if ![p, g, &self.m, &self.v].into_iter().all(f32_cpu_contiguous) {
             return Ok(false);
         }
-        let (g, mut pv, mut m, mut v) = (
-            f32_values(g)?,
-            f32_values(p)?,
-            f32_values(&self.m)?,
-            f32_values(&self.v)?,
-        );
-        if g.len() != pv.len() {
+        if g.elem_count() != p.elem_count() {
             return Err(NnError::Config(format!(
                 "AdamW: parameter {} has {} values but its gradient {}",
                 self.name,
-                pv.len(),
-                g.len()
+                p.elem_count(),
+                g.elem_count()
             )));
         }
-        for (((p, m), v), &g) in pv.iter_mut().zip(&mut m).zip(&mut v).zip(&g) {
-            *m = (*m * k.b1 + 0.0) + (g * k.one_minus_b1 + 0.0);
-            *v = (*v * k.b2 + 0.0) + (g * g * k.one_minus_b2 + 0.0);
-            let denom = (*v * k.inv_bc2 + 0.0).sqrt() * 1.0 + k.eps;
-            let upd = (*m * k.inv_bc1 + 0.0) / denom;
-            *p = (*p * k.decay + 0.0) - (upd * k.lr + 0.0);
-        }
-        let shape = p.shape().clone();
-        let device = p.device().clone();
-        self.var
-            .set(&Tensor::from_vec(pv, shape.clone(), &device)?)?;
-        self.m = Tensor::from_vec(m, shape.clone(), &device)?;
-        self.v = Tensor::from_vec(v, shape, &device)?;
+        // m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2
+        self.m.inplace_op2(g, &Moment { k, square: false })?;
+        self.v.inplace_op2(g, &Moment { k, square: true })?;
+        // p = (1 - lr wd) p - lr (m / bc1) / (sqrt(v / bc2) + eps)
+        p.inplace_op3(&self.m, &self.v, &Update { k })?;
         Ok(true)
     }
 }
 
-/// Whether `t` is an f32 tensor on the CPU (the fused updates' case).
-fn f32_cpu(t: &Tensor) -> bool {
-    t.dtype() == candle_core::DType::F32 && t.device().is_cpu()
+/// Whether `t` is a contiguous f32 tensor on the CPU (the fused updates' case).
+fn f32_cpu_contiguous(t: &Tensor) -> bool {
+    t.dtype() == candle_core::DType::F32 && t.device().is_cpu() && t.is_contiguous()
 }
 
-/// The values of an f32 tensor of any shape and layout, row-major.
-fn f32_values(t: &Tensor) -> Result<Vec<f32>> {
-    Ok(t.flatten_all()?.to_vec1::<f32>()?)
+/// The f32 values of a contiguous CPU storage.
+fn values<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => Err(candle_core::Error::Msg(
+            "fused update: contiguous f32 storage expected".into(),
+        )),
+    }
+}
+
+/// [`values`], writable.
+fn values_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+        _ => Err(candle_core::Error::Msg(
+            "fused update: contiguous f32 storage expected".into(),
+        )),
+    }
+}
+
+/// AdamW's moment update in place: `m = b1 m + (1 - b1) g` (or with `g^2` and `b2`).
+struct Moment<'a> {
+    k: &'a AdamConsts,
+    square: bool,
+}
+
+impl InplaceOp2 for Moment<'_> {
+    fn name(&self) -> &'static str {
+        "adamw-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let (m, g) = (values_mut(s1, l1)?, values(s2, l2)?);
+        let k = self.k;
+        if self.square {
+            for (v, &g) in m.iter_mut().zip(g) {
+                *v = (*v * k.b2 + 0.0) + (g * g * k.one_minus_b2 + 0.0);
+            }
+        } else {
+            for (m, &g) in m.iter_mut().zip(g) {
+                *m = (*m * k.b1 + 0.0) + (g * k.one_minus_b1 + 0.0);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// AdamW's parameter update in place from the updated moments.
+struct Update<'a> {
+    k: &'a AdamConsts,
+}
+
+impl InplaceOp3 for Update<'_> {
+    fn name(&self) -> &'static str {
+        "adamw-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
+        let (p, m, v) = (values_mut(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let k = self.k;
+        for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
+            let denom = (v * k.inv_bc2 + 0.0).sqrt() * 1.0 + k.eps;
+            let upd = (m * k.inv_bc1 + 0.0) / denom;
+            *p = (*p * k.decay + 0.0) - (upd * k.lr + 0.0);
+        }
+        Ok(())
+    }
+}
+
+/// The EMA update in place: `e = decay e + (1 - decay) s`.
+struct Ema {
+    decay: f32,
+    one_minus_decay: f32,
+}
+
+impl InplaceOp2 for Ema {
+    fn name(&self) -> &'static str {
+        "ema"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let (e, s) = (values_mut(s1, l1)?, values(s2, l2)?);
+        for (e, &s) in e.iter_mut().zip(s) {
+            *e = (*e * self.decay + 0.0) + (s * self.one_minus_decay + 0.0);
+        }
+        Ok(())
+    }
 }
 
 /// The exponential moving average `ema = decay * ema + (1 - decay) * student` of one
-/// parameter, written into `ema`. For f32 CPU tensors on plain buffers (one pass, the tensor
-/// expression's f32 operations in its order, so the values are the same); otherwise as that
-/// tensor expression. Shapes must match.
+/// parameter, written into `ema`. For contiguous f32 CPU tensors in place (one pass, the
+/// tensor expression's f32 operations in its order, so the values are the same); otherwise as
+/// that tensor expression. Shapes must match; `ema` must not share its storage with `student`.
 pub fn ema_into(ema: &Var, student: &Tensor, decay: f64) -> Result<()> {
     let e = ema.as_tensor();
     if e.shape() != student.shape() {
@@ -170,17 +261,15 @@ pub fn ema_into(ema: &Var, student: &Tensor, decay: f64) -> Result<()> {
             student.dims()
         )));
     }
-    if !(f32_cpu(e) && f32_cpu(student)) {
+    if !(f32_cpu_contiguous(e) && f32_cpu_contiguous(student)) {
         let new = ((e * decay)? + (student * (1.0 - decay))?)?;
         return Ok(ema.set(&new.detach())?);
     }
-    let (d, od) = (decay as f32, (1.0 - decay) as f32);
-    let mut ev = f32_values(e)?;
-    let sv = f32_values(student)?;
-    for (e, &s) in ev.iter_mut().zip(&sv) {
-        *e = (*e * d + 0.0) + (s * od + 0.0);
-    }
-    Ok(ema.set(&Tensor::from_vec(ev, e.shape().clone(), e.device())?)?)
+    let op = Ema {
+        decay: decay as f32,
+        one_minus_decay: (1.0 - decay) as f32,
+    };
+    Ok(e.inplace_op2(student, &op)?)
 }
 
 /// AdamW over a fixed list of named parameters.
@@ -207,8 +296,9 @@ impl AdamW {
         let slots = vars
             .into_iter()
             .map(|(name, var)| {
+                // Separate buffers: the fused step updates them in place.
                 let m = var.as_tensor().zeros_like()?.detach();
-                let v = m.clone();
+                let v = var.as_tensor().zeros_like()?.detach();
                 Ok(Slot { name, var, m, v })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -435,7 +525,13 @@ mod tests {
 
     /// The bit patterns of an f32 tensor's values.
     fn bits(t: &Tensor) -> Vec<u32> {
-        f32_values(t).unwrap().iter().map(|x| x.to_bits()).collect()
+        t.flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect()
     }
 
     #[test]
@@ -475,6 +571,18 @@ mod tests {
             assert_eq!(bits(&fused.m), bits(&plain.m));
             assert_eq!(bits(&fused.v), bits(&plain.v));
         }
+        // A non-contiguous gradient takes the tensor path.
+        let gt = draw(99, 1.0)
+            .t()
+            .unwrap()
+            .contiguous()
+            .unwrap()
+            .t()
+            .unwrap();
+        assert!(!gt.is_contiguous());
+        assert!(!fused
+            .fused_step(&gt, &AdamConsts::new(&cfg, 0.1, 0.001))
+            .unwrap());
         // Other dtypes take the tensor path.
         let p64 = p0.to_dtype(candle_core::DType::F64).unwrap();
         let mut s64 = mk(&p64);
@@ -482,6 +590,29 @@ mod tests {
         assert!(!s64
             .fused_step(&g64, &AdamConsts::new(&cfg, 0.1, 0.001))
             .unwrap());
+    }
+
+    /// The fused step writes the moments in place, so a new optimiser's `m` and `v` must be
+    /// separate buffers: after one step from zero, `m = (1 - b1) g` and `v = (1 - b2) g^2`.
+    #[test]
+    fn fresh_moments_are_separate_buffers() {
+        let dev = Device::Cpu;
+        let mut store = ParamStore::with_dtype(0, &dev, candle_core::DType::F32).unwrap();
+        let w = store.var("w", &[2], Init::Const(1.0)).unwrap();
+        let mut opt = AdamW::new(&store, AdamWConfig::default()).unwrap();
+        let c = Tensor::new(&[2.0f32, -3.0], &dev).unwrap();
+        opt.backward_step(&(w.clone() * &c).unwrap().sum_all().unwrap())
+            .unwrap();
+        let m: Vec<f32> = opt.slots[0].m.to_vec1().unwrap();
+        let v: Vec<f32> = opt.slots[0].v.to_vec1().unwrap();
+        assert!(
+            (m[0] - 0.2).abs() < 1e-6 && (m[1] + 0.3).abs() < 1e-6,
+            "{m:?}"
+        );
+        assert!(
+            (v[0] - 0.004).abs() < 1e-7 && (v[1] - 0.009).abs() < 1e-7,
+            "{v:?}"
+        );
     }
 
     #[test]

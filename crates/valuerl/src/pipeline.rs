@@ -42,9 +42,8 @@ pub struct RunArgs {
     /// online, report).
     #[arg(long)]
     pub from: Option<String>,
-    /// Policy trainings run at once, each on cores / jobs threads (0 = one per core). The
-    /// results do not depend on it. The value trainings and online runs, which hold a
-    /// dataset's images, always run one at a time.
+    /// Value trainings, policy trainings and online runs run this many at once, each on
+    /// cores / jobs threads (0 = one per core). The results do not depend on it.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
     /// `valuerl report`: only rewrite the report; a unit that is not finished (never run, or
@@ -541,8 +540,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         let big = root.join(format!("data/{task}-{largest}/dataset"));
         // 2. Value estimators of the history ablation.
         let mut value_fp = std::collections::BTreeMap::new();
-        // One at a time: each holds the decoded images of the largest dataset (about 4 GB at
-        // 400 episodes), so running them at once would multiply the memory.
+        // `jobs` at a time: each holds the largest dataset's images still encoded (about
+        // 0.1 GB at 400 episodes) and decodes only the frames its batches draw.
         let mut trainings = Vec::new();
         for h in &cfg.histories {
             let dir = root.join(format!("value/{task}/{h}"));
@@ -586,7 +585,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                 }
             }
         }
-        r.run_parallel(trainings, 1)?;
+        r.run_parallel(trainings, jobs)?;
         // 3. Annotated + labelled copies: every size for the histories the policies use
         //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all.
         let mut ann_fp = std::collections::BTreeMap::new();
@@ -881,7 +880,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     dirs.push(dir);
                 }
             }
-            r.run_parallel(runs, 1)?;
+            r.run_parallel(runs, jobs)?;
             for dir in dirs {
                 let run = dir.join("run");
                 let s: valuerl_online::OnlineSummary = serde_json::from_slice(
