@@ -194,6 +194,13 @@ pub struct OnlineInputs {
     pub value: Option<PathBuf>,
     /// Offline datasets (`D_off`); empty: the base policy's training datasets.
     pub offline: Vec<PathBuf>,
+    /// An evaluation report (`eval.json`) of this base policy made with this run's
+    /// evaluation settings (task, episodes, evaluation seed), such as the offline study's:
+    /// taken as round 0 instead of evaluating the base policy again. Round 0 is then the
+    /// same report (the rollouts are deterministic in the policy and the seed), so this is
+    /// not part of the run's record and changes no result.
+    #[serde(skip)]
+    pub base_eval: Option<PathBuf>,
 }
 
 /// One round's results.
@@ -434,7 +441,10 @@ pub fn run_online(
     }
     let record = RunRecord {
         config: cfg.clone(),
-        inputs: inputs.clone(),
+        inputs: OnlineInputs {
+            base_eval: None,
+            ..inputs.clone()
+        },
     };
     let rp = out.join("online.json");
     if rp.exists() {
@@ -457,7 +467,10 @@ pub fn run_online(
         eval_seed: cfg.eval_seed,
         rounds: Vec::new(),
     };
-    // Round 0: the base policy.
+    // Round 0: the base policy (its given evaluation, or evaluated here).
+    if let Some(p) = &inputs.base_eval {
+        seed_round0(cfg, out, p)?;
+    }
     let base_agent = OnlinePolicy::new(base.clone(), None);
     let r0 = eval_unit(cfg, out, 0, &base_agent, threads, on_event, tick)?;
     summary.rounds.push(RoundSummary {
@@ -726,6 +739,39 @@ pub fn run_online(
         write_json(&out.join("summary.json"), &summary)?;
     }
     Ok(Some(summary))
+}
+
+/// Write the given evaluation of the base policy as round 0's (unless round 0 is already
+/// there), after checking that it was made with this run's evaluation settings.
+fn seed_round0(cfg: &OnlineConfig, out: &Path, report: &Path) -> Result<(), OnlineError> {
+    let rd = round_dir(out, 0);
+    let path = rd.join("eval.json");
+    if path.exists() {
+        return Ok(());
+    }
+    let mut r: EvalReport = read_json(report)?;
+    let mismatch = if r.task != cfg.task.name() {
+        Some(("task", r.task.clone(), cfg.task.name().to_string()))
+    } else if r.episodes != cfg.eval_episodes {
+        Some((
+            "episodes",
+            r.episodes.to_string(),
+            cfg.eval_episodes.to_string(),
+        ))
+    } else if r.seed != cfg.eval_seed {
+        Some(("seed", r.seed.to_string(), cfg.eval_seed.to_string()))
+    } else {
+        None
+    };
+    if let Some((field, got, want)) = mismatch {
+        return Err(OnlineError::data(
+            report,
+            format!("base evaluation: {field} is {got} but this run evaluates with {want}"),
+        ));
+    }
+    r.subject = format!("{} round 0", cfg.variant.name());
+    std::fs::create_dir_all(&rd).map_err(OnlineError::io(&rd))?;
+    write_json(&path, &r)
 }
 
 fn stop(c: Control) -> bool {

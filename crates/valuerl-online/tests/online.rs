@@ -70,6 +70,7 @@ fn fixture() -> Fixture {
             policy,
             value: Some(value),
             offline: vec![ds],
+            base_eval: None,
         },
     }
 }
@@ -263,6 +264,50 @@ fn one_dagger_round_retrains_the_policy() {
         std::fs::read(inputs.policy.join("model.safetensors")).unwrap(),
         "DAgger retrained the policy"
     );
+    // The offline evaluation of the base policy with the run's settings (what `valuerl run`
+    // passes) is round 0 as the run evaluates it, field for field but the subject.
+    let ecfg = valuerl_policy::EvalConfig {
+        task: cfg.task,
+        episodes: cfg.eval_episodes,
+        seed: cfg.eval_seed,
+        threads: 2,
+        ..valuerl_policy::EvalConfig::default()
+    };
+    let subject = valuerl_policy::EvalSubject::Policy(inputs.policy.clone());
+    let (mut offline, _) = valuerl_policy::evaluate(&subject, &ecfg, &|_| {}).unwrap();
+    let own: valuerl_policy::EvalReport =
+        serde_json::from_slice(&std::fs::read(out.join("round-0/eval.json")).unwrap()).unwrap();
+    offline.subject = own.subject.clone();
+    assert_eq!(offline, own);
+    let given = f.root.join("base-eval.json");
+    std::fs::write(&given, serde_json::to_vec(&offline).unwrap()).unwrap();
+    let mut with = inputs.clone();
+    with.base_eval = Some(given.clone());
+    let reused = f.root.join("dagger-reused");
+    let s2 = run_online(&cfg, &with, &reused, &mut |_| Control::Continue, &|| {})
+        .unwrap()
+        .expect("finished");
+    assert_eq!(
+        s2, s,
+        "the same run, round 0 taken from the given evaluation"
+    );
+    // An evaluation with other settings is refused, naming the file and the field.
+    offline.episodes += 1;
+    std::fs::write(&given, serde_json::to_vec(&offline).unwrap()).unwrap();
+    let err = run_online(
+        &cfg,
+        &with,
+        &f.root.join("y"),
+        &mut |_| Control::Continue,
+        &|| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("base-eval.json") && err.contains("episodes"),
+        "{err}"
+    );
+
     // Value-guided variants need a value estimator.
     let err = run_online(
         &small(OnlineVariant::OnlineSoft),

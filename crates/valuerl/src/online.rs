@@ -68,6 +68,10 @@ pub struct RunArgs {
     /// A JSON file overriding any subset of the online configuration.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// An `eval.json` of the base policy with this run's evaluation settings (`valuerl eval`
+    /// with the same task, episodes and seed): used as round 0 instead of evaluating again.
+    #[arg(long)]
+    pub base_eval: Option<PathBuf>,
     /// Run directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -148,6 +152,7 @@ pub fn online_run(a: &RunArgs) -> Result<Option<OnlineSummary>> {
         policy: a.policy.clone(),
         value: a.value.clone(),
         offline: a.offline.clone(),
+        base_eval: a.base_eval.clone(),
     };
     let current: RefCell<Option<indicatif::ProgressBar>> = RefCell::new(None);
     let shared = std::sync::Mutex::new(None::<indicatif::ProgressBar>);

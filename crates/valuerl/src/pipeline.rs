@@ -589,6 +589,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         // 3. Annotated + labelled copies: every size for the histories the policies use
         //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all.
         let mut ann_fp = std::collections::BTreeMap::new();
+        let mut annotations = Vec::new();
         for h in &cfg.histories {
             for &n in &cfg.episodes {
                 let used = |v: &str| cfg.variants.iter().any(|x| x == v);
@@ -601,28 +602,39 @@ pub fn run(a: RunArgs) -> Result<()> {
                 }
                 let dir = root.join(format!("annotated/{task}/n{n}-{h}"));
                 let inputs = (&data_fp[&n], &value_fp[h]);
-                let src = root.join(format!("data/{task}-{n}/dataset"));
-                let model = root.join(format!("value/{task}/{h}/model"));
-                let t_max = cfg.t_max;
-                let fp = r.unit("annotate", &dir, &inputs, || {
-                    let ds = dir.join("dataset");
-                    copy_dir(&src, &ds)?;
-                    crate::value::run(ValueCmd::Annotate(AnnotateArgs {
-                        model: model.clone(),
-                        dataset: ds.clone(),
-                        every: None,
-                        smooth: None,
-                    }))?;
-                    for (preset, column) in [("strict", "quality"), ("soft", "quality_soft")] {
-                        crate::quality::run(QualityCmd::Label(label_args(
-                            &ds, preset, column, t_max,
-                        )))?;
+                let fp = match r.prepare("annotate", &dir, &inputs)? {
+                    Ok(fp) => fp,
+                    Err(pending) => {
+                        let fp = pending.fingerprint.clone();
+                        let src = root.join(format!("data/{task}-{n}/dataset"));
+                        let model = root.join(format!("value/{task}/{h}/model"));
+                        let t_max = cfg.t_max;
+                        let job: Job = Box::new(move || {
+                            let ds = dir.join("dataset");
+                            copy_dir(&src, &ds)?;
+                            crate::value::run(ValueCmd::Annotate(AnnotateArgs {
+                                model,
+                                dataset: ds.clone(),
+                                every: None,
+                                smooth: None,
+                            }))?;
+                            for (preset, column) in
+                                [("strict", "quality"), ("soft", "quality_soft")]
+                            {
+                                crate::quality::run(QualityCmd::Label(label_args(
+                                    &ds, preset, column, t_max,
+                                )))?;
+                            }
+                            Ok(())
+                        });
+                        annotations.push((pending, job));
+                        fp
                     }
-                    Ok(())
-                })?;
+                };
                 ann_fp.insert((h.clone(), n), fp);
             }
         }
+        r.run_parallel(annotations, jobs)?;
         // 4. Reliability metrics of each history variant on the largest dataset.
         for h in &cfg.histories {
             let dir = root.join(format!("metrics/{task}/{h}"));
@@ -778,8 +790,8 @@ pub fn run(a: RunArgs) -> Result<()> {
         // run per variant and online replicate, each from its own VG-Strict replicate.
         if !cfg.online_variants.is_empty() {
             let offline = root.join(format!("annotated/{task}/n{largest}-short/dataset"));
-            // One at a time, like the value stage: each online run holds the offline dataset's
-            // images for value fine-tuning (two at once peaked at 9.5 GB at 400 episodes).
+            // `jobs` at a time, like the value stage (each holds the offline dataset's images
+            // encoded for value fine-tuning).
             let mut runs = Vec::new();
             let mut dirs = Vec::new();
             for (k, seed) in cfg
@@ -796,6 +808,12 @@ pub fn run(a: RunArgs) -> Result<()> {
                     bail!("online_variants need the vg-strict policy variant");
                 }
                 let pfp = std::fs::read_to_string(base_dir.join("done.json")).unwrap_or_default();
+                // Round 0 of every online run is this replicate's offline evaluation (same
+                // policy, layouts and episodes), taken from the eval stage.
+                let base_eval = root.join(format!(
+                    "eval/{task}/{}/eval.json",
+                    replicate_name(largest, "vg-strict", k)
+                ));
                 for v in &cfg.online_variants {
                     let value = match v.as_str() {
                         "online-strict" | "online-soft" => Some("short"),
@@ -840,6 +858,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                         threads: None,
                         preset: "paper".into(),
                         config: None,
+                        base_eval: Some(base_eval.clone()),
                         out: dir.join("run"),
                     };
                     let steps = cfg.online_steps;
