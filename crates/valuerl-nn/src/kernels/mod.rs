@@ -81,6 +81,9 @@ pub(super) fn fold_lanes(
     step: impl Fn(f32, f32) -> f32,
     combine: impl Fn(f32, f32) -> f32,
 ) -> f32 {
+    if x.len() <= LANES {
+        return fold_short(x, init, step, combine);
+    }
     let mut acc = [init; LANES];
     let chunks = x.chunks_exact(LANES);
     let rest = chunks.remainder();
@@ -100,6 +103,25 @@ pub(super) fn fold_lanes(
         }
     }
     acc[0]
+}
+
+/// [`fold_lanes`] of a row of at most [`LANES`] values: the same operations in the same
+/// order (lane `i` is `step(init, x[i])` or `init`, then the pairwise combination), written
+/// without the lane array. Attention over a few tokens has rows of 3 or 4 keys; through the
+/// array, the masked store of the short remainder and the loads of its lanes right after
+/// missed store forwarding, which made the softmax of the policy's 4-token action head
+/// about 8% of a training step.
+#[inline(always)]
+fn fold_short(
+    x: &[f32],
+    init: f32,
+    step: impl Fn(f32, f32) -> f32,
+    combine: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let lane = |i: usize| x.get(i).map_or(init, |&v| step(init, v));
+    let a: [f32; 8] = std::array::from_fn(|i| combine(lane(i), lane(i + 8)));
+    let b: [f32; 4] = std::array::from_fn(|i| combine(a[i], a[i + 4]));
+    combine(combine(b[0], b[2]), combine(b[1], b[3]))
 }
 
 /// `sum(x)` in [`LANES`] lanes (see [`fold_lanes`]).

@@ -463,3 +463,66 @@ fn lane_reductions_match_plain_ones() {
     assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
     assert!(row.iter().all(|&p| p <= row[arg]));
 }
+
+/// [`fold_lanes`] through the lane array, as it runs for rows longer than `LANES`.
+fn fold_array(
+    x: &[f32],
+    init: f32,
+    step: impl Fn(f32, f32) -> f32,
+    combine: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let mut acc = [init; LANES];
+    for (a, v) in acc.iter_mut().zip(x) {
+        *a = step(*a, *v);
+    }
+    let mut w = LANES;
+    while w > 1 {
+        w /= 2;
+        for i in 0..w {
+            acc[i] = combine(acc[i], acc[i + w]);
+        }
+    }
+    acc[0]
+}
+
+#[test]
+fn short_rows_fold_bit_for_bit_as_the_lane_array() {
+    let mut rng = crate::init::named_rng(3, "fold-short");
+    let max = |a: f32, v: f32| if v > a { v } else { a };
+    let add = |a: f32, b: f32| a + b;
+    for n in 0..=LANES {
+        for trial in 0..50 {
+            let mut x: Vec<f32> = (0..n)
+                .map(|_| (rand::Rng::gen::<f32>(&mut rng) - 0.5) * 1e3)
+                .collect();
+            // Signed zeros, infinities and NaN keep their order-dependent results too.
+            if n > 0 && trial % 5 == 1 {
+                x[trial % n] = -0.0;
+            }
+            if n > 1 && trial % 5 == 2 {
+                x[(trial + 1) % n] = f32::NAN;
+            }
+            if n > 0 && trial % 5 == 3 {
+                x[0] = f32::NEG_INFINITY;
+            }
+            let b = |v: f32| v.to_bits();
+            assert_eq!(
+                b(sum_lanes(&x)),
+                b(fold_array(&x, 0.0, add, add)),
+                "sum n = {n}"
+            );
+            assert_eq!(
+                b(max_lanes(&x)),
+                b(fold_array(&x, f32::NEG_INFINITY, max, max)),
+                "max n = {n}"
+            );
+            let m = 0.25;
+            let sq = |a: f32, v: f32| a + (v - m) * (v - m);
+            assert_eq!(
+                b(fold_lanes(&x, 0.0, sq, add)),
+                b(fold_array(&x, 0.0, sq, add)),
+                "squares n = {n}"
+            );
+        }
+    }
+}
