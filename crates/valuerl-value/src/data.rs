@@ -291,16 +291,28 @@ pub fn draw_samples(
         .collect()
 }
 
-/// Decode `view` (camera `camera` of the data set at `root`) and append it as CHW floats
-/// with SigLIP normalisation to `[-1, 1]`.
+/// Where a view was read from, for decode errors: the data set root, the camera, and the
+/// episode index and frame.
+pub(crate) struct ViewAt<'a> {
+    pub root: &'a Path,
+    pub camera: &'a str,
+    pub episode: usize,
+    pub frame: usize,
+}
+
+/// Decode `view` and append it as CHW floats with SigLIP normalisation to `[-1, 1]`; a
+/// corrupt image is an error naming the data set, the column, the episode and the frame.
 pub(crate) fn push_view(
     out: &mut Vec<f32>,
     view: &EncodedImage,
-    root: &Path,
-    camera: &str,
+    at: ViewAt<'_>,
     size: usize,
 ) -> Result<(), ValueError> {
-    let img = view.decode(root, &format!("observation.images.{camera}"))?;
+    let name = format!(
+        "observation.images.{} (episode {}, frame {})",
+        at.camera, at.episode, at.frame
+    );
+    let img = view.decode(at.root, &name)?;
     push_image(out, &img.rgb, size);
     Ok(())
 }
@@ -357,19 +369,19 @@ pub fn batch_with(
     for s in samples {
         let d = &data[s.dataset];
         let ep = &d.episodes[s.episode];
+        let at = |c: usize, frame: usize| ViewAt {
+            root: &d.root,
+            camera: &d.cameras[c],
+            episode: ep.meta.episode_index,
+            frame,
+        };
         for c in 0..v {
-            push_view(
-                &mut img,
-                &ep.views[s.frame][c],
-                &d.root,
-                &d.cameras[c],
-                size,
-            )?;
+            push_view(&mut img, &ep.views[s.frame][c], at(c, s.frame), size)?;
         }
         for &o in &offsets {
             let t = s.frame.saturating_sub(o);
             let h = d.history_view;
-            push_view(&mut hist, &ep.views[t][h], &d.root, &d.cameras[h], size)?;
+            push_view(&mut hist, &ep.views[t][h], at(h, t), size)?;
         }
         texts.push(ep.meta.instruction.as_str());
         let y = ep.targets[s.frame];

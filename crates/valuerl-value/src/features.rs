@@ -26,7 +26,7 @@
 //! and replaced.
 
 use crate::backbone::{Hasher, Tower};
-use crate::data::{push_view, LoadedDataset, LoadedEpisode, Sample};
+use crate::data::{push_view, LoadedDataset, LoadedEpisode, Sample, ViewAt};
 use crate::error::ValueError;
 use crate::model::ValueEstimator;
 use serde::{Deserialize, Serialize};
@@ -214,10 +214,16 @@ pub fn episode_features(
         }
         f.counters.misses.fetch_add(1, Ordering::Relaxed);
         let mut parts = Vec::new();
-        for chunk in ep.views.chunks(f.encode_batch) {
+        for (k, chunk) in ep.views.chunks(f.encode_batch).enumerate() {
             let mut px = Vec::with_capacity(chunk.len() * 3 * size * size);
-            for frame in chunk {
-                push_view(&mut px, &frame[c], root, &camera, size)?;
+            for (j, frame) in chunk.iter().enumerate() {
+                let at = ViewAt {
+                    root,
+                    camera: &camera,
+                    episode: ep.meta.episode_index,
+                    frame: k * f.encode_batch + j,
+                };
+                push_view(&mut px, &frame[c], at, size)?;
             }
             let x = Tensor::from_vec(px, (chunk.len(), 3, size, size), &Device::Cpu)?;
             parts.push(model.encode_frames(&x)?);

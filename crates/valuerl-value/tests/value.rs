@@ -265,4 +265,41 @@ fn bad_input_is_an_error() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("ratios"), "{e}");
+    // A frame whose stored image is damaged (its header still whole: loading only reads the
+    // header) fails when a batch decodes it, naming the data set, column, episode and frame.
+    let mut data = data;
+    let view = &mut data[0].episodes[0].views[3][0];
+    let n = view.bytes.len();
+    for b in &mut view.bytes[40..n - 12] {
+        *b ^= 0x5a;
+    }
+    let samples = [valuerl_value::data::Sample {
+        dataset: 0,
+        episode: 0,
+        frame: 3,
+    }];
+    let tok = |t: &[&str]| -> Result<_, valuerl_value::ValueError> {
+        Ok((
+            valuerl_nn::Tensor::zeros(
+                (t.len(), 1),
+                valuerl_nn::DType::U32,
+                &valuerl_nn::Device::Cpu,
+            )?,
+            valuerl_nn::Tensor::ones(
+                (t.len(), 1),
+                valuerl_nn::DType::F32,
+                &valuerl_nn::Device::Cpu,
+            )?,
+        ))
+    };
+    let err = valuerl_value::data::batch(&data, &samples, &cfg, &tok, &valuerl_nn::Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    let cam = &cfg.model.cameras[0];
+    assert!(
+        err.contains(&format!("observation.images.{cam}"))
+            && err.contains("episode 0, frame 3")
+            && err.contains("cannot decode image"),
+        "{err}"
+    );
 }
