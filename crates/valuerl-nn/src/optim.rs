@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{read_tensors, write_tensors};
 use crate::error::{NnError, Result};
 use crate::init::ParamStore;
+use crate::kernels::{slice, slice_mut};
 
 /// AdamW hyper-parameters (PyTorch semantics: decoupled weight decay `p -= lr * wd * p`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -139,26 +140,6 @@ fn f32_cpu_contiguous(t: &Tensor) -> bool {
     t.dtype() == candle_core::DType::F32 && t.device().is_cpu() && t.is_contiguous()
 }
 
-/// The f32 values of a contiguous CPU storage.
-fn values<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => Err(candle_core::Error::Msg(
-            "fused update: contiguous f32 storage expected".into(),
-        )),
-    }
-}
-
-/// [`values`], writable.
-fn values_mut<'a>(s: &'a mut CpuStorage, l: &Layout) -> candle_core::Result<&'a mut [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
-        _ => Err(candle_core::Error::Msg(
-            "fused update: contiguous f32 storage expected".into(),
-        )),
-    }
-}
-
 /// AdamW's moment update in place: `m = b1 m + (1 - b1) g` (or with `g^2` and `b2`).
 struct Moment<'a> {
     k: &'a AdamConsts,
@@ -177,7 +158,8 @@ impl InplaceOp2 for Moment<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<()> {
-        let (m, g) = (values_mut(s1, l1)?, values(s2, l2)?);
+        let op = self.name();
+        let (m, g) = (slice_mut(s1, l1, op)?, slice(s2, l2, op)?);
         let k = self.k;
         if self.square {
             for (v, &g) in m.iter_mut().zip(g) {
@@ -211,7 +193,12 @@ impl InplaceOp3 for Update<'_> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<()> {
-        let (p, m, v) = (values_mut(s1, l1)?, values(s2, l2)?, values(s3, l3)?);
+        let op = self.name();
+        let (p, m, v) = (
+            slice_mut(s1, l1, op)?,
+            slice(s2, l2, op)?,
+            slice(s3, l3, op)?,
+        );
         let k = self.k;
         for ((p, &m), &v) in p.iter_mut().zip(m).zip(v) {
             let denom = (v * k.inv_bc2 + 0.0).sqrt() * 1.0 + k.eps;
@@ -240,7 +227,8 @@ impl InplaceOp2 for Ema {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<()> {
-        let (e, s) = (values_mut(s1, l1)?, values(s2, l2)?);
+        let op = self.name();
+        let (e, s) = (slice_mut(s1, l1, op)?, slice(s2, l2, op)?);
         for (e, &s) in e.iter_mut().zip(s) {
             *e = (*e * self.decay + 0.0) + (s * self.one_minus_decay + 0.0);
         }

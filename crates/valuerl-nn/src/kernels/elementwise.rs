@@ -228,7 +228,7 @@ impl candle_core::InplaceOp1 for GeluInPlace {
     }
 }
 
-pub(super) fn slice_mut<'a>(
+pub(crate) fn slice_mut<'a>(
     s: &'a mut CpuStorage,
     l: &Layout,
     op: &str,

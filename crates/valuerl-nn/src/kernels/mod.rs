@@ -171,7 +171,7 @@ pub(super) fn fused_ok(ts: &[&Tensor]) -> bool {
         .all(|t| t.dtype() == DType::F32 && t.device().is_cpu())
 }
 
-pub(super) fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+pub(crate) fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         return Err(candle_core::Error::Msg(format!(
             "{op}: f32 storage expected"
@@ -211,6 +211,7 @@ use {attention::*, norm::*};
 
 pub use attention::{attention, cross_attention_packed, self_attention_packed};
 pub(crate) use block::{BlockInference, EncoderInference};
+pub(crate) use elementwise::slice_mut;
 pub use elementwise::{add, add_in_place, gelu_tanh, gelu_tanh_in_place, GeluTanhOp};
 pub use linear::linear;
 pub use norm::{layer_norm, layer_norm_composed};
