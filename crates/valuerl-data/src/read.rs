@@ -378,6 +378,18 @@ fn check_declared(
     Ok(())
 }
 
+/// An error naming the data file unless episode `e` read `got` rows, its metadata's length.
+fn check_length(path: &Path, e: usize, got: usize, length: usize) -> Result<(), DataError> {
+    if got == length {
+        return Ok(());
+    }
+    Err(DataError::invalid(
+        path,
+        "episode_index",
+        format!("episode {e} has {got} rows but its metadata says length {length}"),
+    ))
+}
+
 /// One camera image as stored in a data file (PNG or JPEG bytes), decoded on demand.
 ///
 /// Holding a data set this way costs its file size in memory (a 400-episode chip-insertion
@@ -844,15 +856,11 @@ impl Dataset {
                 .column_by_name("next.reward")
                 .map(|c| float_rows(c, path, "next.reward", 1))
                 .transpose()?;
-            let mut imgs: Vec<Vec<Image>> = vec![Vec::new(); rows.len()];
-            if load_images {
-                for key in &self.image_columns(&b) {
-                    let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
-                    for (k, bytes) in image_bytes(&b, path, key, &rows)?.into_iter().enumerate() {
-                        imgs[k].push(decode_image(bytes, path, key, &shape)?);
-                    }
-                }
-            }
+            let mut imgs = if load_images {
+                self.image_cells(&b, path, &rows, decode_image)?
+            } else {
+                vec![Vec::new(); rows.len()]
+            };
             for (k, &r) in rows.iter().enumerate() {
                 frames.push(Frame {
                     state: state[r].clone(),
@@ -867,17 +875,7 @@ impl Dataset {
                 });
             }
         }
-        if frames.len() != meta.length {
-            return Err(DataError::invalid(
-                path,
-                "episode_index",
-                format!(
-                    "episode {e} has {} rows but its metadata says length {}",
-                    frames.len(),
-                    meta.length
-                ),
-            ));
-        }
+        check_length(path, e, frames.len(), meta.length)?;
         Ok(Episode { meta, frames })
     }
 }
@@ -889,6 +887,25 @@ impl Dataset {
         let mut keys = self.info.image_keys();
         keys.sort_by_key(|k| b.schema().index_of(k).unwrap_or(usize::MAX));
         keys
+    }
+
+    /// `cell(bytes, path, column, declared shape)` of every camera of `rows` of batch `b`:
+    /// `[row][camera]`, cameras in [`Dataset::image_columns`] order.
+    fn image_cells<T>(
+        &self,
+        b: &RecordBatch,
+        path: &Path,
+        rows: &[usize],
+        cell: impl Fn(&[u8], &Path, &str, &[usize]) -> Result<T, DataError>,
+    ) -> Result<Vec<Vec<T>>, DataError> {
+        let mut out: Vec<Vec<T>> = (0..rows.len()).map(|_| Vec::new()).collect();
+        for key in &self.image_columns(b) {
+            let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
+            for (k, bytes) in image_bytes(b, path, key, rows)?.into_iter().enumerate() {
+                out[k].push(cell(bytes, path, key, &shape)?);
+            }
+        }
+        Ok(out)
     }
 
     /// The images of episode `e`, still encoded: `[frame][camera]`, cameras in the order of
@@ -903,25 +920,13 @@ impl Dataset {
         for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| ep[r] == e as i64).collect();
-            let mut imgs: Vec<Vec<EncodedImage>> = vec![Vec::new(); rows.len()];
-            for key in &self.image_columns(&b) {
-                let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
-                for (k, bytes) in image_bytes(&b, path, key, &rows)?.into_iter().enumerate() {
-                    imgs[k].push(EncodedImage::new(bytes.to_vec(), path, key, &shape)?);
-                }
-            }
-            out.extend(imgs);
+            out.extend(
+                self.image_cells(&b, path, &rows, |bytes, path, key, shape| {
+                    EncodedImage::new(bytes.to_vec(), path, key, shape)
+                })?,
+            );
         }
-        if out.len() != length {
-            return Err(DataError::invalid(
-                path,
-                "episode_index",
-                format!(
-                    "episode {e} has {} rows but its metadata says length {length}",
-                    out.len()
-                ),
-            ));
-        }
+        check_length(path, e, out.len(), length)?;
         Ok(out)
     }
 }

@@ -127,8 +127,20 @@ impl Slot {
             )));
         }
         // m = b1 m + (1 - b1) g; v = b2 v + (1 - b2) g^2
-        self.m.inplace_op2(g, &Moment { k, square: false })?;
-        self.v.inplace_op2(g, &Moment { k, square: true })?;
+        let m = Blend {
+            keep: k.b1,
+            take: k.one_minus_b1,
+            square: false,
+            name: "adamw-m",
+        };
+        self.m.inplace_op2(g, &m)?;
+        let v = Blend {
+            keep: k.b2,
+            take: k.one_minus_b2,
+            square: true,
+            name: "adamw-v",
+        };
+        self.v.inplace_op2(g, &v)?;
         // p = (1 - lr wd) p - lr (m / bc1) / (sqrt(v / bc2) + eps)
         p.inplace_op3(&self.m, &self.v, &Update { k })?;
         Ok(true)
@@ -140,15 +152,19 @@ fn f32_cpu_contiguous(t: &Tensor) -> bool {
     t.dtype() == candle_core::DType::F32 && t.device().is_cpu() && t.is_contiguous()
 }
 
-/// AdamW's moment update in place: `m = b1 m + (1 - b1) g` (or with `g^2` and `b2`).
-struct Moment<'a> {
-    k: &'a AdamConsts,
+/// `x = keep x + take y` in place (or with `y^2`): AdamW's moments
+/// (`m = b1 m + (1 - b1) g`, `v = b2 v + (1 - b2) g^2`) and the EMA
+/// (`e = decay e + (1 - decay) s`), the `+ 0.0` being the affine maps' additions.
+struct Blend {
+    keep: f32,
+    take: f32,
     square: bool,
+    name: &'static str,
 }
 
-impl InplaceOp2 for Moment<'_> {
+impl InplaceOp2 for Blend {
     fn name(&self) -> &'static str {
-        "adamw-moment"
+        self.name
     }
 
     fn cpu_fwd(
@@ -159,15 +175,15 @@ impl InplaceOp2 for Moment<'_> {
         l2: &Layout,
     ) -> candle_core::Result<()> {
         let op = self.name();
-        let (m, g) = (slice_mut(s1, l1, op)?, slice(s2, l2, op)?);
-        let k = self.k;
+        let (x, y) = (slice_mut(s1, l1, op)?, slice(s2, l2, op)?);
+        let (keep, take) = (self.keep, self.take);
         if self.square {
-            for (v, &g) in m.iter_mut().zip(g) {
-                *v = (*v * k.b2 + 0.0) + (g * g * k.one_minus_b2 + 0.0);
+            for (x, &y) in x.iter_mut().zip(y) {
+                *x = (*x * keep + 0.0) + (y * y * take + 0.0);
             }
         } else {
-            for (m, &g) in m.iter_mut().zip(g) {
-                *m = (*m * k.b1 + 0.0) + (g * k.one_minus_b1 + 0.0);
+            for (x, &y) in x.iter_mut().zip(y) {
+                *x = (*x * keep + 0.0) + (y * take + 0.0);
             }
         }
         Ok(())
@@ -209,33 +225,6 @@ impl InplaceOp3 for Update<'_> {
     }
 }
 
-/// The EMA update in place: `e = decay e + (1 - decay) s`.
-struct Ema {
-    decay: f32,
-    one_minus_decay: f32,
-}
-
-impl InplaceOp2 for Ema {
-    fn name(&self) -> &'static str {
-        "ema"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<()> {
-        let op = self.name();
-        let (e, s) = (slice_mut(s1, l1, op)?, slice(s2, l2, op)?);
-        for (e, &s) in e.iter_mut().zip(s) {
-            *e = (*e * self.decay + 0.0) + (s * self.one_minus_decay + 0.0);
-        }
-        Ok(())
-    }
-}
-
 /// The exponential moving average `ema = decay * ema + (1 - decay) * student` of one
 /// parameter, written into `ema`. For contiguous f32 CPU tensors in place (one pass, the
 /// tensor expression's f32 operations in its order, so the values are the same); otherwise as
@@ -253,9 +242,11 @@ pub fn ema_into(ema: &Var, student: &Tensor, decay: f64) -> Result<()> {
         let new = ((e * decay)? + (student * (1.0 - decay))?)?;
         return Ok(ema.set(&new.detach())?);
     }
-    let op = Ema {
-        decay: decay as f32,
-        one_minus_decay: (1.0 - decay) as f32,
+    let op = Blend {
+        keep: decay as f32,
+        take: (1.0 - decay) as f32,
+        square: false,
+        name: "ema",
     };
     Ok(e.inplace_op2(student, &op)?)
 }
