@@ -1,7 +1,8 @@
 //! The vocabulary every valuerl crate shares: episodes and their ground-truth annotations
 //! (stages, subgoal boundaries, error segments, human interventions), the gymnasium-like
 //! [`Env`] trait with [`Agent`]s that act in it, seeded random streams derived from one run
-//! seed, a deterministic parallel episode runner, and normalisation statistics.
+//! seed, a deterministic parallel episode runner, normalisation statistics, and the
+//! conversion of windows given in frames at 30 Hz to a dataset's frame rate ([`time`]).
 //!
 //! This crate must not know about tensors, files or any specific task: simulated tasks live in
 //! `valuerl-sim`, datasets on disk in `valuerl-data`.
@@ -11,6 +12,7 @@ pub mod episode;
 pub mod rng;
 pub mod runner;
 pub mod stats;
+pub mod time;
 
 pub use env::{
     ActionChunk, Agent, Env, EnvSpec, ErrorEvent, Image, Observation, StepInfo, StepResult,

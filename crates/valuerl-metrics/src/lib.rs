@@ -30,7 +30,7 @@ pub use params::{
     MetricParams, Smoothing, VRef, DEFAULT_EPS_V, DEFAULT_EXTRAPOLATE_WINDOW, DEFAULT_SAVGOL_ORDER,
     DEFAULT_SAVGOL_WINDOW, DEFAULT_T_MAX,
 };
-pub use progress::{midpoints, mor, Midpoint};
+pub use progress::{midpoints, mor, stage_voc, Midpoint, STAGE_VOC_MIN_FRAMES};
 pub use report::{
     analyze_episode, compute, format_table, EpisodeAnalysis, EpisodeReport, MetricsReport,
     SegmentReport, Z_95,

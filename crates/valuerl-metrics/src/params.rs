@@ -8,16 +8,18 @@ use serde::{Deserialize, Serialize};
 use crate::MetricsError;
 
 /// Default noise tolerance of the bump ratio, in value units: one frame of
-/// progress at `T_max = 5000` (1 / 5000 = 0.0002).
+/// progress at `T_max = 5000` (1 / 5000 = 0.0002), a frame at 30 Hz (1/30 s of progress);
+/// [`MetricParams::at_fps`] converts it to another frame rate.
 pub const DEFAULT_EPS_V: f64 = 0.0002;
 /// Default time normaliser `T_max` in frames (values are progress in `[0, 1]`,
 /// one frame of nominal progress is `1 / T_max`).
 pub const DEFAULT_T_MAX: u32 = 5000;
-/// Default Savitzky-Golay window length (frames, odd).
+/// Default Savitzky-Golay window length (frames at 30 Hz, odd: 0.7 s).
 pub const DEFAULT_SAVGOL_WINDOW: usize = 21;
 /// Default Savitzky-Golay polynomial order.
 pub const DEFAULT_SAVGOL_ORDER: usize = 3;
-/// Default number of frames before an error onset fitted by [`VRef::Extrapolate`].
+/// Default number of frames before an error onset fitted by [`VRef::Extrapolate`] (frames
+/// at 30 Hz: 0.67 s).
 pub const DEFAULT_EXTRAPOLATE_WINDOW: usize = 20;
 
 /// How the value curve is smoothed into `v~` before error-segment metrics.
@@ -272,6 +274,77 @@ impl MetricParams {
     }
 }
 
+/// The frame rate (frames per second) at which the paper and the release give windows.
+const REFERENCE_FPS: f64 = 30.0;
+/// Highest frame rate [`MetricParams::at_fps`] accepts.
+const MAX_FPS: f64 = 10_000.0;
+
+/// `round(reference_frames * fps / 30)` (halves away from zero), at least 1 when
+/// `reference_frames >= 1`, 0 for 0; `fps` must be checked by the caller. The same rule as
+/// `valuerl_core::time::frames_at`, which this crate does not depend on.
+fn frames_at(reference_frames: usize, fps: f64) -> usize {
+    if reference_frames == 0 {
+        return 0;
+    }
+    // `as` saturates: a count too large for usize stays usize::MAX.
+    ((reference_frames as f64 * fps / REFERENCE_FPS).round() as usize).max(1)
+}
+
+/// [`frames_at`] rounded up to the next odd number, at least the smallest odd number
+/// `>= order + 2` (as `valuerl_core::time::odd_window_at`).
+fn odd_window_at(reference_window: usize, fps: f64, order: usize) -> usize {
+    let odd = |n: usize| {
+        if n.is_multiple_of(2) {
+            n.saturating_add(1)
+        } else {
+            n
+        }
+    };
+    odd(frames_at(reference_window, fps)).max(odd(order.saturating_add(2)))
+}
+
+impl MetricParams {
+    /// The same parameters for values recorded at `fps` frames per second, taking `self` as
+    /// given at 30 Hz (the paper's and the release's rate): the Savitzky-Golay window becomes
+    /// `round(window * fps / 30)`, rounded up to odd and at least the smallest odd number
+    /// `>= order + 2` (the order is kept); the [`VRef::Extrapolate`] window becomes
+    /// `round(window * fps / 30)`, at least 2; `eps_v`, one frame of progress at 30 Hz (1/30 s),
+    /// is scaled by `fps / 30`. `t_max` is the value normaliser in frames of the dataset and is
+    /// kept. At 30 Hz the parameters are returned unchanged.
+    ///
+    /// Errors: `fps` not finite, not positive or above 10 000, or `self` invalid
+    /// ([`MetricParams::validate`]).
+    pub fn at_fps(self, fps: f64) -> Result<MetricParams, MetricsError> {
+        if !(fps.is_finite() && fps > 0.0 && fps <= MAX_FPS) {
+            return Err(MetricsError::InvalidParameter {
+                name: "fps",
+                reason: format!("must be a finite number in (0, {MAX_FPS}], got {fps}"),
+            });
+        }
+        self.validate()?;
+        let smoothing = match self.smoothing {
+            Smoothing::SavGol { window, order } => Smoothing::SavGol {
+                window: odd_window_at(window, fps, order),
+                order,
+            },
+            Smoothing::None => Smoothing::None,
+        };
+        let vref = match self.vref {
+            VRef::Extrapolate { window } => VRef::Extrapolate {
+                window: frames_at(window, fps).max(2),
+            },
+            VRef::Nominal => VRef::Nominal,
+        };
+        Ok(MetricParams {
+            // fps / 30 first, so that 30 Hz multiplies by exactly 1.
+            eps_v: self.eps_v * (fps / REFERENCE_FPS),
+            t_max: self.t_max,
+            smoothing,
+            vref,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -359,5 +432,107 @@ mod tests {
             ..MetricParams::default()
         };
         assert!(p.validate().unwrap_err().to_string().contains("smoothing"));
+    }
+
+    #[test]
+    fn window_rule_matches_the_core_rule() {
+        for n in [0, 1, 10, 20, 30, 50, 60, 5000] {
+            assert_eq!(frames_at(n, 30.0), n);
+        }
+        assert_eq!(odd_window_at(21, 30.0, 3), 21);
+        for (n, f) in [
+            (20, 7),
+            (60, 20),
+            (50, 17),
+            (10, 3),
+            (30, 10),
+            (0, 0),
+            (1, 1),
+        ] {
+            assert_eq!(frames_at(n, 10.0), f, "{n}");
+        }
+        assert_eq!(odd_window_at(21, 10.0, 3), 7);
+        assert_eq!(odd_window_at(5, 10.0, 3), 5);
+        assert_eq!(odd_window_at(21, 15.0, 3), 11);
+        assert_eq!(frames_at(3, 15.0), 2);
+    }
+
+    #[test]
+    fn params_at_30_hz_are_unchanged() {
+        let d = MetricParams::default();
+        assert_eq!(d.at_fps(30.0).unwrap(), d);
+        let p = MetricParams {
+            eps_v: 0.001,
+            smoothing: Smoothing::SavGol {
+                window: 7,
+                order: 2,
+            },
+            vref: VRef::Extrapolate { window: 20 },
+            ..MetricParams::default()
+        };
+        assert_eq!(p.at_fps(30.0).unwrap(), p);
+    }
+
+    #[test]
+    fn params_at_10_hz_last_as_long() {
+        let p = MetricParams::default().at_fps(10.0).unwrap();
+        assert_eq!(
+            p.smoothing,
+            Smoothing::SavGol {
+                window: 7,
+                order: 3
+            }
+        );
+        assert!((p.eps_v - 0.0002 / 3.0).abs() < 1e-18, "{}", p.eps_v);
+        assert_eq!((p.t_max, p.vref), (DEFAULT_T_MAX, VRef::Nominal));
+        p.validate().unwrap();
+        let p = MetricParams {
+            smoothing: Smoothing::None,
+            vref: VRef::Extrapolate { window: 20 },
+            ..MetricParams::default()
+        };
+        let q = p.at_fps(10.0).unwrap();
+        assert_eq!(
+            (q.smoothing, q.vref),
+            (Smoothing::None, VRef::Extrapolate { window: 7 })
+        );
+        // The extrapolation window keeps the two frames a line needs.
+        let q = MetricParams {
+            vref: VRef::Extrapolate { window: 2 },
+            ..MetricParams::default()
+        }
+        .at_fps(10.0)
+        .unwrap();
+        assert_eq!(q.vref, VRef::Extrapolate { window: 2 });
+        // A short window keeps order + 2 frames.
+        let q = MetricParams {
+            smoothing: Smoothing::SavGol {
+                window: 5,
+                order: 3,
+            },
+            ..MetricParams::default()
+        }
+        .at_fps(10.0)
+        .unwrap();
+        assert_eq!(
+            q.smoothing,
+            Smoothing::SavGol {
+                window: 5,
+                order: 3
+            }
+        );
+    }
+
+    #[test]
+    fn params_at_fps_refuse_bad_rates_and_bad_params() {
+        for bad in [0.0, -10.0, f64::NAN, f64::INFINITY, 20_000.0] {
+            let e = MetricParams::default().at_fps(bad).unwrap_err().to_string();
+            assert!(e.contains("fps"), "{e}");
+        }
+        let p = MetricParams {
+            eps_v: -1.0,
+            ..MetricParams::default()
+        };
+        assert!(p.at_fps(10.0).unwrap_err().to_string().contains("eps_v"));
     }
 }

@@ -112,6 +112,32 @@ pub fn mor(values: &[f64], boundaries: &[usize]) -> Result<Option<f64>, MetricsE
     Ok(mor_from_midpoints(&m))
 }
 
+/// Stages shorter than this many frames are left out of [`stage_voc`].
+pub const STAGE_VOC_MIN_FRAMES: usize = 5;
+
+/// Within-stage Value-Order Correlation of one episode: the mean over subgoal intervals
+/// `[b_j, b_{j+1})` of at least `min_frames` frames of the Spearman correlation of `v_t` with
+/// `t` inside the interval (boundary convention as in [`mor`]). An interval whose values are
+/// constant has no correlation and is left out, so a curve flat within every stage gives
+/// `Ok(None)`, as does an episode with no interval long enough.
+///
+/// It says whether a curve rises within stages (1 when it rises strictly in every stage, -1
+/// when it falls) or only steps at the stage changes (undefined or near 0), which [`mor`]
+/// and the whole-episode VOC cannot tell apart.
+pub fn stage_voc(
+    values: &[f64],
+    boundaries: &[usize],
+    min_frames: usize,
+) -> Result<Option<f64>, MetricsError> {
+    let iv = intervals(boundaries, values.len()).map_err(|e| boundary_error(e, "stage_voc"))?;
+    let per_stage: Vec<f64> = iv
+        .iter()
+        .filter(|(s, e)| e - s >= min_frames.max(2))
+        .filter_map(|&(s, e)| crate::voc_spearman(&values[s..e]))
+        .collect();
+    Ok(crate::stats::mean(&per_stage))
+}
+
 pub(crate) fn mor_from_midpoints(m: &[Midpoint]) -> Option<f64> {
     if m.len() < 2 {
         return None;
@@ -123,6 +149,38 @@ pub(crate) fn mor_from_midpoints(m: &[Midpoint]) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stage_voc_on_hand_made_curves() {
+        // Three stages of 6 frames: [0,6) [6,12) [12,18).
+        let b = [0, 6, 12];
+        let rising: Vec<f64> = (0..18)
+            .map(|t| (t % 6) as f64 * 0.01 + (t / 6) as f64)
+            .collect();
+        assert_eq!(stage_voc(&rising, &b, 5).unwrap(), Some(1.0));
+        let falling: Vec<f64> = rising.iter().map(|v| -v).collect();
+        assert_eq!(stage_voc(&falling, &b, 5).unwrap(), Some(-1.0));
+        // Flat within every stage (steps at the changes only): undefined.
+        let steps: Vec<f64> = (0..18).map(|t| (t / 6) as f64).collect();
+        assert_eq!(stage_voc(&steps, &b, 5).unwrap(), None);
+        // A flat stage is skipped, the others count: rising, flat, falling -> mean(1, -1) = 0.
+        let mut mixed = rising.clone();
+        for v in &mut mixed[6..12] {
+            *v = 1.0;
+        }
+        for (k, v) in mixed[12..18].iter_mut().enumerate() {
+            *v = 2.0 - k as f64 * 0.01;
+        }
+        assert_eq!(stage_voc(&mixed, &b, 5).unwrap(), Some(0.0));
+        // Stages shorter than min_frames are skipped: only [0,6) is long enough here.
+        let b2 = [0, 6, 9, 12, 15];
+        let mut v2 = rising.clone();
+        for v in &mut v2[6..] {
+            *v = -1.0 * *v;
+        }
+        assert_eq!(stage_voc(&v2, &b2, 5).unwrap(), Some(1.0));
+        assert!(stage_voc(&rising, &[0, 20], 5).is_err());
+    }
 
     #[test]
     fn mor_hand_computed() {

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::fluency::{bump_magnitude, bump_ratio};
 use crate::input::{EpisodeValues, MetricsInput};
 use crate::params::MetricParams;
-use crate::progress::{midpoints, mor_from_midpoints, Midpoint};
+use crate::progress::{midpoints, mor_from_midpoints, stage_voc, Midpoint, STAGE_VOC_MIN_FRAMES};
 use crate::savgol::smooth;
 use crate::segments::{analyze_error_segment, ReferenceUsed, SegmentAnalysis};
 use crate::stats::{auroc, kendall_tau_b, mean, mean_defined, pearson, spearman, wilson_interval};
@@ -82,6 +82,10 @@ pub struct EpisodeReport {
     pub voc_spearman: Option<f64>,
     /// Pearson correlation of `v_t` with `t`.
     pub voc_pearson: Option<f64>,
+    /// Within-stage VOC ([`crate::stage_voc`], stages of at least
+    /// [`crate::STAGE_VOC_MIN_FRAMES`] frames; `null` when no stage has a defined one).
+    #[serde(default)]
+    pub stage_voc: Option<f64>,
     /// The episode's last value `v_{T-1}` (the score of Kendall tau and AUROC).
     pub last_value: f64,
     /// One entry per error segment.
@@ -121,6 +125,9 @@ pub struct MetricsReport {
     pub voc_spearman: Option<f64>,
     /// Mean Pearson VOC over successful episodes.
     pub voc_pearson: Option<f64>,
+    /// Mean within-stage VOC ([`crate::stage_voc`]) over successful episodes.
+    #[serde(default)]
+    pub stage_voc: Option<f64>,
     /// Kendall tau-b between each episode's last value and its success (0/1).
     pub kendall_tau_outcome: Option<f64>,
     /// AUROC of the last value for success against failure.
@@ -198,6 +205,8 @@ pub fn analyze_episode(
         error_slope_frames: slope.map(|x| x * t_max),
         voc_spearman: spearman(&t, v),
         voc_pearson: pearson(&t, v),
+        stage_voc: stage_voc(v, &ep.subgoal_boundaries, STAGE_VOC_MIN_FRAMES)
+            .map_err(|e| with_episode(e, index, ep, "\"subgoal_boundaries\""))?,
         last_value: v.last().copied().unwrap_or(0.0),
         segments: segments
             .iter()
@@ -260,6 +269,7 @@ pub fn compute(input: &MetricsInput, params: &MetricParams) -> Result<MetricsRep
         error_slope_frames: sl.map(|x| x * t_max),
         voc_spearman: mean_defined(succ().map(|e| e.voc_spearman)),
         voc_pearson: mean_defined(succ().map(|e| e.voc_pearson)),
+        stage_voc: mean_defined(succ().map(|e| e.stage_voc)),
         kendall_tau_outcome: kendall_tau_b(&last, &outcome),
         auroc_success: auroc(&last, &labels),
         success_rate: n_successful as f64 / n as f64,
@@ -450,6 +460,7 @@ mod tests {
             "bump_ratio",
             "error_sensitivity",
             "voc_spearman",
+            "stage_voc",
             "kendall_tau_outcome",
             "auroc_success",
         ] {

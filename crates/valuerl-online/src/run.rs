@@ -597,6 +597,7 @@ pub fn run_online(
                             &model,
                             &vcfg,
                             r,
+                            Default::default(),
                             &mut |_, _| {},
                         )?;
                         on_event(&RunEvent::Tick);

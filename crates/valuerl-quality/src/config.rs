@@ -1,10 +1,15 @@
 //! Labelling configuration: the look-ahead `D`, the time normaliser `T_max`, the thresholding
 //! rule, the human-intervention overrides and the run-length downgrade, plus the named presets.
+//!
+//! The presets hold the paper's and the release's windows in frames at 30 Hz
+//! ([`REFERENCE_FPS`](valuerl_core::time::REFERENCE_FPS)); [`QualityConfig::at_fps`] and
+//! [`Preset::config_at`] convert them to the frames of a dataset recorded at another rate.
 
 use crate::QualityError;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
+use valuerl_core::time::{frames_at, Fps};
 
 /// Default time normaliser `T_max` in frames (appendix A: values are `1 - r / T_max`).
 pub const DEFAULT_T_MAX: f64 = 5000.0;
@@ -78,9 +83,11 @@ impl Default for PercentileRule {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct InterventionRule {
-    /// The `before` frames preceding the start of an intervention are Low (released: 30).
+    /// The `before` frames preceding the start of an intervention are Low (a window;
+    /// released: 30 frames at 30 Hz, 1 s).
     pub before: usize,
-    /// The frames of an intervention after its first `skip` are High (released: 20).
+    /// The frames of an intervention after its first `skip` are High (a window; released: 20
+    /// frames at 30 Hz, 0.67 s).
     pub skip: usize,
 }
 
@@ -95,10 +102,15 @@ impl Default for InterventionRule {
 
 /// Everything that decides the labels. Defaults are the paper's `strict` preset
 /// (section 5.1: `D = 20`, top 30% High) with `T_max = 5000` (appendix A).
+///
+/// The windows are `delta` (`D`), `intervention.before`, `intervention.skip` and `min_run`,
+/// all in frames of the episodes labelled. The presets give them at 30 Hz; [`Self::at_fps`]
+/// converts them to another frame rate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct QualityConfig {
-    /// Look-ahead `D` in frames: `delta_v_t = v_{t+D} - v_t`, `t + D` clamped to the last frame.
+    /// Look-ahead `D` in frames (a window): `delta_v_t = v_{t+D} - v_t`, `t + D` clamped to
+    /// the last frame.
     pub delta: usize,
     /// Time normaliser `T_max` in frames: the score is `A_t = T_max * delta_v_t - D`.
     pub t_max: f64,
@@ -106,8 +118,9 @@ pub struct QualityConfig {
     pub rule: Rule,
     /// Human-intervention overrides, applied when flags are given; `None`: ignore the flags.
     pub intervention: Option<InterventionRule>,
-    /// Runs of one label shorter than this many frames are downgraded one level
-    /// (High -> Medium, Medium -> Low; released code: 30). 0 or 1: no downgrade.
+    /// Runs of one label shorter than this many frames (a window) are downgraded one level
+    /// (High -> Medium, Medium -> Low; released code: 30 frames at 30 Hz, 1 s). 0 or 1: no
+    /// downgrade.
     pub min_run: usize,
 }
 
@@ -144,6 +157,26 @@ impl QualityConfig {
             }),
             intervention: None,
             min_run: 0,
+        }
+    }
+
+    /// The same durations at `fps`: the windows `delta`, `intervention.before`,
+    /// `intervention.skip` and `min_run`, taken as frames at 30 Hz, become
+    /// [`frames_at`]`(n, fps)` (a window of at least one frame keeps at least one; 0 stays 0,
+    /// so `min_run` 0 still means no downgrade). The score `A = T_max * delta_v - D` then
+    /// uses the converted `D`. Every other field is kept: `t_max` is the value normaliser in
+    /// frames of the dataset (shared with the value targets), not a window, and the score
+    /// limits of the rule (`high_min_score`, `middle_low_below`) are kept as given. At 30 Hz
+    /// the configuration is returned unchanged.
+    pub fn at_fps(self, fps: Fps) -> QualityConfig {
+        QualityConfig {
+            delta: frames_at(self.delta, fps),
+            intervention: self.intervention.map(|i| InterventionRule {
+                before: frames_at(i.before, fps),
+                skip: frames_at(i.skip, fps),
+            }),
+            min_run: frames_at(self.min_run, fps),
+            ..self
         }
     }
 
@@ -235,7 +268,8 @@ impl Preset {
         }
     }
 
-    /// The preset's configuration.
+    /// The preset's configuration as the paper and the release give it: windows in frames at
+    /// 30 Hz. For a dataset at another rate use [`Preset::config_at`].
     pub fn config(self) -> QualityConfig {
         match self {
             Preset::Strict => QualityConfig::percentile(20, 0.3),
@@ -254,6 +288,12 @@ impl Preset {
                 min_run: 30,
             },
         }
+    }
+
+    /// The preset's configuration for episodes recorded at `fps`: [`Preset::config`] with its
+    /// windows converted by [`QualityConfig::at_fps`] (e.g. `strict` at 10 Hz: `D = 7`).
+    pub fn config_at(self, fps: Fps) -> QualityConfig {
+        self.config().at_fps(fps)
     }
 }
 
@@ -324,6 +364,54 @@ mod tests {
         assert_eq!(p.middle_low_below, Some(0.0));
         assert_eq!((p.top, p.bottom, p.fall_margin), (0.5, 0.3, None));
         assert_eq!(QualityConfig::default(), s);
+    }
+
+    fn hz(f: f64) -> Fps {
+        Fps::new(f).unwrap()
+    }
+
+    #[test]
+    fn presets_convert_their_windows_to_10_hz() {
+        let f = hz(10.0);
+        assert_eq!(Preset::Strict.config_at(f).delta, 7);
+        assert_eq!(Preset::Soft.config_at(f).delta, 20);
+        let r = Preset::ReferenceCode.config_at(f);
+        assert_eq!((r.delta, r.min_run), (17, 10));
+        assert_eq!(
+            r.intervention,
+            Some(InterventionRule {
+                before: 10,
+                skip: 7
+            })
+        );
+        // Everything that is not a window is kept.
+        let c = Preset::ReferenceCode.config();
+        assert_eq!((r.t_max, r.rule), (c.t_max, c.rule));
+        assert_eq!(Preset::Strict.config_at(f).min_run, 0);
+        for p in Preset::ALL {
+            p.config_at(f).validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn presets_at_30_hz_are_the_reference() {
+        for p in Preset::ALL {
+            assert_eq!(p.config_at(Fps::REFERENCE), p.config());
+            assert_eq!(p.config_at(hz(30.0)), p.config());
+        }
+        // A one-frame window never vanishes, 0 stays 0.
+        let c = QualityConfig {
+            delta: 1,
+            intervention: Some(InterventionRule { before: 1, skip: 0 }),
+            min_run: 0,
+            ..QualityConfig::default()
+        }
+        .at_fps(hz(10.0));
+        assert_eq!((c.delta, c.min_run), (1, 0));
+        assert_eq!(
+            c.intervention,
+            Some(InterventionRule { before: 1, skip: 0 })
+        );
     }
 
     /// Missing fields take the defaults (the strict preset); the rule is tagged by `kind`.

@@ -1,7 +1,9 @@
-//! Annotation (after the released code): run the estimator on every n-th frame of every
-//! episode (plus the last), fill in by cubic spline, smooth (Savitzky-Golay window 21, order
-//! 3, or off), clamp to `[0, 1]`, and write per-frame `value` and `remaining_time_frames`
-//! (`(1 - value) * T_max`) into the dataset, keeping every existing column.
+//! Annotation: run the estimator on every frame and write its prediction, unsmoothed, as
+//! `value_raw` (what the reliability metrics of section 3.4 score); then, after the released
+//! code, take every n-th frame of it (plus the last), fill in by cubic spline, smooth
+//! (Savitzky-Golay window 21, order 3, or off), clamp to `[0, 1]`, and write that as
+//! per-frame `value` (what the quality labels use) and `remaining_time_frames`
+//! (`(1 - value) * T_max`). Every existing column is kept.
 
 use crate::config::ValueConfig;
 use crate::data::{LoadedDataset, Sample};
@@ -23,7 +25,52 @@ pub fn scored_frames(len: usize, every: usize) -> Vec<usize> {
     f
 }
 
-/// The dense value curve of one loaded episode.
+/// An episode's value curves.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Curves {
+    /// The estimator's prediction at every frame, unsmoothed (`value_raw`).
+    pub raw: Vec<f64>,
+    /// The annotation curve (`value`): `raw` at [`scored_frames`], spline-filled, smoothed
+    /// and clamped to `[0, 1]` ([`fill_and_smooth`]).
+    pub smoothed: Vec<f64>,
+}
+
+/// The value curves of one loaded episode: the prediction at every frame and the annotation
+/// curve made from it.
+pub fn episode_curves(
+    model: &ValueEstimator,
+    data: &[LoadedDataset],
+    d: usize,
+    e: usize,
+    cfg: &ValueConfig,
+    device: &Device,
+) -> Result<Curves, ValueError> {
+    let n = data[d].episodes[e].views.len();
+    let samples: Vec<Sample> = (0..n)
+        .map(|t| Sample {
+            dataset: d,
+            episode: e,
+            frame: t,
+        })
+        .collect();
+    let raw = predict(model, data, &samples, cfg, device)?;
+    let smoothed = fill_and_smooth(&raw, cfg)?;
+    Ok(Curves { raw, smoothed })
+}
+
+/// The released code's annotation of a dense prediction `raw`: keep the frames
+/// [`scored_frames`] (every `annotate.every`-th and the last), fill in by cubic spline,
+/// smooth with `annotate.smoothing` and clamp to `[0, 1]`.
+pub fn fill_and_smooth(raw: &[f64], cfg: &ValueConfig) -> Result<Vec<f64>, ValueError> {
+    let frames = scored_frames(raw.len(), cfg.annotate.every);
+    let xs: Vec<f64> = frames.iter().map(|&t| t as f64).collect();
+    let ys: Vec<f64> = frames.iter().map(|&t| raw[t]).collect();
+    let dense = cubic_spline_fill(&xs, &ys, raw.len());
+    let smoothed = valuerl_metrics::smooth(&dense, &cfg.annotate.smoothing)?;
+    Ok(smoothed.into_iter().map(|x| x.clamp(0.0, 1.0)).collect())
+}
+
+/// The annotation curve (`value`) of one loaded episode ([`episode_curves`]`.smoothed`).
 pub fn episode_curve(
     model: &ValueEstimator,
     data: &[LoadedDataset],
@@ -32,21 +79,7 @@ pub fn episode_curve(
     cfg: &ValueConfig,
     device: &Device,
 ) -> Result<Vec<f64>, ValueError> {
-    let n = data[d].episodes[e].views.len();
-    let frames = scored_frames(n, cfg.annotate.every);
-    let samples: Vec<Sample> = frames
-        .iter()
-        .map(|&t| Sample {
-            dataset: d,
-            episode: e,
-            frame: t,
-        })
-        .collect();
-    let v = predict(model, data, &samples, cfg, device)?;
-    let xs: Vec<f64> = frames.iter().map(|&t| t as f64).collect();
-    let dense = cubic_spline_fill(&xs, &v, n);
-    let smoothed = valuerl_metrics::smooth(&dense, &cfg.annotate.smoothing)?;
-    Ok(smoothed.into_iter().map(|x| x.clamp(0.0, 1.0)).collect())
+    Ok(episode_curves(model, data, d, e, cfg, device)?.smoothed)
 }
 
 /// What annotation wrote.
@@ -56,20 +89,60 @@ pub struct AnnotateSummary {
     pub episodes: usize,
     /// Frames annotated.
     pub frames: usize,
-    /// Frames the model scored (before spline fill).
+    /// Frames the annotation curve was made from (before spline fill); the model scores
+    /// every frame for `value_raw`.
     pub scored: usize,
 }
 
-/// Annotate the dataset at `root` in place. Episodes are loaded one at a time.
+/// Overrides of the annotation windows, in frames at the dataset's own rate (the CLI's
+/// `--every` / `--smooth`); `None` keeps the config's 30 Hz window converted to the dataset's
+/// fps.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct WindowOverrides {
+    /// Frames between the points the annotation curve is made from.
+    pub every: Option<usize>,
+    /// Smoothing of the filled-in curve.
+    pub smoothing: Option<valuerl_metrics::Smoothing>,
+}
+
+/// The annotation settings used on a dataset recorded at `fps` frames per second: the
+/// config's 30 Hz windows converted ([`crate::config::AnnotateConfig::at_fps`]), then the
+/// overrides (frames at `fps`) applied.
+pub fn windows_at(
+    cfg: &ValueConfig,
+    fps: u32,
+    overrides: WindowOverrides,
+    root: &Path,
+) -> Result<ValueConfig, ValueError> {
+    let rate = valuerl_core::time::Fps::new(f64::from(fps)).ok_or_else(|| ValueError::Data {
+        path: root.to_path_buf(),
+        message: format!("meta/info.json: fps {fps} (must be between 1 and 10000)"),
+    })?;
+    let mut out = cfg.clone();
+    out.annotate = cfg.annotate.at_fps(rate);
+    if let Some(e) = overrides.every {
+        out.annotate.every = e.max(1);
+    }
+    if let Some(s) = overrides.smoothing {
+        out.annotate.smoothing = s;
+    }
+    Ok(out)
+}
+
+/// Annotate the dataset at `root` in place. Episodes are loaded one at a time. The windows
+/// are converted to the dataset's fps ([`windows_at`]).
 pub fn annotate_dataset(
     model: &ValueEstimator,
     cfg: &ValueConfig,
     root: &Path,
+    overrides: WindowOverrides,
     on_episode: &mut dyn FnMut(usize, usize),
 ) -> Result<AnnotateSummary, ValueError> {
     let device = Device::Cpu;
     let ds = Dataset::open(root)?;
+    let cfg = &windows_at(cfg, ds.info.fps, overrides, root)?;
     let mut values = BTreeMap::new();
+    let mut raws = BTreeMap::new();
     let mut remaining = BTreeMap::new();
     let (mut frames, mut scored) = (0, 0);
     let idx = crate::data::camera_indices(&ds, cfg)?;
@@ -88,10 +161,18 @@ pub fn annotate_dataset(
                 };
                 scored += scored_frames(n, cfg.annotate.every).len();
                 frames += n;
-                episode_curve(model, std::slice::from_ref(&loaded), 0, 0, cfg, &device)?
+                episode_curves(model, std::slice::from_ref(&loaded), 0, 0, cfg, &device)?
             }
-            None => Vec::new(),
+            None => Curves {
+                raw: Vec::new(),
+                smoothed: Vec::new(),
+            },
         };
+        raws.insert(
+            meta.episode_index,
+            curve.raw.iter().map(|&v| v as f32).collect(),
+        );
+        let curve = curve.smoothed;
         remaining.insert(
             meta.episode_index,
             curve
@@ -109,6 +190,7 @@ pub fn annotate_dataset(
         &ds,
         &[
             ("value".to_string(), ColumnValues::F32(values)),
+            ("value_raw".to_string(), ColumnValues::F32(raws)),
             (
                 "remaining_time_frames".to_string(),
                 ColumnValues::F32(remaining),

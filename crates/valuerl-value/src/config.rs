@@ -114,6 +114,45 @@ pub struct ModelConfig {
     pub head_heads: usize,
     /// Number of value bins `K` (appendix A: 256).
     pub bins: usize,
+    /// Low-dimensional observation features (per-frame float vectors such as
+    /// `observation.state` and `observation.environment_state`) given to the value head as
+    /// extra context tokens, one token per feature. Not in the paper, whose estimator is
+    /// image-only (section 3.1); empty by default. Omitted from serialised configs when empty,
+    /// so existing configs and fingerprints are unchanged.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub state_features: Vec<String>,
+    /// Z-score statistics of each of `state_features`, in the same order, taken from the
+    /// first training dataset when training starts (so annotation and fine-tuning use the
+    /// training data's normalisation). Empty until resolved.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub state_norm: Vec<StateNorm>,
+}
+
+/// Z-score statistics of one low-dimensional feature: `(x - mean) / std` per dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateNorm {
+    /// Feature name (`observation.state`, ...).
+    pub feature: String,
+    /// Per-dimension mean.
+    pub mean: Vec<f32>,
+    /// Per-dimension standard deviation (at least `1e-3`; a constant dimension gets 1).
+    pub std: Vec<f32>,
+}
+
+impl StateNorm {
+    /// Number of dimensions.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// Appends the z-scored `x` to `out`; a non-finite entry becomes 0 (the mean).
+    pub fn push_normalized(&self, x: &[f32], out: &mut Vec<f32>) {
+        for ((v, m), s) in x.iter().zip(&self.mean).zip(&self.std) {
+            let z = (v - m) / s;
+            out.push(if z.is_finite() { z } else { 0.0 });
+        }
+    }
 }
 
 impl Default for ModelConfig {
@@ -129,6 +168,8 @@ impl Default for ModelConfig {
             head_depth: 2,
             head_heads: 4,
             bins: 256,
+            state_features: Vec::new(),
+            state_norm: Vec::new(),
         }
     }
 }
@@ -226,13 +267,18 @@ impl TrainConfig {
     }
 }
 
-/// Annotation of datasets with the trained estimator.
+/// Annotation of datasets with the trained estimator. `every` and the smoothing window are
+/// frames at the release's 30 Hz ([`valuerl_core::time::REFERENCE_FPS`]); annotation
+/// converts them to the dataset's rate ([`AnnotateConfig::at_fps`]: at 10 Hz every 3rd frame
+/// and a window of 7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AnnotateConfig {
-    /// Predict on every n-th frame (plus the last) and fill in by cubic spline (the release: 10).
+    /// Take every n-th frame (plus the last) of the prediction and fill in by cubic spline
+    /// (the release: 10 at 30 Hz, i.e. every 0.33 s).
     pub every: usize,
-    /// Smoothing of the filled-in curve (the release: Savitzky-Golay, window 21, order 3).
+    /// Smoothing of the filled-in curve (the release: Savitzky-Golay, window 21 at 30 Hz,
+    /// i.e. 0.7 s, order 3).
     pub smoothing: Smoothing,
     /// Frames per forward pass.
     pub batch_size: usize,
@@ -247,6 +293,27 @@ impl Default for AnnotateConfig {
                 order: 3,
             },
             batch_size: 32,
+        }
+    }
+}
+
+impl AnnotateConfig {
+    /// This config with `every` and the Savitzky-Golay window converted from 30 Hz frames to
+    /// frames at `fps` (`every` rounded, at least 1; the window rounded up to odd, at least
+    /// order + 2; see `valuerl_core::time`).
+    pub fn at_fps(&self, fps: valuerl_core::time::Fps) -> AnnotateConfig {
+        use valuerl_core::time::{frames_at, odd_window_at};
+        let smoothing = match self.smoothing {
+            Smoothing::SavGol { window, order } => Smoothing::SavGol {
+                window: odd_window_at(window, fps, order),
+                order,
+            },
+            other => other,
+        };
+        AnnotateConfig {
+            every: frames_at(self.every, fps).max(1),
+            smoothing,
+            batch_size: self.batch_size,
         }
     }
 }
@@ -266,22 +333,46 @@ pub struct ValueConfig {
 }
 
 /// Names of the built-in presets.
-pub const PRESETS: [&str; 5] = [
+pub const PRESETS: [&str; 7] = [
     "no-history",
     "short-history",
     "long-history",
     "reference-code",
     "tiny",
+    "sim",
+    "sim-image-only",
 ];
+
+/// The low-dimensional features the `sim` preset reads besides the images.
+pub const SIM_STATE_FEATURES: [&str; 2] = ["observation.state", "observation.environment_state"];
 
 impl ValueConfig {
     /// A named preset: `no-history`, `short-history` (5 frames, the default), `long-history`
     /// (30 frames), `reference-code` (the release: one frame 5 back, bare single-head
     /// Perceiver, sigma 3 frames, peak lr 2e-4 with 500 warm-up steps and a 2e-6 floor), or
-    /// `tiny` (a very small model for tests and smoke runs).
+    /// `tiny` (a very small model for tests and smoke runs), `sim` (the default study's
+    /// estimator for the simulated tasks: `tiny`'s network reading the low-dimensional
+    /// observation as two extra context tokens, the last 2 frames as history, targets for
+    /// episodes of a few hundred frames: `T_max` 1000, `C_fail` 500) or `sim-image-only` (`sim`
+    /// without the low-dimensional tokens: image-only, as the paper's estimator).
     pub fn preset(name: &str) -> Result<Self, ValueError> {
         let mut c = ValueConfig::default();
         match name {
+            "sim" | "sim-image-only" => {
+                c = ValueConfig::preset("tiny")?;
+                c.model.history = HistoryMode::Stack(2);
+                c.target.t_max = 1000.0;
+                c.target.c_fail = 500.0;
+                c.train.steps = 3000;
+                c.train.batch_size = 16;
+                c.train.warmup_steps = 100;
+                c.train.val_every = 500;
+                c.train.checkpoint_every = 500;
+                if name == "sim" {
+                    c.model.state_features =
+                        SIM_STATE_FEATURES.iter().map(|s| s.to_string()).collect();
+                }
+            }
             "no-history" => c.model.history = HistoryMode::None,
             "short-history" => c.model.history = HistoryMode::Stack(5),
             "long-history" => c.model.history = HistoryMode::Stack(30),

@@ -6,10 +6,13 @@
 //! - an empty episode: skipped (counted in [`LoadedDataset::skipped`]); no usable episode at all
 //!   is an error;
 //! - a history reaching before the episode start: the first frame is repeated;
-//! - `observation.state` is not an input of the estimator (as in the paper and the released
-//!   code), so NaN there does not affect it.
+//! - `observation.state` is not an input of the estimator by default (as in the paper and the
+//!   released code), so NaN there does not affect it; with `model.state_features` the named
+//!   low-dimensional features are read, z-scored with the first training dataset's statistics
+//!   (non-finite entries become the mean), and a feature missing from a dataset, or of another
+//!   width, is an error naming the dataset and the feature.
 
-use crate::config::ValueConfig;
+use crate::config::{StateNorm, ValueConfig};
 use crate::error::ValueError;
 use crate::features::FeatureTable;
 use crate::model::Inputs;
@@ -30,6 +33,9 @@ pub struct LoadedEpisode {
     pub views: Vec<Vec<EncodedImage>>,
     /// Value target `v*_t` (appendix A).
     pub targets: Vec<f32>,
+    /// `state[t]`: the z-scored `model.state_features` of frame `t`, concatenated in config
+    /// order (empty vectors without state features).
+    pub state: Vec<Vec<f32>>,
 }
 
 /// A dataset in memory.
@@ -58,7 +64,8 @@ pub fn dataset_cameras(ds: &Dataset) -> Vec<String> {
         .collect()
 }
 
-/// Resolve `cfg.model.cameras` / `history_camera` against a dataset (empty = all / first).
+/// Resolve `cfg.model.cameras` / `history_camera` against a dataset (empty = all / first),
+/// and the statistics of `cfg.model.state_features` ([`resolve_state_norm`]).
 pub fn resolve_cameras(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueError> {
     let have = dataset_cameras(ds);
     if have.is_empty() {
@@ -81,6 +88,7 @@ pub fn resolve_cameras(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueE
     if cfg.model.history_camera.is_empty() {
         cfg.model.history_camera = cfg.model.cameras[0].clone();
     }
+    resolve_state_norm(cfg, ds)?;
     if !cfg.model.cameras.contains(&cfg.model.history_camera) {
         return Err(ValueError::config(
             "model.history_camera",
@@ -91,6 +99,117 @@ pub fn resolve_cameras(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueE
         ));
     }
     Ok(())
+}
+
+/// Fill `cfg.model.state_norm` with the per-dimension mean and standard deviation of every
+/// `cfg.model.state_features` over all frames of `ds` (kept as is when already resolved for
+/// exactly these features, e.g. a fine-tune starting from a trained model). A standard
+/// deviation below `1e-3` (a constant dimension) becomes 1.
+pub fn resolve_state_norm(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueError> {
+    let m = &cfg.model;
+    let resolved: Vec<&str> = m.state_norm.iter().map(|n| n.feature.as_str()).collect();
+    let wanted: Vec<&str> = m.state_features.iter().map(String::as_str).collect();
+    if resolved == wanted {
+        return Ok(());
+    }
+    let mut norms = Vec::with_capacity(m.state_features.len());
+    for name in &m.state_features {
+        let mut cols: Vec<Vec<f64>> = Vec::new();
+        for e in &ds.episodes {
+            for row in read_state_column(ds, e.episode_index, name)? {
+                if cols.is_empty() {
+                    cols = vec![Vec::new(); row.len()];
+                }
+                if row.len() != cols.len() {
+                    return Err(state_error(ds, name, "rows of different widths"));
+                }
+                for (c, x) in cols.iter_mut().zip(&row) {
+                    c.push(f64::from(*x));
+                }
+            }
+        }
+        if cols.is_empty() {
+            return Err(state_error(ds, name, "no frames"));
+        }
+        let st = valuerl_core::FeatureStats::from_columns(&cols);
+        norms.push(StateNorm {
+            feature: name.clone(),
+            mean: st.mean.iter().map(|&x| x as f32).collect(),
+            std: st
+                .std
+                .iter()
+                .map(|&x| if x >= 1e-3 { x as f32 } else { 1.0 })
+                .collect(),
+        });
+    }
+    cfg.model.state_norm = norms;
+    Ok(())
+}
+
+fn state_error(ds: &Dataset, name: &str, what: &str) -> ValueError {
+    ValueError::Data {
+        path: ds.root.clone(),
+        message: format!("model.state_features: feature {name:?}: {what}"),
+    }
+}
+
+/// One state feature's rows of episode `e`, checked to be a declared per-frame feature.
+fn read_state_column(ds: &Dataset, e: usize, name: &str) -> Result<Vec<Vec<f32>>, ValueError> {
+    if ds.info.feature(name).is_none() {
+        return Err(state_error(ds, name, "not a feature of the dataset"));
+    }
+    Ok(ds.frame_column_vec(e, name)?)
+}
+
+/// The z-scored, concatenated `cfg.model.state_features` of every frame of episode `m`.
+fn load_state(
+    ds: &Dataset,
+    m: &EpisodeMeta,
+    cfg: &ValueConfig,
+) -> Result<Vec<Vec<f32>>, ValueError> {
+    let norms = &cfg.model.state_norm;
+    if cfg.model.state_features.len() != norms.len() {
+        return Err(ValueError::config(
+            "model.state_norm",
+            format!(
+                "{} statistics for {} state features (resolve them with resolve_cameras)",
+                norms.len(),
+                cfg.model.state_features.len()
+            ),
+        ));
+    }
+    let width: usize = norms.iter().map(StateNorm::dim).sum();
+    let mut out = vec![Vec::with_capacity(width); m.length];
+    for n in norms {
+        let rows = read_state_column(ds, m.episode_index, &n.feature)?;
+        if rows.len() != m.length {
+            return Err(state_error(
+                ds,
+                &n.feature,
+                &format!(
+                    "episode {}: {} rows for {} frames",
+                    m.episode_index,
+                    rows.len(),
+                    m.length
+                ),
+            ));
+        }
+        for (o, r) in out.iter_mut().zip(&rows) {
+            if r.len() != n.dim() {
+                return Err(state_error(
+                    ds,
+                    &n.feature,
+                    &format!(
+                        "width {} but the model was trained on width {}",
+                        r.len(),
+                        n.dim()
+                    ),
+                ));
+            }
+            n.push_normalized(r, o);
+        }
+    }
+    Ok(out)
 }
 
 /// Positions in the dataset's image features of the cameras of `cfg` (already resolved).
@@ -152,10 +271,12 @@ pub fn load_episode(
         .into_iter()
         .map(|r| value_target(r, cfg.target.t_max) as f32)
         .collect();
+    let state = load_state(ds, m, cfg)?;
     Ok(Some(LoadedEpisode {
         meta: m.clone(),
         views,
         targets,
+        state,
     }))
 }
 
@@ -360,6 +481,7 @@ pub fn batch_with(
     let mut img = Vec::with_capacity(b * v * 3 * size * size);
     let mut hist = Vec::with_capacity(b * offsets.len() * 3 * size * size);
     let mut texts = Vec::with_capacity(b);
+    let mut state = Vec::new();
     let mut soft = Vec::with_capacity(b * cfg.model.bins);
     let mut scalar = Vec::with_capacity(b);
     let sigma = cfg
@@ -384,6 +506,7 @@ pub fn batch_with(
             push_view(&mut hist, &ep.views[t][h], at(h, t), size)?;
         }
         texts.push(ep.meta.instruction.as_str());
+        state.extend_from_slice(&ep.state[s.frame]);
         let y = ep.targets[s.frame];
         soft.extend(hl_gauss(f64::from(y), cfg.model.bins, sigma));
         scalar.push(y);
@@ -406,10 +529,20 @@ pub fn batch_with(
             history,
             text_ids,
             text_mask,
+            state: state_tensor(state, b, device)?,
         },
         targets,
         scalar,
     ))
+}
+
+/// `[b, S]` state rows (`None` when the model has no state features, `S = 0`).
+fn state_tensor(state: Vec<f32>, b: usize, device: &Device) -> Result<Option<Tensor>, ValueError> {
+    if state.is_empty() || b == 0 {
+        return Ok(None);
+    }
+    let width = state.len() / b;
+    Ok(Some(Tensor::from_vec(state, (b, width), device)?))
 }
 
 /// Soft and scalar targets of `samples`.
@@ -448,8 +581,10 @@ fn batch_features(
     let mut cur = Vec::with_capacity(b * v);
     let mut hist = Vec::with_capacity(b * offsets.len());
     let mut texts = Vec::with_capacity(b);
+    let mut state = Vec::new();
     for s in samples {
         let d = &data[s.dataset];
+        state.extend_from_slice(&d.episodes[s.episode].state[s.frame]);
         for c in 0..v {
             cur.push(ft.frame(data, s.dataset, s.episode, c, s.frame)?);
         }
@@ -478,6 +613,7 @@ fn batch_features(
             history,
             text_ids,
             text_mask,
+            state: state_tensor(state, b, device)?,
         },
         targets,
         scalar,

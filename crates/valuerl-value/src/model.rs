@@ -29,6 +29,9 @@ pub struct ValueEstimator {
     head: Vec<CrossBlock>,
     head_norm: LayerNorm,
     head_out: Linear,
+    /// One projection per `model.state_features` entry (its width -> `d`), giving one context
+    /// token per feature.
+    state_proj: Vec<Linear>,
 }
 
 /// One batch of model inputs.
@@ -48,6 +51,9 @@ pub struct Inputs {
     pub text_ids: Tensor,
     /// Instruction mask `[b, T]` (1 = token, 0 = padding).
     pub text_mask: Tensor,
+    /// The z-scored low-dimensional features `model.state_features`, concatenated `[b, S]`
+    /// (absent when the model has none).
+    pub state: Option<Tensor>,
 }
 
 impl Inputs {
@@ -78,11 +84,18 @@ impl Inputs {
             )?)
         };
         let (text_ids, text_mask) = model.tokenize(&vec![instruction; b])?;
+        let width: usize = cfg.state_norm.iter().map(|n| n.dim()).sum();
+        let state = if width == 0 {
+            None
+        } else {
+            Some(Tensor::from_vec(px(b * width), (b, width), &dev)?)
+        };
         Ok(Inputs {
             images,
             history,
             text_ids,
             text_mask,
+            state,
         })
     }
 }
@@ -102,6 +115,11 @@ impl Inputs {
                 .transpose()?,
             text_ids: self.text_ids.narrow(0, start, len)?,
             text_mask: self.text_mask.narrow(0, start, len)?,
+            state: self
+                .state
+                .as_ref()
+                .map(|s| s.narrow(0, start, len))
+                .transpose()?,
         })
     }
 }
@@ -218,6 +236,22 @@ impl ValueEstimator {
         }
         let head_norm = LayerNorm::new(pb.pp("head.norm"), d)?;
         let head_out = Linear::new(pb.pp("head.out"), d, cfg.bins)?;
+        if cfg.state_norm.len() != cfg.state_features.len() {
+            return Err(ValueError::config(
+                "model.state_norm",
+                format!(
+                    "{} statistics for {} state features (resolve them from the training data first)",
+                    cfg.state_norm.len(),
+                    cfg.state_features.len()
+                ),
+            ));
+        }
+        let state_proj = cfg
+            .state_norm
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Linear::new(pb.pp(&format!("state.{i}")), n.dim().max(1), d))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(ValueEstimator {
             cfg: cfg.clone(),
             n_views,
@@ -232,6 +266,7 @@ impl ValueEstimator {
             head,
             head_norm,
             head_out,
+            state_proj,
         })
     }
 
@@ -322,7 +357,9 @@ impl ValueEstimator {
     /// -> `[b, K]`.
     ///
     /// 1. Context: every view is encoded by the ViT (`[b, V*P, d]`, plus a learned view
-    ///    embedding) and concatenated with the encoded instruction (`[b, T, d]`).
+    ///    embedding) and concatenated with the encoded instruction (`[b, T, d]`) and, with
+    ///    `model.state_features` (not in the paper), one token per low-dimensional feature
+    ///    (`state [b, S]` split by feature, each projected to `d`: `[b, F, d]`).
     /// 2. History: the past frames are encoded by the same ViT (plus a learned embedding per
     ///    history slot) and resampled by the Perceiver into `n_q` tokens.
     /// 3. Head: `[history tokens, value query]` pass through cross-attention blocks over the
@@ -350,9 +387,22 @@ impl ValueEstimator {
         let vis = add_slot_embedding(&vis, &self.view_embedding)?.reshape((b, v * p, d))?;
         // One encoding per distinct instruction (every frame of an episode repeats it).
         let txt = self.text.forward_unique(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
-        let context = Tensor::cat(&[&vis, &txt], 1)?;
+        let state = self.state_tokens(x.state.as_ref(), b)?; // [b, F, d]
+        let mut parts = vec![&vis, &txt];
+        if let Some(s) = &state {
+            parts.push(s);
+        }
+        let context = Tensor::cat(&parts, 1)?;
         let vis_mask = Tensor::ones((b, v * p), x.text_mask.dtype(), x.text_mask.device())?;
-        let context_mask = Tensor::cat(&[&vis_mask, &x.text_mask], 1)?;
+        let mut masks = vec![vis_mask, x.text_mask.clone()];
+        if let Some(s) = &state {
+            masks.push(Tensor::ones(
+                (b, s.dim(1)?),
+                x.text_mask.dtype(),
+                x.text_mask.device(),
+            )?);
+        }
+        let context_mask = Tensor::cat(&masks, 1)?;
         let query = self.value_query.broadcast_as((b, 1, d))?;
         let mut suffix = match (&x.history, &self.perceiver, &self.history_time_embedding) {
             (Some(hist), Some(perc), Some(time)) => {
@@ -376,6 +426,34 @@ impl ValueEstimator {
         let last = suffix.dim(1)? - 1;
         let q = suffix.narrow(1, last, 1)?.squeeze(1)?; // [b, d]
         Ok(self.head_out.forward(&self.head_norm.forward(&q)?)?)
+    }
+}
+
+impl ValueEstimator {
+    /// One context token per state feature: `state [b, S]` -> `[b, F, d]` (`None` without
+    /// state features; a missing or mis-sized `state` is an error).
+    fn state_tokens(&self, state: Option<&Tensor>, b: usize) -> Result<Option<Tensor>, ValueError> {
+        if self.state_proj.is_empty() {
+            return Ok(None);
+        }
+        let width: usize = self.cfg.state_norm.iter().map(|n| n.dim()).sum();
+        let Some(s) = state.filter(|s| s.dims() == [b, width]) else {
+            return Err(ValueError::config(
+                "model.state_features",
+                format!(
+                    "the model reads state rows of width {width} ({:?}) but the batch has {:?}",
+                    self.cfg.state_features,
+                    state.map(|s| s.dims().to_vec())
+                ),
+            ));
+        };
+        let mut tokens = Vec::with_capacity(self.state_proj.len());
+        let mut at = 0;
+        for (proj, n) in self.state_proj.iter().zip(&self.cfg.state_norm) {
+            tokens.push(proj.forward(&s.narrow(1, at, n.dim())?)?.unsqueeze(1)?);
+            at += n.dim();
+        }
+        Ok(Some(Tensor::cat(&tokens, 1)?))
     }
 }
 
@@ -464,6 +542,7 @@ mod tests {
             history,
             text_ids,
             text_mask,
+            state: None,
         }
     }
 

@@ -220,7 +220,14 @@ fn siglip_tower_is_frozen_and_its_features_are_cached() {
     assert_eq!(after.frames_encoded, before.frames_encoded);
     assert_eq!(after.hits, before.hits + 2);
     let (model, _, c2) = load_model(&b, &Device::Cpu).unwrap();
-    let s = valuerl_value::annotate::annotate_dataset(&model, &c2, &root, &mut |_, _| {}).unwrap();
+    let s = valuerl_value::annotate::annotate_dataset(
+        &model,
+        &c2,
+        &root,
+        Default::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(s.episodes, 4);
     assert_eq!(model.frozen().unwrap().stats().frames_encoded, 0);
     assert_eq!(model.frozen().unwrap().stats().hits, streams);
@@ -395,6 +402,7 @@ fn frozen_model_trains_the_head_from_pixels_or_features() {
         text_mask: fx.text_mask.clone(),
         images: fx.images.clone(),
         history: None,
+        state: None,
     };
     let msg = sm.forward(&x).unwrap_err().to_string();
     assert!(msg.contains("model.backbone"), "{msg}");

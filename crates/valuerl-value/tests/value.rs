@@ -208,7 +208,14 @@ fn annotate_in_place() {
     let (model, _s, mut cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
     cfg.annotate.every = 25;
     let ep0_before = before.episode(0, true).unwrap();
-    let s = valuerl_value::annotate::annotate_dataset(&model, &cfg, &root, &mut |_, _| {}).unwrap();
+    let s = valuerl_value::annotate::annotate_dataset(
+        &model,
+        &cfg,
+        &root,
+        Default::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(s.episodes, 3);
     let after = Dataset::open(&root).unwrap();
     assert!(after.info.features.contains_key("value"));
@@ -230,6 +237,90 @@ fn annotate_in_place() {
         serde_json::from_str(&std::fs::read_to_string(root.join("meta/stats.json")).unwrap())
             .unwrap();
     assert!(stats.get("value").is_some());
+}
+
+/// `value_raw` is the estimator's prediction at every frame, unsmoothed, and `value` is the
+/// released code's curve made from it; with `model.state_features` the low-dimensional
+/// observation reaches the model (its statistics stored with the run), and a dataset
+/// without the feature is refused, naming it.
+#[test]
+fn value_raw_is_the_prediction_with_state_tokens() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(&dir.path().join("ds"), 3, "expert=1", 9);
+    let ds = Dataset::open(&root).unwrap();
+    let mut cfg = ValueConfig::preset("tiny").unwrap();
+    cfg.target.t_max = 1000.0;
+    cfg.model.state_features = valuerl_value::config::SIM_STATE_FEATURES
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    resolve_cameras(&mut cfg, &ds).unwrap();
+    assert_eq!(cfg.model.state_norm.len(), 2);
+    assert_eq!(cfg.model.state_norm[0].feature, "observation.state");
+    cfg.train.steps = 3;
+    cfg.train.batch_size = 2;
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let out = dir.path().join("run");
+    train(&cfg, &data, &[1.0], &out, false, &mut go).unwrap();
+    let (model, _s, cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    assert_eq!(
+        cfg.model.state_norm.len(),
+        2,
+        "statistics travel with the run"
+    );
+    valuerl_value::annotate::annotate_dataset(
+        &model,
+        &cfg,
+        &root,
+        Default::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let after = Dataset::open(&root).unwrap();
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    for (e, m) in after.episodes.iter().enumerate() {
+        let raw = after
+            .frame_column_f64(m.episode_index, "value_raw")
+            .unwrap();
+        let samples: Vec<_> = (0..m.length)
+            .map(|t| valuerl_value::data::Sample {
+                dataset: 0,
+                episode: e,
+                frame: t,
+            })
+            .collect();
+        let p = predict(&model, &data, &samples, &cfg, &valuerl_nn::Device::Cpu).unwrap();
+        let p32: Vec<f64> = p.iter().map(|&x| f64::from(x as f32)).collect();
+        assert_eq!(raw, p32, "episode {e}");
+        let at10 =
+            valuerl_value::annotate::windows_at(&cfg, 10, Default::default(), &root).unwrap();
+        assert_eq!(at10.annotate.every, 3);
+        let smoothed = valuerl_value::annotate::fill_and_smooth(&p, &at10).unwrap();
+        let v = after.frame_column_f64(m.episode_index, "value").unwrap();
+        let s32: Vec<f64> = smoothed.iter().map(|&x| f64::from(x as f32)).collect();
+        assert_eq!(v, s32, "episode {e}");
+    }
+    // The state reaches the model: changing it changes the prediction.
+    let mut moved = data.clone();
+    for row in &mut moved[0].episodes[0].state {
+        for x in row.iter_mut() {
+            *x += 1.0;
+        }
+    }
+    let s0 = [valuerl_value::data::Sample {
+        dataset: 0,
+        episode: 0,
+        frame: 5,
+    }];
+    let a = predict(&model, &data, &s0, &cfg, &valuerl_nn::Device::Cpu).unwrap();
+    let b = predict(&model, &moved, &s0, &cfg, &valuerl_nn::Device::Cpu).unwrap();
+    assert_ne!(a, b);
+    // A dataset without the feature is refused, naming it.
+    let mut bad = cfg.clone();
+    bad.model.state_features = vec!["observation.nope".into()];
+    bad.model.state_norm.clear();
+    let e = resolve_cameras(&mut bad, &ds).unwrap_err().to_string();
+    assert!(e.contains("observation.nope"), "{e}");
 }
 
 /// Bad input gives errors naming the problem: an unknown camera, images of the wrong size.

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use valuerl_data::Dataset;
 use valuerl_metrics::{
     compute, format_table, EpisodeValues, MetricParams, MetricsInput, Smoothing, VRef,
+    DEFAULT_EPS_V,
 };
 
 #[derive(Subcommand, Debug)]
@@ -32,47 +33,83 @@ pub struct Source {
     /// A LeRobot dataset with valuerl's ground-truth annotations.
     #[arg(long)]
     pub dataset: Option<PathBuf>,
-    /// Per-frame value column of --dataset; `ground-truth` uses the remaining-time target of
-    /// appendix A (v* = clip(1 - r*/T_max), C_fail added on failed episodes).
-    #[arg(long, default_value = "value")]
+    /// Per-frame value column of --dataset; `auto` (default) scores `value_raw` (the
+    /// estimator's unsmoothed prediction at every frame, what the paper's metrics measure) when
+    /// the dataset has it, else `value`, and says which on stderr; `ground-truth` uses the
+    /// remaining-time target of appendix A (v* = clip(1 - r*/T_max), C_fail added on failed
+    /// episodes).
+    #[arg(long, default_value = "auto")]
     pub value_column: String,
     /// Failure penalty C_fail (frames) for --value-column ground-truth.
     #[arg(long, default_value_t = 2500.0)]
     pub c_fail: f64,
 }
 
+/// The metric parameters. The defaults are given at 30 Hz (the paper's and the release's
+/// rate); with `--dataset` they are converted to the dataset's fps (`MetricParams::at_fps`).
+/// Values written in the flags (`--eps-v X`, `--smooth savgol:W:O`, `--vref extrapolate:W`)
+/// are taken as given, in value units and frames at the dataset's fps.
 #[derive(Args, Debug, Clone)]
 pub struct ParamArgs {
-    /// Bump tolerance eps_v in value units.
-    #[arg(long, default_value_t = 0.0002)]
-    pub eps_v: f64,
+    /// Bump tolerance eps_v in value units, taken as given [default: 0.0002, one frame of
+    /// progress at 30 Hz, scaled by fps / 30 with --dataset].
+    #[arg(long)]
+    pub eps_v: Option<f64>,
     /// T_max in frames (frame-unit metrics are value-unit metrics times T_max).
     #[arg(long, default_value_t = 5000)]
     pub t_max: u32,
-    /// Smoothing before the error metrics: savgol:WINDOW:ORDER or none.
-    #[arg(long, default_value = "savgol:21:3")]
-    pub smooth: String,
-    /// Reference curve for error segments: nominal or extrapolate[:W].
+    /// Smoothing before the error metrics: savgol:WINDOW:ORDER (frames, taken as given) or
+    /// none [default: savgol, i.e. savgol:21:3 at 30 Hz, converted to the dataset's fps with
+    /// --dataset (7 frames at 10 fps)].
+    #[arg(long)]
+    pub smooth: Option<String>,
+    /// Reference curve for error segments: nominal or extrapolate[:W] (W frames, taken as
+    /// given; plain extrapolate is 20 frames at 30 Hz, converted with --dataset).
     #[arg(long, default_value = "nominal")]
     pub vref: String,
 }
 
+/// A window flag that spells out its frames (`savgol:21:3`, `extrapolate:20`) is taken as
+/// given; one that names the default (`savgol`, `extrapolate`) is converted.
+fn spells_out_frames(flag: &str) -> bool {
+    flag.contains(':')
+}
+
 impl ParamArgs {
-    fn params(&self) -> Result<MetricParams> {
-        let smoothing: Smoothing = self
-            .smooth
+    /// The parameters for values recorded at `fps` (a dataset's rate; `None`, e.g. for
+    /// `--input`: no conversion). The defaults and the window flags without numbers are
+    /// converted from 30 Hz; `--eps-v` and the windows written in frames are taken as given.
+    fn params(&self, fps: Option<u32>) -> Result<MetricParams> {
+        let smooth = self.smooth.as_deref().unwrap_or("savgol");
+        let smoothing: Smoothing = smooth
             .parse()
             .map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
         let vref: VRef = self
             .vref
             .parse()
             .map_err(|e| anyhow::anyhow!("--vref: {e}"))?;
-        let p = MetricParams {
-            eps_v: self.eps_v,
+        let mut p = MetricParams {
+            eps_v: DEFAULT_EPS_V,
             t_max: self.t_max,
             smoothing,
             vref,
         };
+        p.validate()?;
+        if let Some(fps) = fps {
+            let at = p
+                .at_fps(f64::from(fps))
+                .with_context(|| format!("converting the metric parameters to {fps} fps"))?;
+            p.eps_v = at.eps_v;
+            if !spells_out_frames(smooth) {
+                p.smoothing = at.smoothing;
+            }
+            if !spells_out_frames(&self.vref) {
+                p.vref = at.vref;
+            }
+        }
+        if let Some(eps_v) = self.eps_v {
+            p.eps_v = eps_v;
+        }
         p.validate()?;
         Ok(p)
     }
@@ -108,17 +145,35 @@ pub struct PlotArgs {
 
 /// Build the metrics input from a JSON file or a dataset.
 pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
+    Ok(load_with_fps(source, t_max)?.0)
+}
+
+/// [`load`], with the dataset's fps (`None` for `--input`).
+fn load_with_fps(source: &Source, t_max: u32) -> Result<(MetricsInput, Option<u32>)> {
     if let Some(p) = &source.input {
         let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
-        return MetricsInput::from_json(&text).with_context(|| format!("{}", p.display()));
+        let input = MetricsInput::from_json(&text).with_context(|| format!("{}", p.display()))?;
+        return Ok((input, None));
     }
     let Some(dir) = &source.dataset else {
         bail!("give --input FILE or --dataset DIR")
     };
     let ds = Dataset::open(dir)?;
+    let column = match source.value_column.as_str() {
+        "auto" => {
+            let c = if ds.info.feature("value_raw").is_some() {
+                "value_raw"
+            } else {
+                "value"
+            };
+            eprintln!("metrics: scoring column {c:?} of {}", ds.root.display());
+            c.to_string()
+        }
+        other => other.to_string(),
+    };
     let mut episodes = Vec::new();
     for m in &ds.episodes {
-        let values = if source.value_column == "ground-truth" {
+        let values = if column == "ground-truth" {
             crate::dataset::ground_truth_values(
                 m.length,
                 m.success,
@@ -126,7 +181,7 @@ pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
                 source.c_fail,
             )
         } else {
-            ds.frame_column_f64(m.episode_index, &source.value_column)?
+            ds.frame_column_f64(m.episode_index, &column)?
         };
         let mut ev = EpisodeValues::new(values, m.success);
         ev.subgoal_boundaries = m.subgoal_boundaries.clone();
@@ -141,14 +196,16 @@ pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
         ev.id = m.operator.clone();
         episodes.push(ev);
     }
-    Ok(MetricsInput { episodes })
+    Ok((MetricsInput { episodes }, Some(ds.info.fps)))
 }
 
 pub fn run(cmd: MetricsCmd) -> Result<()> {
     match cmd {
         MetricsCmd::Compute(a) => {
-            let params = a.params.params()?;
-            let input = load(&a.source, params.t_max)?;
+            // Bad flags are refused before the input is read.
+            a.params.params(None)?;
+            let (input, fps) = load_with_fps(&a.source, a.params.t_max)?;
+            let params = a.params.params(fps)?;
             let report = compute(&input, &params)?;
             let json = serde_json::to_string_pretty(&report)?;
             if let Some(out) = &a.out {
@@ -173,8 +230,10 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
             Ok(())
         }
         MetricsCmd::Plot(a) => {
-            let params = a.params.params()?;
-            plot_episode(&a.source, &params, a.episode, &a.out)
+            a.params.params(None)?;
+            let (input, fps) = load_with_fps(&a.source, a.params.t_max)?;
+            let params = a.params.params(fps)?;
+            plot_input(&input, &a.source, &params, a.episode, &a.out)
         }
     }
 }
@@ -188,6 +247,17 @@ pub fn plot_episode(
     out: &std::path::Path,
 ) -> Result<()> {
     let input = load(source, params.t_max)?;
+    plot_input(&input, source, params, episode, out)
+}
+
+/// [`plot_episode`] on an input already loaded from `source`.
+fn plot_input(
+    input: &MetricsInput,
+    source: &Source,
+    params: &MetricParams,
+    episode: usize,
+    out: &std::path::Path,
+) -> Result<()> {
     let pos = if source.dataset.is_some() {
         input
             .episodes

@@ -79,10 +79,25 @@ pub struct StudyConfig {
     pub t_max: f64,
     /// C_fail (frames).
     pub c_fail: f64,
-    /// History variants of the ablation: `none`, `short` (one frame 5 back) and `long` (one
-    /// frame 30 back), as the released code implements them (`offset:k`; `stack:k` would
-    /// encode k frames per sample).
+    /// History variants of the ablation: `none`, `short` and `long`, the paper's 5-frame and
+    /// 30-frame visual histories (Table 1), as `stack:k` (the last k frames) with k set by
+    /// `history_timing`. The released code's single frame 5 back is the value preset
+    /// `reference-code`.
     pub histories: Vec<String>,
+    /// How the paper's 5- and 30-frame histories (frames at 30 Hz) map to the dataset's
+    /// frames: `paper-time` spans the same time (0.17 s and 1 s: 2 and 10 frames at 10 Hz),
+    /// `consecutive` takes 5 and 30 frames at the dataset's rate (0.5 s and 3 s at 10 Hz).
+    pub history_timing: HistoryTiming,
+    /// Held-out episodes on which the reliability metrics and the label separation are
+    /// scored: a dataset of the same task and mix generated with its own seed (never trained
+    /// on; its layouts share no seed with the training data). 0 scores the largest training
+    /// dataset instead.
+    pub value_eval_episodes: usize,
+    /// An image-only value preset trained with the short history and scored beside the
+    /// study's estimators on the held-out episodes (the paper's estimator is image-only,
+    /// the study's may also read the low-dimensional observation); `None`: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value_image_only_preset: Option<String>,
     /// Policy preset (`tiny`, `low-dim`, `paper`).
     pub policy_preset: String,
     /// Policy training steps.
@@ -132,6 +147,9 @@ impl Default for StudyConfig {
             t_max: 1000.0,
             c_fail: 500.0,
             histories: vec!["none".into(), "short".into(), "long".into()],
+            history_timing: HistoryTiming::PaperTime,
+            value_eval_episodes: 100,
+            value_image_only_preset: Some("sim-image-only".into()),
             policy_preset: "tiny".into(),
             policy_steps: 20000,
             policy_seeds: 2,
@@ -153,19 +171,60 @@ impl Default for StudyConfig {
 }
 
 impl StudyConfig {
+    /// The value estimators trained: every history, then the image-only reference.
+    pub fn value_variants(&self) -> Vec<String> {
+        let mut v = self.histories.clone();
+        if self.value_image_only_preset.is_some() {
+            v.push(IMAGE_ONLY.to_string());
+        }
+        v
+    }
+
+    /// The value preset of estimator `h` ([`StudyConfig::value_variants`]).
+    pub fn value_preset_of(&self, h: &str) -> &str {
+        match (&self.value_image_only_preset, h) {
+            (Some(p), IMAGE_ONLY) => p,
+            _ => &self.value_preset,
+        }
+    }
+
     /// The seeds of `n` replicates: replicate `k` runs with `seed + k`.
     pub fn replicate_seeds(&self, n: usize) -> Vec<u64> {
         (0..n as u64).map(|k| self.seed.wrapping_add(k)).collect()
     }
 }
 
-fn history_mode(h: &str) -> Result<&'static str> {
-    Ok(match h {
-        "none" => "none",
-        "short" => "offset:5",
-        "long" => "offset:30",
+/// How the paper's 5- and 30-frame histories map to a dataset's frames (`history_timing`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HistoryTiming {
+    /// The same time span as the paper's frames at 30 Hz (5 frames = 0.17 s, 30 = 1 s),
+    /// converted with the dataset's fps.
+    PaperTime,
+    /// 5 and 30 consecutive frames at the dataset's own rate.
+    Consecutive,
+}
+
+/// The image-only reference estimator's name among the histories (trained with `short`).
+pub const IMAGE_ONLY: &str = "short-image-only";
+
+/// The history mode of variant `h` on a dataset at `fps`: `none`, or the last k frames.
+fn history_mode(h: &str, timing: HistoryTiming, fps: u32) -> Result<String> {
+    let paper_frames = match h {
+        "none" => return Ok("none".into()),
+        "short" | IMAGE_ONLY => 5,
+        "long" => 30,
         other => bail!("histories: {other:?} (expected none, short or long)"),
-    })
+    };
+    let k = match timing {
+        HistoryTiming::Consecutive => paper_frames,
+        HistoryTiming::PaperTime => {
+            let rate = valuerl_core::time::Fps::new(f64::from(fps))
+                .with_context(|| format!("fps {fps}"))?;
+            valuerl_core::time::frames_at(paper_frames, rate)
+        }
+    };
+    Ok(format!("stack:{k}"))
 }
 
 fn fingerprint(v: &impl Serialize) -> String {
@@ -448,6 +507,15 @@ pub struct EvalRow {
 pub struct StudyResults {
     /// The resolved config.
     pub config: StudyConfig,
+    /// Per task: which episodes the reliability metrics and label separation were scored on.
+    #[serde(default)]
+    pub scored_on: Vec<(String, String)>,
+    /// Per task, estimator: strict label histogram of the scored (held-out) episodes.
+    #[serde(default)]
+    pub scored_labels: Vec<LabelRow>,
+    /// The same per subgoal stage and operator profile.
+    #[serde(default)]
+    pub scored_labels_by_stage_operator: Vec<StageOperatorRow>,
     /// Per task: history variant -> reliability metrics.
     pub metrics: Vec<(String, String, valuerl_metrics::MetricsReport)>,
     /// Per task: history variant -> 95% bootstrap intervals of the headline metrics.
@@ -500,6 +568,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let mut results = StudyResults {
         config: cfg.clone(),
+        scored_on: Vec::new(),
+        scored_labels: Vec::new(),
+        scored_labels_by_stage_operator: Vec::new(),
         metrics: Vec::new(),
         metric_ci: Vec::new(),
         evals: Vec::new(),
@@ -511,57 +582,58 @@ pub fn run(a: RunArgs) -> Result<()> {
         timings: Default::default(),
     };
     for task in &cfg.tasks {
-        // 1. Datasets.
+        // 1. Datasets: one per size, and the held-out set the metrics are scored on.
         let mut data_fp = std::collections::BTreeMap::new();
+        // The env spec is part of the inputs: a change of the task's observation layout
+        // (e.g. new object-state fields) invalidates the data and everything downstream.
+        let spec = valuerl_sim::task::spec(task.parse()?, &valuerl_sim::SimOptions::default());
         for &n in &cfg.episodes {
             let dir = root.join(format!("data/{task}-{n}"));
-            // The env spec is part of the inputs: a change of the task's observation layout
-            // (e.g. new object-state fields) invalidates the data and everything downstream.
-            let spec = valuerl_sim::task::spec(task.parse()?, &valuerl_sim::SimOptions::default());
-            let inputs = (task, n, &cfg.mix, cfg.seed, &spec, cfg.demo_actuation_noise);
-            let ds = dir.join("dataset");
-            let fp = r.unit("generate", &dir, &inputs, || {
-                let g = crate::dataset::GenerateArgs {
-                    task: task.clone(),
-                    episodes: Some(n),
-                    hours: None,
-                    mix: cfg.mix.clone(),
-                    seed: cfg.seed,
-                    out: ds.clone(),
-                    threads: 0,
-                    image_size: 64,
-                    overwrite: true,
-                    actuation_noise: cfg.demo_actuation_noise,
-                };
-                crate::dataset::generate(&g, true).map(|_| ())
-            })?;
+            let fp = generate_unit(&mut r, &cfg, task, &spec, n, cfg.seed, &dir)?;
             data_fp.insert(n, fp);
         }
+        let heldout = if cfg.value_eval_episodes > 0 {
+            let dir = root.join(format!("data/{task}-heldout"));
+            let seed = heldout_seed(cfg.seed);
+            let fp = generate_unit(
+                &mut r,
+                &cfg,
+                task,
+                &spec,
+                cfg.value_eval_episodes,
+                seed,
+                &dir,
+            )?;
+            Some(fp)
+        } else {
+            None
+        };
         let big = root.join(format!("data/{task}-{largest}/dataset"));
-        // 2. Value estimators of the history ablation.
+        // 2. Value estimators of the history ablation (and the image-only reference).
         let mut value_fp = std::collections::BTreeMap::new();
         // `jobs` at a time: each holds the largest dataset's images still encoded (about
         // 0.1 GB at 400 episodes) and decodes only the frames its batches draw.
         let mut trainings = Vec::new();
-        for h in &cfg.histories {
+        for h in cfg.value_variants() {
             let dir = root.join(format!("value/{task}/{h}"));
+            let preset = cfg.value_preset_of(&h).to_string();
+            let mode = history_mode(&h, cfg.history_timing, spec.fps)?;
             let inputs = (
                 &data_fp[&largest],
-                h,
-                &cfg.value_preset,
+                &mode,
+                &preset,
                 cfg.value_steps,
                 cfg.t_max,
                 cfg.c_fail,
                 cfg.seed,
             );
-            let mode = history_mode(h)?;
             match r.prepare("value", &dir, &inputs)? {
                 Ok(fp) => {
                     value_fp.insert(h.clone(), fp);
                 }
                 Err(pending) => {
                     value_fp.insert(h.clone(), pending.fingerprint.clone());
-                    let (big, preset) = (big.clone(), cfg.value_preset.clone());
+                    let big = big.clone();
                     let target =
                         serde_json::json!({"target": {"t_max": cfg.t_max, "c_fail": cfg.c_fail}});
                     let (steps, seed) = (cfg.value_steps, cfg.seed);
@@ -573,7 +645,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                             ratio: None,
                             preset,
                             config: Some(over),
-                            history: Some(mode.into()),
+                            history: Some(mode),
                             backbone: None,
                             steps: Some(steps),
                             seed: Some(seed),
@@ -587,72 +659,99 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
         r.run_parallel(trainings, jobs)?;
         // 3. Annotated + labelled copies: every size for the histories the policies use
-        //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all.
+        //    (short for VG-Soft / VG-Strict / BC's data, none for VG-NH), the largest for all,
+        //    and the held-out set for every estimator.
         let mut ann_fp = std::collections::BTreeMap::new();
         let mut annotations = Vec::new();
-        for h in &cfg.histories {
+        let mut copies: Vec<(String, String, Option<usize>, String)> = Vec::new();
+        for h in cfg.value_variants() {
             for &n in &cfg.episodes {
                 let used = |v: &str| cfg.variants.iter().any(|x| x == v);
-                let needed = n == largest
-                    || h == "short"
-                    || (h == "none" && used("vg-nh"))
-                    || (h == "long" && used("vg-lh"));
-                if !needed {
-                    continue;
+                let needed = h != IMAGE_ONLY
+                    && (n == largest
+                        || h == "short"
+                        || (h == "none" && used("vg-nh"))
+                        || (h == "long" && used("vg-lh")));
+                if needed {
+                    copies.push((
+                        h.clone(),
+                        format!("n{n}-{h}"),
+                        Some(n),
+                        format!("{task}-{n}"),
+                    ));
                 }
-                let dir = root.join(format!("annotated/{task}/n{n}-{h}"));
-                let inputs = (&data_fp[&n], &value_fp[h]);
-                let fp = match r.prepare("annotate", &dir, &inputs)? {
-                    Ok(fp) => fp,
-                    Err(pending) => {
-                        let fp = pending.fingerprint.clone();
-                        let src = root.join(format!("data/{task}-{n}/dataset"));
-                        let model = root.join(format!("value/{task}/{h}/model"));
-                        let t_max = cfg.t_max;
-                        let job: Job = Box::new(move || {
-                            let ds = dir.join("dataset");
-                            copy_dir(&src, &ds)?;
-                            crate::value::run(ValueCmd::Annotate(AnnotateArgs {
-                                model,
-                                dataset: ds.clone(),
-                                every: None,
-                                smooth: None,
-                            }))?;
-                            for (preset, column) in
-                                [("strict", "quality"), ("soft", "quality_soft")]
-                            {
-                                crate::quality::run(QualityCmd::Label(label_args(
-                                    &ds, preset, column, t_max,
-                                )))?;
-                            }
-                            Ok(())
-                        });
-                        annotations.push((pending, job));
-                        fp
-                    }
-                };
-                ann_fp.insert((h.clone(), n), fp);
+            }
+            if heldout.is_some() {
+                copies.push((
+                    h.clone(),
+                    format!("heldout-{h}"),
+                    None,
+                    format!("{task}-heldout"),
+                ));
             }
         }
+        for (h, name, n, data) in copies {
+            let dir = root.join(format!("annotated/{task}/{name}"));
+            let dfp = match n {
+                Some(n) => &data_fp[&n],
+                None => heldout.as_ref().context("held-out data")?,
+            };
+            let inputs = (dfp, &value_fp[&h]);
+            let fp = match r.prepare("annotate", &dir, &inputs)? {
+                Ok(fp) => fp,
+                Err(pending) => {
+                    let fp = pending.fingerprint.clone();
+                    let src = root.join(format!("data/{data}/dataset"));
+                    let model = root.join(format!("value/{task}/{h}/model"));
+                    let t_max = cfg.t_max;
+                    let job: Job = Box::new(move || {
+                        let ds = dir.join("dataset");
+                        copy_dir(&src, &ds)?;
+                        crate::value::run(ValueCmd::Annotate(AnnotateArgs {
+                            model,
+                            dataset: ds.clone(),
+                            every: None,
+                            smooth: None,
+                        }))?;
+                        for (preset, column) in [("strict", "quality"), ("soft", "quality_soft")] {
+                            crate::quality::run(QualityCmd::Label(label_args(
+                                &ds, preset, column, t_max,
+                            )))?;
+                        }
+                        Ok(())
+                    });
+                    annotations.push((pending, job));
+                    fp
+                }
+            };
+            ann_fp.insert(name, fp);
+        }
         r.run_parallel(annotations, jobs)?;
-        // 4. Reliability metrics of each history variant on the largest dataset.
-        for h in &cfg.histories {
+        // 4. Reliability metrics of each estimator, on the held-out episodes (or the largest
+        //    dataset without them), from the raw per-frame predictions.
+        for h in cfg.value_variants() {
             let dir = root.join(format!("metrics/{task}/{h}"));
-            let ds = root.join(format!("annotated/{task}/n{largest}-{h}/dataset"));
-            let inputs = (&ann_fp[&(h.clone(), largest)], "bootstrap-200");
+            let scored = match heldout {
+                Some(_) => format!("heldout-{h}"),
+                None => format!("n{largest}-{h}"),
+            };
+            let ds = root.join(format!("annotated/{task}/{scored}/dataset"));
+            let inputs = (&ann_fp[&scored], "bootstrap-200", "value_raw");
             let t_max = cfg.t_max;
             let c_fail = cfg.c_fail;
             r.unit("metrics", &dir, &inputs, || {
                 let source = crate::metrics::Source {
                     input: None,
                     dataset: Some(ds.clone()),
-                    value_column: "value".into(),
+                    value_column: "value_raw".into(),
                     c_fail,
                 };
+                let fps = valuerl_data::Dataset::open(&ds)?.info.fps;
                 let params = valuerl_metrics::MetricParams {
                     t_max: t_max as u32,
                     ..Default::default()
-                };
+                }
+                .at_fps(f64::from(fps))?;
                 let input = crate::metrics::load(&source, params.t_max)?;
                 let report = valuerl_metrics::compute(&input, &params)?;
                 std::fs::write(
@@ -673,17 +772,35 @@ pub fn run(a: RunArgs) -> Result<()> {
             results
                 .metric_ci
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
-            let counts = label_histogram(
-                task,
-                h,
-                &root.join(format!("annotated/{task}/n{largest}-{h}/dataset")),
-            )?;
-            results.labels.extend(counts.by_operator);
-            results.labels_by_stage.extend(counts.by_stage);
+            if h != IMAGE_ONLY {
+                let counts = label_histogram(
+                    task,
+                    &h,
+                    &root.join(format!("annotated/{task}/n{largest}-{h}/dataset")),
+                )?;
+                results.labels.extend(counts.by_operator);
+                results.labels_by_stage.extend(counts.by_stage);
+                results
+                    .labels_by_stage_operator
+                    .extend(counts.by_stage_operator);
+            }
+            let counts = label_histogram(task, &h, &ds)?;
+            results.scored_labels.extend(counts.by_operator);
             results
-                .labels_by_stage_operator
+                .scored_labels_by_stage_operator
                 .extend(counts.by_stage_operator);
         }
+        results.scored_on.push((
+            task.clone(),
+            match heldout {
+                Some(_) => format!(
+                    "{} held-out episodes (data/{task}-heldout, seed {}), never trained on",
+                    cfg.value_eval_episodes,
+                    heldout_seed(cfg.seed)
+                ),
+                None => format!("the {largest} training episodes (no held-out set configured)"),
+            },
+        ));
         // 5-6. Policies per data size and variant, and their evaluation.
         let ecfg = EvalConfig {
             task: task.parse()?,
@@ -708,7 +825,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     "vg-lh" => ("long", "quality"),
                     other => bail!("variants: unknown {other:?}"),
                 };
-                let Some(afp) = ann_fp.get(&(h.to_string(), n)) else {
+                let Some(afp) = ann_fp.get(&format!("n{n}-{h}")) else {
                     bail!("variant {v} needs the {h:?} history variant in `histories`");
                 };
                 for (k, seed) in cfg
@@ -949,6 +1066,9 @@ pub struct MetricCi {
     pub error_slope_frames: Option<(f64, f64)>,
     /// Spearman VOC.
     pub voc_spearman: Option<(f64, f64)>,
+    /// Within-stage VOC.
+    #[serde(default)]
+    pub stage_voc: Option<(f64, f64)>,
 }
 
 /// The directory name of replicate `k` of variant `v` at `n` episodes: `n{n}-{v}` for the
@@ -967,6 +1087,41 @@ fn replicate(name: &str, k: usize) -> String {
 }
 
 /// A seed for one named draw of the run (`what` names it).
+/// The run seed of the held-out dataset: its own stream of the study seed, so its layouts
+/// share no seed with the training datasets'.
+pub fn heldout_seed(seed: u64) -> u64 {
+    seed_for(seed, "value-heldout")
+}
+
+/// Generate `n` episodes of `task` with run seed `seed` into `dir/dataset` (a unit).
+fn generate_unit(
+    r: &mut Runner,
+    cfg: &StudyConfig,
+    task: &str,
+    spec: &valuerl_core::EnvSpec,
+    n: usize,
+    seed: u64,
+    dir: &Path,
+) -> Result<String> {
+    let inputs = (task, n, &cfg.mix, seed, spec, cfg.demo_actuation_noise);
+    let ds = dir.join("dataset");
+    r.unit("generate", dir, &inputs, || {
+        let g = crate::dataset::GenerateArgs {
+            task: task.to_string(),
+            episodes: Some(n),
+            hours: None,
+            mix: cfg.mix.clone(),
+            seed,
+            out: ds.clone(),
+            threads: 0,
+            image_size: 64,
+            overwrite: true,
+            actuation_noise: cfg.demo_actuation_noise,
+        };
+        crate::dataset::generate(&g, true).map(|_| ())
+    })
+}
+
 pub(crate) fn seed_for(seed: u64, what: &str) -> u64 {
     valuerl_core::rng::mix64(seed ^ valuerl_core::rng::fnv1a(what))
 }
@@ -981,7 +1136,7 @@ pub fn bootstrap_ci(
     use rand::Rng;
     let n = input.episodes.len();
     let mut rng = valuerl_core::rng::stream_rng(seed);
-    let mut cols: [Vec<f64>; 6] = Default::default();
+    let mut cols: [Vec<f64>; 7] = Default::default();
     for _ in 0..resamples {
         let eps = (0..n)
             .map(|_| input.episodes[rng.gen_range(0..n.max(1))].clone())
@@ -998,6 +1153,7 @@ pub fn bootstrap_ci(
             r.error_sensitivity_frames,
             r.error_slope_frames,
             r.voc_spearman,
+            r.stage_voc,
         ]) {
             if let Some(v) = v.filter(|v| v.is_finite()) {
                 c.push(v);
@@ -1012,7 +1168,7 @@ pub fn bootstrap_ci(
         let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
         Some((at(0.025), at(0.975)))
     };
-    let [a, b, c, d, e, f] = cols;
+    let [a, b, c, d, e, f, g] = cols;
     MetricCi {
         resamples,
         mor: ci(a),
@@ -1021,6 +1177,7 @@ pub fn bootstrap_ci(
         error_sensitivity_frames: ci(d),
         error_slope_frames: ci(e),
         voc_spearman: ci(f),
+        stage_voc: ci(g),
     }
 }
 
@@ -1110,6 +1267,40 @@ struct LabelCounts {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The held-out set's layouts share no seed with any training dataset's (the largest
+    /// holds every smaller one: episodes are functions of the run seed and their index).
+    #[test]
+    fn heldout_layouts_share_no_seed_with_the_training_data() {
+        let cfg = StudyConfig::default();
+        let n = cfg.episodes.iter().copied().max().unwrap() as u64;
+        let task = "chip-insertion";
+        let train: std::collections::HashSet<u64> = (0..n)
+            .map(|i| valuerl_core::rng::episode_seeds(cfg.seed, task, i).layout)
+            .collect();
+        assert_ne!(heldout_seed(cfg.seed), cfg.seed);
+        for i in 0..cfg.value_eval_episodes as u64 {
+            let s = valuerl_core::rng::episode_seeds(heldout_seed(cfg.seed), task, i);
+            assert!(!train.contains(&s.layout), "held-out episode {i}");
+        }
+    }
+
+    /// The paper's histories: 5 and 30 frames at 30 Hz span 2 and 10 frames at 10 Hz, or
+    /// 5 and 30 consecutive frames.
+    #[test]
+    fn history_modes_follow_the_timing() {
+        let h = |name, t| history_mode(name, t, 10).unwrap();
+        assert_eq!(h("none", HistoryTiming::PaperTime), "none");
+        assert_eq!(h("short", HistoryTiming::PaperTime), "stack:2");
+        assert_eq!(h("long", HistoryTiming::PaperTime), "stack:10");
+        assert_eq!(h("short", HistoryTiming::Consecutive), "stack:5");
+        assert_eq!(h("long", HistoryTiming::Consecutive), "stack:30");
+        assert_eq!(
+            history_mode("long", HistoryTiming::PaperTime, 30).unwrap(),
+            "stack:30"
+        );
+        assert!(history_mode("medium", HistoryTiming::PaperTime, 10).is_err());
+    }
 
     #[test]
     fn built_in_default_is_configs_quick_and_every_preset_parses() {

@@ -5,6 +5,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use valuerl_core::time::Fps;
 use valuerl_data::{add_frame_columns, ColumnValues, Dataset};
 use valuerl_quality::{histograms_by_key, label, Histogram, Preset, Quality, QualityConfig, Rule};
 
@@ -21,7 +22,8 @@ pub struct LabelArgs {
     #[arg(long)]
     pub dataset: PathBuf,
     /// Labelling preset: strict (D 20, top 30% High), soft (D 60, top 50%) or reference-code
-    /// (the released rule, D 50); see docs/quality.md.
+    /// (the released rule, D 50); see docs/quality.md. Its windows are given in frames at
+    /// 30 Hz and converted to the dataset's fps (strict at 10 fps: D 7).
     #[arg(long, default_value = "strict")]
     pub preset: String,
     /// Per-frame value column; `ground-truth` uses the remaining-time target of appendix A
@@ -31,7 +33,7 @@ pub struct LabelArgs {
     /// Name of the label column to write.
     #[arg(long, default_value = "quality")]
     pub column: String,
-    /// Override the preset's look-ahead D (frames).
+    /// Override the preset's look-ahead D, in frames at the dataset's fps (not converted).
     #[arg(long)]
     pub delta: Option<usize>,
     /// Override the preset's fraction of frames ranked High, in [0, 1].
@@ -69,6 +71,8 @@ struct Report {
     column: String,
     value_column: String,
     preset: String,
+    /// The dataset's frame rate; the preset's windows are converted to it.
+    fps: u32,
     config: QualityConfig,
     interventions: bool,
     thresholds: valuerl_quality::Thresholds,
@@ -85,9 +89,10 @@ fn row(h: Histogram) -> ProfileRow {
     }
 }
 
-fn config(a: &LabelArgs) -> Result<(Preset, QualityConfig)> {
-    let preset: Preset = a.preset.parse()?;
-    let mut cfg = preset.config();
+/// The preset at the dataset's frame rate `fps`, then the overrides (`--delta` in frames at
+/// `fps`, not converted).
+fn config(a: &LabelArgs, preset: Preset, fps: Fps) -> Result<QualityConfig> {
+    let mut cfg = preset.config_at(fps);
     if let Some(d) = a.delta {
         cfg.delta = d;
     }
@@ -101,12 +106,22 @@ fn config(a: &LabelArgs) -> Result<(Preset, QualityConfig)> {
         }
     }
     cfg.validate().context("quality configuration")?;
-    Ok((preset, cfg))
+    Ok(cfg)
 }
 
 fn label_dataset(a: &LabelArgs) -> Result<()> {
-    let (preset, cfg) = config(a)?;
+    let preset: Preset = a.preset.parse()?;
+    // Bad overrides are refused before the dataset is read.
+    config(a, preset, Fps::REFERENCE)?;
     let ds = Dataset::open(&a.dataset)?;
+    let Some(fps) = Fps::new(f64::from(ds.info.fps)) else {
+        bail!(
+            "{}: fps {} in meta/info.json is not a frame rate (must be 1 to 10000)",
+            ds.root.display(),
+            ds.info.fps
+        )
+    };
+    let cfg = config(a, preset, fps)?;
     let ground_truth = a.value_column == "ground-truth";
     if ground_truth && !(a.c_fail.is_finite() && a.c_fail >= 0.0) {
         bail!("--c-fail {}: must be a non-negative number", a.c_fail);
@@ -164,6 +179,7 @@ fn label_dataset(a: &LabelArgs) -> Result<()> {
         column: a.column.clone(),
         value_column: a.value_column.clone(),
         preset: preset.to_string(),
+        fps: ds.info.fps,
         config: cfg,
         interventions: has_interventions,
         thresholds: out.thresholds,
@@ -189,9 +205,15 @@ fn pct(x: Option<f64>) -> String {
 
 fn table(r: &Report) -> String {
     let t = &r.thresholds;
+    let d = format!(
+        "D {} frames ({:.2} s at {} fps)",
+        r.config.delta,
+        r.config.delta as f64 / f64::from(r.fps.max(1)),
+        r.fps
+    );
     let mut out = format!(
-        "labelled {} frames of {} -> column {:?} (preset {}, D {}, T_max {}, values {})\n",
-        t.frames, r.dataset, r.column, r.preset, r.config.delta, r.config.t_max, r.value_column
+        "labelled {} frames of {} -> column {:?} (preset {}, {d}, T_max {}, values {})\n",
+        t.frames, r.dataset, r.column, r.preset, r.config.t_max, r.value_column
     );
     out += &format!(
         "cut-offs     High score >= {} (top {} frames)   Low score <= {} (bottom {} frames)   fall below {}   middle Low below {}\n",

@@ -3,7 +3,7 @@
 //! one seed, the pooled seeds' bootstrap for several: `pool.rs`), a verdict per finding
 //! computed from the intervals (never tuned), and the time per stage.
 
-use crate::pipeline::{LabelRow, StudyResults};
+use crate::pipeline::{LabelRow, MetricCi, StudyResults, IMAGE_ONLY};
 use crate::pool::Pooled;
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
@@ -355,18 +355,34 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             md,
             "### Table 1 analogue: value reliability and downstream success\n"
         );
+        let scored_on = res
+            .scored_on
+            .iter()
+            .find(|x| &x.0 == task)
+            .map_or("the largest training dataset", |x| x.1.as_str());
         let _ = writeln!(
             md,
-            "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+            "Scored on {scored_on}, from each estimator's raw per-frame prediction (`value_raw`; the error \
+             metrics smooth it once, Savitzky-Golay with the 30 Hz window converted to the data's fps). \
+             Stage VOC is the mean within-stage Spearman correlation of the value with time on successful \
+             episodes (not in the paper). `{}` is the study's value preset; `{IMAGE_ONLY}` is the image-only \
+             preset `{}` with the short history, the paper's kind of estimator, scored beside it.\n",
+            cfg.value_preset,
+            cfg.value_image_only_preset.as_deref().unwrap_or("-"),
         );
-        let mut voc: Vec<(String, f64)> = Vec::new();
-        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
-            let ci = res
-                .metric_ci
+        let _ = writeln!(
+            md,
+            "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | stage VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+        );
+        let ci_of = |h: &str| {
+            res.metric_ci
                 .iter()
-                .find(|x| &x.0 == task && &x.1 == h)
+                .find(|x| &x.0 == task && x.1 == h)
                 .map(|x| x.2.clone())
-                .unwrap_or_default();
+                .unwrap_or_default()
+        };
+        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+            let ci = ci_of(h);
             let (pol, rep) = match h.as_str() {
                 "short" => ("VG-Strict", find(task, largest, "vg-strict")),
                 "none" => ("VG-NH", find(task, largest, "vg-nh")),
@@ -375,7 +391,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             };
             let _ = writeln!(
                 md,
-                "| {h} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
+                "| {h} | {} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
                 with_ci(m.mor, ci.mor, 100.0, 1),
                 with_ci(m.bump_ratio, ci.bump_ratio, 1.0, 3),
                 with_ci(m.bump_magnitude_frames, ci.bump_magnitude_frames, 1.0, 2),
@@ -387,51 +403,35 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 ),
                 with_ci(m.error_slope_frames, ci.error_slope_frames, 1.0, 2),
                 with_ci(m.voc_spearman, ci.voc_spearman, 1.0, 3),
-                rep.map(pct).unwrap_or_else(|| "not trained".into())
+                with_ci(m.stage_voc, ci.stage_voc, 1.0, 3),
+                if h == IMAGE_ONLY {
+                    "-".to_string()
+                } else {
+                    rep.map(pct).unwrap_or_else(|| "not trained".into())
+                }
             );
-            if let Some(v) = m.voc_spearman {
-                voc.push((h.clone(), v));
-            }
         }
         let _ = writeln!(
             md,
-            "\nPaper (real robots): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
+            "\nPaper (real robots, Table 1): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
         );
-        let best = voc
+        let ablation: Vec<(String, MetricCi, valuerl_metrics::MetricsReport)> = res
+            .metrics
             .iter()
-            .max_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|x| x.0.clone());
-        let ci_of = |h: &str| {
-            res.metric_ci
-                .iter()
-                .find(|x| &x.0 == task && x.1 == h)
-                .and_then(|x| x.2.voc_spearman)
-        };
-        // Holds when short's VOC interval lies above every other variant's.
-        let short = ci_of("short");
-        let others: Vec<Option<(f64, f64)>> = voc
-            .iter()
-            .filter(|x| x.0 != "short")
-            .map(|x| ci_of(&x.0))
+            .filter(|x| &x.0 == task && x.1 != IMAGE_ONLY)
+            .map(|x| (x.1.clone(), ci_of(&x.1), x.2.clone()))
             .collect();
-        let verdict_voc = match short {
-            Some((lo, _))
-                if !others.is_empty()
-                    && others.iter().all(|o| o.is_some_and(|(_, hi)| lo > hi)) =>
-            {
-                "holds"
-            }
-            Some((_, hi))
-                if !others.is_empty()
-                    && others.iter().any(|o| o.is_some_and(|(lo, _)| lo > hi)) =>
-            {
-                "does not hold (another variant is better)"
-            }
-            _ => "inconclusive (intervals overlap or are missing)",
-        };
+        let (t1_verdict, lines) = table1_verdict(&ablation);
+        for l in &lines {
+            let _ = writeln!(md, "- {l}");
+        }
+        let _ = writeln!(
+            md,
+            "\n*Short history gives the most reliable values* (best, with its interval clear of every other \
+             history's, on a majority of the paper's five metrics): **{t1_verdict}**.\n"
+        );
         findings.push(format!(
-            "{task}: short history gives the most reliable values (VOC): {verdict_voc}; highest point estimate: {}",
-            best.unwrap_or_else(|| "-".into())
+            "{task}: short history gives the most reliable values (Table 1's five metrics, held out): {t1_verdict}"
         ));
         // Rank correlation of each metric with downstream success across history variants.
         let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> = Vec::new();
@@ -636,6 +636,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             }
         }
         label_stage_section(&mut md, task, &cfg.histories, res);
+        label_separation_section(&mut md, task, &cfg.value_variants(), res);
         let _ = writeln!(
             md,
             "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
@@ -675,6 +676,99 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
 }
 
 /// Seeds as the report lists them (`0`, `0/1/2`).
+/// One of Table 1's five metrics: name, accessor of the value and of its interval, and
+/// whether higher is better.
+type Table1Metric = (
+    &'static str,
+    fn(&valuerl_metrics::MetricsReport) -> Option<f64>,
+    fn(&MetricCi) -> Option<(f64, f64)>,
+    bool,
+);
+
+/// The paper's five metrics in Table 1's order (MOR, Bump Ratio, Bump Magnitude, Error
+/// Sensitivity, Error Slope), with the direction the paper marks as better.
+const TABLE1_METRICS: [Table1Metric; 5] = [
+    ("MOR", |m| m.mor, |c| c.mor, true),
+    ("Bump Ratio", |m| m.bump_ratio, |c| c.bump_ratio, false),
+    (
+        "Bump Magnitude",
+        |m| m.bump_magnitude_frames,
+        |c| c.bump_magnitude_frames,
+        false,
+    ),
+    (
+        "Error Sensitivity",
+        |m| m.error_sensitivity_frames,
+        |c| c.error_sensitivity_frames,
+        true,
+    ),
+    (
+        "Error Slope",
+        |m| m.error_slope_frames,
+        |c| c.error_slope_frames,
+        true,
+    ),
+];
+
+/// Table 1's verdict on "short history is most reliable": per metric, whether `short` has
+/// the best point estimate and its 95% interval does not overlap any other history's; the
+/// finding holds when that is so on a majority (3 of 5) of the metrics, does not hold when
+/// another history is best with a clear interval on a majority, else is inconclusive.
+/// Returns the verdict and one line per metric.
+pub(crate) fn table1_verdict(
+    rows: &[(String, MetricCi, valuerl_metrics::MetricsReport)],
+) -> (&'static str, Vec<String>) {
+    let mut short_wins = 0;
+    let mut other_wins = 0;
+    let mut lines = Vec::new();
+    for (name, value, interval, higher) in TABLE1_METRICS {
+        let better = |a: f64, b: f64| if higher { a > b } else { a < b };
+        let scored: Vec<(&str, f64, Option<(f64, f64)>)> = rows
+            .iter()
+            .filter_map(|(h, ci, m)| value(m).map(|v| (h.as_str(), v, interval(ci))))
+            .collect();
+        let best = scored
+            .iter()
+            .copied()
+            .reduce(|a, b| if better(b.1, a.1) { b } else { a });
+        let Some((bh, bv, bci)) = best.filter(|_| scored.len() >= 2) else {
+            lines.push(format!("{name}: undefined for some history"));
+            continue;
+        };
+        let clear = bci.is_some_and(|(lo, hi)| {
+            scored.iter().filter(|x| x.0 != bh).all(|x| {
+                x.2.is_some_and(|(olo, ohi)| if higher { lo > ohi } else { hi < olo })
+            })
+        });
+        match (bh == "short", clear) {
+            (true, true) => short_wins += 1,
+            (false, true) => other_wins += 1,
+            _ => {}
+        }
+        lines.push(format!(
+            "{name} ({}): best {bh} ({bv:.3}){}",
+            if higher {
+                "higher is better"
+            } else {
+                "lower is better"
+            },
+            if clear {
+                ", its interval clear of the others'"
+            } else {
+                ", intervals overlap"
+            }
+        ));
+    }
+    let verdict = if short_wins >= 3 {
+        "holds"
+    } else if other_wins >= 3 {
+        "does not hold (another history is clearly best on most metrics)"
+    } else {
+        "inconclusive (short is not clearly best on a majority of the five metrics)"
+    };
+    (verdict, lines)
+}
+
 fn seed_list(seeds: &[u64]) -> String {
     seeds
         .iter()
@@ -853,6 +947,84 @@ fn stage_operator_section(md: &mut String, task: &str, histories: &[String], res
     }
 }
 
+/// Frames each operator needs in a stage for the stage to count in the label separation.
+const SEPARATION_MIN_FRAMES: usize = 50;
+
+/// Label separation on the scored (held-out) episodes: per estimator, in how many stages
+/// (where the expert and the novice both have at least [`SEPARATION_MIN_FRAMES`] frames) the
+/// expert's strict High share is above the novice's, and the overall expert / novice ratio.
+fn label_separation_section(
+    md: &mut String,
+    task: &str,
+    estimators: &[String],
+    res: &StudyResults,
+) {
+    let rows: Vec<&crate::pipeline::StageOperatorRow> = res
+        .scored_labels_by_stage_operator
+        .iter()
+        .filter(|r| r.task == task)
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\n### Label separation on the scored episodes (strict labels)\n"
+    );
+    let _ = writeln!(
+        md,
+        "| estimator | stages counted (both >= {SEPARATION_MIN_FRAMES} frames) | expert ahead | expert High | novice High | expert / novice |\n| --- | --- | --- | --- | --- | --- |"
+    );
+    for h in estimators {
+        let (ahead, counted) = separation(&rows, h);
+        let overall = |o: &str| {
+            res.scored_labels
+                .iter()
+                .find(|r| r.0 == task && &r.1 == h && r.2 == o)
+                .map(|r| high_share(&r.3))
+        };
+        let (e, n) = (overall("expert"), overall("novice"));
+        let ratio = match (e, n) {
+            (Some(e), Some(n)) if n > 0.0 => format!("{:.2}", e / n),
+            _ => "-".into(),
+        };
+        let p = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.0}%"));
+        let _ = writeln!(
+            md,
+            "| {h} | {counted} | {ahead} | {} | {} | {ratio} |",
+            p(e),
+            p(n)
+        );
+    }
+}
+
+/// `(stages where the expert's High share is above the novice's, stages counted)` for
+/// estimator `h`.
+fn separation(rows: &[&crate::pipeline::StageOperatorRow], h: &str) -> (usize, usize) {
+    let mut stages: Vec<&str> = rows
+        .iter()
+        .filter(|r| r.history == h)
+        .map(|r| r.stage.as_str())
+        .collect();
+    stages.sort_unstable();
+    stages.dedup();
+    let get = |stage: &str, o: &str| {
+        rows.iter()
+            .find(|r| r.history == h && r.stage == stage && r.operator == o)
+            .map(|r| (high_share(&r.counts), r.counts.iter().sum::<usize>()))
+    };
+    let (mut ahead, mut counted) = (0, 0);
+    for st in stages {
+        if let (Some((e, ne)), Some((n, nn))) = (get(st, "expert"), get(st, "novice")) {
+            if ne >= SEPARATION_MIN_FRAMES && nn >= SEPARATION_MIN_FRAMES {
+                counted += 1;
+                ahead += usize::from(e > n);
+            }
+        }
+    }
+    (ahead, counted)
+}
+
 /// The growth `g_large - g_small` of a gap from `[(g_small, var), (g_large, var)]`, with its
 /// 95% normal interval (the two sizes' evaluations are independent, so the variances add).
 fn growth(gaps: [(f64, f64); 2]) -> (f64, (f64, f64)) {
@@ -881,6 +1053,49 @@ fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> &'static str
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Short holds when best with clear intervals on 3 of the 5 metrics; overlapping
+    /// intervals make it inconclusive.
+    #[test]
+    fn table1_verdict_needs_a_clear_majority() {
+        let report = |mor: f64, br: f64| {
+            let input = valuerl_metrics::MetricsInput {
+                episodes: vec![valuerl_metrics::EpisodeValues::new(vec![0.1, 0.2], true)],
+            };
+            let mut r = valuerl_metrics::compute(&input, &valuerl_metrics::MetricParams::default())
+                .unwrap();
+            r.mor = Some(mor);
+            r.bump_ratio = Some(br);
+            r.bump_magnitude_frames = Some(br);
+            r.error_sensitivity_frames = Some(mor);
+            r.error_slope_frames = Some(mor);
+            r
+        };
+        let ci = |lo: f64, hi: f64| MetricCi {
+            mor: Some((lo, hi)),
+            bump_ratio: Some((lo, hi)),
+            bump_magnitude_frames: Some((lo, hi)),
+            error_sensitivity_frames: Some((lo, hi)),
+            error_slope_frames: Some((lo, hi)),
+            ..MetricCi::default()
+        };
+        // Short: high MOR-like metrics with intervals above the others, but also higher
+        // (worse) bumps: it wins MOR, Sensitivity and Slope (3 of 5).
+        let rows = vec![
+            ("none".to_string(), ci(0.1, 0.2), report(0.15, 0.15)),
+            ("short".to_string(), ci(0.8, 0.9), report(0.85, 0.85)),
+            ("long".to_string(), ci(0.3, 0.4), report(0.35, 0.35)),
+        ];
+        let (v, lines) = table1_verdict(&rows);
+        assert_eq!(v, "holds", "{lines:?}");
+        assert_eq!(lines.len(), 5);
+        // The same point estimates with overlapping intervals: inconclusive.
+        let rows: Vec<_> = rows
+            .into_iter()
+            .map(|(h, _, m)| (h, ci(0.0, 1.0), m))
+            .collect();
+        assert!(table1_verdict(&rows).0.starts_with("inconclusive"));
+    }
 
     #[test]
     fn a_difference_holds_only_when_its_interval_clears_zero() {

@@ -64,10 +64,13 @@ pub struct AnnotateArgs {
     /// Dataset to annotate in place.
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Score every n-th frame (default from the model's config: 10).
+    /// Make the smoothed `value` from every n-th frame of the prediction, in frames at the
+    /// dataset's rate (default: the model config's 10 frames at 30 Hz, converted: 3 at 10 Hz).
+    /// `value_raw` holds the prediction at every frame either way.
     #[arg(long)]
     pub every: Option<usize>,
-    /// Smoothing: savgol:WINDOW:ORDER or none.
+    /// Smoothing: savgol:WINDOW:ORDER (frames at the dataset's rate) or none (default: the
+    /// model config's savgol:21:3 at 30 Hz, converted: savgol:7:3 at 10 Hz).
     #[arg(long)]
     pub smooth: Option<String>,
 }
@@ -239,31 +242,39 @@ fn train(a: TrainArgs) -> Result<()> {
 }
 
 fn annotate(a: AnnotateArgs) -> Result<()> {
-    let (model, _store, mut cfg) =
+    let (model, _store, cfg) =
         valuerl_value::train::load_model(&a.model, &valuerl_nn::Device::Cpu)?;
+    let mut overrides = valuerl_value::annotate::WindowOverrides::default();
     if let Some(n) = a.every {
         if n == 0 {
             bail!("--every 0: must be at least 1");
         }
-        cfg.annotate.every = n;
+        overrides.every = Some(n);
     }
     if let Some(s) = &a.smooth {
-        cfg.annotate.smoothing = s.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?;
+        overrides.smoothing = Some(s.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?);
     }
     let ds = valuerl_data::Dataset::open(&a.dataset)?;
+    let used = valuerl_value::annotate::windows_at(&cfg, ds.info.fps, overrides, &a.dataset)?;
     let pb = bar(ds.len() as u64, "annotate");
     let t0 = std::time::Instant::now();
-    let s = valuerl_value::annotate::annotate_dataset(&model, &cfg, &a.dataset, &mut |k, _| {
-        pb.set_position(k as u64)
-    })?;
+    let s = valuerl_value::annotate::annotate_dataset(
+        &model,
+        &cfg,
+        &a.dataset,
+        overrides,
+        &mut |k, _| pb.set_position(k as u64),
+    )?;
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     println!(
-        "annotated {} episodes / {} frames of {} ({} frames scored, {:.0} frames/s)",
+        "annotated {} episodes / {} frames of {} at {} fps (value_raw at every frame; value from every {} frames, smoothing {}; {:.0} frames/s)",
         s.episodes,
         s.frames,
         a.dataset.display(),
-        s.scored,
+        ds.info.fps,
+        used.annotate.every,
+        used.annotate.smoothing,
         s.frames as f64 / secs.max(1e-9)
     );
     Ok(())

@@ -975,12 +975,31 @@ fn smoke_study_runs_end_to_end() {
         "by subgoals completed (secondary)",
         "Time per stage",
         "Paper",
+        "Label separation on the scored episodes",
+        "4 held-out episodes",
+        "stage VOC",
+        "short-image-only",
     ] {
         assert!(md.contains(needle), "report lacks {needle:?}");
     }
+    assert!(
+        md.contains("most reliable values* (best, with its interval clear"),
+        "{md}"
+    );
     let json: Value =
         serde_json::from_slice(&std::fs::read(run.join("report/report.json")).unwrap()).unwrap();
-    assert_eq!(json["metrics"].as_array().unwrap().len(), 3);
+    // Three histories and the image-only reference, scored on the held-out episodes' raw
+    // predictions.
+    assert_eq!(json["metrics"].as_array().unwrap().len(), 4);
+    let held =
+        valuerl_data::Dataset::open(&run.join("annotated/chip-insertion/heldout-short/dataset"))
+            .unwrap();
+    assert_eq!(held.len(), 4);
+    assert!(held.info.feature("value_raw").is_some());
+    assert!(json["scored_on"][0][1]
+        .as_str()
+        .unwrap()
+        .contains("never trained on"));
     // 2 sizes x 5 variants x 2 training seeds + random + scripted expert.
     let evals = json["evals"].as_array().unwrap();
     assert_eq!(evals.len(), 22);
