@@ -176,7 +176,7 @@ mod tests {
         let b2 = [0, 6, 9, 12, 15];
         let mut v2 = rising.clone();
         for v in &mut v2[6..] {
-            *v = -1.0 * *v;
+            *v = -*v;
         }
         assert_eq!(stage_voc(&v2, &b2, 5).unwrap(), Some(1.0));
         assert!(stage_voc(&rising, &[0, 20], 5).is_err());

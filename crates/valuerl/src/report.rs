@@ -710,6 +710,9 @@ const TABLE1_METRICS: [Table1Metric; 5] = [
     ),
 ];
 
+/// One history's value of a metric and its interval.
+type Scored<'a> = (&'a str, f64, Option<(f64, f64)>);
+
 /// Table 1's verdict on "short history is most reliable": per metric, whether `short` has
 /// the best point estimate and its 95% interval does not overlap any other history's; the
 /// finding holds when that is so on a majority (3 of 5) of the metrics, does not hold when
@@ -723,7 +726,7 @@ pub(crate) fn table1_verdict(
     let mut lines = Vec::new();
     for (name, value, interval, higher) in TABLE1_METRICS {
         let better = |a: f64, b: f64| if higher { a > b } else { a < b };
-        let scored: Vec<(&str, f64, Option<(f64, f64)>)> = rows
+        let scored: Vec<Scored<'_>> = rows
             .iter()
             .filter_map(|(h, ci, m)| value(m).map(|v| (h.as_str(), v, interval(ci))))
             .collect();

@@ -678,7 +678,9 @@ fn quality_labels_favour_expert_segments_over_novice_mistakes() {
     ]))
     .unwrap();
     assert_eq!(j["preset"], "strict");
-    assert_eq!(j["config"]["delta"], 20);
+    // Strict D is 20 frames at 30 Hz, 7 at the sim's 10 Hz.
+    assert_eq!(j["config"]["delta"], 7);
+    assert_eq!(j["fps"], 10);
     assert!(j["thresholds"]["high_score"].is_number(), "{j}");
     let d = valuerl_data::Dataset::open(&ds).unwrap();
     let expert = quality_counts(&d, "expert", false);
