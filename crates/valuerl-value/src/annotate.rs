@@ -70,18 +70,6 @@ pub fn fill_and_smooth(raw: &[f64], cfg: &ValueConfig) -> Result<Vec<f64>, Value
     Ok(smoothed.into_iter().map(|x| x.clamp(0.0, 1.0)).collect())
 }
 
-/// The annotation curve (`value`) of one loaded episode ([`episode_curves`]`.smoothed`).
-pub fn episode_curve(
-    model: &ValueEstimator,
-    data: &[LoadedDataset],
-    d: usize,
-    e: usize,
-    cfg: &ValueConfig,
-    device: &Device,
-) -> Result<Vec<f64>, ValueError> {
-    Ok(episode_curves(model, data, d, e, cfg, device)?.smoothed)
-}
-
 /// What annotation wrote.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AnnotateSummary {
@@ -92,6 +80,9 @@ pub struct AnnotateSummary {
     /// Frames the annotation curve was made from (before spline fill); the model scores
     /// every frame for `value_raw`.
     pub scored: usize,
+    /// The annotation settings used: the config's windows at the dataset's fps, with the
+    /// overrides ([`windows_at`]).
+    pub used: crate::config::AnnotateConfig,
 }
 
 /// Overrides of the annotation windows, in frames at the dataset's own rate (the CLI's
@@ -201,5 +192,6 @@ pub fn annotate_dataset(
         episodes: total,
         frames,
         scored,
+        used: cfg.annotate.clone(),
     })
 }

@@ -128,6 +128,35 @@ pub struct ModelConfig {
     pub state_norm: Vec<StateNorm>,
 }
 
+impl ModelConfig {
+    /// Whether `state_norm` holds the statistics of exactly `state_features`, in order.
+    pub fn state_norm_matches(&self) -> bool {
+        self.state_norm.len() == self.state_features.len()
+            && self
+                .state_norm
+                .iter()
+                .zip(&self.state_features)
+                .all(|(n, f)| &n.feature == f)
+    }
+
+    /// [`ModelConfig::state_norm_matches`], as an error naming both lists when it does not
+    /// (statistics are resolved from the training data by `data::resolve_cameras`).
+    pub fn check_state_norm(&self) -> Result<(), ValueError> {
+        if self.state_norm_matches() {
+            return Ok(());
+        }
+        let have: Vec<&str> = self.state_norm.iter().map(|n| n.feature.as_str()).collect();
+        Err(ValueError::config(
+            "model.state_norm",
+            format!(
+                "statistics for {have:?} but the state features are {:?} (resolve them from the \
+                 training data with data::resolve_cameras)",
+                self.state_features
+            ),
+        ))
+    }
+}
+
 /// Z-score statistics of one low-dimensional feature: `(x - mean) / std` per dimension.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -106,14 +106,11 @@ pub fn resolve_cameras(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueE
 /// exactly these features, e.g. a fine-tune starting from a trained model). A standard
 /// deviation below `1e-3` (a constant dimension) becomes 1.
 pub fn resolve_state_norm(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), ValueError> {
-    let m = &cfg.model;
-    let resolved: Vec<&str> = m.state_norm.iter().map(|n| n.feature.as_str()).collect();
-    let wanted: Vec<&str> = m.state_features.iter().map(String::as_str).collect();
-    if resolved == wanted {
+    if cfg.model.state_norm_matches() {
         return Ok(());
     }
-    let mut norms = Vec::with_capacity(m.state_features.len());
-    for name in &m.state_features {
+    let mut norms = Vec::with_capacity(cfg.model.state_features.len());
+    for name in &cfg.model.state_features {
         let mut cols: Vec<Vec<f64>> = Vec::new();
         for e in &ds.episodes {
             for row in read_state_column(ds, e.episode_index, name)? {
@@ -167,17 +164,8 @@ fn load_state(
     m: &EpisodeMeta,
     cfg: &ValueConfig,
 ) -> Result<Vec<Vec<f32>>, ValueError> {
+    cfg.model.check_state_norm()?;
     let norms = &cfg.model.state_norm;
-    if cfg.model.state_features.len() != norms.len() {
-        return Err(ValueError::config(
-            "model.state_norm",
-            format!(
-                "{} statistics for {} state features (resolve them with resolve_cameras)",
-                norms.len(),
-                cfg.model.state_features.len()
-            ),
-        ));
-    }
     let width: usize = norms.iter().map(StateNorm::dim).sum();
     let mut out = vec![Vec::with_capacity(width); m.length];
     for n in norms {

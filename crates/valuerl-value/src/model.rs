@@ -236,16 +236,7 @@ impl ValueEstimator {
         }
         let head_norm = LayerNorm::new(pb.pp("head.norm"), d)?;
         let head_out = Linear::new(pb.pp("head.out"), d, cfg.bins)?;
-        if cfg.state_norm.len() != cfg.state_features.len() {
-            return Err(ValueError::config(
-                "model.state_norm",
-                format!(
-                    "{} statistics for {} state features (resolve them from the training data first)",
-                    cfg.state_norm.len(),
-                    cfg.state_features.len()
-                ),
-            ));
-        }
+        cfg.check_state_norm()?;
         let state_proj = cfg
             .state_norm
             .iter()

@@ -38,6 +38,30 @@ fn go(_: &Event) -> Control {
     Control::Continue
 }
 
+/// Train `cfg` on `root` into `dir/run` and load the run back: the model and its resolved
+/// config.
+fn train_and_load(
+    dir: &Path,
+    root: &Path,
+    cfg: &ValueConfig,
+) -> (valuerl_value::ValueEstimator, ValueConfig) {
+    let data = vec![load_dataset(root, cfg).unwrap()];
+    let out = dir.join("run");
+    train(cfg, &data, &[1.0], &out, false, &mut go).unwrap();
+    let (model, _s, cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    (model, cfg)
+}
+
+/// Annotate `root` in place with the config's windows.
+fn annotate(
+    model: &valuerl_value::ValueEstimator,
+    cfg: &ValueConfig,
+    root: &Path,
+) -> valuerl_value::annotate::AnnotateSummary {
+    valuerl_value::annotate::annotate_dataset(model, cfg, root, Default::default(), &mut |_, _| {})
+        .unwrap()
+}
+
 /// Trains the tiny estimator on 40 generated episodes and checks validation VOC > 0.8 on
 /// successful episodes, and that failed episodes get lower values than successful ones at
 /// the same stage.
@@ -202,20 +226,10 @@ fn annotate_in_place() {
     cfg.model.history = valuerl_value::HistoryMode::Stack(3);
     cfg.train.steps = 2;
     cfg.train.batch_size = 2;
-    let data = vec![load_dataset(&root, &cfg).unwrap()];
-    let out = dir.path().join("run");
-    train(&cfg, &data, &[1.0], &out, false, &mut go).unwrap();
-    let (model, _s, mut cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    let (model, mut cfg) = train_and_load(dir.path(), &root, &cfg);
     cfg.annotate.every = 25;
     let ep0_before = before.episode(0, true).unwrap();
-    let s = valuerl_value::annotate::annotate_dataset(
-        &model,
-        &cfg,
-        &root,
-        Default::default(),
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let s = annotate(&model, &cfg, &root);
     assert_eq!(s.episodes, 3);
     let after = Dataset::open(&root).unwrap();
     assert!(after.info.features.contains_key("value"));
@@ -259,25 +273,18 @@ fn value_raw_is_the_prediction_with_state_tokens() {
     assert_eq!(cfg.model.state_norm[0].feature, "observation.state");
     cfg.train.steps = 3;
     cfg.train.batch_size = 2;
-    let data = vec![load_dataset(&root, &cfg).unwrap()];
-    let out = dir.path().join("run");
-    train(&cfg, &data, &[1.0], &out, false, &mut go).unwrap();
-    let (model, _s, cfg) = load_model(&out, &valuerl_nn::Device::Cpu).unwrap();
+    let (model, cfg) = train_and_load(dir.path(), &root, &cfg);
     assert_eq!(
         cfg.model.state_norm.len(),
         2,
         "statistics travel with the run"
     );
-    valuerl_value::annotate::annotate_dataset(
-        &model,
-        &cfg,
-        &root,
-        Default::default(),
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let summary = annotate(&model, &cfg, &root);
     let after = Dataset::open(&root).unwrap();
     let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let at10 = valuerl_value::annotate::windows_at(&cfg, 10, Default::default(), &root).unwrap();
+    assert_eq!(at10.annotate.every, 3);
+    assert_eq!(summary.used, at10.annotate);
     for (e, m) in after.episodes.iter().enumerate() {
         let raw = after
             .frame_column_f64(m.episode_index, "value_raw")
@@ -292,9 +299,6 @@ fn value_raw_is_the_prediction_with_state_tokens() {
         let p = predict(&model, &data, &samples, &cfg, &valuerl_nn::Device::Cpu).unwrap();
         let p32: Vec<f64> = p.iter().map(|&x| f64::from(x as f32)).collect();
         assert_eq!(raw, p32, "episode {e}");
-        let at10 =
-            valuerl_value::annotate::windows_at(&cfg, 10, Default::default(), &root).unwrap();
-        assert_eq!(at10.annotate.every, 3);
         let smoothed = valuerl_value::annotate::fill_and_smooth(&p, &at10).unwrap();
         let v = after.frame_column_f64(m.episode_index, "value").unwrap();
         let s32: Vec<f64> = smoothed.iter().map(|&x| f64::from(x as f32)).collect();

@@ -143,13 +143,9 @@ pub struct PlotArgs {
     pub out: PathBuf,
 }
 
-/// Build the metrics input from a JSON file or a dataset.
-pub fn load(source: &Source, t_max: u32) -> Result<MetricsInput> {
-    Ok(load_with_fps(source, t_max)?.0)
-}
-
-/// [`load`], with the dataset's fps (`None` for `--input`).
-fn load_with_fps(source: &Source, t_max: u32) -> Result<(MetricsInput, Option<u32>)> {
+/// Build the metrics input from a JSON file or a dataset, with the dataset's fps (`None` for
+/// `--input`).
+pub fn load(source: &Source, t_max: u32) -> Result<(MetricsInput, Option<u32>)> {
     if let Some(p) = &source.input {
         let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
         let input = MetricsInput::from_json(&text).with_context(|| format!("{}", p.display()))?;
@@ -204,7 +200,7 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
         MetricsCmd::Compute(a) => {
             // Bad flags are refused before the input is read.
             a.params.params(None)?;
-            let (input, fps) = load_with_fps(&a.source, a.params.t_max)?;
+            let (input, fps) = load(&a.source, a.params.t_max)?;
             let params = a.params.params(fps)?;
             let report = compute(&input, &params)?;
             let json = serde_json::to_string_pretty(&report)?;
@@ -231,7 +227,7 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
         }
         MetricsCmd::Plot(a) => {
             a.params.params(None)?;
-            let (input, fps) = load_with_fps(&a.source, a.params.t_max)?;
+            let (input, fps) = load(&a.source, a.params.t_max)?;
             let params = a.params.params(fps)?;
             plot_input(&input, &a.source, &params, a.episode, &a.out)
         }
@@ -246,12 +242,12 @@ pub fn plot_episode(
     episode: usize,
     out: &std::path::Path,
 ) -> Result<()> {
-    let input = load(source, params.t_max)?;
+    let (input, _) = load(source, params.t_max)?;
     plot_input(&input, source, params, episode, out)
 }
 
 /// [`plot_episode`] on an input already loaded from `source`.
-fn plot_input(
+pub fn plot_input(
     input: &MetricsInput,
     source: &Source,
     params: &MetricParams,

@@ -746,13 +746,13 @@ pub fn run(a: RunArgs) -> Result<()> {
                     value_column: "value_raw".into(),
                     c_fail,
                 };
-                let fps = valuerl_data::Dataset::open(&ds)?.info.fps;
+                let (input, fps) = crate::metrics::load(&source, t_max as u32)?;
+                let fps = fps.context("a dataset has an fps")?;
                 let params = valuerl_metrics::MetricParams {
                     t_max: t_max as u32,
                     ..Default::default()
                 }
                 .at_fps(f64::from(fps))?;
-                let input = crate::metrics::load(&source, params.t_max)?;
                 let report = valuerl_metrics::compute(&input, &params)?;
                 std::fs::write(
                     dir.join("metrics.json"),
@@ -762,7 +762,13 @@ pub fn run(a: RunArgs) -> Result<()> {
                 let ci = bootstrap_ci(&input, &params, seed, 200);
                 std::fs::write(dir.join("metrics_ci.json"), serde_json::to_vec_pretty(&ci)?)?;
                 let ep = input.episodes.iter().position(|e| e.success).unwrap_or(0);
-                crate::metrics::plot_episode(&source, &params, ep, &dir.join("value_curve.png"))
+                crate::metrics::plot_input(
+                    &input,
+                    &source,
+                    &params,
+                    ep,
+                    &dir.join("value_curve.png"),
+                )
             })?;
             let text = std::fs::read_to_string(dir.join("metrics.json"))?;
             results

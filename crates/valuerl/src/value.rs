@@ -255,7 +255,6 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
         overrides.smoothing = Some(s.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?);
     }
     let ds = valuerl_data::Dataset::open(&a.dataset)?;
-    let used = valuerl_value::annotate::windows_at(&cfg, ds.info.fps, overrides, &a.dataset)?;
     let pb = bar(ds.len() as u64, "annotate");
     let t0 = std::time::Instant::now();
     let s = valuerl_value::annotate::annotate_dataset(
@@ -273,8 +272,8 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
         s.frames,
         a.dataset.display(),
         ds.info.fps,
-        used.annotate.every,
-        used.annotate.smoothing,
+        s.used.every,
+        s.used.smoothing,
         s.frames as f64 / secs.max(1e-9)
     );
     Ok(())
