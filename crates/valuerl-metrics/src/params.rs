@@ -6,6 +6,10 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 use crate::MetricsError;
+use valuerl_core::time::{frames_at, odd_window_at, Fps, REFERENCE_FPS};
+
+/// Highest frame rate [`MetricParams::at_fps`] accepts (that of [`Fps::new`]).
+const MAX_FPS: f64 = 10_000.0;
 
 /// Default noise tolerance of the bump ratio, in value units: one frame of
 /// progress at `T_max = 5000` (1 / 5000 = 0.0002), a frame at 30 Hz (1/30 s of progress);
@@ -274,35 +278,6 @@ impl MetricParams {
     }
 }
 
-/// The frame rate (frames per second) at which the paper and the release give windows.
-const REFERENCE_FPS: f64 = 30.0;
-/// Highest frame rate [`MetricParams::at_fps`] accepts.
-const MAX_FPS: f64 = 10_000.0;
-
-/// `round(reference_frames * fps / 30)` (halves away from zero), at least 1 when
-/// `reference_frames >= 1`, 0 for 0; `fps` must be checked by the caller. The same rule as
-/// `valuerl_core::time::frames_at`, which this crate does not depend on.
-fn frames_at(reference_frames: usize, fps: f64) -> usize {
-    if reference_frames == 0 {
-        return 0;
-    }
-    // `as` saturates: a count too large for usize stays usize::MAX.
-    ((reference_frames as f64 * fps / REFERENCE_FPS).round() as usize).max(1)
-}
-
-/// [`frames_at`] rounded up to the next odd number, at least the smallest odd number
-/// `>= order + 2` (as `valuerl_core::time::odd_window_at`).
-fn odd_window_at(reference_window: usize, fps: f64, order: usize) -> usize {
-    let odd = |n: usize| {
-        if n.is_multiple_of(2) {
-            n.saturating_add(1)
-        } else {
-            n
-        }
-    };
-    odd(frames_at(reference_window, fps)).max(odd(order.saturating_add(2)))
-}
-
 impl MetricParams {
     /// The same parameters for values recorded at `fps` frames per second, taking `self` as
     /// given at 30 Hz (the paper's and the release's rate): the Savitzky-Golay window becomes
@@ -315,23 +290,23 @@ impl MetricParams {
     /// Errors: `fps` not finite, not positive or above 10 000, or `self` invalid
     /// ([`MetricParams::validate`]).
     pub fn at_fps(self, fps: f64) -> Result<MetricParams, MetricsError> {
-        if !(fps.is_finite() && fps > 0.0 && fps <= MAX_FPS) {
+        let Some(rate) = Fps::new(fps) else {
             return Err(MetricsError::InvalidParameter {
                 name: "fps",
                 reason: format!("must be a finite number in (0, {MAX_FPS}], got {fps}"),
             });
-        }
+        };
         self.validate()?;
         let smoothing = match self.smoothing {
             Smoothing::SavGol { window, order } => Smoothing::SavGol {
-                window: odd_window_at(window, fps, order),
+                window: odd_window_at(window, rate, order),
                 order,
             },
             Smoothing::None => Smoothing::None,
         };
         let vref = match self.vref {
             VRef::Extrapolate { window } => VRef::Extrapolate {
-                window: frames_at(window, fps).max(2),
+                window: frames_at(window, rate).max(2),
             },
             VRef::Nominal => VRef::Nominal,
         };
@@ -432,29 +407,6 @@ mod tests {
             ..MetricParams::default()
         };
         assert!(p.validate().unwrap_err().to_string().contains("smoothing"));
-    }
-
-    #[test]
-    fn window_rule_matches_the_core_rule() {
-        for n in [0, 1, 10, 20, 30, 50, 60, 5000] {
-            assert_eq!(frames_at(n, 30.0), n);
-        }
-        assert_eq!(odd_window_at(21, 30.0, 3), 21);
-        for (n, f) in [
-            (20, 7),
-            (60, 20),
-            (50, 17),
-            (10, 3),
-            (30, 10),
-            (0, 0),
-            (1, 1),
-        ] {
-            assert_eq!(frames_at(n, 10.0), f, "{n}");
-        }
-        assert_eq!(odd_window_at(21, 10.0, 3), 7);
-        assert_eq!(odd_window_at(5, 10.0, 3), 5);
-        assert_eq!(odd_window_at(21, 15.0, 3), 11);
-        assert_eq!(frames_at(3, 15.0), 2);
     }
 
     #[test]
