@@ -2,6 +2,18 @@
 
 use serde::{Deserialize, Serialize};
 
+/// `sign(x) ln(1 + |x|)`: linear near zero, logarithmic far away (DreamerV3's symlog,
+/// Hafner et al. 2023). Inputs that span a workspace of hundreds of millimetres but matter to
+/// a millimetre near a goal keep that millimetre resolvable after a z-score.
+pub fn symlog(x: f32) -> f32 {
+    x.signum() * x.abs().ln_1p()
+}
+
+/// The inverse of [`symlog`]: `sign(y) (e^|y| - 1)`.
+pub fn symexp(y: f32) -> f32 {
+    y.signum() * y.abs().exp_m1()
+}
+
 /// Per-dimension statistics of one feature: `min`, `max`, `mean`, `std` (population), `count`
 /// and the quantiles `q01 .. q99` (linear interpolation between order statistics, as
 /// `numpy.quantile`'s default).
@@ -148,6 +160,19 @@ impl FeatureStats {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn symlog_is_linear_near_zero_and_inverted_by_symexp() {
+        assert_eq!(symlog(0.0), 0.0);
+        assert!((symlog(1e-3) - 1e-3).abs() < 1e-6);
+        assert!((symlog(-99.0) + 100f32.ln()).abs() < 1e-5);
+        for x in [-250.0f32, -3.5, -0.2, 0.0, 0.7, 12.0, 400.0] {
+            assert!(
+                (symexp(symlog(x)) - x).abs() <= 1e-4 * x.abs().max(1.0),
+                "{x}"
+            );
+        }
+    }
+
     use super::*;
 
     #[test]

@@ -29,6 +29,7 @@ pub mod gemm;
 pub mod init;
 pub mod kernels;
 pub mod layers;
+pub mod machine;
 pub mod mode;
 pub mod ops;
 pub mod optim;
@@ -50,6 +51,7 @@ pub use checkpoint::{
 pub use error::{NnError, Result};
 pub use init::{named_rng, normal_tensor, uniform_tensor, Init, ParamBuilder, ParamStore};
 pub use layers::{Activation, Embedding, LayerNorm, Linear, Mlp};
+pub use machine::Machine;
 pub use mode::{in_inference, inference};
 pub use optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 pub use perceiver::{PerceiverConfig, PerceiverResampler, PerceiverVariant};

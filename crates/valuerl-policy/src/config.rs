@@ -244,6 +244,10 @@ pub struct PolicyTrainConfig {
     pub val_every: u64,
     /// Checkpoint every this many steps.
     pub checkpoint_every: u64,
+    /// Keep a copy of the weights every this many steps in `snapshots/step-NNNNNN/` (each a
+    /// policy directory that `valuerl eval --policy` loads), for learning curves
+    /// (`valuerl policy curve`); 0 keeps none. Bookkeeping only: training is the same.
+    pub snapshot_every: u64,
 }
 
 impl Default for PolicyTrainConfig {
@@ -262,6 +266,7 @@ impl Default for PolicyTrainConfig {
             log_every: 50,
             val_every: 1000,
             checkpoint_every: 500,
+            snapshot_every: 0,
         }
     }
 }

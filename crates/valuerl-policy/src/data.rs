@@ -235,16 +235,7 @@ pub fn load(roots: &[PathBuf], cfg: &mut PolicyConfig) -> Result<PolicyData, Pol
     Ok(out)
 }
 
-/// `sign(x) ln(1 + |x|)`: linear near zero, logarithmic far away (DreamerV3's symlog,
-/// Hafner et al. 2023).
-pub fn symlog(x: f32) -> f32 {
-    x.signum() * x.abs().ln_1p()
-}
-
-/// The inverse of [`symlog`]: `sign(y) (e^|y| - 1)`.
-pub fn symexp(y: f32) -> f32 {
-    y.signum() * y.abs().exp_m1()
-}
+pub use valuerl_core::stats::{symexp, symlog};
 
 /// Per-dimension z-score statistics, optionally of the [`symlog`] of the values.
 #[derive(Debug, Clone, PartialEq)]

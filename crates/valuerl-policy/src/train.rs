@@ -137,6 +137,43 @@ fn dims_of(data: &PolicyData) -> Dims {
     }
 }
 
+/// What `policy.json` records of a run of `cfg` on `data`.
+fn meta_of(cfg: &PolicyConfig, data: &PolicyData) -> PolicyMeta {
+    let mut instructions: Vec<String> = data
+        .episodes
+        .iter()
+        .map(|e| e.meta.instruction.clone())
+        .collect();
+    instructions.sort();
+    instructions.dedup();
+    PolicyMeta {
+        config: cfg.clone(),
+        dims: dims_of(data),
+        datasets: data.roots.clone(),
+        instructions,
+        binary_actions: crate::data::binary_actions(data),
+    }
+}
+
+/// The policy [`train`] starts from: the seeded initial weights and the normalisation
+/// statistics of the training split. `train_from(cfg, data, out, false, Some(&p), ..)` with
+/// this `p` trains exactly as `train` does, so a caller can change the start (for instance the
+/// last bit of every weight, to see what a change of float rounding does to the outcome).
+pub fn initial_policy(cfg: &PolicyConfig, data: &PolicyData) -> Result<crate::Policy, PolicyError> {
+    cfg.validate()?;
+    let device = Device::Cpu;
+    let (net, store) = build(cfg, dims_of(data), &device)?;
+    let (train_eps, _) = split(data.episodes.len(), cfg.train.seed, cfg.train.val_fraction);
+    let norm = Normalizer::fit(data, &train_eps, cfg.model.symlog);
+    write_normalizer(&store, &norm)?;
+    Ok(crate::Policy::from_parts(
+        net,
+        store,
+        meta_of(cfg, data),
+        norm,
+    ))
+}
+
 /// Train (or with `resume`, continue) a policy on `data`, writing the run to `out`.
 pub fn train(
     cfg: &PolicyConfig,
@@ -224,20 +261,7 @@ pub fn train_from(
     } else {
         let _ = std::fs::remove_file(&log_path);
     }
-    let mut instructions: Vec<String> = data
-        .episodes
-        .iter()
-        .map(|e| e.meta.instruction.clone())
-        .collect();
-    instructions.sort();
-    instructions.dedup();
-    let meta = PolicyMeta {
-        config: cfg.clone(),
-        dims,
-        datasets: data.roots.clone(),
-        instructions,
-        binary_actions: crate::data::binary_actions(data),
-    };
+    let meta = meta_of(cfg, data);
     write_atomic(
         &out.join("policy.json"),
         &serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?,
@@ -351,6 +375,9 @@ pub fn train_from(
                     .map_err(|e| PolicyError::data(&sp, e.to_string()))?,
             )?;
         }
+        if tr.snapshot_every > 0 && step.is_multiple_of(tr.snapshot_every) {
+            write_snapshot(out, step, &meta, &store, &ema_store)?;
+        }
         if control == Control::Stop && step < tr.steps {
             return Ok(TrainOutcome {
                 steps: step,
@@ -366,6 +393,58 @@ pub fn train_from(
         finished: true,
         val_action_mse: last_val,
     })
+}
+
+/// The directory of the snapshot at `step` under run directory `out`.
+pub fn snapshot_dir(out: &Path, step: u64) -> std::path::PathBuf {
+    out.join("snapshots").join(format!("step-{step:06}"))
+}
+
+/// Every snapshot of run `out` (`train.snapshot_every`), by step.
+pub fn snapshots(out: &Path) -> Result<Vec<(u64, std::path::PathBuf)>, PolicyError> {
+    let dir = out.join("snapshots");
+    let mut found = Vec::new();
+    let entries = match std::fs::read_dir(&dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(found),
+        Err(e) => return Err(PolicyError::io(&dir)(e)),
+    };
+    for entry in entries {
+        let entry = entry.map_err(PolicyError::io(&dir))?;
+        let name = entry.file_name();
+        let step = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("step-"))
+            .and_then(|n| n.parse::<u64>().ok());
+        if let Some(step) = step {
+            if entry.path().join("model.safetensors").exists() {
+                found.push((step, entry.path()));
+            }
+        }
+    }
+    found.sort();
+    Ok(found)
+}
+
+/// A self-contained policy directory (`policy.json`, `model.safetensors`, `ema.safetensors`)
+/// holding the weights at `step`; the weights go last, so a directory with
+/// `model.safetensors` is complete.
+fn write_snapshot(
+    out: &Path,
+    step: u64,
+    meta: &PolicyMeta,
+    store: &ParamStore,
+    ema: &ParamStore,
+) -> Result<(), PolicyError> {
+    let dir = snapshot_dir(out, step);
+    std::fs::create_dir_all(&dir).map_err(PolicyError::io(&dir))?;
+    write_atomic(
+        &dir.join("policy.json"),
+        &serde_json::to_vec_pretty(meta).map_err(|e| PolicyError::data(&dir, e.to_string()))?,
+    )?;
+    valuerl_nn::save(ema, &dir.join("ema.safetensors"))?;
+    valuerl_nn::save(store, &dir.join("model.safetensors"))?;
+    Ok(())
 }
 
 /// One-step chunk error on a fixed set of validation frames (seeded by the run seed), with the

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 use valuerl_data::{add_frame_columns, encode_episode, ColumnValues, Dataset, DatasetWriter};
 use valuerl_policy::data::{draw_samples, load, PolicyData};
-use valuerl_policy::train::prompt_qualities;
+use valuerl_policy::train::{initial_policy, prompt_qualities, snapshots, train_from};
 use valuerl_policy::{
     evaluate, train, Control, EvalConfig, EvalSubject, Event, PolicyConfig, Quality, Variant,
 };
@@ -52,6 +52,9 @@ fn dataset_with(
     add_frame_columns(&ds, &[("quality".to_string(), ColumnValues::I64(labels))]).unwrap();
     root
 }
+
+/// The default study's policy steps (`policy_steps` of configs/quick.toml).
+const STUDY_POLICY_STEPS: u64 = 20_000;
 
 fn go(_: &Event) -> Control {
     Control::Continue
@@ -386,5 +389,132 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
         vg.success_ci95,
         bc.success_rate,
         bc.success_ci95
+    );
+}
+
+/// `train_from` the [`initial_policy`] is `train`: the same weights byte for byte, so a
+/// perturbed start (the rounding test below) differs from a plain run by the perturbation
+/// alone. Also: snapshots are complete policy directories, one per `snapshot_every` steps.
+#[test]
+fn training_from_the_initial_policy_is_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        3,
+        "expert=1",
+        5,
+    );
+    let mut cfg = tiny(Variant::Bc);
+    cfg.train.steps = 12;
+    cfg.train.snapshot_every = 4;
+    let data = load(&[root], &mut cfg).unwrap();
+    let plain = dir.path().join("plain");
+    train(&cfg, &data, &plain, false, &mut go).unwrap();
+    let start = initial_policy(&cfg, &data).unwrap();
+    let from = dir.path().join("from");
+    train_from(&cfg, &data, &from, false, Some(&start), &mut go).unwrap();
+    for f in ["model.safetensors", "ema.safetensors"] {
+        assert_eq!(
+            std::fs::read(plain.join(f)).unwrap(),
+            std::fs::read(from.join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let snaps = snapshots(&plain).unwrap();
+    assert_eq!(
+        snaps.iter().map(|s| s.0).collect::<Vec<_>>(),
+        vec![4, 8, 12]
+    );
+    // The last snapshot holds the final weights and loads as a policy.
+    assert_eq!(
+        std::fs::read(snaps[2].1.join("model.safetensors")).unwrap(),
+        std::fs::read(plain.join("model.safetensors")).unwrap()
+    );
+    valuerl_policy::Policy::load(&snaps[0].1).unwrap();
+}
+
+/// Reproducibility across machines (issue 25): two trainings of the default study's BC
+/// recipe on its data that differ only in the last bit of every initial weight (what a CPU
+/// with other matmul kernels does to the first step's rounding) succeed at rates inside each
+/// other's 95% Wilson intervals on 200 layouts. Outputs are byte-identical only on CPUs that
+/// round alike. About 5 minutes on 2 cores, so gated:
+/// `VALUERL_POLICY_ROUNDING_TEST=1 cargo test --release -p valuerl-policy --test policy
+/// float_rounding`.
+#[test]
+fn float_rounding_moves_success_only_within_the_intervals() {
+    if std::env::var_os("VALUERL_POLICY_ROUNDING_TEST").is_none() {
+        eprintln!(
+            "float_rounding_moves_success_only_within_the_intervals: skipped (set \
+             VALUERL_POLICY_ROUNDING_TEST=1)"
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset_with(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        400,
+        "expert=0.4,average=0.4,novice=0.2",
+        0,
+        &SimOptions {
+            actuation_noise: Some(0.6),
+            render: false,
+            ..SimOptions::default()
+        },
+    );
+    let mut cfg = tiny(Variant::Bc);
+    cfg.train.steps = STUDY_POLICY_STEPS;
+    let data = load(&[root], &mut cfg).unwrap();
+    let jobs: Vec<valuerl_core::PoolJob<'_, PathBuf>> = [false, true]
+        .into_iter()
+        .map(|perturb| {
+            let (cfg, data) = (&cfg, &data);
+            let run = dir.path().join(if perturb { "perturbed" } else { "plain" });
+            Box::new(move || {
+                let start = initial_policy(cfg, data).unwrap();
+                if perturb {
+                    for (_, var) in start.store().named_trainable() {
+                        let t = var.as_tensor();
+                        let bits: Vec<f32> = t
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1::<f32>()
+                            .unwrap()
+                            .into_iter()
+                            .map(|x| f32::from_bits(x.to_bits() ^ 1))
+                            .collect();
+                        let next =
+                            valuerl_nn::Tensor::from_vec(bits, t.dims(), t.device()).unwrap();
+                        var.set(&next).unwrap();
+                    }
+                }
+                train_from(cfg, data, &run, false, Some(&start), &mut go).unwrap();
+                run
+            }) as valuerl_core::PoolJob<'_, _>
+        })
+        .collect();
+    let runs = valuerl_core::run_on_pools(jobs, 2, 1).unwrap();
+    let ecfg = EvalConfig {
+        task: Task::ChipInsertion,
+        episodes: 200,
+        seed: 1,
+        threads: 2,
+        ..EvalConfig::default()
+    };
+    let (a, _) = evaluate(&EvalSubject::Policy(runs[0].clone()), &ecfg, &|_| {}).unwrap();
+    let (b, _) = evaluate(&EvalSubject::Policy(runs[1].clone()), &ecfg, &|_| {}).unwrap();
+    eprintln!(
+        "plain {:.3} {:?}, last bit flipped {:.3} {:?}",
+        a.success_rate, a.success_ci95, b.success_rate, b.success_ci95
+    );
+    let inside = |x: f64, ci: (f64, f64)| ci.0 <= x && x <= ci.1;
+    assert!(
+        inside(a.success_rate, b.success_ci95) && inside(b.success_rate, a.success_ci95),
+        "plain {} {:?} vs perturbed {} {:?}",
+        a.success_rate,
+        a.success_ci95,
+        b.success_rate,
+        b.success_ci95
     );
 }

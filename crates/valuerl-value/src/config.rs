@@ -126,6 +126,38 @@ pub struct ModelConfig {
     /// training data's normalisation). Empty until resolved.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub state_norm: Vec<StateNorm>,
+    /// How `state_features` become context tokens: one linear token per feature (default), or
+    /// one token from an MLP over all of them together. Omitted from serialised configs when
+    /// the default, so existing configs and fingerprints are unchanged.
+    #[serde(skip_serializing_if = "StateEncoder::is_per_feature")]
+    pub state_encoder: StateEncoder,
+    /// Pass every state dimension through `symlog(x) = sign(x) ln(1 + |x|)` before its
+    /// z-score (as the policy's `symlog`): relative features such as the PCB's offset from the
+    /// fixture matter to a millimetre near zero but span hundreds of millimetres, and a plain
+    /// z-score leaves that millimetre at a few thousandths of a unit. Omitted when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub state_symlog: bool,
+}
+
+/// How the low-dimensional observation enters the value head.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StateEncoder {
+    /// One token per feature, `Linear(width_f, d)` of the feature alone.
+    #[default]
+    PerFeature,
+    /// One token `fc2(gelu(fc1(s)))` of every feature concatenated (`S -> hidden -> d`, hidden
+    /// `d * vit.mlp_ratio`), so the token can hold nonlinear functions of several features at
+    /// once (a gripper-to-object distance reads two features), which a linear token per
+    /// feature leaves to the head's attention.
+    Mlp,
+}
+
+impl StateEncoder {
+    /// Whether this is the default (for `skip_serializing_if`).
+    pub fn is_per_feature(&self) -> bool {
+        *self == StateEncoder::PerFeature
+    }
 }
 
 impl ModelConfig {
@@ -136,7 +168,7 @@ impl ModelConfig {
                 .state_norm
                 .iter()
                 .zip(&self.state_features)
-                .all(|(n, f)| &n.feature == f)
+                .all(|(n, f)| &n.feature == f && n.symlog == self.state_symlog)
     }
 
     /// [`ModelConfig::state_norm_matches`], as an error naming both lists when it does not
@@ -167,6 +199,10 @@ pub struct StateNorm {
     pub mean: Vec<f32>,
     /// Per-dimension standard deviation (at least `1e-3`; a constant dimension gets 1).
     pub std: Vec<f32>,
+    /// The statistics are of `symlog(x)`, and `x` passes through it before the z-score
+    /// (`model.state_symlog`). Omitted when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub symlog: bool,
 }
 
 impl StateNorm {
@@ -175,9 +211,15 @@ impl StateNorm {
         self.mean.len()
     }
 
-    /// Appends the z-scored `x` to `out`; a non-finite entry becomes 0 (the mean).
+    /// Appends the z-scored `x` (of `symlog(x)` with [`StateNorm::symlog`]) to `out`; a
+    /// non-finite entry becomes 0 (the mean).
     pub fn push_normalized(&self, x: &[f32], out: &mut Vec<f32>) {
-        for ((v, m), s) in x.iter().zip(&self.mean).zip(&self.std) {
+        for ((&v, m), s) in x.iter().zip(&self.mean).zip(&self.std) {
+            let v = if self.symlog {
+                valuerl_core::stats::symlog(v)
+            } else {
+                v
+            };
             let z = (v - m) / s;
             out.push(if z.is_finite() { z } else { 0.0 });
         }
@@ -199,6 +241,8 @@ impl Default for ModelConfig {
             bins: 256,
             state_features: Vec::new(),
             state_norm: Vec::new(),
+            state_encoder: StateEncoder::PerFeature,
+            state_symlog: false,
         }
     }
 }

@@ -120,8 +120,13 @@ pub fn resolve_state_norm(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), Val
                 if row.len() != cols.len() {
                     return Err(state_error(ds, name, "rows of different widths"));
                 }
-                for (c, x) in cols.iter_mut().zip(&row) {
-                    c.push(f64::from(*x));
+                for (c, &x) in cols.iter_mut().zip(&row) {
+                    let x = if cfg.model.state_symlog {
+                        valuerl_core::stats::symlog(x)
+                    } else {
+                        x
+                    };
+                    c.push(f64::from(x));
                 }
             }
         }
@@ -137,6 +142,7 @@ pub fn resolve_state_norm(cfg: &mut ValueConfig, ds: &Dataset) -> Result<(), Val
                 .iter()
                 .map(|&x| if x >= 1e-3 { x as f32 } else { 1.0 })
                 .collect(),
+            symlog: cfg.model.state_symlog,
         });
     }
     cfg.model.state_norm = norms;

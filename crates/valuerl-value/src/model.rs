@@ -1,12 +1,12 @@
 //! `ValueEstimator`: the history-conditioned distributional value estimator (section 3.1).
 
 use crate::backbone::Tower;
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, StateEncoder};
 use crate::error::ValueError;
 use crate::features::FrozenTower;
 use valuerl_nn::{
-    CrossBlock, Init, LayerNorm, Linear, ParamBuilder, PerceiverResampler, Tensor, TextEncoder,
-    VisionEncoder, D,
+    CrossBlock, Init, LayerNorm, Linear, Mlp, ParamBuilder, PerceiverResampler, Tensor,
+    TextEncoder, VisionEncoder, D,
 };
 
 /// The estimator. Parameter names: `vision.*`, `text.*`, `view_embedding`,
@@ -29,9 +29,19 @@ pub struct ValueEstimator {
     head: Vec<CrossBlock>,
     head_norm: LayerNorm,
     head_out: Linear,
-    /// One projection per `model.state_features` entry (its width -> `d`), giving one context
-    /// token per feature.
-    state_proj: Vec<Linear>,
+    /// How the low-dimensional features become context tokens (`model.state_encoder`).
+    state_enc: StateTokens,
+}
+
+/// The state encoder of [`crate::config::StateEncoder`], built.
+#[derive(Debug, Clone)]
+enum StateTokens {
+    /// No state features.
+    None,
+    /// One projection per `model.state_features` entry (its width -> `d`): one token each.
+    PerFeature(Vec<Linear>),
+    /// One MLP over every feature concatenated (`S -> hidden -> d`): one token.
+    Mlp(Mlp),
 }
 
 /// One batch of model inputs.
@@ -237,12 +247,24 @@ impl ValueEstimator {
         let head_norm = LayerNorm::new(pb.pp("head.norm"), d)?;
         let head_out = Linear::new(pb.pp("head.out"), d, cfg.bins)?;
         cfg.check_state_norm()?;
-        let state_proj = cfg
-            .state_norm
-            .iter()
-            .enumerate()
-            .map(|(i, n)| Linear::new(pb.pp(&format!("state.{i}")), n.dim().max(1), d))
-            .collect::<Result<Vec<_>, _>>()?;
+        let width: usize = cfg.state_norm.iter().map(|n| n.dim()).sum();
+        let state_enc = match cfg.state_encoder {
+            _ if cfg.state_norm.is_empty() => StateTokens::None,
+            StateEncoder::PerFeature => StateTokens::PerFeature(
+                cfg.state_norm
+                    .iter()
+                    .enumerate()
+                    .map(|(i, n)| Linear::new(pb.pp(&format!("state.{i}")), n.dim().max(1), d))
+                    .collect::<Result<Vec<_>, _>>()?,
+            ),
+            StateEncoder::Mlp => StateTokens::Mlp(Mlp::with_out(
+                pb.pp("state.mlp"),
+                width.max(1),
+                hidden.max(1),
+                d,
+                cfg.vit.activation,
+            )?),
+        };
         Ok(ValueEstimator {
             cfg: cfg.clone(),
             n_views,
@@ -257,7 +279,7 @@ impl ValueEstimator {
             head,
             head_norm,
             head_out,
-            state_proj,
+            state_enc,
         })
     }
 
@@ -350,7 +372,8 @@ impl ValueEstimator {
     /// 1. Context: every view is encoded by the ViT (`[b, V*P, d]`, plus a learned view
     ///    embedding) and concatenated with the encoded instruction (`[b, T, d]`) and, with
     ///    `model.state_features` (not in the paper), one token per low-dimensional feature
-    ///    (`state [b, S]` split by feature, each projected to `d`: `[b, F, d]`).
+    ///    (`state [b, S]`: one token per feature, `[b, F, d]`, or one token of all of them,
+    ///    `[b, 1, d]`, by `model.state_encoder`).
     /// 2. History: the past frames are encoded by the same ViT (plus a learned embedding per
     ///    history slot) and resampled by the Perceiver into `n_q` tokens.
     /// 3. Head: `[history tokens, value query]` pass through cross-attention blocks over the
@@ -378,7 +401,7 @@ impl ValueEstimator {
         let vis = add_slot_embedding(&vis, &self.view_embedding)?.reshape((b, v * p, d))?;
         // One encoding per distinct instruction (every frame of an episode repeats it).
         let txt = self.text.forward_unique(&x.text_ids, Some(&x.text_mask))?; // [b, T, d]
-        let state = self.state_tokens(x.state.as_ref(), b)?; // [b, F, d]
+        let state = self.state_tokens(x.state.as_ref(), b)?; // [b, F or 1, d]
         let mut parts = vec![&vis, &txt];
         if let Some(s) = &state {
             parts.push(s);
@@ -421,10 +444,10 @@ impl ValueEstimator {
 }
 
 impl ValueEstimator {
-    /// One context token per state feature: `state [b, S]` -> `[b, F, d]` (`None` without
+    /// Context tokens of the state: `state [b, S]` -> `[b, F, d]` or `[b, 1, d]` (`None` without
     /// state features; a missing or mis-sized `state` is an error).
     fn state_tokens(&self, state: Option<&Tensor>, b: usize) -> Result<Option<Tensor>, ValueError> {
-        if self.state_proj.is_empty() {
+        if matches!(self.state_enc, StateTokens::None) {
             return Ok(None);
         }
         let width: usize = self.cfg.state_norm.iter().map(|n| n.dim()).sum();
@@ -438,13 +461,19 @@ impl ValueEstimator {
                 ),
             ));
         };
-        let mut tokens = Vec::with_capacity(self.state_proj.len());
-        let mut at = 0;
-        for (proj, n) in self.state_proj.iter().zip(&self.cfg.state_norm) {
-            tokens.push(proj.forward(&s.narrow(1, at, n.dim())?)?.unsqueeze(1)?);
-            at += n.dim();
+        match &self.state_enc {
+            StateTokens::None => Ok(None),
+            StateTokens::PerFeature(projs) => {
+                let mut tokens = Vec::with_capacity(projs.len());
+                let mut at = 0;
+                for (proj, n) in projs.iter().zip(&self.cfg.state_norm) {
+                    tokens.push(proj.forward(&s.narrow(1, at, n.dim())?)?.unsqueeze(1)?);
+                    at += n.dim();
+                }
+                Ok(Some(Tensor::cat(&tokens, 1)?))
+            }
+            StateTokens::Mlp(mlp) => Ok(Some(mlp.forward(s)?.unsqueeze(1)?)),
         }
-        Ok(Some(Tensor::cat(&tokens, 1)?))
     }
 }
 
@@ -595,12 +624,43 @@ mod tests {
         }
     }
 
+    /// `tiny` reading two state features (widths 3 and 2) through `encoder`.
+    fn with_state(encoder: crate::config::StateEncoder) -> ValueConfig {
+        let mut c = tiny(HistoryMode::Stack(2));
+        c.model.state_encoder = encoder;
+        c.model.state_features = vec!["observation.state".into(), "observation.env".into()];
+        c.model.state_norm = [("observation.state", 3), ("observation.env", 2)]
+            .into_iter()
+            .map(|(f, n)| crate::config::StateNorm {
+                feature: f.into(),
+                mean: vec![0.0; n],
+                std: vec![1.0; n],
+                symlog: false,
+            })
+            .collect();
+        c
+    }
+
     #[test]
     fn every_parameter_gets_a_gradient() {
-        let cfg = tiny(HistoryMode::Stack(2));
+        use crate::config::StateEncoder;
+        for (cfg, state) in [
+            (tiny(HistoryMode::Stack(2)), false),
+            (with_state(StateEncoder::PerFeature), true),
+            (with_state(StateEncoder::Mlp), true),
+        ] {
+            every_parameter_gets_a_gradient_with(&cfg, state);
+        }
+    }
+
+    fn every_parameter_gets_a_gradient_with(cfg: &ValueConfig, state: bool) {
         let mut store = ParamStore::new(3, &Device::Cpu);
         let m = ValueEstimator::new(store.root(), &cfg.model, 2).unwrap();
-        let x = inputs(&m, 2, 2, 2, 4);
+        let mut x = inputs(&m, 2, 2, 2, 4);
+        if state {
+            let s: Vec<f32> = (0..10).map(|i| i as f32 * 0.1 - 0.4).collect();
+            x.state = Some(Tensor::from_vec(s, (2, 5), &Device::Cpu).unwrap());
+        }
         let logits = m.forward(&x).unwrap();
         let t: Vec<f32> = crate::targets::hl_gauss(0.3, 256, 0.02)
             .into_iter()
@@ -628,6 +688,9 @@ mod tests {
             }
         }
         assert!(zero.is_empty(), "parameters without gradient: {zero:?}");
+        if state {
+            assert!(store.named().iter().any(|(n, _)| n.starts_with("state.")));
+        }
     }
 
     #[test]

@@ -538,6 +538,9 @@ pub struct StudyResults {
     pub online_evals: Vec<OnlineEvalRow>,
     /// Seconds per stage.
     pub timings: std::collections::BTreeMap<String, f64>,
+    /// The CPU and matmul path the run computed with (what decides its rounding).
+    #[serde(default)]
+    pub machine: Option<valuerl_nn::Machine>,
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
@@ -580,6 +583,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         online_evals: Vec::new(),
         online: Vec::new(),
         timings: Default::default(),
+        machine: Some(valuerl_nn::Machine::current()),
     };
     for task in &cfg.tasks {
         // 1. Datasets: one per size, and the held-out set the metrics are scored on.

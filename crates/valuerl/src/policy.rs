@@ -17,6 +17,31 @@ use valuerl_sim::Task;
 pub enum PolicyCmd {
     /// Train a consistency policy (BC or value-guided) on one or more datasets.
     Train(TrainArgs),
+    /// Learning curves: every snapshot of each run (trained with `train.snapshot_every`)
+    /// evaluated on the same layouts, plotted beside its training loss and validation error.
+    Curve(CurveArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct CurveArgs {
+    /// Run directory of a policy trained with `train.snapshot_every` (repeat to compare runs).
+    #[arg(long, required = true)]
+    pub run: Vec<PathBuf>,
+    /// Task: chip-insertion or block-disassembly.
+    #[arg(long, default_value = "chip-insertion")]
+    pub task: String,
+    /// Evaluation episodes (layouts) per snapshot; every snapshot of every run gets the same.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Seed of the layouts and the policies' noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Output directory: `curve.json`, `success.png`, `training.png`.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -90,6 +115,7 @@ pub struct EvalArgs {
 pub fn run(cmd: PolicyCmd) -> Result<()> {
     match cmd {
         PolicyCmd::Train(a) => train(&a).map(|_| ()),
+        PolicyCmd::Curve(a) => curve(&a),
     }
 }
 
@@ -229,4 +255,159 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         print!("{}", format_table(std::slice::from_ref(&report)));
     }
     Ok(())
+}
+
+/// One point of a learning curve: a run's weights at `step`, evaluated.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CurvePoint {
+    /// The run directory.
+    pub run: PathBuf,
+    /// Training steps done.
+    pub step: u64,
+    /// Success rate on the evaluation layouts.
+    pub success_rate: f64,
+    /// Its 95% Wilson interval.
+    pub success_ci95: (f64, f64),
+}
+
+/// `valuerl policy curve`: evaluate every snapshot of every run on the same layouts, then
+/// write `curve.json` and plot success, training loss and validation error against steps.
+pub fn curve(a: &CurveArgs) -> Result<()> {
+    let cfg = EvalConfig {
+        task: Task::from_str(&a.task)?,
+        episodes: a.episodes,
+        seed: a.seed,
+        threads: a.threads,
+        ..EvalConfig::default()
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let mut points = Vec::new();
+    for run in &a.run {
+        let snaps = valuerl_policy::train::snapshots(run)?;
+        if snaps.is_empty() {
+            bail!(
+                "{}: no snapshots (train with a config setting train.snapshot_every, e.g. \
+                 --config with {{\"train\": {{\"snapshot_every\": 5000}}}})",
+                run.display()
+            );
+        }
+        for (step, dir) in snaps {
+            let r = eval_subject(&EvalSubject::Policy(dir), &cfg, None)?;
+            crate::common::note(format!(
+                "{} step {step}: success {:.1}% [{:.1}, {:.1}]",
+                run.display(),
+                100.0 * r.success_rate,
+                100.0 * r.success_ci95.0,
+                100.0 * r.success_ci95.1
+            ));
+            points.push(CurvePoint {
+                run: run.clone(),
+                step,
+                success_rate: r.success_rate,
+                success_ci95: r.success_ci95,
+            });
+        }
+    }
+    let logs = a
+        .run
+        .iter()
+        .map(|r| read_training_log(r))
+        .collect::<Result<Vec<_>>>()?;
+    let json = serde_json::json!({
+        "task": a.task, "episodes": a.episodes, "seed": a.seed, "points": points,
+    });
+    valuerl_nn::write_atomic(
+        &a.out.join("curve.json"),
+        &serde_json::to_vec_pretty(&json)?,
+    )?;
+    let label = |r: &Path| {
+        r.file_name().map_or_else(
+            || r.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
+    };
+    let mut success = valuerl_plot::LineChart::new(
+        format!(
+            "success on {} layouts (seed {}) during training",
+            a.episodes, a.seed
+        ),
+        "training step",
+        "success (%)",
+    );
+    success.y_range = Some((0.0, 100.0));
+    success.legend = valuerl_plot::LegendPosition::UpperLeft;
+    let mut training = valuerl_plot::LineChart::new(
+        "training loss (solid, mean of 10 log points) and validation one-step action MSE (dashed)",
+        "training step",
+        "normalised squared error",
+    );
+    training.legend = valuerl_plot::LegendPosition::UpperRight;
+    for (i, (run, log)) in a.run.iter().zip(&logs).enumerate() {
+        let color = valuerl_plot::Rgb::palette(i);
+        let pts: Vec<(f64, f64)> = points
+            .iter()
+            .filter(|p| &p.run == run)
+            .map(|p| (p.step as f64, 100.0 * p.success_rate))
+            .collect();
+        success
+            .series
+            .push(valuerl_plot::Series::line(label(run), pts).with_color(color));
+        training.series.push(
+            valuerl_plot::Series::line(label(run), running_mean(&log.loss, 10)).with_color(color),
+        );
+        training.series.push(
+            valuerl_plot::Series::line("", log.val.clone())
+                .with_color(color)
+                .with_style(valuerl_plot::SeriesStyle::Dashed),
+        );
+    }
+    valuerl_plot::line_chart_png(&a.out.join("success.png"), &success)?;
+    valuerl_plot::line_chart_png(&a.out.join("training.png"), &training)?;
+    crate::common::note(format!(
+        "wrote {}/curve.json, success.png, training.png",
+        a.out.display()
+    ));
+    Ok(())
+}
+
+/// A run's `metrics.jsonl`: `(step, loss)` and `(step, val/action_mse)` points.
+struct TrainingLog {
+    loss: Vec<(f64, f64)>,
+    val: Vec<(f64, f64)>,
+}
+
+fn read_training_log(run: &Path) -> Result<TrainingLog> {
+    let path = run.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+    let mut log = TrainingLog {
+        loss: Vec::new(),
+        val: Vec::new(),
+    };
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", path.display(), i + 1))?;
+        let Some(step) = v["step"].as_f64() else {
+            continue;
+        };
+        if let Some(l) = v["loss"].as_f64() {
+            log.loss.push((step, l));
+        }
+        if let Some(m) = v["val/action_mse"].as_f64() {
+            log.val.push((step, m));
+        }
+    }
+    Ok(log)
+}
+
+/// The mean of each point and the `k - 1` before it.
+fn running_mean(points: &[(f64, f64)], k: usize) -> Vec<(f64, f64)> {
+    (0..points.len())
+        .map(|i| {
+            let w = &points[i.saturating_sub(k.max(1) - 1)..=i];
+            (
+                points[i].0,
+                w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
+            )
+        })
+        .collect()
 }

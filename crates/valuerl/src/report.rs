@@ -331,7 +331,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
          (mix {}); value preset `{}` ({} steps, T_max {} frames, C_fail {}); policy preset `{}` \
          ({} steps); {} evaluation episodes per policy, on the same layouts for every subject. \
          {intervals}. Reliability metrics come with 95% percentile-bootstrap intervals over the \
-         largest dataset's episodes (200 resamples, seeded).\n",
+         scored episodes (200 resamples, seeded).\n",
         cfg.seed,
         cfg.tasks,
         cfg.episodes,
@@ -344,6 +344,14 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         cfg.policy_steps,
         cfg.eval_episodes
     );
+    if let Some(m) = &res.machine {
+        let _ = writeln!(
+            md,
+            "Computed on {m}. The same config and seed give byte-identical outputs on a machine \
+             whose `gemm` kernels and cache sizes are these, and statistically equivalent ones \
+             elsewhere (the matmul microkernels round differently; see docs/policy.md).\n"
+        );
+    }
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
     let pooled = pool_evals(res);
     let find = |task: &str, n: usize, v: &str| pooled.get(&(task.to_string(), n, v.to_string()));

@@ -26,7 +26,7 @@ pub struct TrainArgs {
     /// Mixing ratio of the datasets, e.g. 3:1 (default: equal).
     #[arg(long)]
     pub ratio: Option<String>,
-    /// Preset: no-history, short-history, long-history, reference-code, tiny.
+    /// Preset: no-history, short-history, long-history, reference-code, tiny, sim (the default study's), sim-image-only.
     #[arg(long, default_value = "short-history")]
     pub preset: String,
     /// A JSON config overriding the preset (any subset of fields), e.g. a frozen SigLIP

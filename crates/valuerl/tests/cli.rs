@@ -981,6 +981,8 @@ fn smoke_study_runs_end_to_end() {
         "4 held-out episodes",
         "stage VOC",
         "short-image-only",
+        "Computed on ",
+        "gemm ",
     ] {
         assert!(md.contains(needle), "report lacks {needle:?}");
     }
@@ -1002,6 +1004,9 @@ fn smoke_study_runs_end_to_end() {
         .as_str()
         .unwrap()
         .contains("never trained on"));
+    // The machine that decides the run's rounding.
+    assert!(json["machine"]["gemm_kernel"].is_string());
+    assert!(!json["machine"]["cpu"].as_str().unwrap().is_empty());
     // 2 sizes x 5 variants x 2 training seeds + random + scripted expert.
     let evals = json["evals"].as_array().unwrap();
     assert_eq!(evals.len(), 22);
