@@ -234,6 +234,12 @@ pub struct PolicyTrainConfig {
     pub beta2: f64,
     /// Gradient-norm clip.
     pub grad_clip: f32,
+    /// Decay of a Polyak (exponential moving) average of the weights, kept beside the student
+    /// and deployed in its place (`model.safetensors`; the student is `online.safetensors`):
+    /// 0.999 averages about the last thousand steps, as diffusion and consistency policies
+    /// are usually deployed. 0 deploys the student's last weights (the paper and the release
+    /// name no such average). The first steps use `min(decay, (1 + s) / (10 + s))`.
+    pub average_decay: f64,
     /// Seed of initial weights, batches, noise and dropout.
     pub seed: u64,
     /// Fraction of episodes held out for validation.
@@ -261,6 +267,7 @@ impl Default for PolicyTrainConfig {
             weight_decay: 1e-4,
             beta2: 0.95,
             grad_clip: 1.0,
+            average_decay: 0.0,
             seed: 0,
             val_fraction: 0.1,
             log_every: 50,
@@ -406,6 +413,11 @@ impl PolicyConfig {
             "need sigma_min <= train_sigma_min < sigma_max",
         )?;
         check(k.rho > 0.0, "consistency.rho", "must be positive")?;
+        check(
+            (0.0..1.0).contains(&t.average_decay),
+            "train.average_decay",
+            "must be in [0, 1)",
+        )?;
         check(
             k.n_start >= 2 && k.n_end >= k.n_start,
             "consistency.n_end",

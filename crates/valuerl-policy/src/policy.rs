@@ -292,9 +292,14 @@ impl Policy {
             serde_json::from_str(&text).map_err(|e| PolicyError::data(&mpath, e.to_string()))?;
         let device = Device::Cpu;
         let (net, mut store) = build(&meta.config, meta.dims, &device)?;
+        // The deployed weights: the final ones, else the last checkpoint's (its weight average
+        // when the run keeps one).
         let final_path = dir.join("model.safetensors");
+        let average = dir.join("checkpoint/average.safetensors");
         let path = if final_path.exists() {
             final_path
+        } else if meta.config.train.average_decay > 0.0 && average.exists() {
+            average
         } else {
             dir.join("checkpoint/model.safetensors")
         };

@@ -205,6 +205,13 @@ pub fn train_from(
     // The target network starts as an exact copy (same seed, same names).
     let (ema_net, mut ema_store) = build(cfg, dims, &device)?;
     let tr = &cfg.train;
+    // The deployed weights: a Polyak average of the student (`train.average_decay`), or the
+    // student itself.
+    let mut average = if tr.average_decay > 0.0 {
+        Some(build(cfg, dims, &device)?)
+    } else {
+        None
+    };
     let (train_eps, val_eps) = split(data.episodes.len(), tr.seed, tr.val_fraction);
     if train_eps.is_empty() {
         return Err(PolicyError::data(
@@ -233,6 +240,9 @@ pub fn train_from(
                 }
                 store.set(&name, var.as_tensor())?;
                 ema_store.set(&name, var.as_tensor())?;
+                if let Some((_, a)) = &average {
+                    a.set(&name, var.as_tensor())?;
+                }
             }
             p.normalizer().clone()
         }
@@ -240,6 +250,9 @@ pub fn train_from(
     };
     write_normalizer(&store, &norm)?;
     write_normalizer(&ema_store, &norm)?;
+    if let Some((_, a)) = &average {
+        write_normalizer(a, &norm)?;
+    }
     let mut opt = AdamW::new(&store, cfg.adamw())?;
     let sched = LrSchedule {
         peak_lr: tr.lr,
@@ -255,6 +268,9 @@ pub fn train_from(
             .map_err(|e| PolicyError::data(&sp, e.to_string()))?;
         valuerl_nn::load(&mut store, &out.join("checkpoint/model.safetensors"))?;
         valuerl_nn::load(&mut ema_store, &out.join("checkpoint/ema.safetensors"))?;
+        if let Some((_, a)) = &mut average {
+            valuerl_nn::load(a, &out.join("checkpoint/average.safetensors"))?;
+        }
         opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
         start = st.step;
         valuerl_nn::trim_log_to_step(&log_path, start)?;
@@ -329,6 +345,9 @@ pub fn train_from(
         opt.step(&grads)?;
         ema_update(&ema_store, &store, k.ema_decay)?;
         step += 1;
+        if let Some((_, a)) = &average {
+            ema_update(a, &store, average_decay_at(tr.average_decay, step))?;
+        }
         let loss_v = f64::from(loss.to_scalar::<f32>()?);
         if !loss_v.is_finite() {
             return Err(PolicyError::data(
@@ -354,7 +373,8 @@ pub fn train_from(
             lr,
         });
         if (step.is_multiple_of(tr.val_every.max(1)) || step == tr.steps) && !val_eps.is_empty() {
-            let mse = validate(&net, data, &val_eps, &norm, cfg, &device, step)?;
+            let deployed = average.as_ref().map_or(&net, |(n, _)| n);
+            let mse = validate(deployed, data, &val_eps, &norm, cfg, &device, step)?;
             log_line(serde_json::json!({"step": step, "val/action_mse": mse}))?;
             if on_event(&Event::Val {
                 step,
@@ -368,6 +388,9 @@ pub fn train_from(
         if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
             valuerl_nn::save(&store, &out.join("checkpoint/model.safetensors"))?;
             valuerl_nn::save(&ema_store, &out.join("checkpoint/ema.safetensors"))?;
+            if let Some((_, a)) = &average {
+                valuerl_nn::save(a, &out.join("checkpoint/average.safetensors"))?;
+            }
             opt.save_state(&out.join("checkpoint/optimizer.safetensors"))?;
             write_atomic(
                 &sp,
@@ -376,7 +399,14 @@ pub fn train_from(
             )?;
         }
         if tr.snapshot_every > 0 && step.is_multiple_of(tr.snapshot_every) {
-            write_snapshot(out, step, &meta, &store, &ema_store)?;
+            write_snapshot(
+                out,
+                step,
+                &meta,
+                &store,
+                &ema_store,
+                average.as_ref().map(|a| &a.1),
+            )?;
         }
         if control == Control::Stop && step < tr.steps {
             return Ok(TrainOutcome {
@@ -386,8 +416,7 @@ pub fn train_from(
             });
         }
     }
-    valuerl_nn::save(&store, &out.join("model.safetensors"))?;
-    valuerl_nn::save(&ema_store, &out.join("ema.safetensors"))?;
+    write_weights(out, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
     Ok(TrainOutcome {
         steps: step,
         finished: true,
@@ -426,15 +455,42 @@ pub fn snapshots(out: &Path) -> Result<Vec<(u64, std::path::PathBuf)>, PolicyErr
     Ok(found)
 }
 
-/// A self-contained policy directory (`policy.json`, `model.safetensors`, `ema.safetensors`)
-/// holding the weights at `step`; the weights go last, so a directory with
-/// `model.safetensors` is complete.
+/// The decay of the weight average after `step` steps: `min(decay, (1 + step) / (10 +
+/// step))`, so the first steps do not leave the initialisation in the average.
+pub fn average_decay_at(decay: f64, step: u64) -> f64 {
+    decay.min((1.0 + step as f64) / (10.0 + step as f64))
+}
+
+/// The weights of a policy directory: `model.safetensors` (the deployed weights: the average
+/// when there is one, else the student), `ema.safetensors` (the consistency target) and, with
+/// an average, `online.safetensors` (the student). `model.safetensors` goes last, so a
+/// directory holding it is complete.
+fn write_weights(
+    dir: &Path,
+    store: &ParamStore,
+    ema: &ParamStore,
+    average: Option<&ParamStore>,
+) -> Result<(), PolicyError> {
+    valuerl_nn::save(ema, &dir.join("ema.safetensors"))?;
+    match average {
+        Some(a) => {
+            valuerl_nn::save(store, &dir.join("online.safetensors"))?;
+            valuerl_nn::save(a, &dir.join("model.safetensors"))?;
+        }
+        None => valuerl_nn::save(store, &dir.join("model.safetensors"))?,
+    }
+    Ok(())
+}
+
+/// A self-contained policy directory (`policy.json` and the weights of [`write_weights`])
+/// holding the weights at `step`.
 fn write_snapshot(
     out: &Path,
     step: u64,
     meta: &PolicyMeta,
     store: &ParamStore,
     ema: &ParamStore,
+    average: Option<&ParamStore>,
 ) -> Result<(), PolicyError> {
     let dir = snapshot_dir(out, step);
     std::fs::create_dir_all(&dir).map_err(PolicyError::io(&dir))?;
@@ -442,9 +498,7 @@ fn write_snapshot(
         &dir.join("policy.json"),
         &serde_json::to_vec_pretty(meta).map_err(|e| PolicyError::data(&dir, e.to_string()))?,
     )?;
-    valuerl_nn::save(ema, &dir.join("ema.safetensors"))?;
-    valuerl_nn::save(store, &dir.join("model.safetensors"))?;
-    Ok(())
+    write_weights(&dir, store, ema, average)
 }
 
 /// One-step chunk error on a fixed set of validation frames (seeded by the run seed), with the

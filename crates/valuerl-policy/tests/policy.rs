@@ -518,3 +518,47 @@ fn float_rounding_moves_success_only_within_the_intervals() {
         b.success_ci95
     );
 }
+
+/// With `train.average_decay`, the deployed `model.safetensors` is the weight average (not the
+/// student, kept as `online.safetensors`), an interrupted run resumes to the same average, and
+/// an unfinished run's policy loads the checkpoint's average.
+#[test]
+fn the_weight_average_is_deployed_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        4,
+        "expert=1",
+        6,
+    );
+    let mut cfg = tiny(Variant::Bc);
+    cfg.train.steps = 8;
+    cfg.train.checkpoint_every = 4;
+    cfg.train.average_decay = 0.9;
+    let data = load(&[root], &mut cfg).unwrap();
+    let full = dir.path().join("full");
+    train(&cfg, &data, &full, false, &mut go).unwrap();
+    let model = std::fs::read(full.join("model.safetensors")).unwrap();
+    assert_ne!(
+        model,
+        std::fs::read(full.join("online.safetensors")).unwrap()
+    );
+    let part = dir.path().join("part");
+    train(&cfg, &data, &part, false, &mut |e: &Event| match e {
+        Event::Step { step: 4, .. } => Control::Stop,
+        _ => Control::Continue,
+    })
+    .unwrap();
+    assert!(!part.join("model.safetensors").exists());
+    assert!(part.join("checkpoint/average.safetensors").exists());
+    valuerl_policy::Policy::load(&part).unwrap();
+    train(&cfg, &data, &part, true, &mut go).unwrap();
+    assert_eq!(
+        model,
+        std::fs::read(part.join("model.safetensors")).unwrap()
+    );
+    // The early steps use (1 + s) / (10 + s) below the configured decay.
+    assert_eq!(valuerl_policy::train::average_decay_at(0.999, 0), 0.1);
+    assert_eq!(valuerl_policy::train::average_decay_at(0.9, 1_000_000), 0.9);
+}

@@ -335,6 +335,8 @@ pub fn curve(a: &CurveArgs) -> Result<()> {
         "success (%)",
     );
     success.y_range = Some((0.0, 100.0));
+    let last = points.iter().map(|p| p.step).max().unwrap_or(1) as f64;
+    success.x_range = Some((0.0, last));
     success.legend = valuerl_plot::LegendPosition::UpperLeft;
     let mut training = valuerl_plot::LineChart::new(
         "training loss (solid, mean of 10 log points) and validation one-step action MSE (dashed)",
