@@ -177,13 +177,25 @@ impl ModelConfig {
         if self.state_norm_matches() {
             return Ok(());
         }
-        let have: Vec<&str> = self.state_norm.iter().map(|n| n.feature.as_str()).collect();
+        let have: Vec<String> = self
+            .state_norm
+            .iter()
+            .map(|n| {
+                let how = if n.symlog { " (of symlog)" } else { "" };
+                format!("{}{how}", n.feature)
+            })
+            .collect();
         Err(ValueError::config(
             "model.state_norm",
             format!(
-                "statistics for {have:?} but the state features are {:?} (resolve them from the \
-                 training data with data::resolve_cameras)",
-                self.state_features
+                "statistics for {have:?} but the state features are {:?}{} (resolve them from \
+                 the training data with data::resolve_cameras)",
+                self.state_features,
+                if self.state_symlog {
+                    " (of symlog)"
+                } else {
+                    ""
+                }
             ),
         ))
     }

@@ -271,6 +271,21 @@ fn value_raw_is_the_prediction_with_state_tokens() {
     resolve_cameras(&mut cfg, &ds).unwrap();
     assert_eq!(cfg.model.state_norm.len(), 2);
     assert_eq!(cfg.model.state_norm[0].feature, "observation.state");
+    // With `state_symlog` the statistics are of the symlog'd values, and plain statistics no
+    // longer match the config (so they are resolved again, not silently reused).
+    let mut sym = cfg.clone();
+    sym.model.state_symlog = true;
+    assert!(!sym.model.state_norm_matches());
+    let err = sym.model.check_state_norm().unwrap_err().to_string();
+    assert!(err.contains("(of symlog)"), "{err}");
+    resolve_cameras(&mut sym, &ds).unwrap();
+    assert!(sym.model.state_norm.iter().all(|n| n.symlog));
+    let (plain, logged) = (&cfg.model.state_norm[0], &sym.model.state_norm[0]);
+    assert_ne!(plain.mean, logged.mean);
+    let mut a = Vec::new();
+    logged.push_normalized(&[12.0], &mut a);
+    let want = (valuerl_core::stats::symlog(12.0) - logged.mean[0]) / logged.std[0];
+    assert!((a[0] - want).abs() < 1e-6);
     cfg.train.steps = 3;
     cfg.train.batch_size = 2;
     let (model, cfg) = train_and_load(dir.path(), &root, &cfg);
