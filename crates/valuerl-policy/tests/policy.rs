@@ -56,6 +56,44 @@ fn dataset_with(
 /// The default study's policy steps (`policy_steps` of configs/quick.toml).
 const STUDY_POLICY_STEPS: u64 = 20_000;
 
+/// The default study's 400-episode dataset (seed 0): its mix, DART-style perturbed, unrendered.
+fn study_dataset(dir: &Path) -> PathBuf {
+    dataset_with(
+        dir,
+        Task::ChipInsertion,
+        400,
+        "expert=0.4,average=0.4,novice=0.2",
+        0,
+        &SimOptions {
+            actuation_noise: Some(0.6),
+            render: false,
+            ..SimOptions::default()
+        },
+    )
+}
+
+/// 200 chip-insertion layouts (seed 1) on 2 threads: the gated tests' evaluation.
+fn study_eval() -> EvalConfig {
+    EvalConfig {
+        task: Task::ChipInsertion,
+        episodes: 200,
+        seed: 1,
+        threads: 2,
+        ..EvalConfig::default()
+    }
+}
+
+/// Train into `out` and stop after step 4, as an interrupted run (checked unfinished).
+fn train_until_step_4(cfg: &PolicyConfig, data: &PolicyData, out: &Path) {
+    let o = train(cfg, data, out, false, &mut |e: &Event| match e {
+        Event::Step { step: 4, .. } => Control::Stop,
+        _ => Control::Continue,
+    })
+    .unwrap();
+    assert!(!o.finished);
+    assert_eq!(o.steps, 4);
+}
+
 fn go(_: &Event) -> Control {
     Control::Continue
 }
@@ -116,13 +154,7 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     let full = dir.path().join("full");
     train(&cfg, &data, &full, false, &mut go).unwrap();
     let part = dir.path().join("part");
-    let out = train(&cfg, &data, &part, false, &mut |e: &Event| match e {
-        Event::Step { step: 4, .. } => Control::Stop,
-        _ => Control::Continue,
-    })
-    .unwrap();
-    assert!(!out.finished);
-    assert_eq!(out.steps, 4);
+    train_until_step_4(&cfg, &data, &part);
     let out = train(&cfg, &data, &part, true, &mut go).unwrap();
     assert!(out.finished && out.steps == 8);
     let a = std::fs::read(full.join("model.safetensors")).unwrap();
@@ -341,25 +373,8 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let root = dataset_with(
-        &dir.path().join("ds"),
-        Task::ChipInsertion,
-        400,
-        "expert=0.4,average=0.4,novice=0.2",
-        0,
-        &SimOptions {
-            actuation_noise: Some(0.6),
-            render: false,
-            ..SimOptions::default()
-        },
-    );
-    let ecfg = EvalConfig {
-        task: Task::ChipInsertion,
-        episodes: 200,
-        seed: 1,
-        threads: 2,
-        ..EvalConfig::default()
-    };
+    let root = study_dataset(&dir.path().join("ds"));
+    let ecfg = study_eval();
     // The two trainings at once, each on one thread (as `valuerl run` trains policies).
     let jobs: Vec<valuerl_core::PoolJob<'_, PathBuf>> = [Variant::Bc, Variant::VgStrict]
         .into_iter()
@@ -451,18 +466,7 @@ fn float_rounding_moves_success_only_within_the_intervals() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let root = dataset_with(
-        &dir.path().join("ds"),
-        Task::ChipInsertion,
-        400,
-        "expert=0.4,average=0.4,novice=0.2",
-        0,
-        &SimOptions {
-            actuation_noise: Some(0.6),
-            render: false,
-            ..SimOptions::default()
-        },
-    );
+    let root = study_dataset(&dir.path().join("ds"));
     let mut cfg = tiny(Variant::Bc);
     cfg.train.steps = STUDY_POLICY_STEPS;
     let data = load(&[root], &mut cfg).unwrap();
@@ -495,13 +499,7 @@ fn float_rounding_moves_success_only_within_the_intervals() {
         })
         .collect();
     let runs = valuerl_core::run_on_pools(jobs, 2, 1).unwrap();
-    let ecfg = EvalConfig {
-        task: Task::ChipInsertion,
-        episodes: 200,
-        seed: 1,
-        threads: 2,
-        ..EvalConfig::default()
-    };
+    let ecfg = study_eval();
     let (a, _) = evaluate(&EvalSubject::Policy(runs[0].clone()), &ecfg, &|_| {}).unwrap();
     let (b, _) = evaluate(&EvalSubject::Policy(runs[1].clone()), &ecfg, &|_| {}).unwrap();
     eprintln!(
@@ -545,11 +543,7 @@ fn the_weight_average_is_deployed_and_resumes_exactly() {
         std::fs::read(full.join("online.safetensors")).unwrap()
     );
     let part = dir.path().join("part");
-    train(&cfg, &data, &part, false, &mut |e: &Event| match e {
-        Event::Step { step: 4, .. } => Control::Stop,
-        _ => Control::Continue,
-    })
-    .unwrap();
+    train_until_step_4(&cfg, &data, &part);
     assert!(!part.join("model.safetensors").exists());
     assert!(part.join("checkpoint/average.safetensors").exists());
     valuerl_policy::Policy::load(&part).unwrap();
