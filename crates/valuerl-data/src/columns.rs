@@ -1,10 +1,16 @@
 //! Adding per-frame columns (value estimates, quality labels, ...) to an existing v3.0
 //! dataset without losing any existing column.
 //!
-//! Every data file is rewritten to `<file>.tmp` with the new columns appended (or replaced,
-//! when a column of that name exists), keeping one row group per episode; only when all files
-//! are written are they renamed over the originals, then `info.json` declares the columns and
-//! `stats.json` gets their statistics.
+//! The rewrite holds the dataset's lock ([`crate::lock`]) and re-reads the dataset under it,
+//! so two writers never lose each other's columns. It builds the new dataset beside the old
+//! one ([`valuerl_fs::StagedDir::linked_copy`]: unchanged files are hard links): every data
+//! file rewritten with the new columns appended (or replaced, when a column of that name
+//! exists), keeping one row group per episode, `info.json` declaring the columns and
+//! `stats.json` with their statistics; then one rename puts it in place. A kill at any point
+//! leaves the old dataset or the complete new one.
+//!
+//! Ground truth (the LeRobot standard columns, `observation.*`, `next.*`, `subgoal_index`,
+//! `is_error`, `human_intervention`) is never replaced.
 
 use crate::info::Info;
 use crate::write::write_json;
@@ -20,7 +26,7 @@ use parquet::file::properties::WriterProperties;
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use valuerl_core::FeatureStats;
 
@@ -80,15 +86,24 @@ impl ColumnValues {
     }
 }
 
-const RESERVED: [&str; 7] = [
-    "observation.state",
+const RESERVED: [&str; 9] = [
     "action",
     "timestamp",
     "frame_index",
     "episode_index",
     "index",
     "task_index",
+    "subgoal_index",
+    "is_error",
+    "human_intervention",
 ];
+
+/// Whether `name` is a column of the recording itself (the LeRobot standard columns, every
+/// observation, the `next.*` signals, the simulated tasks' annotations), which a derived
+/// column must not replace.
+pub fn is_ground_truth(name: &str) -> bool {
+    RESERVED.contains(&name) || name.starts_with("observation.") || name.starts_with("next.")
+}
 
 /// Add (or replace) per-frame columns `(name, values)` in the v3.0 dataset at `ds.root`.
 /// Every episode of the dataset must have values of its exact length.
@@ -96,6 +111,8 @@ pub fn add_frame_columns(
     ds: &Dataset,
     columns: &[(String, ColumnValues)],
 ) -> Result<(), DataError> {
+    let _lock = crate::lock(&ds.root)?;
+    let ds = &Dataset::open(&ds.root)?;
     let info_path = ds.root.join("meta/info.json");
     if ds.info.codebase_version != "v3.0" {
         return Err(DataError::Version {
@@ -104,11 +121,12 @@ pub fn add_frame_columns(
         });
     }
     for (name, vals) in columns {
-        if RESERVED.contains(&name.as_str()) || name.starts_with("observation.images.") {
+        if is_ground_truth(name) {
             return Err(DataError::invalid(
                 &info_path,
                 name,
-                "is a LeRobot standard column and cannot be replaced",
+                "is ground truth recorded with the dataset and cannot be replaced; \
+                 write the derived column under another name",
             ));
         }
         for m in &ds.episodes {
@@ -171,8 +189,9 @@ pub fn add_frame_columns(
             files.push(f);
         }
     }
-    let mut written = Vec::new();
+    let stage = valuerl_fs::StagedDir::linked_copy(&ds.root)?;
     for path in &files {
+        let staged = staged_path(&ds.root, stage.path(), path)?;
         let file = File::open(path).map_err(DataError::io(path))?;
         let builder =
             ParquetRecordBatchReaderBuilder::try_new(file).map_err(DataError::pq(path))?;
@@ -194,8 +213,8 @@ pub fn add_frame_columns(
             fields,
             old_schema.metadata().clone(),
         ));
-        let tmp = path.with_extension("parquet.tmp");
-        let out = File::create(&tmp).map_err(DataError::io(&tmp))?;
+        let tmp = staged.clone();
+        valuerl_fs::write_with(&staged, |out| -> Result<(), DataError> {
         let props = WriterProperties::builder()
             .set_compression(Compression::SNAPPY)
             .build();
@@ -298,10 +317,8 @@ pub fn add_frame_columns(
             }
         }
         w.close().map_err(DataError::pq(&tmp))?;
-        written.push((tmp, path.clone()));
-    }
-    for (tmp, path) in written {
-        std::fs::rename(&tmp, &path).map_err(DataError::io(&path))?;
+        Ok(())
+        })?;
     }
     // Declare the columns and record their statistics.
     let mut info: Info = ds.info.clone();
@@ -312,7 +329,7 @@ pub fn add_frame_columns(
         );
     }
     write_json(
-        &info_path,
+        &stage.path().join("meta/info.json"),
         &serde_json::to_value(&info).map_err(|e| DataError::Json {
             path: info_path.clone(),
             message: e.to_string(),
@@ -331,7 +348,24 @@ pub fn add_frame_columns(
         let s = FeatureStats::from_columns(&vals.components());
         stats.insert(name.clone(), serde_json::to_value(s).unwrap_or_default());
     }
-    write_json(&stats_path, &serde_json::Value::Object(stats))
+    write_json(
+        &stage.path().join("meta/stats.json"),
+        &serde_json::Value::Object(stats),
+    )?;
+    stage.commit()?;
+    Ok(())
+}
+
+/// Where the data file `path` of the dataset at `root` lies in its staged copy `stage`.
+fn staged_path(root: &Path, stage: &Path, path: &Path) -> Result<PathBuf, DataError> {
+    let rel = path.strip_prefix(root).map_err(|_| {
+        DataError::invalid(
+            path,
+            "data_path",
+            "the data file lies outside the dataset directory",
+        )
+    })?;
+    Ok(stage.join(rel))
 }
 
 /// The values of episode `e` at `frames`, naming the column when the episode or a frame

@@ -5,6 +5,9 @@ use thiserror::Error;
 /// where there is one, the field.
 #[derive(Debug, Error)]
 pub enum DataError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// A filesystem operation failed.
     #[error("{path}: {source}")]
     Io {

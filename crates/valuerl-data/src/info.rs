@@ -61,6 +61,10 @@ pub struct Info {
     /// v2.1 only: number of videos.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub total_videos: Option<usize>,
+    /// Every other key of the file, kept as it was when valuerl rewrites `info.json` (a
+    /// newer LeRobot's keys, a user's own).
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
 fn default_chunks() -> usize {

@@ -13,7 +13,7 @@ mod info;
 mod read;
 mod write;
 
-pub use columns::{add_frame_columns, ColumnValues};
+pub use columns::{add_frame_columns, is_ground_truth, ColumnValues};
 pub use error::DataError;
 pub use info::{Feature, Info};
 pub use read::{Dataset, EncodedImage, FrameColumns};
@@ -24,3 +24,21 @@ pub const ENV_STATE: &str = "observation.environment_state";
 
 /// Columns valuerl adds to every frame.
 pub const EXTRA_FRAME_COLUMNS: [&str; 3] = ["subgoal_index", "is_error", "human_intervention"];
+
+/// The advisory lock of the dataset at `root` (the file `.NAME.lock` beside it, so that it
+/// survives the dataset directory being replaced): held by every writer of the dataset
+/// ([`DatasetWriter`], [`add_frame_columns`]); a second writer fails at once, naming the
+/// holder's pid.
+pub fn lock(root: &std::path::Path) -> Result<valuerl_fs::Lock, DataError> {
+    let name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
+    let parent = match root.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => std::path::Path::new("."),
+    };
+    Ok(valuerl_fs::Lock::try_exclusive(
+        &parent.join(format!(".{name}.lock")),
+    )?)
+}

@@ -1,7 +1,9 @@
 //! Writing LeRobotDataset v3.0.
 //!
-//! The dataset is assembled in `<out>.partial/` and renamed to `<out>` when [`DatasetWriter::finish`]
-//! succeeds, so an interrupted run never leaves a half-written dataset under the final name.
+//! The dataset is assembled in a staging directory beside `<out>` and put in place by one
+//! rename when [`DatasetWriter::finish`] succeeds ([`valuerl_fs::StagedDir`]), so an
+//! interrupted run never leaves a half-written dataset under the final name; the writer holds
+//! the dataset's lock ([`crate::lock`]) throughout.
 
 use crate::info::Info;
 use crate::{DataError, ENV_STATE};
@@ -94,7 +96,10 @@ type Written = (EpisodeMeta, usize, usize, usize);
 /// Streams episodes into a new LeRobotDataset v3.0.
 pub struct DatasetWriter {
     root: PathBuf,
-    tmp: PathBuf,
+    /// The dataset under construction, put in place whole by [`DatasetWriter::finish`].
+    stage: valuerl_fs::StagedDir,
+    /// Held from `create` to `finish`: one writer per dataset.
+    _lock: valuerl_fs::Lock,
     spec: EnvSpec,
     schema: Arc<Schema>,
     writer: Option<(ArrowWriter<File>, PathBuf)>,
@@ -132,20 +137,19 @@ fn props() -> WriterProperties {
 
 impl DatasetWriter {
     /// Start a dataset at `root` for episodes of `spec`. Fails if `root` exists unless
-    /// `overwrite` (the old dataset is replaced only when the new one is complete).
+    /// `overwrite` (the old dataset is replaced only when the new one is complete), and when
+    /// another process is writing the dataset (its lock, [`crate::lock`], names the pid).
     pub fn create(root: &Path, spec: &EnvSpec, overwrite: bool) -> Result<Self, DataError> {
+        let lock = crate::lock(root)?;
+        valuerl_fs::StagedDir::recover(root)?;
         if root.exists() && !overwrite {
             return Err(DataError::Exists {
                 path: root.to_path_buf(),
             });
         }
-        let mut tmp = root.as_os_str().to_owned();
-        tmp.push(".partial");
-        let tmp = PathBuf::from(tmp);
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp).map_err(DataError::io(&tmp))?;
-        }
-        std::fs::create_dir_all(tmp.join("meta")).map_err(DataError::io(&tmp))?;
+        let stage = valuerl_fs::StagedDir::new(root)?;
+        let meta = stage.path().join("meta");
+        std::fs::create_dir_all(&meta).map_err(DataError::io(&meta))?;
         let mut fields = vec![Field::new(
             "observation.state",
             DataType::FixedSizeList(list_field(), spec.state_dim() as i32),
@@ -184,7 +188,8 @@ impl DatasetWriter {
         ]);
         Ok(DatasetWriter {
             root: root.to_path_buf(),
-            tmp,
+            stage,
+            _lock: lock,
             spec: spec.clone(),
             schema: Arc::new(Schema::new(fields)),
             writer: None,
@@ -215,7 +220,7 @@ impl DatasetWriter {
     pub fn append(&mut self, ep: &EncodedEpisode) -> Result<(), DataError> {
         let n = ep.frames.len();
         let ep_index = self.episodes.len();
-        let where_ = self.tmp.join("meta/info.json");
+        let where_ = self.stage.path().join("meta/info.json");
         if ep.meta.episode_index != ep_index {
             return Err(DataError::invalid(
                 &where_,
@@ -266,7 +271,7 @@ impl DatasetWriter {
         }
         if self.writer.is_none() {
             let rel = Self::data_rel(self.file_index);
-            let path = self.tmp.join(&rel);
+            let path = self.stage.path().join(&rel);
             if let Some(parent) = path.parent() {
                 std::fs::create_dir_all(parent).map_err(DataError::io(parent))?;
             }
@@ -467,13 +472,14 @@ impl DatasetWriter {
             features,
             total_chunks: None,
             total_videos: None,
+            extra: serde_json::Map::new(),
         }
     }
 
     /// Write the metadata and move the dataset to its final place.
     pub fn finish(mut self) -> Result<WriteSummary, DataError> {
         self.close_file()?;
-        let meta = self.tmp.join("meta");
+        let meta = self.stage.path().join("meta");
         write_json(
             &meta.join("info.json"),
             &serde_json::to_value(self.info()).unwrap_or_default(),
@@ -481,24 +487,13 @@ impl DatasetWriter {
         self.write_tasks(&meta.join("tasks.parquet"))?;
         self.write_episodes()?;
         self.write_stats(&meta.join("stats.json"))?;
-        if self.root.exists() {
-            let mut old = self.root.as_os_str().to_owned();
-            old.push(".old");
-            let old = PathBuf::from(old);
-            if old.exists() {
-                std::fs::remove_dir_all(&old).map_err(DataError::io(&old))?;
-            }
-            std::fs::rename(&self.root, &old).map_err(DataError::io(&self.root))?;
-            std::fs::rename(&self.tmp, &self.root).map_err(DataError::io(&self.root))?;
-            std::fs::remove_dir_all(&old).map_err(DataError::io(&old))?;
-        } else {
-            std::fs::rename(&self.tmp, &self.root).map_err(DataError::io(&self.root))?;
-        }
-        Ok(WriteSummary {
+        let summary = WriteSummary {
             root: self.root.clone(),
             episodes: self.episodes.len(),
             frames: self.frames,
-        })
+        };
+        self.stage.commit()?;
+        Ok(summary)
     }
 
     fn write_tasks(&self, path: &Path) -> Result<(), DataError> {
@@ -537,7 +532,7 @@ impl DatasetWriter {
     }
 
     fn write_episodes(&self) -> Result<(), DataError> {
-        let path = self.tmp.join("meta/episodes/chunk-000/file-000.parquet");
+        let path = self.stage.path().join("meta/episodes/chunk-000/file-000.parquet");
         if let Some(p) = path.parent() {
             std::fs::create_dir_all(p).map_err(DataError::io(p))?;
         }
@@ -710,15 +705,13 @@ fn write_parquet(path: &Path, schema: Arc<Schema>, batch: &RecordBatch) -> Resul
     Ok(())
 }
 
-/// Write JSON atomically (temp file + rename).
+/// Write JSON atomically and durably ([`valuerl_fs::write`]).
 pub(crate) fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), DataError> {
     let text = serde_json::to_string_pretty(v).map_err(|e| DataError::Json {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text).map_err(DataError::io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(DataError::io(path))
+    Ok(valuerl_fs::write(path, text.as_bytes())?)
 }
 
 #[cfg(test)]

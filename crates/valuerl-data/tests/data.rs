@@ -82,8 +82,14 @@ fn round_trip_preserves_frames_images_and_metadata() {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("ds");
         write(&root, task, orig);
-        // `<root>.partial` is renamed away by finish().
-        assert!(!dir.path().join("ds.partial").exists());
+        // The staging directory is renamed into place by finish(); only the dataset and its
+        // lock file remain.
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, [".ds.lock", "ds"]);
 
         let ds = Dataset::open(&root).unwrap();
         let total: usize = orig.iter().map(|e| e.frames.len()).sum();
@@ -805,4 +811,97 @@ fn an_open_dataset_reads_columns_added_after_it_was_opened() {
         assert_eq!(got, want);
         assert_eq!(ds.episode(e, true).unwrap(), before[e]);
     }
+}
+
+/// A derived column never replaces the recording's ground truth, whatever `--column` says.
+#[test]
+fn ground_truth_columns_are_refused_and_left_intact() {
+    use std::collections::BTreeMap;
+    use valuerl_data::{add_frame_columns, ColumnValues};
+    let (_tmp, root) = chip_dataset();
+    let ds = Dataset::open(&root).unwrap();
+    let before = ds.episode(0, false).unwrap();
+    let zeros: BTreeMap<usize, Vec<i64>> = ds
+        .episodes
+        .iter()
+        .map(|m| (m.episode_index, vec![0; m.length]))
+        .collect();
+    for name in [
+        "is_error",
+        "subgoal_index",
+        "human_intervention",
+        "next.reward",
+        "next.done",
+        "observation.environment_state",
+        "observation.state",
+        "action",
+        "timestamp",
+    ] {
+        let err = add_frame_columns(&ds, &[(name.to_string(), ColumnValues::I64(zeros.clone()))])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(name) && err.contains("ground truth"), "{err}");
+    }
+    assert_eq!(Dataset::open(&root).unwrap().episode(0, false).unwrap(), before);
+}
+
+/// Keys of `info.json` that valuerl does not model survive a column being added.
+#[test]
+fn unknown_info_keys_survive_adding_a_column() {
+    use std::collections::BTreeMap;
+    use valuerl_data::{add_frame_columns, ColumnValues};
+    let (_tmp, root) = chip_dataset();
+    let info_path = root.join("meta/info.json");
+    let mut info = read_json(&info_path);
+    info["my_lab_key"] = serde_json::json!({"operator": "ada", "notes": [1, 2]});
+    write_json(&info_path, &info);
+    let ds = Dataset::open(&root).unwrap();
+    let col: BTreeMap<usize, Vec<f32>> = ds
+        .episodes
+        .iter()
+        .map(|m| (m.episode_index, vec![0.5; m.length]))
+        .collect();
+    add_frame_columns(&ds, &[("value".to_string(), ColumnValues::F32(col))]).unwrap();
+    let after = read_json(&info_path);
+    assert_eq!(after["my_lab_key"], info["my_lab_key"]);
+    assert!(after["features"].get("value").is_some());
+}
+
+/// Two writers of one dataset: the second fails at once, naming the first one's pid, and
+/// succeeds once the first has finished.
+#[test]
+fn a_second_writer_of_a_dataset_is_refused_naming_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    let spec = valuerl_sim::task::spec(Task::ChipInsertion, &SimOptions::default());
+    let first = DatasetWriter::create(&root, &spec, false).unwrap();
+    let msg = match DatasetWriter::create(&root, &spec, true) {
+        Ok(_) => panic!("expected the lock to be refused"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        msg.contains("locked") && msg.contains(&format!("pid {}", std::process::id())),
+        "{msg}"
+    );
+    let mut first = first;
+    first
+        .append(&encode_episode(episodes(Task::ChipInsertion)[0].clone()).unwrap())
+        .unwrap();
+    first.finish().unwrap();
+    let ds = Dataset::open(&root).unwrap();
+    assert_eq!(ds.len(), 1);
+    // The rewrite of a column takes the same lock.
+    let _held = valuerl_data::lock(&root).unwrap();
+    let col = ds
+        .episodes
+        .iter()
+        .map(|m| (m.episode_index, vec![0.5f32; m.length]))
+        .collect();
+    let err = valuerl_data::add_frame_columns(
+        &ds,
+        &[("value".to_string(), valuerl_data::ColumnValues::F32(col))],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("locked"), "{err}");
 }

@@ -47,12 +47,6 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> NnError + '_ {
     }
 }
 
-fn tmp_path(path: &Path) -> PathBuf {
-    let mut s = path.as_os_str().to_owned();
-    s.push(".tmp");
-    PathBuf::from(s)
-}
-
 /// A tensor's bytes in safetensors form (little-endian, row-major).
 struct RawTensor {
     dtype: StDtype,
@@ -140,8 +134,8 @@ fn from_view(view: &TensorView<'_>, device: &Device, path: &Path) -> Result<Tens
     )?)
 }
 
-/// Writes named tensors and string metadata to a safetensors file atomically
-/// (`<path>.tmp`, then rename). f32, f64, u8, u32 and i64 are stored as they are; other
+/// Writes named tensors and string metadata to a safetensors file atomically and durably
+/// ([`valuerl_fs::write`]). f32, f64, u8, u32 and i64 are stored as they are; other
 /// dtypes as f32.
 pub fn write_tensors(
     path: &Path,
@@ -165,9 +159,7 @@ pub fn write_tensors(
             std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         }
     }
-    let tmp = tmp_path(path);
-    std::fs::write(&tmp, &bytes).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    valuerl_fs::write(path, &bytes)?;
     Ok(())
 }
 
@@ -405,12 +397,10 @@ pub fn conv_patch_weight_to_linear(w: &Tensor) -> Result<Tensor> {
     Ok(w.contiguous()?.reshape((d, c * p1 * p2))?)
 }
 
-/// Writes `bytes` to `path` atomically: to `path` with extension `tmp`, then renamed over it,
-/// so an interrupted write never leaves a half-written file (run configs, checkpoint state).
+/// Writes `bytes` to `path` atomically and durably ([`valuerl_fs::write`]): an interrupted
+/// write never leaves a half-written file (run configs, checkpoint state).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    Ok(valuerl_fs::write(path, bytes)?)
 }
 
 /// On resume from the checkpoint taken after step `step`: keeps only the lines of the JSON
@@ -447,7 +437,11 @@ mod tests {
         s.var("a", &[2, 2], Init::Normal { std: 1.0 }).unwrap();
         save(&s, &path).unwrap();
         assert!(path.exists());
-        assert!(!tmp_path(&path).exists());
+        assert_eq!(
+            std::fs::read_dir(path.parent().unwrap()).unwrap().count(),
+            1,
+            "no temporary file is left beside the checkpoint"
+        );
         let (t, meta) = read_tensors(&path).unwrap();
         assert_eq!(t.len(), 1);
         assert_eq!(meta.get("format").map(String::as_str), Some(FORMAT));

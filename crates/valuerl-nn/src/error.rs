@@ -5,6 +5,9 @@ use std::path::PathBuf;
 /// Errors raised by `valuerl-nn`.
 #[derive(Debug, thiserror::Error)]
 pub enum NnError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// An error from the tensor backend.
     #[error("tensor backend: {0}")]
     Backend(#[from] candle_core::Error),

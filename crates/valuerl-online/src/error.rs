@@ -7,6 +7,9 @@ use thiserror::Error;
 /// panics on user input; every bad configuration or tensor shape comes back as one of these.
 #[derive(Debug, Error)]
 pub enum OnlineError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// A configuration value is invalid.
     #[error("config: field {field:?}: {message}")]
     Config {

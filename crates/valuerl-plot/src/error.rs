@@ -8,6 +8,9 @@ use thiserror::Error;
 /// the output path the figure was meant for.
 #[derive(Debug, Error)]
 pub enum PlotError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// Creating, writing or renaming the file failed.
     #[error("{}: cannot write figure: {source}", path.display())]
     Io {

@@ -6,6 +6,9 @@ use thiserror::Error;
 /// Errors of the policy stage, naming the file, field or value at fault.
 #[derive(Debug, Error)]
 pub enum PolicyError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// A configuration value is invalid.
     #[error("config: field {field:?}: {message}")]
     Config {

@@ -4,6 +4,9 @@ use thiserror::Error;
 /// Errors of the value stage, naming the file, field or value at fault.
 #[derive(Debug, Error)]
 pub enum ValueError {
+    /// A durable write, rename or lock failed.
+    #[error(transparent)]
+    Fs(#[from] valuerl_fs::FsError),
     /// A configuration value is invalid.
     #[error("config: field {field:?}: {message}")]
     Config {
