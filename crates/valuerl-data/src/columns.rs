@@ -112,6 +112,7 @@ pub fn add_frame_columns(
     columns: &[(String, ColumnValues)],
 ) -> Result<(), DataError> {
     let _lock = crate::lock(&ds.root)?;
+    valuerl_fs::remove_leftovers_of(&ds.root)?;
     let ds = &Dataset::open(&ds.root)?;
     let info_path = ds.root.join("meta/info.json");
     if ds.info.codebase_version != "v3.0" {
@@ -215,109 +216,107 @@ pub fn add_frame_columns(
         ));
         let tmp = staged.clone();
         valuerl_fs::write_with(&staged, |out| -> Result<(), DataError> {
-        let props = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .build();
-        let mut w =
-            ArrowWriter::try_new(out, schema.clone(), Some(props)).map_err(DataError::pq(&tmp))?;
-        for b in &batches {
-            let ep = b
-                .column_by_name("episode_index")
-                .ok_or_else(|| DataError::MissingField {
-                    path: path.clone(),
-                    field: "episode_index".into(),
-                })?;
-            let fr = b
-                .column_by_name("frame_index")
-                .ok_or_else(|| DataError::MissingField {
-                    path: path.clone(),
-                    field: "frame_index".into(),
-                })?;
-            let (Some(ep), Some(fr)) = (
-                ep.as_primitive_opt::<Int64Type>(),
-                fr.as_primitive_opt::<Int64Type>(),
-            ) else {
-                return Err(DataError::invalid(
-                    path,
-                    "episode_index",
-                    "expected int64 episode_index and frame_index",
-                ));
-            };
-            // Split the batch at episode changes so that each episode stays one row group.
-            let mut start = 0;
-            while start < b.num_rows() {
-                let e = ep.value(start);
-                let mut end = start;
-                while end < b.num_rows() && ep.value(end) == e {
-                    end += 1;
-                }
-                let slice = b.slice(start, end - start);
-                let mut cols: Vec<ArrayRef> = Vec::new();
-                for f in schema.fields() {
-                    if let Some((_, vals)) = columns.iter().find(|(n, _)| n == f.name()) {
-                        // Frame index of each row of this slice.
-                        let frames: Vec<usize> = (0..end - start)
-                            .map(|r| {
-                                let t = fr.value(start + r);
-                                usize::try_from(t).map_err(|_| {
-                                    DataError::invalid(
-                                        path,
-                                        "frame_index",
-                                        format!("negative frame index {t}"),
-                                    )
-                                })
-                            })
-                            .collect::<Result<_, _>>()?;
-                        let eu = e as usize;
-                        let arr: ArrayRef = match vals {
-                            ColumnValues::F32(m) => Arc::new(Float32Array::from(gather_rows(
-                                m,
-                                eu,
-                                &frames,
-                                path,
-                                f.name(),
-                            )?)),
-                            ColumnValues::I64(m) => Arc::new(Int64Array::from(gather_rows(
-                                m,
-                                eu,
-                                &frames,
-                                path,
-                                f.name(),
-                            )?)),
-                            ColumnValues::F32Vec { dim, values } => {
-                                let rows = gather_rows(values, eu, &frames, path, f.name())?;
-                                let flat: Vec<f32> = rows.into_iter().flatten().collect();
-                                Arc::new(
-                                    FixedSizeListArray::try_new(
-                                        Arc::new(Field::new("item", DataType::Float32, true)),
-                                        *dim as i32,
-                                        Arc::new(Float32Array::from(flat)),
-                                        None,
-                                    )
-                                    .map_err(DataError::arrow(&tmp))?,
-                                )
-                            }
-                        };
-                        cols.push(arr);
-                    } else {
-                        let c = slice.column_by_name(f.name()).ok_or_else(|| {
-                            DataError::MissingField {
-                                path: path.clone(),
-                                field: f.name().clone(),
-                            }
+            let props = WriterProperties::builder()
+                .set_compression(Compression::SNAPPY)
+                .build();
+            let mut w = ArrowWriter::try_new(out, schema.clone(), Some(props))
+                .map_err(DataError::pq(&tmp))?;
+            for b in &batches {
+                let ep =
+                    b.column_by_name("episode_index")
+                        .ok_or_else(|| DataError::MissingField {
+                            path: path.clone(),
+                            field: "episode_index".into(),
                         })?;
-                        cols.push(c.clone());
+                let fr =
+                    b.column_by_name("frame_index")
+                        .ok_or_else(|| DataError::MissingField {
+                            path: path.clone(),
+                            field: "frame_index".into(),
+                        })?;
+                let (Some(ep), Some(fr)) = (
+                    ep.as_primitive_opt::<Int64Type>(),
+                    fr.as_primitive_opt::<Int64Type>(),
+                ) else {
+                    return Err(DataError::invalid(
+                        path,
+                        "episode_index",
+                        "expected int64 episode_index and frame_index",
+                    ));
+                };
+                // Split the batch at episode changes so that each episode stays one row group.
+                let mut start = 0;
+                while start < b.num_rows() {
+                    let e = ep.value(start);
+                    let mut end = start;
+                    while end < b.num_rows() && ep.value(end) == e {
+                        end += 1;
                     }
+                    let slice = b.slice(start, end - start);
+                    let mut cols: Vec<ArrayRef> = Vec::new();
+                    for f in schema.fields() {
+                        if let Some((_, vals)) = columns.iter().find(|(n, _)| n == f.name()) {
+                            // Frame index of each row of this slice.
+                            let frames: Vec<usize> = (0..end - start)
+                                .map(|r| {
+                                    let t = fr.value(start + r);
+                                    usize::try_from(t).map_err(|_| {
+                                        DataError::invalid(
+                                            path,
+                                            "frame_index",
+                                            format!("negative frame index {t}"),
+                                        )
+                                    })
+                                })
+                                .collect::<Result<_, _>>()?;
+                            let eu = e as usize;
+                            let arr: ArrayRef =
+                                match vals {
+                                    ColumnValues::F32(m) => Arc::new(Float32Array::from(
+                                        gather_rows(m, eu, &frames, path, f.name())?,
+                                    )),
+                                    ColumnValues::I64(m) => Arc::new(Int64Array::from(
+                                        gather_rows(m, eu, &frames, path, f.name())?,
+                                    )),
+                                    ColumnValues::F32Vec { dim, values } => {
+                                        let rows =
+                                            gather_rows(values, eu, &frames, path, f.name())?;
+                                        let flat: Vec<f32> = rows.into_iter().flatten().collect();
+                                        Arc::new(
+                                            FixedSizeListArray::try_new(
+                                                Arc::new(Field::new(
+                                                    "item",
+                                                    DataType::Float32,
+                                                    true,
+                                                )),
+                                                *dim as i32,
+                                                Arc::new(Float32Array::from(flat)),
+                                                None,
+                                            )
+                                            .map_err(DataError::arrow(&tmp))?,
+                                        )
+                                    }
+                                };
+                            cols.push(arr);
+                        } else {
+                            let c = slice.column_by_name(f.name()).ok_or_else(|| {
+                                DataError::MissingField {
+                                    path: path.clone(),
+                                    field: f.name().clone(),
+                                }
+                            })?;
+                            cols.push(c.clone());
+                        }
+                    }
+                    let nb = RecordBatch::try_new(schema.clone(), cols)
+                        .map_err(DataError::arrow(&tmp))?;
+                    w.write(&nb).map_err(DataError::pq(&tmp))?;
+                    w.flush().map_err(DataError::pq(&tmp))?;
+                    start = end;
                 }
-                let nb =
-                    RecordBatch::try_new(schema.clone(), cols).map_err(DataError::arrow(&tmp))?;
-                w.write(&nb).map_err(DataError::pq(&tmp))?;
-                w.flush().map_err(DataError::pq(&tmp))?;
-                start = end;
             }
-        }
-        w.close().map_err(DataError::pq(&tmp))?;
-        Ok(())
+            w.close().map_err(DataError::pq(&tmp))?;
+            Ok(())
         })?;
     }
     // Declare the columns and record their statistics.

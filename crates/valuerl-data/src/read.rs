@@ -493,6 +493,10 @@ type Opened = (Vec<String>, Vec<EpisodeMeta>, Vec<PathBuf>);
 impl Dataset {
     /// Open the dataset at `root` (v3.0 or v2.1) and read its metadata.
     pub fn open(root: &Path) -> Result<Dataset, DataError> {
+        if !root.exists() {
+            // A rewrite killed between its two renames left the dataset beside its place.
+            valuerl_fs::StagedDir::recover(root)?;
+        }
         let info = Info::read(root)?;
         let (tasks, mut episodes, files) = if info.codebase_version == "v3.0" {
             Self::open_v30(root, &info)?

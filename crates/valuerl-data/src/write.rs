@@ -141,6 +141,7 @@ impl DatasetWriter {
     /// another process is writing the dataset (its lock, [`crate::lock`], names the pid).
     pub fn create(root: &Path, spec: &EnvSpec, overwrite: bool) -> Result<Self, DataError> {
         let lock = crate::lock(root)?;
+        valuerl_fs::remove_leftovers_of(root)?;
         valuerl_fs::StagedDir::recover(root)?;
         if root.exists() && !overwrite {
             return Err(DataError::Exists {
@@ -532,7 +533,10 @@ impl DatasetWriter {
     }
 
     fn write_episodes(&self) -> Result<(), DataError> {
-        let path = self.stage.path().join("meta/episodes/chunk-000/file-000.parquet");
+        let path = self
+            .stage
+            .path()
+            .join("meta/episodes/chunk-000/file-000.parquet");
         if let Some(p) = path.parent() {
             std::fs::create_dir_all(p).map_err(DataError::io(p))?;
         }

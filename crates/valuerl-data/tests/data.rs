@@ -842,7 +842,10 @@ fn ground_truth_columns_are_refused_and_left_intact() {
             .to_string();
         assert!(err.contains(name) && err.contains("ground truth"), "{err}");
     }
-    assert_eq!(Dataset::open(&root).unwrap().episode(0, false).unwrap(), before);
+    assert_eq!(
+        Dataset::open(&root).unwrap().episode(0, false).unwrap(),
+        before
+    );
 }
 
 /// Keys of `info.json` that valuerl does not model survive a column being added.

@@ -54,9 +54,7 @@ pub fn sync_dir(dir: &Path) -> Result<(), FsError> {
 
 /// Writes `bytes` to `path` atomically and durably (see the crate documentation).
 pub fn write(path: &Path, bytes: &[u8]) -> Result<(), FsError> {
-    write_with(path, |w| {
-        w.write_all(bytes).map_err(io("write", path))
-    })
+    write_with(path, |w| w.write_all(bytes).map_err(io("write", path)))
 }
 
 /// [`write`] with the content produced by `fill`, which writes into a buffered temporary
@@ -69,7 +67,8 @@ pub fn write_with<E: From<FsError>>(
     fault::point();
     let tmp = unique_beside(path, "tmp");
     let result = (|| -> Result<(), E> {
-        let file = File::create(&tmp).map_err(io("create", &tmp))?;
+        // Named by its target: the temporary name means nothing to the user.
+        let file = File::create(&tmp).map_err(io("write", path))?;
         let mut w = BufWriter::new(file);
         fill(&mut w)?;
         let file = w.into_inner().map_err(|e| FsError::Io {
@@ -110,6 +109,68 @@ pub fn remove_dir_all_durable(dir: &Path) -> Result<(), FsError> {
     fault::point();
     std::fs::remove_dir_all(dir).map_err(io("remove", dir))?;
     sync_dir(parent_of(dir))
+}
+
+/// Whether `name` is a temporary or staging name this crate makes (`.NAME.tmp-PID-N`,
+/// `.NAME.staged-PID-N`), optionally only those of `of`.
+fn is_leftover(name: &str, of: Option<&str>) -> bool {
+    let Some(rest) = name.strip_prefix('.') else {
+        return false;
+    };
+    ["tmp", "staged"].iter().any(|kind| {
+        let marker = format!(".{kind}-");
+        match rest.rfind(&marker) {
+            Some(i) => of.is_none_or(|o| &rest[..i] == o),
+            None => false,
+        }
+    })
+}
+
+fn remove_entry(path: &Path) -> Result<(), FsError> {
+    if path.is_dir() {
+        std::fs::remove_dir_all(path).map_err(io("remove", path))
+    } else {
+        std::fs::remove_file(path).map_err(io("remove", path))
+    }
+}
+
+/// Removes the temporary files and staging directories that killed writers left directly in
+/// `dir`. Call it only while holding the lock that guards every writer of `dir`.
+pub fn remove_leftovers(dir: &Path) -> Result<(), FsError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io("read directory", dir)(e)),
+    };
+    for entry in entries {
+        let entry = entry.map_err(io("read directory", dir))?;
+        if is_leftover(&entry.file_name().to_string_lossy(), None) {
+            remove_entry(&entry.path())?;
+        }
+    }
+    Ok(())
+}
+
+/// Removes the temporary files and staging directories that killed writers of `target` left
+/// beside it (only `target`'s, not its neighbours'). Call it only while holding `target`'s
+/// lock.
+pub fn remove_leftovers_of(target: &Path) -> Result<(), FsError> {
+    let Some(name) = target.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return Ok(());
+    };
+    let dir = parent_of(target);
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io("read directory", dir)(e)),
+    };
+    for entry in entries {
+        let entry = entry.map_err(io("read directory", dir))?;
+        if is_leftover(&entry.file_name().to_string_lossy(), Some(&name)) {
+            remove_entry(&entry.path())?;
+        }
+    }
+    Ok(())
 }
 
 /// Every file and directory under `dir` (and `dir` itself) flushed to disk, deepest first.
@@ -314,6 +375,29 @@ mod tests {
         s.commit().unwrap();
         assert_eq!(std::fs::read(dst.join("meta/info.json")).unwrap(), b"new");
         assert_eq!(std::fs::read(dst.join("data.bin")).unwrap(), b"kept");
+    }
+
+    #[test]
+    fn leftovers_of_killed_writers_are_recognised_and_removed() {
+        assert!(is_leftover(".a.json.tmp-12-0", None));
+        assert!(is_leftover(".checkpoint.staged-3-7", Some("checkpoint")));
+        assert!(!is_leftover(".other.staged-3-7", Some("checkpoint")));
+        assert!(!is_leftover("a.json", None));
+        assert!(!is_leftover(".lock", None));
+        let d = tempfile::tempdir().unwrap();
+        std::fs::create_dir(d.path().join(".ds.staged-1-0")).unwrap();
+        std::fs::create_dir(d.path().join(".other.staged-1-0")).unwrap();
+        std::fs::write(d.path().join(".ds.tmp-1-1"), b"x").unwrap();
+        std::fs::write(d.path().join("keep"), b"x").unwrap();
+        remove_leftovers_of(&d.path().join("ds")).unwrap();
+        let mut left: Vec<String> = std::fs::read_dir(d.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(left, [".other.staged-1-0", "keep"]);
+        remove_leftovers(d.path()).unwrap();
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
     }
 
     #[test]

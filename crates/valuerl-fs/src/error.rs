@@ -16,7 +16,9 @@ pub enum FsError {
         source: std::io::Error,
     },
     /// Another process holds the lock.
-    #[error("{path} is locked by another valuerl process{holder}; wait for it to finish or stop it")]
+    #[error(
+        "{path} is locked by another valuerl process{holder}; wait for it to finish or stop it"
+    )]
     Locked {
         /// The lock file.
         path: PathBuf,

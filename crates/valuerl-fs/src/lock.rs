@@ -75,7 +75,10 @@ mod tests {
         let err = Lock::try_exclusive(&p).unwrap_err();
         let msg = err.to_string();
         assert!(matches!(err, FsError::Locked { .. }), "{msg}");
-        assert!(msg.contains(&format!("pid {}", std::process::id())), "{msg}");
+        assert!(
+            msg.contains(&format!("pid {}", std::process::id())),
+            "{msg}"
+        );
         assert!(msg.contains(".lock"), "{msg}");
         drop(first);
         Lock::try_exclusive(&p).unwrap();

@@ -10,7 +10,7 @@
 //! frozen parameters out; [`tensor_shapes`] reads a file's header only.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use std::borrow::Cow;
 

@@ -64,6 +64,30 @@ pub enum NnError {
     /// A configuration or argument is invalid.
     #[error("invalid configuration: {0}")]
     Config(String),
+    /// A fresh run was asked for in a directory that holds a run.
+    #[error(
+        "{path} holds a trained run; pass --resume to continue it or --overwrite to replace it"
+    )]
+    RunExists {
+        /// The run directory.
+        path: PathBuf,
+    },
+    /// A resume asked for different settings than the run was started with.
+    #[error("cannot resume the run recorded in {file}: {diff}; rerun with the run's settings, or train afresh with --overwrite")]
+    ResumeMismatch {
+        /// The file holding the run's settings.
+        file: PathBuf,
+        /// The first differing field and its two values.
+        diff: String,
+    },
+    /// A non-finite loss, gradient norm or weight: training stops rather than save it.
+    #[error("training diverged at step {step}: {what} is not finite (lower the learning rate, or check the data and the config); nothing non-finite was saved")]
+    NonFinite {
+        /// The step at which it was seen.
+        step: u64,
+        /// What was not finite ("loss", "gradient norm", "weights").
+        what: String,
+    },
 }
 
 /// Result with [`NnError`].

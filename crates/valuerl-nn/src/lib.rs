@@ -34,6 +34,7 @@ pub mod mode;
 pub mod ops;
 pub mod optim;
 pub mod perceiver;
+pub mod run_dir;
 pub mod text;
 pub mod vit;
 

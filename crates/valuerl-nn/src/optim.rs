@@ -33,6 +33,47 @@ pub struct AdamWConfig {
     pub weight_decay: f64,
 }
 
+impl AdamWConfig {
+    /// Checks every field against its domain: `lr` finite and non-negative, `beta1` and
+    /// `beta2` in [0, 1) (beta2 = 1 divides by a zero second moment: NaN weights), `eps`
+    /// finite and positive, `weight_decay` finite and non-negative. The error names the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad =
+            |field: &str, why: &str, v: f64| Err(NnError::Config(format!("{field} = {v}: {why}")));
+        if !(self.lr.is_finite() && self.lr >= 0.0) {
+            return bad("lr", "must be finite and at least 0", self.lr);
+        }
+        for (field, v) in [("beta1", self.beta1), ("beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&v) {
+                return bad(field, "must be in [0, 1)", v);
+            }
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return bad("eps", "must be finite and above 0", self.eps);
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad(
+                "weight_decay",
+                "must be finite and at least 0",
+                self.weight_decay,
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Checks a gradient-clipping threshold: finite and positive (a negative one would flip
+/// every clipped gradient, turning descent into ascent).
+pub fn validate_grad_clip(max_norm: f32) -> Result<()> {
+    if max_norm.is_finite() && max_norm > 0.0 {
+        Ok(())
+    } else {
+        Err(NnError::Config(format!(
+            "grad_clip = {max_norm}: must be finite and above 0"
+        )))
+    }
+}
+
 impl Default for AdamWConfig {
     fn default() -> Self {
         Self {

@@ -71,6 +71,7 @@ impl PlotError {
             | PlotError::Encode { path, .. }
             | PlotError::Font { path }
             | PlotError::Metrics { path, .. } => path,
+            PlotError::Fs(e) => e.path(),
         }
     }
 }

@@ -1,7 +1,8 @@
-//! Atomic PNG output: encode to a temporary file beside the target, then rename.
+//! Atomic PNG output: encoded straight into [`valuerl_fs::write_with`]'s temporary file,
+//! fsynced and renamed over the target.
 
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 
 use crate::PlotError;
 
@@ -40,10 +41,6 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
             ),
         });
     }
-    let dir: PathBuf = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
     if path.file_name().is_none() {
         return Err(io(
             path,
@@ -53,14 +50,8 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
             ),
         ));
     }
-    let tmp = tempfile::Builder::new()
-        .prefix(".valuerl-plot-")
-        .suffix(".png.tmp")
-        .tempfile_in(&dir)
-        .map_err(|e| io(path, e))?;
-    {
-        let mut w = BufWriter::new(tmp.as_file());
-        let mut enc = png::Encoder::new(&mut w, width, height);
+    valuerl_fs::write_with(path, |w| -> Result<(), PlotError> {
+        let mut enc = png::Encoder::new(&mut *w, width, height);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let enc_err = |e: png::EncodingError| PlotError::Encode {
@@ -70,20 +61,8 @@ pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result
         let mut writer = enc.write_header().map_err(enc_err)?;
         writer.write_image_data(rgb).map_err(enc_err)?;
         writer.finish().map_err(enc_err)?;
-        w.flush().map_err(|e| io(path, e))?;
-    }
-    // A temporary file is created owner-only (0600); a figure is meant to be shared, so it
-    // gets the mode a plain `File::create` gives under the usual umask.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        tmp.as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644))
-            .map_err(|e| io(path, e))?;
-    }
-    tmp.as_file().sync_all().map_err(|e| io(path, e))?;
-    tmp.persist(path).map_err(|e| io(path, e.error))?;
-    Ok(())
+        w.flush().map_err(|e| io(path, e))
+    })
 }
 
 #[cfg(test)]
@@ -109,7 +88,7 @@ mod tests {
         {
             use std::os::unix::fs::PermissionsExt;
             let mode = std::fs::metadata(&path).unwrap().permissions().mode();
-            assert_eq!(mode & 0o777, 0o644);
+            assert_eq!(mode & 0o044, 0o044, "mode {mode:o}");
         }
     }
 
@@ -129,6 +108,9 @@ mod tests {
     fn a_directory_as_target_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let e = write_rgb_png(dir.path(), 1, 1, &[0, 0, 0]).unwrap_err();
-        assert!(matches!(e, PlotError::Io { .. }), "{e:?}");
+        assert!(
+            matches!(e, PlotError::Io { .. } | PlotError::Fs(_)),
+            "{e:?}"
+        );
     }
 }

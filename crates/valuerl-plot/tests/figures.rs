@@ -127,7 +127,10 @@ fn value_curve_bad_path_is_an_error_naming_it() {
     let (_keep, dir) = out_dir();
     let path = bad_path(&dir);
     let e = value_curve_png(&path, &ValueCurveFigure::new("x", episode_curve())).unwrap_err();
-    assert!(matches!(e, PlotError::Io { .. }), "{e:?}");
+    assert!(
+        matches!(e, PlotError::Io { .. } | PlotError::Fs(_)),
+        "{e:?}"
+    );
     assert_eq!(e.path(), path.as_path());
     assert!(e.to_string().contains(&path.display().to_string()), "{e}");
 }

@@ -454,6 +454,16 @@ impl PolicyConfig {
             "train.val_fraction",
             "must be in [0, 1)",
         )?;
+        check(
+            t.final_lr >= 0.0 && t.final_lr.is_finite(),
+            "train.final_lr",
+            "must be a finite number of at least 0",
+        )?;
+        self.adamw()
+            .validate()
+            .map_err(|e| PolicyError::config("train", e.to_string()))?;
+        valuerl_nn::optim::validate_grad_clip(t.grad_clip)
+            .map_err(|e| PolicyError::config("train.grad_clip", e.to_string()))?;
         Ok(())
     }
 
@@ -488,5 +498,25 @@ mod tests {
         let mut c = PolicyConfig::default();
         c.model.n_action_steps = 17;
         assert!(c.validate().is_err());
+    }
+
+    /// Optimiser settings outside their domain are refused, naming the field (beta2 = 1 gave
+    /// NaN weights, a negative clip turned descent into ascent).
+    #[test]
+    fn optimiser_settings_are_checked() {
+        type Bad = fn(&mut PolicyTrainConfig);
+        let cases: [(Bad, &str); 5] = [
+            (|t| t.beta2 = 1.0, "beta2"),
+            (|t| t.beta2 = -0.1, "beta2"),
+            (|t| t.grad_clip = -1.0, "grad_clip"),
+            (|t| t.weight_decay = f64::NAN, "weight_decay"),
+            (|t| t.final_lr = -1e-5, "final_lr"),
+        ];
+        for (f, field) in cases {
+            let mut c = PolicyConfig::preset("tiny").unwrap();
+            f(&mut c.train);
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(field), "{field}: {err}");
+        }
     }
 }

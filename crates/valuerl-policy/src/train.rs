@@ -70,9 +70,50 @@ pub struct TrainOutcome {
     pub val_action_mse: Option<f64>,
 }
 
+/// `checkpoint/state.json`: the step the checkpoint was taken after, and what the run was
+/// started with (config, data), which a resume must match.
 #[derive(Debug, Serialize, Deserialize)]
 struct State {
     step: u64,
+    /// Absent in checkpoints written before the field (their resume is not checked).
+    #[serde(default)]
+    run: Option<serde_json::Value>,
+}
+
+/// What a resume of a run of `cfg` on `data` must match: every setting, the datasets and
+/// their size, and whether it started from a given policy.
+fn run_identity(cfg: &PolicyConfig, data: &PolicyData, init: bool) -> serde_json::Value {
+    serde_json::json!({
+        "config": cfg,
+        "datasets": data.roots,
+        "episodes": data.episodes.len(),
+        "frames": data.episodes.iter().map(|e| e.action.len()).sum::<usize>(),
+        "content": content_fingerprint(data),
+        "initial_policy": init,
+    })
+}
+
+/// FNV-1a over every action and quality label of `data` (hex): a dataset replaced or
+/// relabelled under the same path is not the run's data.
+fn content_fingerprint(data: &PolicyData) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for e in &data.episodes {
+        for a in &e.action {
+            for x in a {
+                eat(&x.to_le_bytes());
+            }
+        }
+        for q in e.quality.iter().flatten() {
+            eat(&[*q as u8]);
+        }
+    }
+    format!("{h:016x}")
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
@@ -198,7 +239,17 @@ pub fn train_from(
     on_event: &mut dyn FnMut(&Event) -> Control,
 ) -> Result<TrainOutcome, PolicyError> {
     cfg.validate()?;
-    std::fs::create_dir_all(out.join("checkpoint")).map_err(PolicyError::io(out))?;
+    std::fs::create_dir_all(out).map_err(PolicyError::io(out))?;
+    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
+    let checkpoint = if resume {
+        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
+    } else {
+        None
+    };
+    if checkpoint.is_none() {
+        valuerl_nn::run_dir::start_fresh(out, "state.json", &[])?;
+    }
+    let identity = run_identity(cfg, data, init.is_some());
     let device = Device::Cpu;
     let dims = dims_of(data);
     let (net, mut store) = build(cfg, dims, &device)?;
@@ -262,20 +313,21 @@ pub fn train_from(
     };
     let log_path = out.join("metrics.jsonl");
     let mut start = 0u64;
-    let sp = out.join("checkpoint/state.json");
-    if resume && sp.exists() {
+    if let Some(ck) = &checkpoint {
+        let sp = ck.join("state.json");
         let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(PolicyError::io(&sp))?)
             .map_err(|e| PolicyError::data(&sp, e.to_string()))?;
-        valuerl_nn::load(&mut store, &out.join("checkpoint/model.safetensors"))?;
-        valuerl_nn::load(&mut ema_store, &out.join("checkpoint/ema.safetensors"))?;
-        if let Some((_, a)) = &mut average {
-            valuerl_nn::load(a, &out.join("checkpoint/average.safetensors"))?;
+        if let Some(run) = &st.run {
+            valuerl_nn::run_dir::check_resume(run, &identity, &sp)?;
         }
-        opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
+        valuerl_nn::load(&mut store, &ck.join("model.safetensors"))?;
+        valuerl_nn::load(&mut ema_store, &ck.join("ema.safetensors"))?;
+        if let Some((_, a)) = &mut average {
+            valuerl_nn::load(a, &ck.join("average.safetensors"))?;
+        }
+        opt.load_state(&ck.join("optimizer.safetensors"))?;
         start = st.step;
         valuerl_nn::trim_log_to_step(&log_path, start)?;
-    } else {
-        let _ = std::fs::remove_file(&log_path);
     }
     let meta = meta_of(cfg, data);
     write_atomic(
@@ -338,8 +390,11 @@ pub fn train_from(
         } else {
             (loss_act.clone(), None)
         };
+        let loss_v = f64::from(loss.to_scalar::<f32>()?);
+        valuerl_nn::run_dir::ensure_finite(step + 1, "training loss", loss_v)?;
         let mut grads = loss.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
+        valuerl_nn::run_dir::ensure_finite(step + 1, "gradient norm", f64::from(grad_norm))?;
         let lr = sched.lr(step);
         opt.set_lr(lr);
         opt.step(&grads)?;
@@ -347,13 +402,6 @@ pub fn train_from(
         step += 1;
         if let Some((_, a)) = &average {
             ema_update(a, &store, average_decay_at(tr.average_decay, step))?;
-        }
-        let loss_v = f64::from(loss.to_scalar::<f32>()?);
-        if !loss_v.is_finite() {
-            return Err(PolicyError::data(
-                out,
-                format!("training loss became {loss_v} at step {step}"),
-            ));
         }
         if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
             let sps = ((step - start) as f64 * tr.batch_size as f64)
@@ -386,17 +434,25 @@ pub fn train_from(
             last_val = Some(mse);
         }
         if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            valuerl_nn::save(&store, &out.join("checkpoint/model.safetensors"))?;
-            valuerl_nn::save(&ema_store, &out.join("checkpoint/ema.safetensors"))?;
-            if let Some((_, a)) = &average {
-                valuerl_nn::save(a, &out.join("checkpoint/average.safetensors"))?;
-            }
-            opt.save_state(&out.join("checkpoint/optimizer.safetensors"))?;
-            write_atomic(
-                &sp,
-                &serde_json::to_vec(&State { step })
-                    .map_err(|e| PolicyError::data(&sp, e.to_string()))?,
-            )?;
+            ensure_finite_stores(step, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
+            let state = State {
+                step,
+                run: Some(identity.clone()),
+            };
+            valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), PolicyError> {
+                valuerl_nn::save(&store, &dir.join("model.safetensors"))?;
+                valuerl_nn::save(&ema_store, &dir.join("ema.safetensors"))?;
+                if let Some((_, a)) = &average {
+                    valuerl_nn::save(a, &dir.join("average.safetensors"))?;
+                }
+                opt.save_state(&dir.join("optimizer.safetensors"))?;
+                let sp = dir.join("state.json");
+                write_atomic(
+                    &sp,
+                    &serde_json::to_vec(&state)
+                        .map_err(|e| PolicyError::data(&sp, e.to_string()))?,
+                )
+            })?;
         }
         if tr.snapshot_every > 0 && step.is_multiple_of(tr.snapshot_every) {
             write_snapshot(
@@ -416,12 +472,26 @@ pub fn train_from(
             });
         }
     }
+    ensure_finite_stores(step, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
     write_weights(out, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
     Ok(TrainOutcome {
         steps: step,
         finished: true,
         val_action_mse: last_val,
     })
+}
+
+/// Every weight of the student, the target and the average finite at `step`.
+fn ensure_finite_stores(
+    step: u64,
+    store: &ParamStore,
+    ema: &ParamStore,
+    average: Option<&ParamStore>,
+) -> Result<(), PolicyError> {
+    for s in [Some(store), Some(ema), average].into_iter().flatten() {
+        valuerl_nn::run_dir::ensure_finite_weights(step, s)?;
+    }
+    Ok(())
 }
 
 /// The directory of the snapshot at `step` under run directory `out`.

@@ -554,13 +554,23 @@ impl ValueConfig {
             ));
         }
         let s = t.sigma.in_value_units(m.bins, t.t_max);
-        if !(s > 0.0 && s.is_finite()) {
+        // Far below a bin width, every bin but one gets an erf difference of exactly 0 and
+        // a target on a bin edge gets none at all: 0 / 0, NaN targets.
+        let min_sigma = 0.01 / (m.bins as f64 - 1.0);
+        if !(s >= min_sigma && s.is_finite()) {
             return Err(ValueError::config(
                 "target.sigma",
-                format!("{s} in value units (must be > 0)"),
+                format!(
+                    "{s} in value units (must be finite and at least {min_sigma:.3e}, a hundredth of a bin)"
+                ),
             ));
         }
         let tr = &self.train;
+        tr.adamw()
+            .validate()
+            .map_err(|e| ValueError::config("train", e.to_string()))?;
+        valuerl_nn::optim::validate_grad_clip(tr.grad_clip)
+            .map_err(|e| ValueError::config("train.grad_clip", e.to_string()))?;
         if tr.batch_size == 0 {
             return Err(ValueError::config("train.batch_size", "0 (must be >= 1)"));
         }
@@ -672,5 +682,22 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("train.batch_size"));
+    }
+
+    /// Optimiser settings and a sigma too small to give finite HL-Gauss targets are refused,
+    /// naming the field.
+    #[test]
+    fn optimiser_settings_and_sigma_are_checked() {
+        let check = |f: &dyn Fn(&mut ValueConfig), field: &str| {
+            let mut c = ValueConfig::default();
+            f(&mut c);
+            let err = c.validate().unwrap_err().to_string();
+            assert!(err.contains(field), "{field}: {err}");
+        };
+        check(&|c| c.train.beta2 = 1.0, "beta2");
+        check(&|c| c.train.beta1 = 1.5, "beta1");
+        check(&|c| c.train.grad_clip = -1.0, "grad_clip");
+        check(&|c| c.train.weight_decay = -1.0, "weight_decay");
+        check(&|c| c.target.sigma = Sigma::Value(1e-12), "target.sigma");
     }
 }

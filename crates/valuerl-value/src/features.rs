@@ -171,9 +171,7 @@ fn write_manifest(dir: &Path, f: &FrozenTower) -> Result<(), ValueError> {
         path: path.clone(),
         message: e.to_string(),
     })?;
-    let tmp = dir.join("tower.json.tmp");
-    std::fs::write(&tmp, bytes).map_err(ValueError::io(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(ValueError::io(&path))
+    Ok(valuerl_fs::write(&path, &bytes)?)
 }
 
 /// Features `[T, P, D]` of every camera of one episode (in the model's camera order), read

@@ -81,6 +81,10 @@ pub struct TrainOutcome {
 #[derive(Debug, Serialize, Deserialize)]
 struct State {
     step: u64,
+    /// What the run was started with (`RunConfig` and the data's size), which a resume must
+    /// match; absent in checkpoints written before the field (their resume is not checked).
+    #[serde(default)]
+    run: Option<serde_json::Value>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -292,33 +296,19 @@ fn save_checkpoint(
     out: &Path,
     store: &ParamStore,
     opt: &AdamW,
-    step: u64,
+    state: &State,
 ) -> Result<(), ValueError> {
-    let tmp = out.join("checkpoint.tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(ValueError::io(&tmp))?;
-    valuerl_nn::save_trainable(store, &tmp.join("model.safetensors"))?;
-    opt.save_state(&tmp.join("optimizer.safetensors"))?;
-    let state = serde_json::to_vec(&State { step }).map_err(|e| ValueError::Data {
-        path: tmp.clone(),
-        message: e.to_string(),
-    })?;
-    std::fs::write(tmp.join("state.json"), state).map_err(ValueError::io(&tmp))?;
-    let dst = out.join("checkpoint");
-    let old = out.join("checkpoint.old");
-    if dst.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(ValueError::io(&old))?;
-        }
-        std::fs::rename(&dst, &old).map_err(ValueError::io(&dst))?;
-    }
-    std::fs::rename(&tmp, &dst).map_err(ValueError::io(&dst))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(ValueError::io(&old))?;
-    }
-    Ok(())
+    valuerl_nn::run_dir::ensure_finite_weights(state.step, store)?;
+    valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), ValueError> {
+        valuerl_nn::save_trainable(store, &dir.join("model.safetensors"))?;
+        opt.save_state(&dir.join("optimizer.safetensors"))?;
+        let sp = dir.join("state.json");
+        let bytes = serde_json::to_vec(state).map_err(|e| ValueError::Data {
+            path: sp.clone(),
+            message: e.to_string(),
+        })?;
+        write_atomic(&sp, &bytes)
+    })
 }
 
 /// Train on `data` mixed at `ratios` into the run directory `out`. With `resume`, continue
@@ -365,6 +355,15 @@ pub fn train_from(
         ));
     }
     std::fs::create_dir_all(out).map_err(ValueError::io(out))?;
+    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
+    let checkpoint = if resume {
+        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
+    } else {
+        None
+    };
+    if checkpoint.is_none() {
+        valuerl_nn::run_dir::start_fresh(out, "state.json", &["feature_cache"])?;
+    }
     let device = Device::Cpu;
     let (mut model, mut store) = build(cfg, &device)?;
     use_cache(&mut model, cfg, out);
@@ -401,27 +400,37 @@ pub fn train_from(
         });
     }
     let log_path = out.join("metrics.jsonl");
-    let mut start = 0u64;
-    if resume && out.join("checkpoint/state.json").exists() {
-        let sp = out.join("checkpoint/state.json");
-        let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(ValueError::io(&sp))?)
-            .map_err(|e| ValueError::Data {
-            path: sp.clone(),
-            message: e.to_string(),
-        })?;
-        valuerl_nn::load_trainable(&mut store, &out.join("checkpoint/model.safetensors"))?;
-        opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
-        start = st.step;
-        valuerl_nn::trim_log_to_step(&log_path, start)?;
-    } else {
-        let _ = std::fs::remove_file(&log_path);
-    }
     let rc = RunConfig {
         value: cfg.clone(),
         datasets: data.iter().map(|d| d.root.clone()).collect(),
         ratios: ratios.to_vec(),
         backbone_fingerprint: model.frozen().map(|f| f.weights.clone()),
     };
+    let identity = serde_json::json!({
+        "run": &rc,
+        "episodes": data.iter().map(|d| d.episodes.len()).collect::<Vec<_>>(),
+        "frames": data
+            .iter()
+            .map(|d| d.episodes.iter().map(|e| e.views.len()).sum::<usize>())
+            .collect::<Vec<_>>(),
+        "initial_estimator": init,
+    });
+    let mut start = 0u64;
+    if let Some(ck) = &checkpoint {
+        let sp = ck.join("state.json");
+        let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(ValueError::io(&sp))?)
+            .map_err(|e| ValueError::Data {
+            path: sp.clone(),
+            message: e.to_string(),
+        })?;
+        if let Some(run) = &st.run {
+            valuerl_nn::run_dir::check_resume(run, &identity, &sp)?;
+        }
+        valuerl_nn::load_trainable(&mut store, &ck.join("model.safetensors"))?;
+        opt.load_state(&ck.join("optimizer.safetensors"))?;
+        start = st.step;
+        valuerl_nn::trim_log_to_step(&log_path, start)?;
+    }
     write_atomic(
         &out.join("config.json"),
         &serde_json::to_vec_pretty(&rc).map_err(|e| ValueError::Data {
@@ -454,19 +463,15 @@ pub fn train_from(
         let (x, targets, _) =
             batch_with(data, feats, &samples, cfg, &|t| model.tokenize(t), &device)?;
         let loss = soft_cross_entropy(&model.forward(&x)?, &targets)?;
+        let loss_v = f64::from(loss.to_scalar::<f32>()?);
+        valuerl_nn::run_dir::ensure_finite(step + 1, "training loss", loss_v)?;
         let mut grads = loss.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
+        valuerl_nn::run_dir::ensure_finite(step + 1, "gradient norm", f64::from(grad_norm))?;
         let lr = sched.lr(step);
         opt.set_lr(lr);
         opt.step(&grads)?;
         step += 1;
-        let loss_v = f64::from(loss.to_scalar::<f32>()?);
-        if !loss_v.is_finite() {
-            return Err(ValueError::Data {
-                path: out.to_path_buf(),
-                message: format!("training loss became {loss_v} at step {step}"),
-            });
-        }
         if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
             let sps = ((step - start) as f64 * tr.batch_size as f64)
                 / t0.elapsed().as_secs_f64().max(1e-9);
@@ -488,7 +493,11 @@ pub fn train_from(
             last_val = Some(v);
         }
         if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            save_checkpoint(out, &store, &opt, step)?;
+            let state = State {
+                step,
+                run: Some(identity.clone()),
+            };
+            save_checkpoint(out, &store, &opt, &state)?;
         }
         if control == Control::Stop && step < tr.steps {
             return Ok(TrainOutcome {
@@ -499,6 +508,7 @@ pub fn train_from(
             });
         }
     }
+    valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
     valuerl_nn::save_trainable(&store, &out.join("model.safetensors"))?;
     Ok(TrainOutcome {
         steps: step,

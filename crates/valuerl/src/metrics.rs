@@ -205,9 +205,7 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
             let report = compute(&input, &params)?;
             let json = serde_json::to_string_pretty(&report)?;
             if let Some(out) = &a.out {
-                let tmp = out.with_extension("json.tmp");
-                std::fs::write(&tmp, &json).with_context(|| format!("{}", tmp.display()))?;
-                std::fs::rename(&tmp, out).with_context(|| format!("{}", out.display()))?;
+                valuerl_fs::write(out, json.as_bytes())?;
             }
             match a.format {
                 Format::Table => {

@@ -227,6 +227,23 @@ fn history_mode(h: &str, timing: HistoryTiming, fps: u32) -> Result<String> {
     Ok(format!("stack:{k}"))
 }
 
+/// The bytes of an output of a unit marked done, with an error naming the file and what to
+/// do when it is missing (deleted by hand, or a disk problem).
+fn read_output(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| {
+        format!(
+            "{}: an output of a finished unit is missing or unreadable; rerun with --from the \
+             stage that writes it",
+            path.display()
+        )
+    })
+}
+
+/// [`read_output`] as text.
+fn read_output_text(path: &Path) -> Result<String> {
+    String::from_utf8(read_output(path)?).with_context(|| format!("{}: not UTF-8", path.display()))
+}
+
 fn fingerprint(v: &impl Serialize) -> String {
     let s = serde_json::to_string(v).unwrap_or_default();
     format!("{:016x}", valuerl_core::rng::fnv1a(&s))
@@ -321,7 +338,7 @@ impl Runner {
             std::fs::remove_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
         }
         std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
-        std::fs::write(&started, &fp).with_context(|| format!("{}", started.display()))?;
+        valuerl_fs::write(&started, fp.as_bytes())?;
         crate::common::note(format!(
             "[{stage}] {}",
             dir.strip_prefix(&self.root).unwrap_or(dir).display()
@@ -336,15 +353,13 @@ impl Runner {
     /// Mark `p` done, `seconds` being its share of the stage's wall time.
     fn finish(&mut self, p: &Pending, seconds: f64) -> Result<()> {
         let done_path = p.dir.join("done.json");
-        let tmp = done_path.with_extension("json.tmp");
-        std::fs::write(
-            &tmp,
-            serde_json::to_vec(&Done {
+        valuerl_fs::write(
+            &done_path,
+            &serde_json::to_vec(&Done {
                 fingerprint: p.fingerprint.clone(),
                 seconds,
             })?,
         )?;
-        std::fs::rename(&tmp, &done_path)?;
         Ok(())
     }
 
@@ -451,7 +466,82 @@ pub fn read_config(path: Option<&Path>) -> Result<StudyConfig> {
     {
         bail!("{name}: scaling_variants names {bad:?}, which is not in variants");
     }
+    check_config(&cfg).with_context(|| name.clone())?;
     Ok(cfg)
+}
+
+/// Every name, list and size of `cfg` checked before any stage runs, so a typo fails in a
+/// second rather than after an hour of training: each list free of duplicates (two entries
+/// would share one unit directory), each name known, each count at least 1.
+fn check_config(cfg: &StudyConfig) -> Result<()> {
+    fn unique<T: PartialEq + std::fmt::Debug>(field: &str, v: &[T]) -> Result<()> {
+        for (i, x) in v.iter().enumerate() {
+            if v[..i].contains(x) {
+                bail!("{field}: {x:?} is listed twice");
+            }
+        }
+        Ok(())
+    }
+    unique("tasks", &cfg.tasks)?;
+    unique("episodes", &cfg.episodes)?;
+    unique("histories", &cfg.histories)?;
+    unique("variants", &cfg.variants)?;
+    unique(
+        "scaling_variants",
+        cfg.scaling_variants.as_deref().unwrap_or_default(),
+    )?;
+    unique("online_variants", &cfg.online_variants)?;
+    for t in &cfg.tasks {
+        t.parse::<valuerl_sim::task::Task>()
+            .map_err(|e| anyhow::anyhow!("tasks: {e}"))?;
+    }
+    cfg.mix
+        .parse::<valuerl_sim::task::OperatorMix>()
+        .map_err(|e| anyhow::anyhow!("mix: {e}"))?;
+    for h in &cfg.histories {
+        history_mode(h, cfg.history_timing, 10)?;
+    }
+    for v in &cfg.variants {
+        v.parse::<valuerl_policy::Variant>()
+            .map_err(|e| anyhow::anyhow!("variants: {e}"))?;
+    }
+    for v in &cfg.online_variants {
+        v.parse::<valuerl_online::OnlineVariant>()
+            .map_err(|e| anyhow::anyhow!("online_variants: {e}"))?;
+    }
+    valuerl_value::ValueConfig::preset(&cfg.value_preset)
+        .map_err(|e| anyhow::anyhow!("value_preset: {e}"))?;
+    if let Some(p) = &cfg.value_image_only_preset {
+        valuerl_value::ValueConfig::preset(p)
+            .map_err(|e| anyhow::anyhow!("value_image_only_preset: {e}"))?;
+    }
+    valuerl_policy::PolicyConfig::preset(&cfg.policy_preset)
+        .map_err(|e| anyhow::anyhow!("policy_preset: {e}"))?;
+    let mut sizes = vec![
+        ("value_steps", cfg.value_steps as usize),
+        ("value_eval_episodes", cfg.value_eval_episodes),
+        ("policy_steps", cfg.policy_steps as usize),
+        ("eval_episodes", cfg.eval_episodes),
+    ];
+    sizes.extend(cfg.episodes.iter().map(|&n| ("episodes", n)));
+    if !cfg.online_variants.is_empty() {
+        sizes.extend([
+            ("online_rounds", cfg.online_rounds),
+            ("online_rollouts", cfg.online_rollouts),
+            ("online_steps", cfg.online_steps as usize),
+        ]);
+    }
+    if let Some((field, _)) = sizes.iter().find(|(_, n)| *n == 0) {
+        bail!("{field}: must be at least 1");
+    }
+    if !(cfg.t_max.is_finite() && cfg.t_max > 0.0 && cfg.c_fail.is_finite() && cfg.c_fail >= 0.0) {
+        bail!(
+            "t_max {} / c_fail {}: t_max must be above 0 and c_fail at least 0",
+            cfg.t_max,
+            cfg.c_fail
+        );
+    }
+    Ok(())
 }
 
 /// `(task, history, operator profile, [Low, Medium, High] frame counts)`.
@@ -554,9 +644,11 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let root = a.out.clone();
     std::fs::create_dir_all(&root).with_context(|| format!("{}", root.display()))?;
+    // One `valuerl run` per run directory: a second fails at once, naming the first's pid.
+    let _lock = valuerl_nn::run_dir::lock(&root)?;
     // The resolved config, so `valuerl report RUN` and reruns see exactly what ran.
     if !a.report_only {
-        std::fs::write(root.join("config.toml"), toml::to_string(&cfg)?)?;
+        valuerl_fs::write(&root.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     }
     let mut r = Runner {
         report_only: a.report_only,
@@ -643,7 +735,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     let (steps, seed) = (cfg.value_steps, cfg.seed);
                     let job: Job = Box::new(move || {
                         let over = dir.join("override.json");
-                        std::fs::write(&over, serde_json::to_vec(&target)?)?;
+                        valuerl_fs::write(&over, &serde_json::to_vec(&target)?)?;
                         crate::value::run(ValueCmd::Train(ValueTrainArgs {
                             dataset: vec![big],
                             ratio: None,
@@ -654,7 +746,8 @@ pub fn run(a: RunArgs) -> Result<()> {
                             steps: Some(steps),
                             seed: Some(seed),
                             out: dir.join("model"),
-                            resume: dir.join("model/checkpoint/state.json").exists(),
+                            resume: true,
+                            overwrite: false,
                         }))
                     });
                     trainings.push((pending, job));
@@ -758,13 +851,16 @@ pub fn run(a: RunArgs) -> Result<()> {
                 }
                 .at_fps(f64::from(fps))?;
                 let report = valuerl_metrics::compute(&input, &params)?;
-                std::fs::write(
-                    dir.join("metrics.json"),
-                    serde_json::to_vec_pretty(&report)?,
+                valuerl_fs::write(
+                    &dir.join("metrics.json"),
+                    &serde_json::to_vec_pretty(&report)?,
                 )?;
                 let seed = seed_for(cfg.seed, &format!("{task}/{h}"));
                 let ci = bootstrap_ci(&input, &params, seed, 200);
-                std::fs::write(dir.join("metrics_ci.json"), serde_json::to_vec_pretty(&ci)?)?;
+                valuerl_fs::write(
+                    &dir.join("metrics_ci.json"),
+                    &serde_json::to_vec_pretty(&ci)?,
+                )?;
                 let ep = input.episodes.iter().position(|e| e.success).unwrap_or(0);
                 crate::metrics::plot_input(
                     &input,
@@ -774,11 +870,11 @@ pub fn run(a: RunArgs) -> Result<()> {
                     &dir.join("value_curve.png"),
                 )
             })?;
-            let text = std::fs::read_to_string(dir.join("metrics.json"))?;
+            let text = read_output_text(&dir.join("metrics.json"))?;
             results
                 .metrics
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
-            let text = std::fs::read_to_string(dir.join("metrics_ci.json"))?;
+            let text = read_output_text(&dir.join("metrics_ci.json"))?;
             results
                 .metric_ci
                 .push((task.clone(), h.clone(), serde_json::from_str(&text)?));
@@ -862,6 +958,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                                 seed: Some(seed),
                                 out: dir.join("model"),
                                 resume: true,
+                                overwrite: false,
                             };
                             let job: Job =
                                 Box::new(move || crate::policy::train(&args).map(|_| ()));
@@ -879,10 +976,10 @@ pub fn run(a: RunArgs) -> Result<()> {
             let model = dir.join("model");
             r.unit("eval", &edir, &(pfp, &ecfg), || {
                 let rep = eval_subject(&EvalSubject::Policy(model.clone()), &ecfg, None)?;
-                std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
+                valuerl_fs::write(&edir.join("eval.json"), &serde_json::to_vec_pretty(&rep)?)?;
                 Ok(())
             })?;
-            let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
+            let rep: EvalReport = serde_json::from_slice(&read_output(&edir.join("eval.json"))?)?;
             results.evals.push(EvalRow {
                 task: task.clone(),
                 episodes: n,
@@ -901,10 +998,10 @@ pub fn run(a: RunArgs) -> Result<()> {
             let edir = root.join(format!("eval/{task}/{name}"));
             r.unit("eval", &edir, &(name, &ecfg), || {
                 let rep = eval_subject(&subject, &ecfg, None)?;
-                std::fs::write(edir.join("eval.json"), serde_json::to_vec_pretty(&rep)?)?;
+                valuerl_fs::write(&edir.join("eval.json"), &serde_json::to_vec_pretty(&rep)?)?;
                 Ok(())
             })?;
-            let rep: EvalReport = serde_json::from_slice(&std::fs::read(edir.join("eval.json"))?)?;
+            let rep: EvalReport = serde_json::from_slice(&read_output(&edir.join("eval.json"))?)?;
             results.evals.push(EvalRow {
                 task: task.clone(),
                 episodes: 0,
@@ -997,9 +1094,9 @@ pub fn run(a: RunArgs) -> Result<()> {
                         let dir = dir.clone();
                         let job: Job = Box::new(move || {
                             let over = dir.join("override.json");
-                            std::fs::write(
+                            valuerl_fs::write(
                                 &over,
-                                serde_json::to_vec(&serde_json::json!({
+                                &serde_json::to_vec(&serde_json::json!({
                                     "dagger_steps": steps,
                                     "value_steps": vsteps,
                                     "eval_seed": eval_seed,
@@ -1029,10 +1126,8 @@ pub fn run(a: RunArgs) -> Result<()> {
             r.run_parallel(runs, jobs)?;
             for dir in dirs {
                 let run = dir.join("run");
-                let s: valuerl_online::OnlineSummary = serde_json::from_slice(
-                    &std::fs::read(run.join("summary.json"))
-                        .with_context(|| format!("{}", dir.display()))?,
-                )?;
+                let s: valuerl_online::OnlineSummary =
+                    serde_json::from_slice(&read_output(&run.join("summary.json"))?)?;
                 for round in &s.rounds {
                     let path = run.join(format!("round-{}/eval.json", round.round));
                     let report: EvalReport = serde_json::from_slice(

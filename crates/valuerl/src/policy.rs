@@ -70,9 +70,13 @@ pub struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     pub out: PathBuf,
-    /// Continue an interrupted run from its last checkpoint.
-    #[arg(long)]
+    /// Continue an interrupted run from its last checkpoint (with the run's own settings:
+    /// a changed flag, config or dataset is refused, naming it).
+    #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Replace a run already in --out (without it, a fresh training there is refused).
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 #[derive(Args, Debug)]
@@ -171,6 +175,10 @@ pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
         }
         Control::Continue
     };
+    if a.overwrite {
+        let _lock = valuerl_nn::run_dir::lock(&a.out)?;
+        valuerl_nn::run_dir::clear(&a.out, &[])?;
+    }
     let out = valuerl_policy::train(&cfg, &data, &a.out, a.resume, &mut on_event)?;
     pb.finish_and_clear();
     crate::common::note(format!(
@@ -243,10 +251,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     };
     let report = eval_subject(&subject, &cfg, record_dir.as_deref())?;
     if let Some(out) = &a.out {
-        let tmp = out.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec_pretty(&report)?)
-            .with_context(|| format!("{}", tmp.display()))?;
-        std::fs::rename(&tmp, out).with_context(|| format!("{}", out.display()))?;
+        valuerl_fs::write(out, &serde_json::to_vec_pretty(&report)?)?;
         eprintln!("wrote {}", out.display());
     }
     if a.json {
@@ -316,7 +321,7 @@ pub fn curve(a: &CurveArgs) -> Result<()> {
     let json = serde_json::json!({
         "task": a.task, "episodes": a.episodes, "seed": a.seed, "points": points,
     });
-    valuerl_nn::write_atomic(
+    valuerl_fs::write(
         &a.out.join("curve.json"),
         &serde_json::to_vec_pretty(&json)?,
     )?;

@@ -672,14 +672,10 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     for (s, t) in &res.timings {
         let _ = writeln!(md, "| {s} | {t:.1} |");
     }
-    let tmp = dir.join("report.md.tmp");
-    std::fs::write(&tmp, md)?;
-    std::fs::rename(&tmp, dir.join("report.md"))?;
+    valuerl_fs::write(&dir.join("report.md"), md.as_bytes())?;
     let mut json = serde_json::to_value(&*res)?;
     json["findings"] = serde_json::json!(findings);
-    let tmp = dir.join("report.json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(&json)?)?;
-    std::fs::rename(&tmp, dir.join("report.json"))?;
+    valuerl_fs::write(&dir.join("report.json"), &serde_json::to_vec_pretty(&json)?)?;
     Ok(())
 }
 

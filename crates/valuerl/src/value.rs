@@ -51,9 +51,13 @@ pub struct TrainArgs {
     /// Run directory.
     #[arg(long)]
     pub out: PathBuf,
-    /// Continue an interrupted run from its last checkpoint.
-    #[arg(long)]
+    /// Continue an interrupted run from its last checkpoint (with the run's own settings:
+    /// a changed flag, config or dataset is refused, naming it).
+    #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    /// Replace a run already in --out (without it, a fresh training there is refused).
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 #[derive(Args, Debug)]
@@ -155,21 +159,14 @@ fn train(a: TrainArgs) -> Result<()> {
             .map_err(|e| anyhow::anyhow!("--backbone {b:?}: {e}"))?;
     }
     let ratios = parse_ratio(a.ratio.as_deref(), a.dataset.len())?;
-    if a.resume {
-        // The run's own resolved config wins, so the resumed run is the same run.
-        let p = a.out.join("config.json");
-        let text =
-            std::fs::read_to_string(&p).with_context(|| format!("--resume: {}", p.display()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}", p.display()))?;
-        cfg = serde_json::from_value(v["value"].clone())
-            .with_context(|| format!("{}", p.display()))?;
-    } else {
-        let first = valuerl_data::Dataset::open(&a.dataset[0])?;
-        valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
-        absolute_backbone_paths(&mut cfg.model.backbone)?;
-    }
+    let first = valuerl_data::Dataset::open(&a.dataset[0])?;
+    valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
+    absolute_backbone_paths(&mut cfg.model.backbone)?;
     cfg.validate()?;
+    if a.overwrite {
+        let _lock = valuerl_nn::run_dir::lock(&a.out)?;
+        valuerl_nn::run_dir::clear(&a.out, &["feature_cache"])?;
+    }
     let load = bar(a.dataset.len() as u64, "loading");
     let mut data = Vec::new();
     for d in &a.dataset {

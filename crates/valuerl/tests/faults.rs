@@ -1,0 +1,340 @@
+//! Fault injection: a real `valuerl` process is killed at every durable operation it makes
+//! (`VALUERL_FAULT_AFTER_OPS=N` aborts it just before its N-th atomic write, rename or
+//! removal, as `kill -9` would: no unwinding, no cleanup) during `dataset generate`,
+//! `quality label` and `value annotate` (in-place rewrites of a dataset), `value train` and
+//! `policy train`.
+//! After every kill:
+//! - each output is either the old one or the complete new one, never a mixture;
+//! - rerunning the same command (with `--resume` for training) finishes;
+//! - the final result equals an uninterrupted run's, byte for byte.
+//!
+//! The counts of kill points are printed (`cargo test -p valuerl --test faults --
+//! --nocapture`) and recorded in BENCHMARKS.md.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// Runs the binary with `args`, aborted before its `fault`-th durable operation when given.
+/// Returns whether it was aborted (an abort is a signal, so no exit code); a run that
+/// finishes before reaching that operation must succeed.
+fn run(args: &[&str], fault: Option<u64>) -> bool {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_valuerl"));
+    c.args(args);
+    match fault {
+        Some(n) => c.env("VALUERL_FAULT_AFTER_OPS", n.to_string()),
+        None => c.env_remove("VALUERL_FAULT_AFTER_OPS"),
+    };
+    let out = c.output().expect("run valuerl");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "valuerl {args:?}: {stderr}");
+    if out.status.success() {
+        return false;
+    }
+    assert!(
+        fault.is_some() && stderr.contains("fault injection"),
+        "valuerl {args:?} failed without a fault: {stderr}"
+    );
+    true
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Every file under `root` (lock files beside it excluded), by relative path, with its
+/// bytes; `skip` names files whose bytes vary between runs by design (timings).
+fn tree(root: &Path, skip: &[&str]) -> BTreeMap<PathBuf, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, skip: &[&str], out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            let rel = p.strip_prefix(root).unwrap().to_path_buf();
+            if p.is_dir() {
+                walk(root, &p, skip, out);
+            } else if skip.iter().any(|k| rel == Path::new(k)) {
+                out.insert(rel, Vec::new());
+            } else {
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    if root.exists() {
+        walk(root, root, skip, &mut out);
+    }
+    out
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let q = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_tree(&p, &q);
+        } else {
+            std::fs::copy(&p, &q).unwrap();
+        }
+    }
+}
+
+/// Kills `args` (which write `out`) at every durable operation in turn, starting each time
+/// from a copy of `before` (or nothing); after each kill `out` must equal `before` or
+/// `after`, and rerunning `rerun` must give `after`. Returns the number of kill points.
+fn kill_everywhere(
+    work: &Path,
+    name: &str,
+    before: Option<&Path>,
+    after: &BTreeMap<PathBuf, Vec<u8>>,
+    skip: &[&str],
+    command: &dyn Fn(&Path) -> Vec<String>,
+    rerun: &dyn Fn(&Path) -> Vec<String>,
+) -> u64 {
+    let old = before.map(|b| tree(b, skip)).unwrap_or_default();
+    for n in 1.. {
+        let out = work.join(format!("{name}-{n}"));
+        if let Some(b) = before {
+            copy_tree(b, &out);
+        }
+        let args = command(&out);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        if !run(&args, Some(n)) {
+            assert_eq!(&tree(&out, skip), after, "{name}: the run without a kill");
+            return n - 1;
+        }
+        if before.is_some() {
+            // A reader finds the old or the new dataset (completing a commit caught between
+            // its two renames).
+            assert!(!run(&["dataset", "inspect", s(&out)], None));
+        }
+        let left = tree(&out, skip);
+        assert!(
+            left == old || left == *after || before.is_none() && is_partial_run(&left),
+            "{name}: killed before operation {n}, {} holds neither the old nor the new output: {:?}",
+            out.display(),
+            left.keys().collect::<Vec<_>>()
+        );
+        let again = rerun(&out);
+        let again: Vec<&str> = again.iter().map(String::as_str).collect();
+        assert!(!run(&again, None));
+        assert_eq!(
+            &tree(&out, skip),
+            after,
+            "{name}: rerun after a kill before operation {n} differs from an uninterrupted run"
+        );
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+    unreachable!()
+}
+
+/// A training run directory interrupted before it finished: no final weights, and any
+/// checkpoint complete.
+fn is_partial_run(t: &BTreeMap<PathBuf, Vec<u8>>) -> bool {
+    let has = |p: &str| t.contains_key(Path::new(p));
+    !has("model.safetensors")
+        && (!has("checkpoint/state.json")
+            || has("checkpoint/model.safetensors") && has("checkpoint/optimizer.safetensors"))
+}
+
+fn strings(v: &[&str]) -> Vec<String> {
+    v.iter().map(|x| x.to_string()).collect()
+}
+
+#[test]
+fn kills_at_every_durable_operation_lose_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path();
+    let gen = |out: &Path, seed: &str| {
+        strings(&[
+            "dataset",
+            "generate",
+            "--task",
+            "chip-insertion",
+            "--episodes",
+            "3",
+            "--mix",
+            "expert=0.5,novice=0.5",
+            "--seed",
+            seed,
+            "--threads",
+            "1",
+            "--overwrite",
+            "--out",
+            s(out),
+        ])
+    };
+    // generate: over an existing dataset (seed 1), which must survive any kill whole.
+    let (old, new) = (w.join("old"), w.join("new"));
+    assert!(!run(
+        &gen(&old, "1")
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    assert!(!run(
+        &gen(&new, "3")
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    let new_tree = tree(&new, &[]);
+    let g = kill_everywhere(
+        w,
+        "generate",
+        Some(&old),
+        &new_tree,
+        &[],
+        &|o| gen(o, "3"),
+        &|o| gen(o, "3"),
+    );
+
+    // quality label: an in-place rewrite adding a column to `new`.
+    let label = |ds: &Path| {
+        strings(&[
+            "quality",
+            "label",
+            "--dataset",
+            s(ds),
+            "--value-column",
+            "ground-truth",
+            "--preset",
+            "strict",
+        ])
+    };
+    let labelled = w.join("labelled");
+    copy_tree(&new, &labelled);
+    assert!(!run(
+        &label(&labelled)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    let labelled_tree = tree(&labelled, &[]);
+    let l = kill_everywhere(w, "label", Some(&new), &labelled_tree, &[], &label, &label);
+
+    // value train, then policy train, each resumed after the kill.
+    let cfg = w.join("ckpt.json");
+    std::fs::write(&cfg, r#"{"train": {"checkpoint_every": 2}}"#).unwrap();
+    let value = |out: &Path, resume: bool| {
+        let mut a = strings(&[
+            "value",
+            "train",
+            "--dataset",
+            s(&labelled),
+            "--preset",
+            "tiny",
+            "--steps",
+            "5",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(out),
+        ]);
+        if resume {
+            a.push("--resume".into());
+        }
+        a
+    };
+    let timing = ["metrics.jsonl"];
+    let vref = w.join("value-ref");
+    assert!(!run(
+        &value(&vref, false)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    let v = kill_everywhere(
+        w,
+        "value",
+        None,
+        &tree(&vref, &timing),
+        &timing,
+        &|o| value(o, false),
+        &|o| value(o, true),
+    );
+    // value annotate: an in-place rewrite adding the value columns to a copy of `new`.
+    let annotate = |ds: &Path| {
+        strings(&[
+            "value",
+            "annotate",
+            "--model",
+            s(&vref),
+            "--dataset",
+            s(ds),
+            "--every",
+            "20",
+        ])
+    };
+    let annotated = w.join("annotated");
+    copy_tree(&new, &annotated);
+    assert!(!run(
+        &annotate(&annotated)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    let a = kill_everywhere(
+        w,
+        "annotate",
+        Some(&new),
+        &tree(&annotated, &[]),
+        &[],
+        &annotate,
+        &annotate,
+    );
+    let policy = |out: &Path, resume: bool| {
+        let mut a = strings(&[
+            "policy",
+            "train",
+            "--dataset",
+            s(&labelled),
+            "--variant",
+            "vg-strict",
+            "--preset",
+            "tiny",
+            "--steps",
+            "5",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(out),
+        ]);
+        if resume {
+            a.push("--resume".into());
+        }
+        a
+    };
+    let pref = w.join("policy-ref");
+    assert!(!run(
+        &policy(&pref, false)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+        None
+    ));
+    let p = kill_everywhere(
+        w,
+        "policy",
+        None,
+        &tree(&pref, &timing),
+        &timing,
+        &|o| policy(o, false),
+        &|o| policy(o, true),
+    );
+    eprintln!(
+        "kill points: generate {g}, quality label {l}, value train {v}, value annotate {a}, \
+         policy train {p} ({} in all), zero losses",
+        g + l + v + a + p
+    );
+    assert!(
+        g >= 3 && l >= 3 && v >= 5 && a >= 3 && p >= 5,
+        "{g} {l} {v} {a} {p}"
+    );
+}
