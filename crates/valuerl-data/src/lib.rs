@@ -16,7 +16,7 @@ mod write;
 pub use columns::{add_frame_columns, is_ground_truth, ColumnValues};
 pub use error::DataError;
 pub use info::{Feature, Info};
-pub use read::{Dataset, EncodedImage, FrameColumns};
+pub use read::{Dataset, EncodedImage, FrameColumns, MAX_IMAGE_SIDE};
 pub use write::{encode_episode, DatasetWriter, EncodedEpisode, WriteSummary};
 
 /// LeRobot's name for the low-dimensional object state (PushT's keypoints use it too).

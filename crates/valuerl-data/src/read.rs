@@ -118,6 +118,31 @@ fn read_parquet_episode(
     keep: &dyn Fn(&str) -> bool,
     footers: &FooterCache,
 ) -> Result<Vec<RecordBatch>, DataError> {
+    // The parquet crate panics on some malformed files (a footer or page length past the end
+    // of a buffer; found by `corrupted_datasets_never_panic_the_reader`): such a file is an
+    // error naming it, not a crash.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        read_parquet_episode_unguarded(path, episode, keep, footers)
+    }))
+    .unwrap_or_else(|panic| {
+        let why = panic
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| panic.downcast_ref::<&str>().copied())
+            .unwrap_or("the parquet reader failed");
+        Err(DataError::Parquet {
+            path: path.to_path_buf(),
+            message: format!("malformed file ({why})"),
+        })
+    })
+}
+
+fn read_parquet_episode_unguarded(
+    path: &Path,
+    episode: Option<i64>,
+    keep: &dyn Fn(&str) -> bool,
+    footers: &FooterCache,
+) -> Result<Vec<RecordBatch>, DataError> {
     let file = open_file(path)?;
     let meta = footers.get(path, &file)?;
     let mut builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta);
@@ -334,13 +359,48 @@ fn int_lists(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<Vec<i64>>, Dat
         .collect()
 }
 
+/// Largest side (pixels) of a camera image valuerl decodes: a header beyond it is refused
+/// before any pixel memory is allocated.
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
+/// Width and height from an image's header, without decoding it.
+fn header_dims(bytes: &[u8], path: &Path, name: &str) -> Result<(u32, u32), DataError> {
+    let (w, h) = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DataError::invalid(path, name, format!("cannot read image: {e}")))?
+        .into_dimensions()
+        .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
+    if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+        return Err(DataError::invalid(
+            path,
+            name,
+            format!("image header says {h}x{w}, outside 1..={MAX_IMAGE_SIDE} pixels per side"),
+        ));
+    }
+    Ok((w, h))
+}
+
+/// Decodes an image after its header was checked against the declared `shape`, with the
+/// decoder's allocations bounded by that size (a hostile file cannot make it allocate more).
 fn decode_image(
     bytes: &[u8],
     path: &Path,
     name: &str,
     shape: &[usize],
 ) -> Result<Image, DataError> {
-    let img = image::load_from_memory(bytes)
+    let (hw, hh) = header_dims(bytes, path, name)?;
+    check_declared(path, name, shape, hh, hw)?;
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DataError::invalid(path, name, format!("cannot read image: {e}")))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(hw);
+    limits.max_image_height = Some(hh);
+    // RGBA8 of the declared size, plus the decoder's working buffers.
+    limits.max_alloc = Some(u64::from(hw) * u64::from(hh) * 8 + (1 << 20));
+    reader.limits(limits);
+    let img = reader
+        .decode()
         .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
     let rgb = img.into_rgb8();
     let (w, h) = rgb.dimensions();
@@ -415,11 +475,7 @@ impl EncodedImage {
         name: &str,
         shape: &[usize],
     ) -> Result<Self, DataError> {
-        let (w, h) = image::ImageReader::new(std::io::Cursor::new(&bytes))
-            .with_guessed_format()
-            .map_err(|e| DataError::invalid(path, name, format!("cannot read image: {e}")))?
-            .into_dimensions()
-            .map_err(|e| DataError::invalid(path, name, format!("cannot decode image: {e}")))?;
+        let (w, h) = header_dims(&bytes, path, name)?;
         check_declared(path, name, shape, h, w)?;
         Ok(EncodedImage {
             width: w,
@@ -1021,6 +1077,42 @@ impl Dataset {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    fn png_of(w: u32, h: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut wr = enc.write_header().unwrap();
+        wr.write_image_data(&vec![7u8; (w * h * 3) as usize])
+            .unwrap();
+        wr.finish().unwrap();
+        out
+    }
+
+    /// A header beyond the size limit, or one that disagrees with the declared shape, is
+    /// refused from the header alone; a matching one decodes.
+    #[test]
+    fn image_headers_are_checked_before_decoding() {
+        let p = Path::new("/d/data/chunk-000/file-000.parquet");
+        let wide = png_of(MAX_IMAGE_SIDE + 1, 1);
+        let e = EncodedImage::new(wide.clone(), p, "observation.images.top", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("outside") && e.contains("observation.images.top"),
+            "{e}"
+        );
+        assert!(decode_image(&wide, p, "cam", &[]).is_err());
+        let small = png_of(4, 2);
+        let e = decode_image(&small, p, "cam", &[8, 8, 3])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("declares shape"), "{e}");
+        let img = decode_image(&small, p, "cam", &[2, 4, 3]).unwrap();
+        assert_eq!((img.width, img.height, img.rgb.len()), (4, 2, 24));
+        assert!(decode_image(&small[..small.len() / 2], p, "cam", &[]).is_err());
+    }
 
     /// A 4 x 2 RGB PNG with distinct pixels.
     fn png() -> Vec<u8> {

@@ -908,3 +908,69 @@ fn a_second_writer_of_a_dataset_is_refused_naming_the_holder() {
     .to_string();
     assert!(err.contains("locked"), "{err}");
 }
+
+/// A seeded xorshift stream for the byte-flip tests (no dependency, same cases every run).
+fn xorshift(state: &mut u64) -> u64 {
+    *state ^= *state << 13;
+    *state ^= *state >> 7;
+    *state ^= *state << 17;
+    *state
+}
+
+/// Byte-flip fuzzing of the reader: 200 seeded corruptions (1 to 8 random bytes of the data
+/// file, the episodes metadata or `info.json` overwritten, or the file truncated) of a real
+/// dataset; opening it and reading every episode with its images must return a result, never
+/// panic. Run with more cases through `VALUERL_FUZZ_CASES`.
+#[test]
+fn corrupted_datasets_never_panic_the_reader() {
+    let (_d, root) = chip_dataset();
+    let files = [
+        "data/chunk-000/file-000.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "meta/info.json",
+        "meta/tasks.parquet",
+    ];
+    let originals: Vec<Vec<u8>> = files
+        .iter()
+        .map(|f| std::fs::read(root.join(f)).unwrap())
+        .collect();
+    let cases: u64 = std::env::var("VALUERL_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200);
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let (mut opened, mut refused) = (0, 0);
+    for case in 0..cases {
+        let k = (xorshift(&mut state) % files.len() as u64) as usize;
+        let mut bytes = originals[k].clone();
+        if xorshift(&mut state) % 5 == 0 {
+            let keep = (xorshift(&mut state) % bytes.len() as u64) as usize;
+            bytes.truncate(keep);
+        } else {
+            for _ in 0..1 + xorshift(&mut state) % 8 {
+                let i = (xorshift(&mut state) % bytes.len() as u64) as usize;
+                bytes[i] = xorshift(&mut state) as u8;
+            }
+        }
+        std::fs::write(root.join(files[k]), &bytes).unwrap();
+        let result =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                match Dataset::open(&root) {
+                    Ok(ds) => {
+                        for e in 0..ds.len() {
+                            let _ = ds.episode(e, true);
+                        }
+                        true
+                    }
+                    Err(_) => false,
+                }
+            }));
+        match result {
+            Ok(true) => opened += 1,
+            Ok(false) => refused += 1,
+            Err(_) => panic!("case {case}: corrupting {} panicked the reader", files[k]),
+        }
+        std::fs::write(root.join(files[k]), &originals[k]).unwrap();
+    }
+    eprintln!("{cases} corrupted datasets: {opened} opened, {refused} refused, 0 panics");
+}

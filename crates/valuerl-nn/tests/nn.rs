@@ -563,3 +563,63 @@ fn fast_inference_gelu_matches_candles_gelu() {
         }
     }
 }
+
+/// Byte-flip fuzzing of the checkpoint loader: 300 seeded corruptions (1 to 8 random bytes
+/// overwritten, or the file truncated) of a real checkpoint; loading must return a result,
+/// never panic.
+#[test]
+fn corrupted_checkpoints_never_panic_the_loader() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let dev = Device::Cpu;
+    let mut s = ParamStore::new(3, &dev);
+    s.var(
+        "layer.weight",
+        &[4, 3],
+        valuerl_nn::Init::Normal { std: 1.0 },
+    )
+    .unwrap();
+    s.var("layer.bias", &[4], valuerl_nn::Init::Zeros).unwrap();
+    valuerl_nn::save(&s, &path).unwrap();
+    let original = std::fs::read(&path).unwrap();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let (mut loaded, mut refused) = (0, 0);
+    for case in 0..300 {
+        let mut bytes = original.clone();
+        if next() % 5 == 0 {
+            let keep = (next() % bytes.len() as u64) as usize;
+            bytes.truncate(keep);
+        } else {
+            for _ in 0..1 + next() % 8 {
+                let i = (next() % bytes.len() as u64) as usize;
+                bytes[i] = next() as u8;
+            }
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let mut target = ParamStore::new(3, &dev);
+        target
+            .var(
+                "layer.weight",
+                &[4, 3],
+                valuerl_nn::Init::Normal { std: 1.0 },
+            )
+            .unwrap();
+        target
+            .var("layer.bias", &[4], valuerl_nn::Init::Zeros)
+            .unwrap();
+        let p = path.clone();
+        let load = std::panic::AssertUnwindSafe(move || valuerl_nn::load(&mut target, &p).is_ok());
+        match std::panic::catch_unwind(load) {
+            Ok(true) => loaded += 1,
+            Ok(false) => refused += 1,
+            Err(_) => panic!("case {case}: a corrupted checkpoint panicked the loader"),
+        }
+    }
+    eprintln!("300 corrupted checkpoints: {loaded} loaded, {refused} refused, 0 panics");
+}

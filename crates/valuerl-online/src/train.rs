@@ -270,7 +270,16 @@ pub fn train_adapter(
             "adapter training needs both online rollouts and offline demonstrations",
         ));
     }
-    std::fs::create_dir_all(out.join("checkpoint")).map_err(OnlineError::io(out))?;
+    std::fs::create_dir_all(out).map_err(OnlineError::io(out))?;
+    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
+    let checkpoint = if resume {
+        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
+    } else {
+        None
+    };
+    if checkpoint.is_none() {
+        valuerl_nn::run_dir::start_fresh(out, "state.json", &[])?;
+    }
     let device = Device::Cpu;
     let dims = dims_for(base);
     let (net, store) = build(adapter_cfg, dims, tr.seed)?;
@@ -303,19 +312,24 @@ pub fn train_adapter(
         &out.join("adapter.json"),
         &serde_json::to_vec_pretty(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?,
     )?;
-    let sp = out.join("checkpoint/state.json");
     let log_path = out.join("metrics.jsonl");
     let mut start = 0u64;
-    if resume && sp.exists() {
+    if let Some(ck) = &checkpoint {
+        let sp = ck.join("state.json");
         let text = std::fs::read_to_string(&sp).map_err(OnlineError::io(&sp))?;
         let st: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| OnlineError::data(&sp, e.to_string()))?;
         start = st["step"]
             .as_u64()
             .ok_or_else(|| OnlineError::data(&sp, "no step"))?;
+        if let Some(run) = st.get("run") {
+            let now =
+                serde_json::to_value(&meta).map_err(|e| OnlineError::data(&sp, e.to_string()))?;
+            valuerl_nn::run_dir::check_resume(run, &now, &sp)?;
+        }
         let mut s = store;
-        valuerl_nn::load(&mut s, &out.join("checkpoint/model.safetensors"))?;
-        opt.load_state(&out.join("checkpoint/optimizer.safetensors"))?;
+        valuerl_nn::load(&mut s, &ck.join("model.safetensors"))?;
+        opt.load_state(&ck.join("optimizer.safetensors"))?;
         return run_steps(
             base, data, &net, s, opt, sched, loss_cfg, tr, out, start, on_step,
         );
@@ -423,13 +437,20 @@ fn run_steps(
         let control = on_step(step, &parts);
         last = Some(parts);
         if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            valuerl_nn::save(&store, &out.join("checkpoint/model.safetensors"))?;
-            opt.save_state(&out.join("checkpoint/optimizer.safetensors"))?;
-            let sp = out.join("checkpoint/state.json");
-            write_atomic(
-                &sp,
-                serde_json::json!({ "step": step }).to_string().as_bytes(),
-            )?;
+            valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
+            let meta = read_meta(out)?;
+            let run =
+                serde_json::to_value(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?;
+            valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), OnlineError> {
+                valuerl_nn::save(&store, &dir.join("model.safetensors"))?;
+                opt.save_state(&dir.join("optimizer.safetensors"))?;
+                write_atomic(
+                    &dir.join("state.json"),
+                    serde_json::json!({ "step": step, "run": run })
+                        .to_string()
+                        .as_bytes(),
+                )
+            })?;
         }
         if control == Control::Stop && step < tr.steps {
             return Ok(AdapterOutcome {
@@ -439,6 +460,7 @@ fn run_steps(
             });
         }
     }
+    valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
     valuerl_nn::save(&store, &out.join("model.safetensors"))?;
     Ok(AdapterOutcome {
         steps: step,
