@@ -943,7 +943,7 @@ fn corrupted_datasets_never_panic_the_reader() {
     for case in 0..cases {
         let k = (xorshift(&mut state) % files.len() as u64) as usize;
         let mut bytes = originals[k].clone();
-        if xorshift(&mut state) % 5 == 0 {
+        if xorshift(&mut state).is_multiple_of(5) {
             let keep = (xorshift(&mut state) % bytes.len() as u64) as usize;
             bytes.truncate(keep);
         } else {

@@ -265,7 +265,9 @@ impl StagedDir {
     pub fn commit(mut self) -> Result<(), FsError> {
         sync_tree(&self.tmp)?;
         let previous = previous_of(&self.dst);
-        remove_dir_all_durable(&previous)?;
+        // A previous version left by an earlier commit is either stale (the destination is
+        // in place: removed) or the only copy (the destination is missing: put back first).
+        Self::recover(&self.dst)?;
         let replaced = self.dst.exists();
         if replaced {
             rename(&self.dst, &previous)?;
@@ -398,6 +400,22 @@ mod tests {
         assert_eq!(left, [".other.staged-1-0", "keep"]);
         remove_leftovers(d.path()).unwrap();
         assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn a_commit_after_an_interrupted_one_keeps_the_only_copy() {
+        let d = tempfile::tempdir().unwrap();
+        let dst = d.path().join("ckpt");
+        let s = StagedDir::new(&dst).unwrap();
+        std::fs::write(s.path().join("a"), b"1").unwrap();
+        s.commit().unwrap();
+        // Interrupted between the renames of the next commit: only `.ckpt.previous` holds it.
+        std::fs::rename(&dst, previous_of(&dst)).unwrap();
+        let s = StagedDir::new(&dst).unwrap();
+        std::fs::write(s.path().join("b"), b"2").unwrap();
+        s.commit().unwrap();
+        assert_eq!(std::fs::read(dst.join("b")).unwrap(), b"2");
+        assert!(!previous_of(&dst).exists());
     }
 
     #[test]

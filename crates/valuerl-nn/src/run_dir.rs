@@ -30,6 +30,8 @@ pub fn lock(out: &Path) -> Result<valuerl_fs::Lock> {
 pub fn lock_and_tidy(out: &Path) -> Result<valuerl_fs::Lock> {
     let lock = lock(out)?;
     valuerl_fs::remove_leftovers(out)?;
+    // What a killed `clear` moved aside beside the directory.
+    valuerl_fs::remove_leftovers_of(out)?;
     Ok(lock)
 }
 

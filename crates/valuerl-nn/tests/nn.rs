@@ -592,7 +592,7 @@ fn corrupted_checkpoints_never_panic_the_loader() {
     let (mut loaded, mut refused) = (0, 0);
     for case in 0..300 {
         let mut bytes = original.clone();
-        if next() % 5 == 0 {
+        if next().is_multiple_of(5) {
             let keep = (next() % bytes.len() as u64) as usize;
             bytes.truncate(keep);
         } else {
