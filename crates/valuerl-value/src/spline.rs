@@ -30,36 +30,52 @@ pub fn cubic_spline_fill(xs: &[f64], ys: &[f64], len: usize) -> Vec<f64> {
             })
             .collect();
     }
-    // Solve for the second derivatives M_i with not-a-knot conditions (third derivative
-    // continuous at x_1 and x_{n-2}) by a dense tridiagonal-like system (n is small).
+    // Second derivatives M_i with not-a-knot conditions (third derivative continuous at x_1
+    // and x_{n-2}): h1 M0 - (h0 + h1) M1 + h0 M2 = 0 and its mirror at the end, with the
+    // interior rows h_{i-1} M_{i-1} + 2 (h_{i-1} + h_i) M_i + h_i M_{i+1} = r_i. Substituting
+    // M0 and M_{n-1} from the end conditions into rows 1 and n-2 leaves a tridiagonal system
+    // in M_1..M_{n-2} that is strictly diagonally dominant (the first row's diagonal
+    // (h0 + h1)(2 + h0 / h1) exceeds its off-diagonal |h1^2 - h0^2| / h1), so elimination
+    // without pivoting is stable: O(n) time and memory, whatever the number of knots.
     let h: Vec<f64> = (0..n - 1).map(|i| xs[i + 1] - xs[i]).collect();
-    let mut a = vec![vec![0.0; n]; n];
-    let mut r = vec![0.0; n];
-    // Not-a-knot at the start: h1 M0 - (h0 + h1) M1 + h0 M2 = 0.
-    a[0][0] = h[1];
-    a[0][1] = -(h[0] + h[1]);
-    a[0][2] = h[0];
-    for i in 1..n - 1 {
-        a[i][i - 1] = h[i - 1];
-        a[i][i] = 2.0 * (h[i - 1] + h[i]);
-        a[i][i + 1] = h[i];
-        r[i] = 6.0 * ((ys[i + 1] - ys[i]) / h[i] - (ys[i] - ys[i - 1]) / h[i - 1]);
-    }
     let k = n - 1;
-    a[k][k - 2] = h[k - 1];
-    a[k][k - 1] = -(h[k - 2] + h[k - 1]);
-    a[k][k] = h[k - 2];
-    let m = solve(a, r);
+    let m_inner = n - 2; // unknowns M_1..M_{n-2}
+    let mut sub = vec![0.0; m_inner];
+    let mut diag = vec![0.0; m_inner];
+    let mut sup = vec![0.0; m_inner];
+    let mut rhs = vec![0.0; m_inner];
+    for i in 1..k {
+        let j = i - 1;
+        sub[j] = h[i - 1];
+        diag[j] = 2.0 * (h[i - 1] + h[i]);
+        sup[j] = h[i];
+        rhs[j] = 6.0 * ((ys[i + 1] - ys[i]) / h[i] - (ys[i] - ys[i - 1]) / h[i - 1]);
+    }
+    // M0 = ((h0 + h1) M1 - h0 M2) / h1 into row 1.
+    diag[0] += h[0] * (h[0] + h[1]) / h[1];
+    sup[0] -= h[0] * h[0] / h[1];
+    sub[0] = 0.0;
+    // M_k = ((h_{k-2} + h_{k-1}) M_{k-1} - h_{k-1} M_{k-2}) / h_{k-2} into row k-1.
+    let last = m_inner - 1;
+    diag[last] += h[k - 1] * (h[k - 2] + h[k - 1]) / h[k - 2];
+    sub[last] -= h[k - 1] * h[k - 1] / h[k - 2];
+    sup[last] = 0.0;
+    let inner = solve_tridiagonal(&sub, &diag, &sup, &rhs);
+    let mut m = Vec::with_capacity(n);
+    m.push(((h[0] + h[1]) * inner[0] - h[0] * inner.get(1).copied().unwrap_or(0.0)) / h[1]);
+    m.extend_from_slice(&inner);
+    let (a, b) = (inner[last], if last > 0 { inner[last - 1] } else { m[0] });
+    m.push(((h[k - 2] + h[k - 1]) * a - h[k - 1] * b) / h[k - 2]);
+    // Frames in increasing order: the segment index only moves forward.
+    let mut p = 0; // first knot strictly right of the frame
     (0..len)
         .map(|t| {
             let x = t as f64;
+            while p < n && xs[p] <= x {
+                p += 1;
+            }
             // Segment index (clamped for extrapolation).
-            let mut i = match xs.iter().position(|&xi| xi > x) {
-                Some(0) => 0,
-                Some(p) => p - 1,
-                None => n - 2,
-            };
-            i = i.min(n - 2);
+            let i = p.saturating_sub(1).min(n - 2);
             let (x0, x1, hi) = (xs[i], xs[i + 1], h[i]);
             let (a0, b0) = (x1 - x, x - x0);
             m[i] * a0.powi(3) / (6.0 * hi)
@@ -70,38 +86,21 @@ pub fn cubic_spline_fill(xs: &[f64], ys: &[f64], len: usize) -> Vec<f64> {
         .collect()
 }
 
-/// Gaussian elimination with partial pivoting (the systems here are small and well posed).
-fn solve(mut a: Vec<Vec<f64>>, mut b: Vec<f64>) -> Vec<f64> {
-    let n = b.len();
-    for col in 0..n {
-        let piv = (col..n)
-            .max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))
-            .unwrap_or(col);
-        a.swap(col, piv);
-        b.swap(col, piv);
-        let d = a[col][col];
-        if d.abs() < 1e-300 {
-            continue;
-        }
-        for row in col + 1..n {
-            let f = a[row][col] / d;
-            if f != 0.0 {
-                let pivot_row = a[col].clone();
-                for (x, p) in a[row][col..].iter_mut().zip(&pivot_row[col..]) {
-                    *x -= f * p;
-                }
-                b[row] -= f * b[col];
-            }
-        }
+/// The Thomas algorithm for a tridiagonal system `sub[i] x[i-1] + diag[i] x[i] + sup[i]
+/// x[i+1] = rhs[i]` (`sub[0]` and `sup[last]` unused), for diagonally dominant systems.
+fn solve_tridiagonal(sub: &[f64], diag: &[f64], sup: &[f64], rhs: &[f64]) -> Vec<f64> {
+    let n = diag.len();
+    let mut c = vec![0.0; n];
+    let mut d = vec![0.0; n];
+    for i in 0..n {
+        let below = if i > 0 { sub[i] } else { 0.0 };
+        let denom = diag[i] - below * if i > 0 { c[i - 1] } else { 0.0 };
+        c[i] = if i + 1 < n { sup[i] / denom } else { 0.0 };
+        d[i] = (rhs[i] - below * if i > 0 { d[i - 1] } else { 0.0 }) / denom;
     }
     let mut x = vec![0.0; n];
-    for row in (0..n).rev() {
-        let s: f64 = (row + 1..n).map(|c| a[row][c] * x[c]).sum();
-        x[row] = if a[row][row].abs() < 1e-300 {
-            0.0
-        } else {
-            (b[row] - s) / a[row][row]
-        };
+    for i in (0..n).rev() {
+        x[i] = d[i] - if i + 1 < n { c[i] * x[i + 1] } else { 0.0 };
     }
     x
 }
@@ -146,6 +145,22 @@ mod tests {
         for (x, y) in xs.iter().zip(ys) {
             assert!((out[*x as usize] - y).abs() < 1e-12);
         }
+    }
+
+    /// Uniform spacing (where the end conditions alone would put a zero on the diagonal)
+    /// and many knots: still exact on a cubic, in linear time.
+    #[test]
+    fn many_uniform_knots_reproduce_a_cubic() {
+        let f = |x: f64| 1.0 - 2e-4 * x + 3e-8 * x * x - 1e-12 * x * x * x;
+        let xs: Vec<f64> = (0..20_000).map(|i| (i * 5) as f64).collect();
+        let ys: Vec<f64> = xs.iter().map(|&x| f(x)).collect();
+        let len = 100_000;
+        let out = cubic_spline_fill(&xs, &ys, len);
+        for t in (0..len).step_by(997) {
+            assert!((out[t] - f(t as f64)).abs() < 1e-8, "t {t}");
+        }
+        let four = cubic_spline_fill(&[0.0, 2.0, 4.0, 6.0], &[1.0, 0.0, 2.0, 5.0], 7);
+        assert!((four[6] - 5.0).abs() < 1e-12 && (four[2] - 0.0).abs() < 1e-12);
     }
 
     #[test]
