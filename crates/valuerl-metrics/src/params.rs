@@ -68,10 +68,20 @@ impl Smoothing {
     }
 }
 
+/// Largest Savitzky-Golay window (frames): the filter builds a `window x window` weight
+/// matrix, so a window from an untrusted config or flag is bounded (8 MB at the limit; the
+/// paper's windows are tens of frames).
+pub const MAX_SAVGOL_WINDOW: usize = 1001;
+
 pub(crate) fn check_savgol(window: usize, order: usize) -> Result<(), String> {
     if window == 0 || window.is_multiple_of(2) {
         return Err(format!(
             "Savitzky-Golay window must be odd and positive, got {window}"
+        ));
+    }
+    if window > MAX_SAVGOL_WINDOW {
+        return Err(format!(
+            "Savitzky-Golay window must be at most {MAX_SAVGOL_WINDOW} frames, got {window}"
         ));
     }
     if order >= window {
@@ -347,6 +357,13 @@ mod tests {
         assert!(e.contains("must be odd"), "{e}");
         let e = "savgol:5:5".parse::<Smoothing>().unwrap_err().to_string();
         assert!(e.contains("less than the window"), "{e}");
+        // A window from a file or a flag cannot size an unbounded weight matrix.
+        let e = "savgol:1000001:3"
+            .parse::<Smoothing>()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("at most 1001"), "{e}");
+        assert!("savgol:1001:3".parse::<Smoothing>().is_ok());
         let e = "gauss:3".parse::<Smoothing>().unwrap_err().to_string();
         assert!(
             e.contains("savgol:WINDOW:ORDER") && e.contains("\"gauss:3\""),
