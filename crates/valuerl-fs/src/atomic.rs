@@ -134,9 +134,8 @@ fn remove_entry(path: &Path) -> Result<(), FsError> {
     }
 }
 
-/// Removes the temporary files and staging directories that killed writers left directly in
-/// `dir`. Call it only while holding the lock that guards every writer of `dir`.
-pub fn remove_leftovers(dir: &Path) -> Result<(), FsError> {
+/// Removes the entries of `dir` that [`is_leftover`] recognises (of `of` only, when given).
+fn remove_leftovers_in(dir: &Path, of: Option<&str>) -> Result<(), FsError> {
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
@@ -144,33 +143,27 @@ pub fn remove_leftovers(dir: &Path) -> Result<(), FsError> {
     };
     for entry in entries {
         let entry = entry.map_err(io("read directory", dir))?;
-        if is_leftover(&entry.file_name().to_string_lossy(), None) {
+        if is_leftover(&entry.file_name().to_string_lossy(), of) {
             remove_entry(&entry.path())?;
         }
     }
     Ok(())
 }
 
+/// Removes the temporary files and staging directories that killed writers left directly in
+/// `dir`. Call it only while holding the lock that guards every writer of `dir`.
+pub fn remove_leftovers(dir: &Path) -> Result<(), FsError> {
+    remove_leftovers_in(dir, None)
+}
+
 /// Removes the temporary files and staging directories that killed writers of `target` left
 /// beside it (only `target`'s, not its neighbours'). Call it only while holding `target`'s
 /// lock.
 pub fn remove_leftovers_of(target: &Path) -> Result<(), FsError> {
-    let Some(name) = target.file_name().map(|n| n.to_string_lossy().into_owned()) else {
-        return Ok(());
-    };
-    let dir = parent_of(target);
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
-        Err(e) => return Err(io("read directory", dir)(e)),
-    };
-    for entry in entries {
-        let entry = entry.map_err(io("read directory", dir))?;
-        if is_leftover(&entry.file_name().to_string_lossy(), Some(&name)) {
-            remove_entry(&entry.path())?;
-        }
+    match target.file_name() {
+        Some(name) => remove_leftovers_in(parent_of(target), Some(&name.to_string_lossy())),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// Every file and directory under `dir` (and `dir` itself) flushed to disk, deepest first.
