@@ -56,14 +56,6 @@ pub enum DataError {
         /// What is wrong.
         message: String,
     },
-    /// Video features are not supported yet.
-    #[error("{path}: feature {feature:?} is stored as video, which valuerl cannot decode yet; convert it to an image feature")]
-    Video {
-        /// `meta/info.json`.
-        path: PathBuf,
-        /// The video feature.
-        feature: String,
-    },
     /// An unsupported `codebase_version`.
     #[error("{path}: codebase_version {version:?} is not supported (expected v2.1 or v3.0)")]
     Version {
@@ -76,6 +68,12 @@ pub enum DataError {
     #[error("{path}: already exists (pass --overwrite to replace it)")]
     Exists {
         /// The directory.
+        path: PathBuf,
+    },
+    /// Work that needs episode success on a dataset without a success signal.
+    #[error("{path}: the dataset has no success signal (no valuerl/success episode column, no next.success or next.reward frame column); pass --success-column NAME, a per-frame column that is true on the frames where the task succeeded")]
+    NoSuccess {
+        /// The dataset root.
         path: PathBuf,
     },
     /// An episode index is out of range.

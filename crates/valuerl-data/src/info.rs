@@ -93,11 +93,12 @@ impl Info {
             let f: Feature = serde_json::from_value(v.clone()).map_err(|e| {
                 DataError::invalid(&path, &format!("features.{name}"), e.to_string())
             })?;
-            if f.dtype == "video" {
-                return Err(DataError::Video {
-                    path,
-                    feature: name.clone(),
-                });
+            if f.dtype == "video" && info.video_path.is_none() {
+                return Err(DataError::invalid(
+                    &path,
+                    "video_path",
+                    format!("feature {name:?} is a video but video_path is null"),
+                ));
             }
         }
         Ok(info)
@@ -110,12 +111,35 @@ impl Info {
             .and_then(|v| serde_json::from_value(v.clone()).ok())
     }
 
-    /// Names of image features (`observation.images.*` with dtype `image`), in order.
+    /// Names of the camera features (dtype `image`, stored in the data files, or `video`,
+    /// stored as mp4), in the order `info.json` declares them.
     pub fn image_keys(&self) -> Vec<String> {
         self.features
             .iter()
-            .filter(|(_, v)| v.get("dtype").and_then(|d| d.as_str()) == Some("image"))
+            .filter(|(_, v)| {
+                matches!(
+                    v.get("dtype").and_then(|d| d.as_str()),
+                    Some("image") | Some("video")
+                )
+            })
             .map(|(k, _)| k.clone())
+            .collect()
+    }
+
+    /// Whether camera feature `key` is stored as video.
+    pub fn is_video(&self, key: &str) -> bool {
+        self.features
+            .get(key)
+            .and_then(|v| v.get("dtype"))
+            .and_then(|d| d.as_str())
+            == Some("video")
+    }
+
+    /// Names of the video features, in declared order.
+    pub fn video_keys(&self) -> Vec<String> {
+        self.image_keys()
+            .into_iter()
+            .filter(|k| self.is_video(k))
             .collect()
     }
 }
@@ -156,13 +180,21 @@ mod tests {
             vec!["observation.images.top", "observation.images.side"]
         );
         assert_eq!(info.feature("observation.state").unwrap().shape, vec![2]);
-        // Unsupported version and video features: errors naming the version / feature.
+        // Unsupported version: an error naming it; a video feature without video_path too.
         write_info(root, info_json("v1.6", "image"));
         assert!(Info::read(root).unwrap_err().to_string().contains("v1.6"));
         write_info(root, info_json("v3.0", "video"));
-        assert!(Info::read(root)
-            .unwrap_err()
-            .to_string()
-            .contains("observation.images.top"));
+        let e = Info::read(root).unwrap_err().to_string();
+        assert!(
+            e.contains("observation.images.top") && e.contains("video_path"),
+            "{e}"
+        );
+        let mut v = info_json("v3.0", "video");
+        v["video_path"] =
+            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4".into();
+        write_info(root, v);
+        let info = Info::read(root).unwrap();
+        assert_eq!(info.video_keys(), vec!["observation.images.top"]);
+        assert_eq!(info.image_keys().len(), 2);
     }
 }

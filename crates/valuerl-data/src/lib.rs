@@ -7,16 +7,21 @@
 //! This crate must not know about models or specific tasks: it stores
 //! [`valuerl_core::Episode`]s described by an [`valuerl_core::EnvSpec`].
 
+mod check;
 mod columns;
 mod error;
 mod info;
 mod read;
+mod table;
+pub mod video;
 mod write;
 
+pub use check::{resolve_template, OpenOptions, SuccessSource, TemplateValue};
 pub use columns::{add_frame_columns, is_ground_truth, ColumnValues};
 pub use error::DataError;
 pub use info::{Feature, Info};
-pub use read::{Dataset, EncodedImage, FrameColumns, MAX_IMAGE_SIDE};
+pub use read::{Dataset, EncodedImage, FrameColumns, INTERVENTION_COLUMNS, MAX_IMAGE_SIDE};
+pub use table::{write_frame_table, TableColumn};
 pub use write::{encode_episode, DatasetWriter, EncodedEpisode, WriteSummary};
 
 /// LeRobot's name for the low-dimensional object state (PushT's keypoints use it too).

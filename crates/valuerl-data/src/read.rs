@@ -1,6 +1,11 @@
 //! Reading LeRobotDataset v3.0 and v2.1.
 
+use crate::check::{
+    check_listing, resolve_template, EpisodeScan, Listed, OpenOptions, Scanned, SuccessSource,
+    TemplateValue,
+};
 use crate::info::Info;
+use crate::video::{VideoCache, VideoFrame};
 use crate::{DataError, ENV_STATE};
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Float32Type, Float64Type, Int64Type, UInt64Type};
@@ -28,8 +33,22 @@ pub struct Dataset {
     pub tasks: Vec<String>,
     /// Per-episode metadata (ground truth where the dataset has valuerl's columns).
     pub episodes: Vec<EpisodeMeta>,
+    /// Where [`EpisodeMeta::success`] came from; `None` when the dataset has no success
+    /// signal (every episode then reads as failed, and [`Dataset::require_success`] refuses).
+    pub success_source: Option<SuccessSource>,
     pub(crate) files: Vec<PathBuf>,
+    /// Per episode: the video file and start time of each video feature.
+    videos: Vec<HashMap<String, VideoRef>>,
     footers: FooterCache,
+    video_cache: VideoCache,
+}
+
+/// Where the frames of one video feature of one episode are: the mp4 file and the time of
+/// the episode's first frame in it (v3.0 `from_timestamp`; 0 for v2.1's one file per episode).
+#[derive(Debug, Clone, PartialEq)]
+struct VideoRef {
+    file: PathBuf,
+    from: f64,
 }
 
 /// Per-frame columns of one episode.
@@ -286,6 +305,25 @@ fn float_rows(
     Ok(rows)
 }
 
+/// A numeric scalar column (float64 kept at full precision, float32, int64) as `f64`; a
+/// null is NaN.
+fn floats64(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<f64>, DataError> {
+    match a.data_type() {
+        DataType::Float64 => Ok(a
+            .as_primitive::<Float64Type>()
+            .iter()
+            .map(|v| v.unwrap_or(f64::NAN))
+            .collect()),
+        DataType::Int64 | DataType::Int32 | DataType::UInt64 => {
+            Ok(ints(a, path, name)?.into_iter().map(|v| v as f64).collect())
+        }
+        _ => Ok(float_rows(a, path, name, 1)?
+            .into_iter()
+            .map(|r| f64::from(r[0]))
+            .collect()),
+    }
+}
+
 /// A string column (utf8, large utf8 or utf8 view) as owned strings.
 fn strings(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<Option<String>>, DataError> {
     match a.data_type() {
@@ -438,6 +476,40 @@ fn check_declared(
     Ok(())
 }
 
+/// Seconds from its episode's start of each of `rows` of batch `b`: the `timestamp` column
+/// (lerobot asks its decoders for `from_timestamp + timestamp`), or `(first + k) / fps`
+/// without one.
+fn frame_times(
+    b: &RecordBatch,
+    path: &Path,
+    rows: &[usize],
+    first: usize,
+    fps: u32,
+) -> Result<Vec<f64>, DataError> {
+    match b.column_by_name("timestamp") {
+        Some(c) => {
+            let ts = floats64(c, path, "timestamp")?;
+            rows.iter()
+                .map(|&r| {
+                    let t = ts[r];
+                    if t.is_finite() && t >= 0.0 {
+                        Ok(t)
+                    } else {
+                        Err(DataError::invalid(
+                            path,
+                            "timestamp",
+                            format!("row {r}: {t} is not a time"),
+                        ))
+                    }
+                })
+                .collect()
+        }
+        None => Ok((0..rows.len())
+            .map(|k| (first + k) as f64 / f64::from(fps.max(1)))
+            .collect()),
+    }
+}
+
 /// An error naming the data file unless episode `e` read `got` rows, its metadata's length.
 fn check_length(path: &Path, e: usize, got: usize, length: usize) -> Result<(), DataError> {
     if got == length {
@@ -456,14 +528,18 @@ fn check_length(path: &Path, e: usize, got: usize, length: usize) -> Result<(), 
 /// set: ~90 MB) instead of its decoded pixels (~4 GB), and lets a trainer decode only the
 /// frames a batch draws. Its header (format and size) was read and checked against the
 /// feature's declared shape when it was loaded; the pixels are checked when decoded.
+///
+/// A frame of a video feature holds no bytes: it names its file and sample, and is decoded
+/// (with its group of pictures, through the dataset's bounded cache) when asked for.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct EncodedImage {
-    /// Width in pixels (from the header).
+    /// Width in pixels (from the header, or the video track).
     pub width: u32,
-    /// Height in pixels (from the header).
+    /// Height in pixels (from the header, or the video track).
     pub height: u32,
-    /// The encoded bytes, as in the data file.
+    /// The encoded bytes, as in the data file (empty for a video frame).
     pub bytes: Vec<u8>,
+    video: Option<VideoFrame>,
 }
 
 impl EncodedImage {
@@ -481,13 +557,38 @@ impl EncodedImage {
             width: w,
             height: h,
             bytes,
+            video: None,
         })
+    }
+
+    /// A frame of a video feature (its size is the track's, checked against the declared
+    /// shape by the reader).
+    pub fn from_video(frame: VideoFrame) -> Self {
+        let (width, height) = frame.dimensions();
+        EncodedImage {
+            width,
+            height,
+            bytes: Vec::new(),
+            video: Some(frame),
+        }
+    }
+
+    /// What identifies the image's content: its bytes, or for a video frame its file and
+    /// sample.
+    pub fn content_key(&self) -> std::borrow::Cow<'_, [u8]> {
+        match &self.video {
+            Some(v) => std::borrow::Cow::Owned(v.key()),
+            None => std::borrow::Cow::Borrowed(&self.bytes),
+        }
     }
 
     /// Decode to RGB8; `path` and `name` (where it was read from) go into the error. The
     /// decoded size must be the header's.
     pub fn decode(&self, path: &Path, name: &str) -> Result<Image, DataError> {
-        let img = decode_image(&self.bytes, path, name, &[])?;
+        let img = match &self.video {
+            Some(v) => v.decode()?,
+            None => decode_image(&self.bytes, path, name, &[])?,
+        };
         if img.width != self.width || img.height != self.height {
             return Err(DataError::invalid(
                 path,
@@ -543,27 +644,93 @@ fn image_bytes<'a>(
         .collect()
 }
 
-/// Tasks, episode metadata and the data file of each episode.
-type Opened = (Vec<String>, Vec<EpisodeMeta>, Vec<PathBuf>);
+/// Per-frame intervention columns, in the order they are looked for: valuerl's, then
+/// lerobot's (HIL-SERL recordings).
+pub const INTERVENTION_COLUMNS: [&str; 2] = ["human_intervention", "intervention"];
+
+/// The success signal of a dataset ([`SuccessSource`]): the user's column, valuerl's episode
+/// column, `next.success`, the last `next.reward`, in that order; a user's column must be a
+/// declared feature.
+fn success_source(
+    info: &Info,
+    info_path: &Path,
+    opts: &OpenOptions,
+    has_episode_success: bool,
+) -> Result<Option<SuccessSource>, DataError> {
+    if let Some(c) = &opts.success_column {
+        if !info.features.contains_key(c) {
+            return Err(DataError::invalid(
+                info_path,
+                &format!("features.{c}"),
+                format!(
+                    "--success-column {c:?} is not a feature of the dataset (it has {:?})",
+                    info.features.keys().collect::<Vec<_>>()
+                ),
+            ));
+        }
+        return Ok(Some(SuccessSource::Column(c.clone())));
+    }
+    Ok(if has_episode_success {
+        Some(SuccessSource::Episodes)
+    } else if info.features.contains_key("next.success") {
+        Some(SuccessSource::NextSuccess)
+    } else if info.features.contains_key("next.reward") {
+        Some(SuccessSource::LastReward)
+    } else {
+        None
+    })
+}
+
+/// A per-frame column read as true / false: booleans, integers and floats (non-zero is
+/// true, as lerobot stores `next.success` in any of them).
+fn truthy(a: &ArrayRef, path: &Path, name: &str) -> Result<Vec<bool>, DataError> {
+    match a.data_type() {
+        DataType::Boolean | DataType::Int64 => bools(a, path, name),
+        DataType::Int32 | DataType::UInt64 => {
+            Ok(ints(a, path, name)?.into_iter().map(|v| v > 0).collect())
+        }
+        _ => Ok(float_rows(a, path, name, 1)?
+            .into_iter()
+            .map(|r| r[0] > 0.0)
+            .collect()),
+    }
+}
+
+/// What the metadata of a dataset lists, before it is checked against the data.
+struct Opened {
+    /// Task strings by `task_index`.
+    tasks: Vec<String>,
+    /// Per-episode metadata, in listing order.
+    episodes: Vec<EpisodeMeta>,
+    /// The data file of each episode.
+    files: Vec<PathBuf>,
+    /// `episode_index` and `length` of each episode as written (negative ones included).
+    indices: Vec<i64>,
+    lengths: Vec<i64>,
+    /// Where each episode is listed, and its global index range.
+    listed: Vec<Listed>,
+    /// Per episode: where each video feature's frames are.
+    videos: Vec<HashMap<String, VideoRef>>,
+    /// Whether every episode carries valuerl's `valuerl/success`.
+    has_success: bool,
+    /// Whether every episode carries valuerl's `valuerl/intervention_frames`.
+    has_intervention_count: bool,
+}
 
 impl Dataset {
-    /// Open the dataset at `root` (v3.0 or v2.1) and read its metadata.
+    /// Open the dataset at `root` (v3.0 or v2.1), read its metadata and check it against
+    /// the data ([`crate::check`]); success comes from the dataset's own signals.
     pub fn open(root: &Path) -> Result<Dataset, DataError> {
+        Self::open_with(root, &OpenOptions::default())
+    }
+
+    /// [`Dataset::open`] with options (a success column chosen by the user).
+    pub fn open_with(root: &Path, opts: &OpenOptions) -> Result<Dataset, DataError> {
         if !root.exists() {
             // A rewrite killed between its two renames left the dataset beside its place.
             valuerl_fs::StagedDir::recover(root)?;
         }
         let info = Info::read(root)?;
-        let (tasks, mut episodes, files) = if info.codebase_version == "v3.0" {
-            Self::open_v30(root, &info)?
-        } else {
-            Self::open_v21(root, &info)?
-        };
-        for e in episodes.iter_mut() {
-            if e.task.is_empty() {
-                e.task = e.instruction.clone();
-            }
-        }
         let info_path = root.join("meta/info.json");
         for name in ["observation.state", "action"] {
             if info.feature(name).is_none() {
@@ -573,14 +740,46 @@ impl Dataset {
                 });
             }
         }
-        Ok(Dataset {
+        let mut o = if info.codebase_version == "v3.0" {
+            Self::open_v30(root, &info)?
+        } else {
+            Self::open_v21(root, &info)?
+        };
+        check_listing(
+            &info_path,
+            info.total_episodes,
+            info.total_frames,
+            &o.indices,
+            &o.lengths,
+            &o.listed,
+        )?;
+        for e in o.episodes.iter_mut() {
+            if e.task.is_empty() {
+                e.task = e.instruction.clone();
+            }
+        }
+        let success_source = success_source(&info, &info_path, opts, o.has_success)?;
+        let intervention = if o.has_intervention_count {
+            None
+        } else {
+            INTERVENTION_COLUMNS
+                .into_iter()
+                .find(|n| info.features.contains_key(*n))
+        };
+        let mut ds = Dataset {
             root: root.to_path_buf(),
             info,
-            tasks,
-            episodes,
-            files,
+            tasks: o.tasks,
+            episodes: std::mem::take(&mut o.episodes),
+            files: o.files,
+            videos: o.videos,
+            success_source,
             footers: FooterCache::default(),
-        })
+            video_cache: VideoCache::default(),
+        };
+        let scanned = ds.scan(&o.listed, intervention)?;
+        ds.apply(scanned, intervention.is_some());
+        Ok(ds)
     }
 
     fn open_v30(root: &Path, info: &Info) -> Result<Opened, DataError> {
@@ -617,8 +816,19 @@ impl Dataset {
                 path: edir.join("chunk-000/file-000.parquet"),
             });
         }
-        let mut episodes = Vec::new();
-        let mut files = Vec::new();
+        let info_path = root.join("meta/info.json");
+        let video_keys = info.video_keys();
+        let mut o = Opened {
+            tasks,
+            episodes: Vec::new(),
+            files: Vec::new(),
+            indices: Vec::new(),
+            lengths: Vec::new(),
+            listed: Vec::new(),
+            videos: Vec::new(),
+            has_success: true,
+            has_intervention_count: true,
+        };
         for path in efiles {
             for b in read_parquet(&path)? {
                 let idx = ints(column(&b, &path, "episode_index")?, &path, "episode_index")?;
@@ -640,12 +850,31 @@ impl Dataset {
                 let opt_strs = |n: &str| -> Option<Vec<Option<String>>> {
                     b.column_by_name(n).and_then(|c| strings(c, &path, n).ok())
                 };
+                let mut video_cols = Vec::with_capacity(video_keys.len());
+                for k in &video_keys {
+                    let name = |f: &str| format!("videos/{k}/{f}");
+                    let (cn, fname, tn) = (
+                        name("chunk_index"),
+                        name("file_index"),
+                        name("from_timestamp"),
+                    );
+                    video_cols.push((
+                        k,
+                        ints(column(&b, &path, &cn)?, &path, &cn)?,
+                        ints(column(&b, &path, &fname)?, &path, &fname)?,
+                        floats64(column(&b, &path, &tn)?, &path, &tn)?,
+                    ));
+                }
+                let from = opt_ints("dataset_from_index")?;
+                let to = opt_ints("dataset_to_index")?;
                 let succ = b
                     .column_by_name("valuerl/success")
                     .map(|c| bools(c, &path, "valuerl/success"))
                     .transpose()?;
                 let sf = opt_ints("valuerl/success_frame")?;
                 let iv = opt_ints("valuerl/intervention_frames")?;
+                o.has_success &= succ.is_some();
+                o.has_intervention_count &= iv.is_some();
                 let bnd = b
                     .column_by_name("valuerl/subgoal_boundaries")
                     .map(|c| int_lists(c, &path, "valuerl/subgoal_boundaries"))
@@ -717,7 +946,13 @@ impl Dataset {
                         _ => None,
                     };
                     let success = succ.as_ref().map(|v| v[r]).unwrap_or(false);
-                    episodes.push(EpisodeMeta {
+                    o.indices.push(idx[r]);
+                    o.lengths.push(len[r]);
+                    o.listed.push(Listed {
+                        source: path.clone(),
+                        range: from.as_ref().zip(to.as_ref()).map(|(f, t)| (f[r], t[r])),
+                    });
+                    o.episodes.push(EpisodeMeta {
                         episode_index: idx[r].max(0) as usize,
                         task: task.as_ref().and_then(|v| v[r].clone()).unwrap_or_default(),
                         instruction,
@@ -740,15 +975,44 @@ impl Dataset {
                         length: len[r].max(0) as usize,
                         intervention_frames: iv.as_ref().map(|v| v[r].max(0) as usize).unwrap_or(0),
                     });
-                    let rel = info
-                        .data_path
-                        .replace("{chunk_index:03d}", &format!("{:03}", ci[r]))
-                        .replace("{file_index:03d}", &format!("{:03}", fi[r]));
-                    files.push(root.join(rel));
+                    o.files.push(resolve_template(
+                        root,
+                        &info.data_path,
+                        &[
+                            ("chunk_index", TemplateValue::Int(ci[r])),
+                            ("file_index", TemplateValue::Int(fi[r])),
+                        ],
+                        &info_path,
+                        "data_path",
+                    )?);
+                    let mut videos = HashMap::with_capacity(video_cols.len());
+                    for (k, chunk, file, from) in &video_cols {
+                        let file = resolve_template(
+                            root,
+                            info.video_path.as_deref().unwrap_or_default(),
+                            &[
+                                ("video_key", TemplateValue::Str(k)),
+                                ("chunk_index", TemplateValue::Int(chunk[r])),
+                                ("file_index", TemplateValue::Int(file[r])),
+                            ],
+                            &info_path,
+                            "video_path",
+                        )?;
+                        let from = from[r];
+                        if !(from.is_finite() && from >= 0.0) {
+                            return Err(DataError::invalid(
+                                &path,
+                                &format!("videos/{k}/from_timestamp"),
+                                format!("episode {}: {from} is not a time", idx[r]),
+                            ));
+                        }
+                        videos.insert(k.to_string(), VideoRef { file, from });
+                    }
+                    o.videos.push(videos);
                 }
             }
         }
-        Ok((tasks, episodes, files))
+        Ok(o)
     }
 
     fn open_v21(root: &Path, info: &Info) -> Result<Opened, DataError> {
@@ -788,30 +1052,43 @@ impl Dataset {
         }
         tasks.sort_by_key(|t| t.0);
         let epath = root.join("meta/episodes.jsonl");
-        let mut episodes = Vec::new();
-        let mut files = Vec::new();
+        let info_path = root.join("meta/info.json");
+        let mut o = Opened {
+            tasks: tasks.into_iter().map(|t| t.1).collect(),
+            episodes: Vec::new(),
+            files: Vec::new(),
+            indices: Vec::new(),
+            lengths: Vec::new(),
+            listed: Vec::new(),
+            videos: Vec::new(),
+            has_success: false,
+            has_intervention_count: false,
+        };
+        let video_keys = info.video_keys();
         for v in read_lines(&epath)? {
-            let i = v
-                .get("episode_index")
-                .and_then(|x| x.as_u64())
-                .ok_or_else(|| DataError::MissingField {
-                    path: epath.clone(),
-                    field: "episode_index".into(),
-                })? as usize;
-            let length =
-                v.get("length")
-                    .and_then(|x| x.as_u64())
+            let int = |name: &str| {
+                v.get(name)
+                    .and_then(|x| x.as_i64())
                     .ok_or_else(|| DataError::MissingField {
                         path: epath.clone(),
-                        field: "length".into(),
-                    })? as usize;
+                        field: name.into(),
+                    })
+            };
+            let (index, len) = (int("episode_index")?, int("length")?);
+            o.indices.push(index);
+            o.lengths.push(len);
+            o.listed.push(Listed {
+                source: epath.clone(),
+                range: None,
+            });
+            let (i, length) = (index.max(0) as usize, len.max(0) as usize);
             let instruction = v
                 .get("tasks")
                 .and_then(|t| t.get(0))
                 .and_then(|t| t.as_str())
                 .unwrap_or("")
                 .to_string();
-            episodes.push(EpisodeMeta {
+            o.episodes.push(EpisodeMeta {
                 episode_index: i,
                 task: String::new(),
                 instruction,
@@ -826,13 +1103,146 @@ impl Dataset {
                 intervention_frames: 0,
             });
             let chunk = i / info.chunks_size.max(1);
-            let rel = info
-                .data_path
-                .replace("{episode_chunk:03d}", &format!("{chunk:03}"))
-                .replace("{episode_index:06d}", &format!("{i:06}"));
-            files.push(root.join(rel));
+            o.files.push(resolve_template(
+                root,
+                &info.data_path,
+                &[
+                    ("episode_chunk", TemplateValue::Int(chunk as i64)),
+                    ("episode_index", TemplateValue::Int(index)),
+                ],
+                &info_path,
+                "data_path",
+            )?);
+            let mut videos = HashMap::with_capacity(video_keys.len());
+            for k in &video_keys {
+                let file = resolve_template(
+                    root,
+                    info.video_path.as_deref().unwrap_or_default(),
+                    &[
+                        ("episode_chunk", TemplateValue::Int(chunk as i64)),
+                        ("video_key", TemplateValue::Str(k)),
+                        ("episode_index", TemplateValue::Int(index)),
+                    ],
+                    &info_path,
+                    "video_path",
+                )?;
+                videos.insert(k.clone(), VideoRef { file, from: 0.0 });
+            }
+            o.videos.push(videos);
         }
-        Ok((tasks.into_iter().map(|t| t.1).collect(), episodes, files))
+        Ok(o)
+    }
+
+    /// Read the index columns (and the success and intervention columns where needed) of
+    /// every data file once, checking each listed episode's rows against its metadata
+    /// ([`EpisodeScan::take`]) before anything else reads the data.
+    fn scan(
+        &self,
+        listed: &[Listed],
+        intervention: Option<&str>,
+    ) -> Result<Vec<Scanned>, DataError> {
+        let success_col = match &self.success_source {
+            Some(SuccessSource::Column(c)) => Some(c.as_str()),
+            Some(SuccessSource::NextSuccess) => Some("next.success"),
+            _ => None,
+        };
+        let reward_col =
+            (self.success_source == Some(SuccessSource::LastReward)).then_some("next.reward");
+        let wanted = |n: &str| {
+            ["episode_index", "frame_index", "index"].contains(&n)
+                || Some(n) == success_col
+                || Some(n) == reward_col
+                || Some(n) == intervention
+        };
+        let mut by_file: Vec<(&PathBuf, HashMap<i64, usize>)> = Vec::new();
+        for (pos, f) in self.files.iter().enumerate() {
+            let e = self.episodes[pos].episode_index as i64;
+            match by_file.iter_mut().find(|(g, _)| *g == f) {
+                Some((_, m)) => {
+                    m.insert(e, pos);
+                }
+                None => by_file.push((f, HashMap::from([(e, pos)]))),
+            }
+        }
+        let mut scans: Vec<EpisodeScan> = (0..self.episodes.len())
+            .map(|_| EpisodeScan::default())
+            .collect();
+        for (path, positions) in &by_file {
+            for b in read_parquet_episode(path, None, &wanted, &self.footers)? {
+                let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
+                let opt_ints = |n: &str| -> Result<Option<Vec<i64>>, DataError> {
+                    b.column_by_name(n).map(|c| ints(c, path, n)).transpose()
+                };
+                let fi = opt_ints("frame_index")?;
+                let idx = opt_ints("index")?;
+                let succ = success_col
+                    .map(|n| truthy(column(&b, path, n)?, path, n))
+                    .transpose()?;
+                let reward = reward_col
+                    .map(|n| float_rows(column(&b, path, n)?, path, n, 1))
+                    .transpose()?;
+                let interv = intervention
+                    .and_then(|n| b.column_by_name(n).map(|c| truthy(c, path, n)))
+                    .transpose()?;
+                for (r, e) in ep.iter().enumerate() {
+                    let Some(&pos) = positions.get(e) else {
+                        continue;
+                    };
+                    let s = &mut scans[pos];
+                    let at = s.rows;
+                    s.take(
+                        path,
+                        *e,
+                        self.episodes[pos].length,
+                        listed[pos].range,
+                        fi.as_ref().map(|v| v[r]),
+                        idx.as_ref().map(|v| v[r]),
+                    )?;
+                    if succ.as_ref().is_some_and(|v| v[r]) && s.out.success_frame.is_none() {
+                        s.out.success_frame = Some(at);
+                    }
+                    if let Some(v) = &reward {
+                        s.out.last_reward = Some(f64::from(v[r][0]));
+                    }
+                    s.out.interventions += usize::from(interv.as_ref().is_some_and(|v| v[r]));
+                }
+            }
+            for &pos in positions.values() {
+                let m = &self.episodes[pos];
+                check_length(path, m.episode_index, scans[pos].rows, m.length)?;
+            }
+        }
+        Ok(scans.into_iter().map(|s| s.out).collect())
+    }
+
+    /// Success and intervention counts from the scan, where the metadata had none.
+    fn apply(&mut self, scanned: Vec<Scanned>, count_interventions: bool) {
+        for (m, s) in self.episodes.iter_mut().zip(scanned) {
+            match &self.success_source {
+                Some(SuccessSource::Column(_)) | Some(SuccessSource::NextSuccess) => {
+                    m.success = s.success_frame.is_some();
+                    m.success_frame = s.success_frame;
+                }
+                Some(SuccessSource::LastReward) => {
+                    m.success = s.last_reward.is_some_and(|r| r > 0.0);
+                    m.success_frame = m.success.then(|| m.length.saturating_sub(1));
+                }
+                Some(SuccessSource::Episodes) | None => {}
+            }
+            if count_interventions {
+                m.intervention_frames = s.interventions;
+            }
+        }
+    }
+
+    /// Where success comes from, or an error saying how to supply it, for work that needs
+    /// success (value targets, ground-truth metrics and labels).
+    pub fn require_success(&self) -> Result<&SuccessSource, DataError> {
+        self.success_source
+            .as_ref()
+            .ok_or_else(|| DataError::NoSuccess {
+                path: self.root.clone(),
+            })
     }
 
     /// Number of episodes.
@@ -910,14 +1320,30 @@ impl Dataset {
             };
             let stage = opt_ints("subgoal_index")?;
             let is_error = opt_bools("is_error")?;
-            let interv = opt_bools("human_intervention")?;
+            let interv = match opt_bools(INTERVENTION_COLUMNS[0])? {
+                Some(v) => Some(v),
+                None => opt_bools(INTERVENTION_COLUMNS[1])?,
+            };
             let done = opt_bools("next.done")?;
             let reward = b
                 .column_by_name("next.reward")
                 .map(|c| float_rows(c, path, "next.reward", 1))
                 .transpose()?;
             let mut imgs = if load_images {
-                self.image_cells(&b, path, &rows, decode_image)?
+                let times = frame_times(&b, path, &rows, frames.len(), self.info.fps)?;
+                self.image_cells(
+                    pos,
+                    &b,
+                    path,
+                    &rows,
+                    &times,
+                    decode_image,
+                    |v, key, shape| {
+                        let img = v.decode()?;
+                        check_declared(v.path(), key, shape, img.height, img.width)?;
+                        Ok(img)
+                    },
+                )?
             } else {
                 vec![Vec::new(); rows.len()]
             };
@@ -941,28 +1367,46 @@ impl Dataset {
 }
 
 impl Dataset {
-    /// The image features in the order of the data columns of `b` (the writer's camera
-    /// order, as in lerobot; serde_json's map sorts the features by name).
-    fn image_columns(&self, b: &RecordBatch) -> Vec<String> {
-        let mut keys = self.info.image_keys();
-        keys.sort_by_key(|k| b.schema().index_of(k).unwrap_or(usize::MAX));
-        keys
+    /// The image features in [`Info::image_keys`] order: the cameras of [`Frame::images`]
+    /// are read by name in the order `info.json` declares them, whatever the order of the
+    /// data columns, so every consumer that maps a camera name to a position through
+    /// [`Info::image_keys`] gets that camera's pixels.
+    fn image_columns(&self) -> Vec<String> {
+        self.info.image_keys()
     }
 
-    /// `cell(bytes, path, column, declared shape)` of every camera of `rows` of batch `b`:
-    /// `[row][camera]`, cameras in [`Dataset::image_columns`] order.
+    /// Every camera of `rows` of batch `b` (episode at `pos`, frames at `times` seconds
+    /// from its start): `cell(bytes, path, column, declared shape)` of an image feature,
+    /// `vcell(frame, column, declared shape)` of a video feature; `[row][camera]`, cameras in
+    /// [`Dataset::image_columns`] order.
+    #[allow(clippy::too_many_arguments)]
     fn image_cells<T>(
         &self,
+        pos: usize,
         b: &RecordBatch,
         path: &Path,
         rows: &[usize],
+        times: &[f64],
         cell: impl Fn(&[u8], &Path, &str, &[usize]) -> Result<T, DataError>,
+        vcell: impl Fn(VideoFrame, &str, &[usize]) -> Result<T, DataError>,
     ) -> Result<Vec<Vec<T>>, DataError> {
         let mut out: Vec<Vec<T>> = (0..rows.len()).map(|_| Vec::new()).collect();
-        for key in &self.image_columns(b) {
+        let e = self.episodes[pos].episode_index;
+        for key in &self.image_columns() {
             let shape = self.info.feature(key).map(|f| f.shape).unwrap_or_default();
-            for (k, bytes) in image_bytes(b, path, key, rows)?.into_iter().enumerate() {
-                out[k].push(cell(bytes, path, key, &shape)?);
+            if let Some(v) = self.videos[pos].get(key) {
+                let file = self.video_cache.file(&v.file)?;
+                let (w, h) = file.dimensions();
+                check_declared(&v.file, key, &shape, h, w)?;
+                for (k, t) in times.iter().enumerate() {
+                    let frame =
+                        file.frame_at(v.from + t, &format!("{key} episode {e} at {t:.4} s"))?;
+                    out[k].push(vcell(frame, key, &shape)?);
+                }
+            } else {
+                for (k, bytes) in image_bytes(b, path, key, rows)?.into_iter().enumerate() {
+                    out[k].push(cell(bytes, path, key, &shape)?);
+                }
             }
         }
         Ok(out)
@@ -975,16 +1419,23 @@ impl Dataset {
         let length = self.episodes[pos].length;
         let path = &self.files[pos];
         let image_keys = self.info.image_keys();
-        let keep = |n: &str| n == "episode_index" || image_keys.iter().any(|k| k == n);
+        let keep = |n: &str| {
+            ["episode_index", "timestamp"].contains(&n) || image_keys.iter().any(|k| k == n)
+        };
         let mut out = Vec::with_capacity(length);
         for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let rows: Vec<usize> = (0..b.num_rows()).filter(|&r| ep[r] == e as i64).collect();
-            out.extend(
-                self.image_cells(&b, path, &rows, |bytes, path, key, shape| {
-                    EncodedImage::new(bytes.to_vec(), path, key, shape)
-                })?,
-            );
+            let times = frame_times(&b, path, &rows, out.len(), self.info.fps)?;
+            out.extend(self.image_cells(
+                pos,
+                &b,
+                path,
+                &rows,
+                &times,
+                |bytes, path, key, shape| EncodedImage::new(bytes.to_vec(), path, key, shape),
+                |frame, _, _| Ok(EncodedImage::from_video(frame)),
+            )?);
         }
         check_length(path, e, out.len(), length)?;
         Ok(out)
@@ -1023,6 +1474,26 @@ impl Dataset {
                     out.push(row);
                 }
             }
+        }
+        Ok(out)
+    }
+
+    /// One integer per-frame column (e.g. `index`, `quality`) of episode `e`; a missing
+    /// column names the file and the column.
+    pub fn frame_column_i64(&self, e: usize, name: &str) -> Result<Vec<i64>, DataError> {
+        let pos = self.position(e)?;
+        let path = &self.files[pos];
+        let keep = |n: &str| n == "episode_index" || n == name;
+        let mut out = Vec::with_capacity(self.episodes[pos].length);
+        for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
+            let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
+            let vals = ints(column(&b, path, name)?, path, name)?;
+            out.extend(
+                ep.iter()
+                    .zip(vals)
+                    .filter(|(x, _)| **x == e as i64)
+                    .map(|(_, v)| v),
+            );
         }
         Ok(out)
     }

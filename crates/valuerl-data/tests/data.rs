@@ -473,23 +473,31 @@ fn corrupt_data_parquet_errors_naming_the_file() {
     cases.push(("garbled metadata", tail));
     cases.push(("empty", Vec::new()));
 
+    // Opening scans every data file's index columns against the metadata, so a damaged
+    // file is refused at open, naming it.
     for (what, bytes) in cases {
         std::fs::write(&data, &bytes).unwrap();
-        let ds = Dataset::open(&root).unwrap();
-        let msg = expect_err(what, || ds.episode(0, true));
-        assert!(msg.contains("file-000.parquet"), "{what}: {msg}");
-        let msg = expect_err(what, || ds.episode_images(0));
-        assert!(msg.contains("file-000.parquet"), "{what}: {msg}");
-        let msg = expect_err(what, || ds.frame_column_f64(0, "next.reward"));
+        let msg = expect_err(what, || Dataset::open(&root));
         assert!(msg.contains("file-000.parquet"), "{what}: {msg}");
     }
     std::fs::remove_file(&data).unwrap();
-    let ds = Dataset::open(&root).unwrap();
-    let msg = expect_err("missing data file", || ds.episode(0, false));
+    let msg = expect_err("missing data file", || Dataset::open(&root));
     assert!(
         msg.contains("file-000.parquet") && msg.contains("missing"),
         "{msg}"
     );
+    // A file damaged after opening is an error naming it on every read.
+    std::fs::write(&data, &good).unwrap();
+    let ds = Dataset::open(&root).unwrap();
+    std::fs::write(&data, &good[..good.len() / 2]).unwrap();
+    let msg = expect_err("truncated after open", || ds.episode(0, true));
+    assert!(msg.contains("file-000.parquet"), "{msg}");
+    let msg = expect_err("truncated after open", || ds.episode_images(0));
+    assert!(msg.contains("file-000.parquet"), "{msg}");
+    let msg = expect_err("truncated after open", || {
+        ds.frame_column_f64(0, "next.reward")
+    });
+    assert!(msg.contains("file-000.parquet"), "{msg}");
 }
 
 /// A directory without `meta/info.json` is refused with a message naming info.json; so is an

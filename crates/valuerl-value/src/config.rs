@@ -269,6 +269,12 @@ pub struct TargetConfig {
     pub t_max: f64,
     /// HL-Gauss sigma (appendix A: one bin width, `1 / (K - 1)`).
     pub sigma: Sigma,
+    /// A per-frame column marking success (true on the frames where the task succeeded),
+    /// for datasets whose success valuerl cannot find itself; none (the default) takes the
+    /// dataset's own signal ([`valuerl_data::SuccessSource`]). Targets need success: a
+    /// dataset without any signal is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub success_column: Option<String>,
 }
 
 impl Default for TargetConfig {
@@ -277,6 +283,7 @@ impl Default for TargetConfig {
             c_fail: 2500.0,
             t_max: 5000.0,
             sigma: Sigma::Value(1.0 / 255.0),
+            success_column: None,
         }
     }
 }

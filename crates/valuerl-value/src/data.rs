@@ -285,7 +285,14 @@ pub fn history_view(cfg: &ValueConfig) -> usize {
 
 /// Load every episode of the dataset at `root` with the cameras of `cfg` (already resolved).
 pub fn load_dataset(root: &Path, cfg: &ValueConfig) -> Result<LoadedDataset, ValueError> {
-    let ds = Dataset::open(root)?;
+    let ds = Dataset::open_with(
+        root,
+        &valuerl_data::OpenOptions {
+            success_column: cfg.target.success_column.clone(),
+        },
+    )?;
+    // Remaining-time targets add the failure penalty to failed episodes (appendix A).
+    ds.require_success()?;
     let idx = camera_indices(&ds, cfg)?;
     let mut episodes = Vec::new();
     let mut skipped = 0;

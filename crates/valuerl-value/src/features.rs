@@ -144,7 +144,7 @@ fn stream_key(ep: &LoadedEpisode, camera: usize, size: usize) -> String {
     h.u64(ep.views.len() as u64);
     h.u64(size as u64);
     for f in &ep.views {
-        h.bytes(&f[camera].bytes);
+        h.bytes(&f[camera].content_key());
     }
     h.hex()
 }

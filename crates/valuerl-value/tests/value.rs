@@ -358,6 +358,10 @@ fn bad_input_is_an_error() {
     let fds = Dataset::open(&fixture).unwrap();
     let mut cfg = ValueConfig::preset("tiny").unwrap();
     resolve_cameras(&mut cfg, &fds).unwrap();
+    // Without a success signal, targets cannot be built: refused, saying how to give one.
+    let e = load_dataset(&fixture, &cfg).unwrap_err().to_string();
+    assert!(e.contains("--success-column"), "{e}");
+    cfg.target.success_column = Some("frame_index".into());
     let e = load_dataset(&fixture, &cfg).unwrap_err().to_string();
     assert!(e.contains("16x16") && e.contains("image_size"), "{e}");
     // Mismatched ratios.

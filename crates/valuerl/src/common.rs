@@ -54,3 +54,27 @@ pub fn with_json_override<T: Serialize + DeserializeOwned>(cfg: T, path: &Path) 
     merge(&mut base, &over);
     serde_json::from_value(base).with_context(|| format!("{}", path.display()))
 }
+
+/// Where a command finds each episode's success in a dataset that valuerl did not write.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SuccessArgs {
+    /// A per-frame column that is true (non-zero) on the frames where the task succeeded.
+    /// Without it, success comes from valuerl/success, then next.success (any frame), then
+    /// the last frame's next.reward > 0; given, it wins over them.
+    #[arg(long, value_name = "COLUMN")]
+    pub success_column: Option<String>,
+}
+
+impl SuccessArgs {
+    /// The options to open a dataset with.
+    pub fn options(&self) -> valuerl_data::OpenOptions {
+        valuerl_data::OpenOptions {
+            success_column: self.success_column.clone(),
+        }
+    }
+
+    /// Open the dataset at `dir` with these options.
+    pub fn open(&self, dir: &Path) -> Result<valuerl_data::Dataset> {
+        Ok(valuerl_data::Dataset::open_with(dir, &self.options())?)
+    }
+}

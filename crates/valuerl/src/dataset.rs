@@ -17,6 +17,26 @@ pub enum DatasetCmd {
     Inspect(InspectArgs),
     /// Draw a contact sheet of an episode's frames with stage and error flags.
     Render(RenderArgs),
+    /// Write one decoded camera frame as PNG (for checking decoders against lerobot's).
+    Frame(FrameArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct FrameArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Episode index.
+    #[arg(long)]
+    pub episode: usize,
+    /// Frame within the episode.
+    #[arg(long)]
+    pub frame: usize,
+    /// Camera: its name (`front`) or feature (`observation.images.front`); default the first.
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -58,6 +78,8 @@ pub struct GenerateArgs {
 pub struct InspectArgs {
     /// Dataset directory.
     pub dir: PathBuf,
+    #[command(flatten)]
+    pub success: crate::common::SuccessArgs,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -87,7 +109,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             Ok(())
         }
         DatasetCmd::Inspect(a) => {
-            let ds = Dataset::open(&a.dir)?;
+            let ds = a.success.open(&a.dir)?;
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&summary(&ds))?);
             } else {
@@ -96,6 +118,7 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
             Ok(())
         }
         DatasetCmd::Render(a) => render(&a),
+        DatasetCmd::Frame(a) => frame(&a),
     }
 }
 
@@ -220,7 +243,10 @@ struct Summary {
     episodes: usize,
     frames: usize,
     hours: f64,
-    success_rate: f64,
+    /// Fraction of successful episodes; null when the dataset has no success signal.
+    success_rate: Option<f64>,
+    /// Where success came from (`valuerl_data::SuccessSource`), null when nowhere.
+    success_source: Option<String>,
     mean_length_frames: f64,
     error_kinds: BTreeMap<String, usize>,
     per_profile: BTreeMap<String, ProfileSummary>,
@@ -256,7 +282,11 @@ fn summary(ds: &Dataset) -> Summary {
         episodes: ds.len(),
         frames,
         hours: frames as f64 / ds.info.fps.max(1) as f64 / 3600.0,
-        success_rate: ds.episodes.iter().filter(|e| e.success).count() as f64 / n,
+        success_rate: ds
+            .success_source
+            .as_ref()
+            .map(|_| ds.episodes.iter().filter(|e| e.success).count() as f64 / n),
+        success_source: ds.success_source.as_ref().map(|s| s.to_string()),
         mean_length_frames: frames as f64 / n,
         error_kinds: kinds,
         per_profile: per,
@@ -273,14 +303,18 @@ fn summary_table(ds: &Dataset) -> String {
     for t in &s.tasks {
         out += &format!("task         {t}\n");
     }
+    let success = match s.success_rate {
+        Some(r) => format!("{:.1}%", 100.0 * r),
+        None => "unknown".into(),
+    };
     out += &format!(
-        "episodes     {}   frames {}   hours {:.3}   success {:.1}%   mean length {:.0} frames\n",
-        s.episodes,
-        s.frames,
-        s.hours,
-        100.0 * s.success_rate,
-        s.mean_length_frames
+        "episodes     {}   frames {}   hours {:.3}   success {success}   mean length {:.0} frames\n",
+        s.episodes, s.frames, s.hours, s.mean_length_frames
     );
+    out += &match &s.success_source {
+        Some(from) => format!("success from {from}\n"),
+        None => "success from nowhere: no valuerl/success, next.success or next.reward; pass --success-column COLUMN\n".into(),
+    };
     out += &format!(
         "{:<10} {:>8} {:>9} {:>9} {:>12} {:>13}\n",
         "profile", "episodes", "frames", "success", "errors/ep", "intervened"
@@ -305,6 +339,46 @@ fn summary_table(ds: &Dataset) -> String {
         out += &format!("errors       {}\n", kinds.join(", "));
     }
     out
+}
+
+fn frame(a: &FrameArgs) -> Result<()> {
+    let ds = Dataset::open(&a.dir)?;
+    let keys = ds.info.image_keys();
+    let key = match &a.camera {
+        None => keys.first().cloned(),
+        Some(c) => keys
+            .iter()
+            .find(|k| *k == c || k.strip_prefix("observation.images.") == Some(c.as_str()))
+            .cloned(),
+    };
+    let Some(key) = key else {
+        bail!(
+            "{}: no camera {} (the dataset has {keys:?})",
+            ds.root.display(),
+            a.camera.as_deref().unwrap_or("at all")
+        );
+    };
+    let cam = keys.iter().position(|k| *k == key).unwrap_or(0);
+    let images = ds.episode_images(a.episode)?;
+    let Some(img) = images.get(a.frame) else {
+        bail!(
+            "episode {} has {} frames; no frame {}",
+            a.episode,
+            images.len(),
+            a.frame
+        );
+    };
+    let img = img[cam].decode(&ds.root, &key)?;
+    valuerl_plot::write_rgb_png(&a.out, img.width, img.height, &img.rgb)?;
+    println!(
+        "wrote {} ({key}, episode {} frame {}, {}x{})",
+        a.out.display(),
+        a.episode,
+        a.frame,
+        img.height,
+        img.width
+    );
+    Ok(())
 }
 
 fn render(a: &RenderArgs) -> Result<()> {

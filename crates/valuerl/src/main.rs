@@ -7,6 +7,7 @@ mod bench_policy;
 mod bench_value;
 mod common;
 mod dataset;
+mod export;
 mod metrics;
 mod online;
 mod pipeline;

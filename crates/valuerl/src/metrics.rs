@@ -3,7 +3,6 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use std::path::PathBuf;
-use valuerl_data::Dataset;
 use valuerl_metrics::{
     compute, format_table, EpisodeValues, MetricParams, MetricsInput, Smoothing, VRef,
     DEFAULT_EPS_V,
@@ -43,6 +42,8 @@ pub struct Source {
     /// Failure penalty C_fail (frames) for --value-column ground-truth.
     #[arg(long, default_value_t = 2500.0)]
     pub c_fail: f64,
+    #[command(flatten)]
+    pub success: crate::common::SuccessArgs,
 }
 
 /// The metric parameters. The defaults are given at 30 Hz (the paper's and the release's
@@ -154,7 +155,9 @@ pub fn load(source: &Source, t_max: u32) -> Result<(MetricsInput, Option<u32>)> 
     let Some(dir) = &source.dataset else {
         bail!("give --input FILE or --dataset DIR")
     };
-    let ds = Dataset::open(dir)?;
+    let ds = source.success.open(dir)?;
+    // Every metric splits or scores episodes by success.
+    ds.require_success()?;
     let column = match source.value_column.as_str() {
         "auto" => {
             let c = if ds.info.feature("value_raw").is_some() {

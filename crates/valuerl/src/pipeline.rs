@@ -748,6 +748,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                             out: dir.join("model"),
                             resume: true,
                             overwrite: false,
+                            success: Default::default(),
                         }))
                     });
                     trainings.push((pending, job));
@@ -842,6 +843,7 @@ pub fn run(a: RunArgs) -> Result<()> {
                     dataset: Some(ds.clone()),
                     value_column: "value_raw".into(),
                     c_fail,
+                    success: Default::default(),
                 };
                 let (input, fps) = crate::metrics::load(&source, t_max as u32)?;
                 let fps = fps.context("a dataset has an fps")?;
@@ -1295,6 +1297,7 @@ fn label_args(ds: &Path, preset: &str, column: &str, t_max: f64) -> LabelArgs {
         delta: None,
         top: None,
         c_fail: 2500.0,
+        success: Default::default(),
         t_max: Some(t_max),
         json: true,
     }

@@ -6,7 +6,7 @@ use clap::{Args, Subcommand};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use valuerl_core::time::Fps;
-use valuerl_data::{add_frame_columns, ColumnValues, Dataset};
+use valuerl_data::{add_frame_columns, ColumnValues};
 use valuerl_quality::{histograms_by_key, label, Histogram, Preset, Quality, QualityConfig, Rule};
 
 #[derive(Subcommand, Debug)]
@@ -42,6 +42,8 @@ pub struct LabelArgs {
     /// Failure penalty C_fail (frames) for --value-column ground-truth.
     #[arg(long, default_value_t = 2500.0)]
     pub c_fail: f64,
+    #[command(flatten)]
+    pub success: crate::common::SuccessArgs,
     /// Override T_max (frames): the score is A = T_max * delta_v - D; also the ground truth's.
     #[arg(long)]
     pub t_max: Option<f64>,
@@ -113,7 +115,7 @@ fn label_dataset(a: &LabelArgs) -> Result<()> {
     let preset: Preset = a.preset.parse()?;
     // Bad overrides are refused before the dataset is read.
     config(a, preset, Fps::REFERENCE)?;
-    let ds = Dataset::open(&a.dataset)?;
+    let ds = a.success.open(&a.dataset)?;
     let Some(fps) = Fps::new(f64::from(ds.info.fps)) else {
         bail!(
             "{}: fps {} in meta/info.json is not a frame rate (must be 1 to 10000)",
@@ -126,6 +128,10 @@ fn label_dataset(a: &LabelArgs) -> Result<()> {
     if ground_truth && !(a.c_fail.is_finite() && a.c_fail >= 0.0) {
         bail!("--c-fail {}: must be a non-negative number", a.c_fail);
     }
+    if ground_truth {
+        // The ground-truth target adds the failure penalty to failed episodes.
+        ds.require_success()?;
+    }
     if !ground_truth && ds.info.feature(&a.value_column).is_none() {
         bail!(
             "{}: no per-frame column {:?}; run `valuerl value annotate --model RUN --dataset {}` first, or \
@@ -135,7 +141,9 @@ fn label_dataset(a: &LabelArgs) -> Result<()> {
             ds.root.display()
         );
     }
-    let has_interventions = ds.info.feature("human_intervention").is_some();
+    let has_interventions = valuerl_data::INTERVENTION_COLUMNS
+        .iter()
+        .any(|c| ds.info.feature(c).is_some());
     let mut values = Vec::with_capacity(ds.len());
     let mut flags = Vec::with_capacity(ds.len());
     for m in &ds.episodes {

@@ -16,6 +16,9 @@ pub enum ValueCmd {
     Annotate(AnnotateArgs),
     /// Plot an annotated episode's value curve with subgoals and error segments.
     Plot(PlotArgs),
+    /// Export values or quality labels as a per-frame table for other trainers: lerobot's
+    /// RA-BC progress sidecar (rabc), a score table (scores), a binary advantage (advantage).
+    Export(crate::export::ExportArgs),
 }
 
 #[derive(Args, Debug)]
@@ -55,6 +58,8 @@ pub struct TrainArgs {
     /// a changed flag, config or dataset is refused, naming it).
     #[arg(long, conflicts_with = "overwrite")]
     pub resume: bool,
+    #[command(flatten)]
+    pub success: crate::common::SuccessArgs,
     /// Replace a run already in --out (without it, a fresh training there is refused).
     #[arg(long)]
     pub overwrite: bool,
@@ -135,6 +140,11 @@ pub fn run(cmd: ValueCmd) -> Result<()> {
         ValueCmd::Train(a) => train(a),
         ValueCmd::Annotate(a) => annotate(a),
         ValueCmd::Plot(a) => plot(a),
+        ValueCmd::Export(a) => {
+            let (out, rows) = crate::export::export(&a)?;
+            println!("wrote {} ({rows} frames)", out.display());
+            Ok(())
+        }
     }
 }
 
@@ -157,6 +167,9 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.model.backbone = b
             .parse::<Backbone>()
             .map_err(|e| anyhow::anyhow!("--backbone {b:?}: {e}"))?;
+    }
+    if let Some(c) = &a.success.success_column {
+        cfg.target.success_column = Some(c.clone());
     }
     let ratios = parse_ratio(a.ratio.as_deref(), a.dataset.len())?;
     let first = valuerl_data::Dataset::open(&a.dataset[0])?;
@@ -282,6 +295,7 @@ fn plot(a: PlotArgs) -> Result<()> {
         dataset: Some(a.dataset.clone()),
         value_column: a.value_column.clone(),
         c_fail: 2500.0,
+        success: Default::default(),
     };
     crate::metrics::plot_episode(
         &source,

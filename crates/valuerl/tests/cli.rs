@@ -217,8 +217,10 @@ fn inspect_json_and_render() {
     );
     assert_eq!(j["tasks"].as_array().unwrap().len(), 1);
 
+    assert_eq!(j["success_source"], "valuerl/success (episode metadata)");
     let table = ok(&["dataset", "inspect", s(&ds)]);
     assert!(table.contains("episodes     3"), "{table}");
+    assert!(table.contains("success from valuerl/success"), "{table}");
 
     let png = dir.path().join("sheet.png");
     ok(&[
@@ -241,6 +243,79 @@ fn inspect_json_and_render() {
         s(&dir.path().join("x.png")),
     ]);
     assert!(err.contains("no episode 7"), "{err}");
+}
+
+/// A dataset written by lerobot without any success signal (the image fixture: no
+/// `next.success`, no `next.reward`) reads as "success unknown", and work that needs
+/// success refuses it with a message saying how to supply it; `--success-column` supplies it.
+#[test]
+fn a_dataset_without_success_is_refused_with_the_way_out() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../valuerl-data/tests/fixtures/lerobot_v30_images");
+    let dir = tempfile::tempdir().unwrap();
+    let table = ok(&["dataset", "inspect", s(&fixture)]);
+    assert!(
+        table.contains("success unknown") && table.contains("--success-column"),
+        "{table}"
+    );
+    let j: Value =
+        serde_json::from_str(&ok(&["dataset", "inspect", s(&fixture), "--json"])).unwrap();
+    assert!(
+        j["success_rate"].is_null() && j["success_source"].is_null(),
+        "{j}"
+    );
+    let err = fails(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&fixture),
+        "--preset",
+        "tiny",
+        "--steps",
+        "1",
+        "--out",
+        s(&dir.path().join("run")),
+    ]);
+    assert!(
+        err.contains("no success signal") && err.contains("--success-column"),
+        "{err}"
+    );
+    let err = fails(&[
+        "metrics",
+        "compute",
+        "--dataset",
+        s(&fixture),
+        "--value-column",
+        "ground-truth",
+    ]);
+    assert!(err.contains("--success-column"), "{err}");
+    // A column that is not in the dataset is named; one that is (every frame 0) reads as
+    // every episode failing.
+    let err = fails(&[
+        "dataset",
+        "inspect",
+        s(&fixture),
+        "--success-column",
+        "done",
+    ]);
+    assert!(
+        err.contains("\"done\"") && err.contains("not a feature"),
+        "{err}"
+    );
+    let j: Value = serde_json::from_str(&ok(&[
+        "dataset",
+        "inspect",
+        s(&fixture),
+        "--json",
+        "--success-column",
+        "frame_index",
+    ]))
+    .unwrap();
+    assert_eq!(
+        j["success_source"],
+        "column \"frame_index\" (any frame true)"
+    );
+    assert_eq!(j["success_rate"], 1.0);
 }
 
 /// Bad arguments exit non-zero with a message naming the bad value and without a panic, and
@@ -1114,4 +1189,224 @@ fn smoke_study_runs_end_to_end() {
         "nope",
     ]);
     assert!(e.contains("nope"), "{e}");
+}
+
+/// Every file under `from` copied to `to`.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let q = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &q);
+        } else {
+            std::fs::copy(&p, &q).unwrap();
+        }
+    }
+}
+
+/// Columns of a parquet file: name -> values as f64 (booleans as 0 / 1).
+fn parquet_columns(path: &Path) -> BTreeMap<String, Vec<f64>> {
+    use arrow_array::cast::AsArray;
+    use arrow_array::types::{Float32Type, Int64Type};
+    let f = std::fs::File::open(path).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .build()
+        .unwrap();
+    let mut out: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for b in reader {
+        let b = b.unwrap();
+        for (field, col) in b.schema().fields().iter().zip(b.columns()) {
+            let v = out.entry(field.name().clone()).or_default();
+            if let Some(a) = col.as_primitive_opt::<Int64Type>() {
+                v.extend(a.values().iter().map(|x| *x as f64));
+            } else if let Some(a) = col.as_primitive_opt::<Float32Type>() {
+                v.extend(a.values().iter().map(|x| f64::from(*x)));
+            } else {
+                let a = col.as_boolean();
+                v.extend((0..a.len()).map(|i| f64::from(u8::from(a.value(i)))));
+            }
+        }
+    }
+    out
+}
+
+/// A lerobot-made AV1 video dataset goes through the whole value pipeline from the command
+/// line: `value train` and `value annotate` decode its frames, `quality label` labels it,
+/// `value export` writes the RA-BC sidecar, the score table and the advantage indicator keyed
+/// by the dataset's `index`, and `dataset frame` writes one decoded frame as PNG, equal to
+/// lerobot's decode within 2 levels on average.
+#[test]
+fn video_dataset_trains_annotates_and_exports() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../valuerl-data/tests/fixtures");
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("ds");
+    copy_dir(&fixtures.join("lerobot_v30_av1"), &ds);
+    let run = dir.path().join("run");
+    ok(&[
+        "value",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--preset",
+        "tiny",
+        "--steps",
+        "3",
+        "--out",
+        s(&run),
+    ]);
+    ok(&["value", "annotate", "--model", s(&run), "--dataset", s(&ds)]);
+    ok(&["quality", "label", "--dataset", s(&ds)]);
+
+    let lengths = [6usize, 8, 5];
+    let n: usize = lengths.iter().sum();
+    let out = ok(&["value", "export", "--dataset", s(&ds), "--format", "rabc"]);
+    let rabc = ds.join("sarm_progress.parquet");
+    assert!(
+        out.contains("sarm_progress.parquet") && out.contains("19 frames"),
+        "{out}"
+    );
+    let t = parquet_columns(&rabc);
+    assert_eq!(
+        t.keys().cloned().collect::<Vec<_>>(),
+        ["episode_index", "frame_index", "index", "progress_sparse"]
+    );
+    assert_eq!(t["index"], (0..n).map(|i| i as f64).collect::<Vec<_>>());
+    let want_ep: Vec<f64> = lengths
+        .iter()
+        .enumerate()
+        .flat_map(|(e, &l)| std::iter::repeat_n(e as f64, l))
+        .collect();
+    assert_eq!(t["episode_index"], want_ep);
+    let d = valuerl_data::Dataset::open(&ds).unwrap();
+    let values: Vec<f64> = (0..3)
+        .flat_map(|e| d.frame_column_f64(e, "value").unwrap())
+        .collect();
+    for (a, b) in t["progress_sparse"].iter().zip(&values) {
+        assert!((a - b).abs() < 1e-6 && (0.0..=1.0).contains(a));
+    }
+
+    let scores = dir.path().join("scores.parquet");
+    ok(&[
+        "value",
+        "export",
+        "--dataset",
+        s(&ds),
+        "--format",
+        "scores",
+        "--out",
+        s(&scores),
+    ]);
+    let t = parquet_columns(&scores);
+    assert!(
+        t.contains_key("value") && t.contains_key("value_raw"),
+        "{:?}",
+        t.keys()
+    );
+    let adv = dir.path().join("adv.parquet");
+    ok(&[
+        "value",
+        "export",
+        "--dataset",
+        s(&ds),
+        "--format",
+        "advantage",
+        "--out",
+        s(&adv),
+    ]);
+    let t = parquet_columns(&adv);
+    for (a, q) in t["advantage"].iter().zip(&t["quality"]) {
+        assert_eq!(*a == 1.0, *q == 2.0);
+    }
+    assert!(t["advantage"].contains(&1.0) && t["advantage"].contains(&0.0));
+    // Exporting what is not there says what to run.
+    let e = fails(&[
+        "value",
+        "export",
+        "--dataset",
+        s(&fixtures.join("lerobot_v30_h264")),
+        "--format",
+        "advantage",
+        "--out",
+        s(&adv),
+    ]);
+    assert!(e.contains("quality label"), "{e}");
+
+    // One frame as PNG, against lerobot's decode of it (episode 1 frame 2 = frame 8 overall).
+    let png = dir.path().join("f.png");
+    let out = ok(&[
+        "dataset",
+        "frame",
+        s(&ds),
+        "--episode",
+        "1",
+        "--frame",
+        "2",
+        "--camera",
+        "wrist",
+        "--out",
+        s(&png),
+    ]);
+    assert!(out.contains("observation.images.wrist"), "{out}");
+    let ours = image::open(&png).unwrap().to_rgb8();
+    let strip = image::open(fixtures.join("lerobot_v30_av1.decoded/wrist.png"))
+        .unwrap()
+        .to_rgb8();
+    let theirs = image::imageops::crop_imm(&strip, 0, 8 * 64, 64, 64).to_image();
+    let diff: u64 = ours
+        .as_raw()
+        .iter()
+        .zip(theirs.as_raw())
+        .map(|(a, b)| u64::from(a.abs_diff(*b)))
+        .sum();
+    let mean = diff as f64 / ours.as_raw().len() as f64;
+    assert!(mean <= 2.0, "mean |diff| {mean}");
+    let e = fails(&[
+        "dataset",
+        "frame",
+        s(&ds),
+        "--episode",
+        "1",
+        "--frame",
+        "8",
+        "--out",
+        s(&png),
+    ]);
+    assert!(e.contains("no frame 8"), "{e}");
+    let e = fails(&[
+        "dataset",
+        "frame",
+        s(&ds),
+        "--episode",
+        "0",
+        "--frame",
+        "0",
+        "--camera",
+        "top",
+        "--out",
+        s(&png),
+    ]);
+    assert!(e.contains("no camera top"), "{e}");
+
+    // The sidecar loads in lerobot's RA-BC weighting (gated: needs lerobot 0.4.4).
+    let Ok(python) = std::env::var("VALUERL_LEROBOT_PYTHON") else {
+        eprintln!("video_dataset_trains_annotates_and_exports: RA-BC load in lerobot not run; set VALUERL_LEROBOT_PYTHON to a python with lerobot==0.4.4");
+        return;
+    };
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/lerobot/check_rabc.py");
+    let o = Command::new(&python)
+        .arg(&script)
+        .arg(&rabc)
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "lerobot's RABCWeights refused the sidecar:\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let said = String::from_utf8_lossy(&o.stdout);
+    assert!(said.contains("num_frames 19"), "{said}");
 }
