@@ -1,8 +1,11 @@
 //! LeRobotDataset on disk: write format v3.0 (parquet data files with camera frames as PNG
 //! `image` features, `meta/info.json`, `meta/episodes/`, `meta/tasks.parquet`,
-//! `meta/stats.json`) and read v3.0 and v2.1, with valuerl's ground-truth annotations
-//! (subgoals, error segments, interventions, success, operator, seeds) as extra per-frame
-//! columns and per-episode metadata columns, all declared in `info.json` so `lerobot` loads it.
+//! `meta/stats.json`) and read v3.0 and v2.1, cameras stored as images or as video (AV1 and
+//! H.264 mp4, [`video`]), with the metadata checked against the data on open, success and
+//! interventions taken from the data, and valuerl's ground-truth annotations (subgoals, error
+//! segments, interventions, success, operator, seeds) as extra per-frame columns and
+//! per-episode metadata columns, all declared in `info.json` so `lerobot` loads it; per-frame
+//! tables for other trainers ([`write_frame_table`]).
 //!
 //! This crate must not know about models or specific tasks: it stores
 //! [`valuerl_core::Episode`]s described by an [`valuerl_core::EnvSpec`].

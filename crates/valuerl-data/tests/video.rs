@@ -240,3 +240,76 @@ fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// A v2.1 dataset (one mp4 per episode and camera under
+/// `videos/chunk-000/<key>/episode_<index>.mp4`, frames from time 0) reads its video frames:
+/// built from the AV1 fixture's episode 0 (its 6 frames are the first 6 of the fixture's
+/// files, which start at time 0), each frame within 2 levels of lerobot's decode.
+#[test]
+fn v21_video_dataset_reads() {
+    use arrow_array::{ArrayRef, RecordBatch};
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use parquet::arrow::ArrowWriter;
+    let src = fixtures().join("lerobot_v30_av1");
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    std::fs::create_dir_all(root.join("meta")).unwrap();
+    let mut info: Value =
+        serde_json::from_str(&std::fs::read_to_string(src.join("meta/info.json")).unwrap())
+            .unwrap();
+    info["codebase_version"] = "v2.1".into();
+    info["total_episodes"] = 1.into();
+    info["total_frames"] = 6.into();
+    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into();
+    info["video_path"] =
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4".into();
+    std::fs::write(root.join("meta/info.json"), info.to_string()).unwrap();
+    std::fs::write(
+        root.join("meta/episodes.jsonl"),
+        "{\"episode_index\": 0, \"tasks\": [\"insert the chip\"], \"length\": 6}\n",
+    )
+    .unwrap();
+    std::fs::write(
+        root.join("meta/tasks.jsonl"),
+        "{\"task_index\": 0, \"task\": \"insert the chip\"}\n",
+    )
+    .unwrap();
+    let batches: Vec<RecordBatch> = ParquetRecordBatchReaderBuilder::try_new(
+        std::fs::File::open(src.join("data/chunk-000/file-000.parquet")).unwrap(),
+    )
+    .unwrap()
+    .with_batch_size(1 << 16)
+    .build()
+    .unwrap()
+    .map(|b| b.unwrap())
+    .collect();
+    let first = batches[0].slice(0, 6);
+    let cols: Vec<ArrayRef> = first.columns().to_vec();
+    let out = RecordBatch::try_new(first.schema(), cols).unwrap();
+    let data = root.join("data/chunk-000/episode_000000.parquet");
+    std::fs::create_dir_all(data.parent().unwrap()).unwrap();
+    let mut w =
+        ArrowWriter::try_new(std::fs::File::create(&data).unwrap(), out.schema(), None).unwrap();
+    w.write(&out).unwrap();
+    w.close().unwrap();
+    for cam in ["front", "wrist"] {
+        let key = format!("observation.images.{cam}");
+        let to = root.join(format!("videos/chunk-000/{key}/episode_000000.mp4"));
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(
+            src.join(format!("videos/{key}/chunk-000/file-000.mp4")),
+            &to,
+        )
+        .unwrap();
+    }
+    let ds = Dataset::open(&root).unwrap();
+    assert_eq!(ds.info.video_keys().len(), 2);
+    let ep = ds.episode(0, true).unwrap();
+    assert_eq!(ep.frames.len(), 6);
+    for (t, f) in ep.frames.iter().enumerate() {
+        for (c, cam) in ["front", "wrist"].iter().enumerate() {
+            let d = mean_abs_diff(&f.images[c], &lerobot_frame("av1", cam, t, 64));
+            assert!(d <= 2.0, "{cam} frame {t}: {d}");
+        }
+    }
+}

@@ -54,6 +54,67 @@ pub struct BenchArgs {
     /// Timed adapter training steps of the online benchmark.
     #[arg(long, default_value_t = 100)]
     pub adapter_steps: u64,
+    /// Frames of the video-decode comparison (224 px AV1 and H.264 files that
+    /// `bench/video_decode.py` encodes with lerobot's encoder; needs the lerobot Python; 0
+    /// skips it).
+    #[arg(long, default_value_t = 300)]
+    pub video_frames: usize,
+}
+
+/// Decode frames/s of valuerl and lerobot's decoder (PyAV) on the same lerobot-encoded
+/// files: every frame in order, through the dataset reader's cache (each GOP decoded once),
+/// against `decode_video_frames` asked for 10 consecutive frames at a time.
+fn video_decode(python: &str, frames: usize) -> Result<Vec<(String, f64, &'static str)>> {
+    let dir = std::env::temp_dir().join(format!("valuerl-bench-video-{}", std::process::id()));
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/video_decode.py");
+    let o = std::process::Command::new(python)
+        .arg(&script)
+        .arg(&dir)
+        .arg(frames.to_string())
+        .env("HF_HUB_OFFLINE", "1")
+        .output()?;
+    let line = String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .last()
+        .unwrap_or("")
+        .to_string();
+    let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
+        anyhow::anyhow!(
+            "bench/video_decode.py printed no result ({e}): {}",
+            String::from_utf8_lossy(&o.stderr)
+        )
+    })?;
+    let mut rows = Vec::new();
+    for codec in ["av1", "h264"] {
+        let cache = valuerl_data::video::VideoCache::default();
+        let file = cache.file(&dir.join(format!("{codec}.mp4")))?;
+        let t0 = Instant::now();
+        for k in 0..frames {
+            let f = file.frame_at(k as f64 / 30.0, "bench")?;
+            std::hint::black_box(f.decode()?);
+        }
+        let ours = frames as f64 / t0.elapsed().as_secs_f64();
+        let theirs = v[codec].as_f64().unwrap_or(f64::NAN);
+        let size = v["size"].as_u64().unwrap_or(0);
+        rows.push((
+            format!("{codec} {size}px video decode, valuerl"),
+            ours,
+            "frames/s",
+        ));
+        rows.push((
+            format!("{codec} {size}px video decode, lerobot 0.4.4 (pyav)"),
+            theirs,
+            "frames/s",
+        ));
+        rows.push((
+            format!("{codec} video decode speed-up, valuerl / lerobot"),
+            ours / theirs,
+            "x",
+        ));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(rows)
 }
 
 /// Episodes shaped like `bench/lerobot_write.py` writes: flat-shaded 64x64 frames in three
@@ -288,6 +349,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
             ours / theirs,
             "x",
         ));
+    }
+    if let (Some(py), true) = (&a.lerobot_python, a.video_frames > 0) {
+        rows.extend(video_decode(py, a.video_frames)?);
     }
     let torch_python = a.torch_python.as_deref().or(a.lerobot_python.as_deref());
     if a.value_steps > 0 {
