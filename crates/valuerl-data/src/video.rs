@@ -68,6 +68,18 @@ pub struct VideoFile {
     /// Samples in presentation order: (cts, index into `samples`).
     by_time: Vec<(i64, usize)>,
     cache: VideoCache,
+    /// An AV1 decoder kept between GOPs (flushed after each), as creating one costs more
+    /// than decoding a small GOP.
+    av1: Mutex<Option<KeptDecoder>>,
+}
+
+/// The AV1 decoder a file keeps between GOPs.
+struct KeptDecoder(dav1d::Decoder);
+
+impl std::fmt::Debug for KeptDecoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("dav1d::Decoder")
+    }
 }
 
 /// Decoded GOPs of a dataset's video files, bounded in bytes: the least recently used GOP is
@@ -305,6 +317,7 @@ impl VideoFile {
             gops,
             by_time,
             cache,
+            av1: Mutex::new(None),
         })
     }
 
@@ -414,7 +427,18 @@ impl VideoFile {
             coded.push(self.read_sample(&mut file, i)?);
         }
         let frames = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match &self.codec {
-            Codec::Av1 { config_obus } => decode_av1(config_obus, coded, self.width, self.height),
+            Codec::Av1 { config_obus } => {
+                let kept = self.av1.lock().unwrap_or_else(|p| p.into_inner()).take();
+                let mut dec = match kept {
+                    Some(KeptDecoder(d)) => d,
+                    None => av1_decoder(self.width, self.height)?,
+                };
+                let frames = decode_av1(&mut dec, config_obus, coded)?;
+                // Only a decoder that finished its GOP cleanly is kept.
+                dec.flush();
+                *self.av1.lock().unwrap_or_else(|p| p.into_inner()) = Some(KeptDecoder(dec));
+                Ok(frames)
+            }
             Codec::H264 {
                 nal_len,
                 parameter_sets,
@@ -575,6 +599,9 @@ struct Planes<'a> {
     height: u32,
 }
 
+/// Fixed-point scale of the conversion coefficients (16 fractional bits, as swscale).
+const FIX: f32 = 65536.0;
+
 fn to_rgb(p: &Planes<'_>, m: Matrix) -> Result<Image, String> {
     let (w, h) = (p.width as usize, p.height as usize);
     let need = |(buf, stride): (&[u8], usize), cols: usize, rows: usize| {
@@ -586,25 +613,31 @@ fn to_rgb(p: &Planes<'_>, m: Matrix) -> Result<Image, String> {
     }
     let kg = 1.0 - m.kr - m.kb;
     let (ys, cs, yo) = if m.full_range {
-        (1.0, 1.0, 0.0)
+        (1.0, 1.0, 0)
     } else {
-        (255.0 / 219.0, 255.0 / 224.0, 16.0)
+        (255.0 / 219.0, 255.0 / 224.0, 16)
     };
     let rv = 2.0 * (1.0 - m.kr) * cs;
     let bu = 2.0 * (1.0 - m.kb) * cs;
-    let gu = -bu * m.kb / kg;
-    let gv = -rv * m.kr / kg;
-    let mut rgb = Vec::with_capacity(w * h * 3);
-    for r in 0..h {
+    let fix = |c: f32| (c * FIX).round() as i32;
+    let (ys, rv, bu) = (fix(ys), fix(rv), fix(bu));
+    let gu = fix(-2.0 * (1.0 - m.kb) * cs * m.kb / kg);
+    let gv = fix(-2.0 * (1.0 - m.kr) * cs * m.kr / kg);
+    let px = |x: i32| ((x + (1 << 15)) >> 16).clamp(0, 255) as u8;
+    let mut rgb = vec![0u8; w * h * 3];
+    for (r, out) in rgb.chunks_exact_mut(w * 3).enumerate() {
         let cr = r >> p.ss_y;
-        for c in 0..w {
+        let yrow = &p.y.0[r * p.y.1..r * p.y.1 + w];
+        let urow = &p.u.0[cr * p.u.1..cr * p.u.1 + cw];
+        let vrow = &p.v.0[cr * p.v.1..cr * p.v.1 + cw];
+        for (c, (o, &y)) in out.chunks_exact_mut(3).zip(yrow).enumerate() {
             let cc = c >> p.ss_x;
-            let yy = (f32::from(p.y.0[r * p.y.1 + c]) - yo) * ys;
-            let u = f32::from(p.u.0[cr * p.u.1 + cc]) - 128.0;
-            let v = f32::from(p.v.0[cr * p.v.1 + cc]) - 128.0;
-            for x in [yy + rv * v, yy + gu * u + gv * v, yy + bu * u] {
-                rgb.push(x.round().clamp(0.0, 255.0) as u8);
-            }
+            let yy = (i32::from(y) - yo) * ys;
+            let u = i32::from(urow[cc]) - 128;
+            let v = i32::from(vrow[cc]) - 128;
+            o[0] = px(yy + rv * v);
+            o[1] = px(yy + gu * u + gv * v);
+            o[2] = px(yy + bu * u);
         }
     }
     Ok(Image {
@@ -614,25 +647,30 @@ fn to_rgb(p: &Planes<'_>, m: Matrix) -> Result<Image, String> {
     })
 }
 
-/// Decode one AV1 GOP (sequence header OBUs first) with a single-threaded, no-delay dav1d.
-fn decode_av1(
-    config_obus: &[u8],
-    coded: Vec<Vec<u8>>,
-    width: u32,
-    height: u32,
-) -> Result<Vec<Image>, String> {
+/// A single-threaded, no-delay dav1d decoder that never allocates a frame larger than the
+/// track's declared size.
+fn av1_decoder(width: u32, height: u32) -> Result<dav1d::Decoder, String> {
     let mut settings = dav1d::Settings::new();
     settings.set_n_threads(1);
     settings.set_max_frame_delay(1);
-    // No frame larger than the track's declared size is ever allocated.
     settings.set_frame_size_limit(width.max(1).saturating_mul(height.max(1)));
-    let mut dec = dav1d::Decoder::with_settings(&settings).map_err(|e| e.to_string())?;
+    dav1d::Decoder::with_settings(&settings).map_err(|e| e.to_string())
+}
+
+/// Decode one AV1 GOP (sequence header OBUs first) with `dec`, starting from a flushed state.
+fn decode_av1(
+    dec: &mut dav1d::Decoder,
+    config_obus: &[u8],
+    coded: Vec<Vec<u8>>,
+) -> Result<Vec<Image>, String> {
     let mut out = Vec::new();
     let send = |dec: &mut dav1d::Decoder, data: Vec<u8>, out: &mut Vec<Image>| {
         let mut r = dec.send_data(data, None, None, None);
-        loop {
+        // Each retry follows a drained picture; a decoder that takes nothing and gives
+        // nothing (a corrupt stream) is an error, not a spin.
+        for _ in 0..64 {
             match r {
-                Ok(()) => break,
+                Ok(()) => return drain_av1(dec, out),
                 Err(e) if e.is_again() => {
                     drain_av1(dec, out)?;
                     r = dec.send_pending_data();
@@ -640,15 +678,15 @@ fn decode_av1(
                 Err(e) => return Err(e.to_string()),
             }
         }
-        drain_av1(dec, out)
+        Err("the AV1 decoder accepts no more data".into())
     };
     if !config_obus.is_empty() {
-        send(&mut dec, config_obus.to_vec(), &mut out)?;
+        send(dec, config_obus.to_vec(), &mut out)?;
     }
     for data in coded {
-        send(&mut dec, data, &mut out)?;
+        send(dec, data, &mut out)?;
     }
-    drain_av1(&mut dec, &mut out)?;
+    drain_av1(dec, &mut out)?;
     Ok(out)
 }
 
