@@ -1154,15 +1154,16 @@ impl Dataset {
                 || Some(n) == reward_col
                 || Some(n) == intervention
         };
+        // Data files in order of first use, each with its episodes (index -> position).
         let mut by_file: Vec<(&PathBuf, HashMap<i64, usize>)> = Vec::new();
+        let mut slot: HashMap<&PathBuf, usize> = HashMap::new();
         for (pos, f) in self.files.iter().enumerate() {
             let e = self.episodes[pos].episode_index as i64;
-            match by_file.iter_mut().find(|(g, _)| *g == f) {
-                Some((_, m)) => {
-                    m.insert(e, pos);
-                }
-                None => by_file.push((f, HashMap::from([(e, pos)]))),
-            }
+            let k = *slot.entry(f).or_insert_with(|| {
+                by_file.push((f, HashMap::new()));
+                by_file.len() - 1
+            });
+            by_file[k].1.insert(e, pos);
         }
         let mut scans: Vec<EpisodeScan> = (0..self.episodes.len())
             .map(|_| EpisodeScan::default())

@@ -119,7 +119,7 @@ pub fn load(roots: &[PathBuf], cfg: &mut PolicyConfig) -> Result<PolicyData, Pol
         let mut cam_index = Vec::new();
         if cfg.model.use_images {
             let keys = ds.info.image_keys();
-            // `Frame::images` follow the data columns, which follow info.json's features.
+            // `Frame::images` follow `Info::image_keys` (info.json order), read by name.
             let have: Vec<String> = keys
                 .iter()
                 .map(|k| k.trim_start_matches("observation.images.").to_string())

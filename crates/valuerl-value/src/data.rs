@@ -55,7 +55,8 @@ pub struct LoadedDataset {
     pub skipped: usize,
 }
 
-/// Camera names of a dataset's image features (`observation.images.<cam>`), in column order.
+/// Camera names of a dataset's camera features (`observation.images.<cam>`, image or video), in
+/// `info.json` order ([`valuerl_data::Info::image_keys`], the order of `Frame::images`).
 pub fn dataset_cameras(ds: &Dataset) -> Vec<String> {
     ds.info
         .image_keys()
