@@ -1234,6 +1234,7 @@ fn parquet_columns(path: &Path) -> BTreeMap<String, Vec<f64>> {
 
 /// A lerobot-made AV1 video dataset goes through the whole value pipeline from the command
 /// line: `value train` and `value annotate` decode its frames, `quality label` labels it,
+/// `policy train` trains on its two video cameras,
 /// `value export` writes the RA-BC sidecar, the score table and the advantage indicator keyed
 /// by the dataset's `index`, and `dataset frame` writes one decoded frame as PNG, equal to
 /// lerobot's decode within 2 levels on average.
@@ -1258,6 +1259,38 @@ fn video_dataset_trains_annotates_and_exports() {
     ]);
     ok(&["value", "annotate", "--model", s(&run), "--dataset", s(&ds)]);
     ok(&["quality", "label", "--dataset", s(&ds)]);
+    // A policy on the two video cameras (no privileged object state in a lerobot dataset).
+    let cfg = dir.path().join("images.json");
+    std::fs::write(
+        &cfg,
+        r#"{"model": {"use_environment_state": false, "use_images": true}}"#,
+    )
+    .unwrap();
+    ok(&[
+        "policy",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--variant",
+        "bc",
+        "--preset",
+        "tiny",
+        "--config",
+        s(&cfg),
+        "--steps",
+        "2",
+        "--out",
+        s(&dir.path().join("policy")),
+    ]);
+    let pcfg: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("policy/policy.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        pcfg["config"]["model"]["cameras"],
+        serde_json::json!(["front", "wrist"])
+    );
+    assert!(dir.path().join("policy/model.safetensors").exists());
 
     let lengths = [6usize, 8, 5];
     let n: usize = lengths.iter().sum();
