@@ -2,12 +2,13 @@
 //! AV1 decoded with `re_rav1d` (a Rust port of dav1d) and H.264 with OpenH264 (built from
 //! source by its crate), so no system library is needed.
 //!
-//! Frame `i` of an episode is the frame shown at `from_timestamp + i / fps` in its file, as
-//! lerobot's decoders return it: the sample whose presentation time is within
-//! [`TOLERANCE_S`] of it. Frames are decoded a group of pictures (GOP: a sync sample and the
-//! samples up to the next one) at a time, each GOP with a fresh decoder, and decoded GOPs
-//! are kept in a cache bounded in bytes ([`VideoCache`]), shared by the clones of a dataset;
-//! nothing is decoded until a frame is asked for.
+//! Frame `i` of an episode is the frame shown at `from_timestamp + timestamp_i` in its file
+//! (`timestamp_i = i / fps` as lerobot writes it), as lerobot's decoders return it: the
+//! sample whose presentation time is within [`TOLERANCE_S`] of it. Frames are decoded a
+//! group of pictures (GOP: a sync sample and the samples up to the next one) at a time, from
+//! a clean decoder state (a fresh OpenH264 decoder, or the file's dav1d decoder flushed), and
+//! decoded GOPs are kept in a cache bounded in bytes ([`VideoCache`]), shared by the clones
+//! of a dataset; nothing is decoded until a frame is asked for.
 //!
 //! YUV is converted to RGB with the BT.601 matrix in limited range unless the AV1 stream
 //! signals BT.709 or full range (what FFmpeg's swscale, behind lerobot's PyAV decoder, does
@@ -417,7 +418,7 @@ impl VideoFile {
         Ok(buf)
     }
 
-    /// Decode GOP `g` with a fresh decoder: its frames in presentation order, each checked
+    /// Decode GOP `g` from a clean decoder state: its frames in presentation order, each checked
     /// to have the track's size.
     fn decode_gop(&self, g: usize) -> Result<Vec<Image>, DataError> {
         let (start, end) = self.gop_range(g);
