@@ -66,7 +66,8 @@ fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
     read_parquet_episode(path, None, &|_| true, &FooterCache::default())
 }
 
-fn open_file(path: &Path) -> Result<File, DataError> {
+/// Open `path` for reading; a missing file is [`DataError::Missing`], naming it.
+pub(crate) fn open_file(path: &Path) -> Result<File, DataError> {
     File::open(path).map_err(|e| {
         if e.kind() == std::io::ErrorKind::NotFound {
             DataError::Missing {
@@ -1508,26 +1509,7 @@ impl Dataset {
         for b in read_parquet_episode(path, Some(e as i64), &keep, &self.footers)? {
             let ep = ints(column(&b, path, "episode_index")?, path, "episode_index")?;
             let col = column(&b, path, name)?;
-            let vals: Vec<f64> = match col.data_type() {
-                DataType::Float32 => col
-                    .as_primitive::<Float32Type>()
-                    .iter()
-                    .map(|v| v.map(f64::from).unwrap_or(f64::NAN))
-                    .collect(),
-                DataType::Float64 => col
-                    .as_primitive::<Float64Type>()
-                    .iter()
-                    .map(|v| v.unwrap_or(f64::NAN))
-                    .collect(),
-                DataType::Int64 => ints(col, path, name)?
-                    .into_iter()
-                    .map(|v| v as f64)
-                    .collect(),
-                _ => float_rows(col, path, name, 1)?
-                    .into_iter()
-                    .map(|r| f64::from(r[0]))
-                    .collect(),
-            };
+            let vals = floats64(col, path, name)?;
             for (r, v) in vals.into_iter().enumerate() {
                 if ep[r] == e as i64 {
                     if !v.is_finite() {

@@ -222,18 +222,7 @@ impl VideoFile {
     /// Parse the video track of the mp4 at `path`. A malformed file, a file without a video
     /// track, or a codec other than AV1 and H.264 is an error naming the file.
     fn open(path: &Path, id: usize, cache: VideoCache) -> Result<VideoFile, DataError> {
-        let file = File::open(path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                DataError::Missing {
-                    path: path.to_path_buf(),
-                }
-            } else {
-                DataError::Io {
-                    path: path.to_path_buf(),
-                    source: e,
-                }
-            }
-        })?;
+        let file = crate::read::open_file(path)?;
         let len = file.metadata().map_err(DataError::io(path))?.len();
         let mut file = file;
         check_boxes(&mut file, len).map_err(|m| invalid(path, format!("malformed mp4: {m}")))?;

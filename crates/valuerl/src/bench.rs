@@ -66,25 +66,11 @@ pub struct BenchArgs {
 /// against `decode_video_frames` asked for 10 consecutive frames at a time.
 fn video_decode(python: &str, frames: usize) -> Result<Vec<(String, f64, &'static str)>> {
     let dir = std::env::temp_dir().join(format!("valuerl-bench-video-{}", std::process::id()));
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/video_decode.py");
-    let o = std::process::Command::new(python)
-        .arg(&script)
-        .arg(&dir)
-        .arg(frames.to_string())
-        .env("HF_HUB_OFFLINE", "1")
-        .output()?;
-    let line = String::from_utf8_lossy(&o.stdout)
-        .lines()
-        .last()
-        .unwrap_or("")
-        .to_string();
-    let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
-        anyhow::anyhow!(
-            "bench/video_decode.py printed no result ({e}): {}",
-            String::from_utf8_lossy(&o.stderr)
-        )
-    })?;
+    let v = crate::bench_value::run_reference(
+        python,
+        "video_decode.py",
+        &[dir.display().to_string(), frames.to_string()],
+    )?;
     let mut rows = Vec::new();
     for codec in ["av1", "h264"] {
         let cache = valuerl_data::video::VideoCache::default();
@@ -318,26 +304,13 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if let Some(py) = &a.lerobot_python {
         let dir =
             std::env::temp_dir().join(format!("valuerl-bench-lerobot-{}", std::process::id()));
-        let script =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/lerobot_write.py");
-        let o = std::process::Command::new(py)
-            .arg(&script)
-            .arg(&dir)
-            .args(["10", "200"])
-            .env("HF_HUB_OFFLINE", "1")
-            .output()?;
+        let v = crate::bench_value::run_reference(
+            py,
+            "lerobot_write.py",
+            &[dir.display().to_string(), "10".into(), "200".into()],
+        );
         let _ = std::fs::remove_dir_all(&dir);
-        let line = String::from_utf8_lossy(&o.stdout)
-            .lines()
-            .last()
-            .unwrap_or("")
-            .to_string();
-        let v: serde_json::Value = serde_json::from_str(&line).map_err(|e| {
-            anyhow::anyhow!(
-                "bench/lerobot_write.py printed no result ({e}): {}",
-                String::from_utf8_lossy(&o.stderr)
-            )
-        })?;
+        let v = v?;
         let theirs = v["frames_per_s"].as_f64().unwrap_or(f64::NAN);
         rows.push((
             "dataset write, lerobot 0.4.4 (same data)".into(),

@@ -24,22 +24,30 @@ pub const TRAIN_BATCH: usize = 16;
 pub const INFER_BATCH: usize = 32;
 const INSTRUCTION: &str = "Insert the chip into the slot of the PCB.";
 
-/// Runs the reference script `bench/<script>` with `py` (offline) and returns the JSON object
-/// it prints as its last stdout line.
+/// Runs the reference script `bench/<script>` with `py` (offline) and flags `--name value`,
+/// and returns the JSON object it prints as its last stdout line.
 pub fn reference_json(
     py: &str,
     script: &str,
     args: &[(&str, String)],
 ) -> Result<serde_json::Value> {
+    let flat: Vec<String> = args
+        .iter()
+        .flat_map(|(k, v)| [k.to_string(), v.clone()])
+        .collect();
+    run_reference(py, script, &flat)
+}
+
+/// Runs the reference script `bench/<script>` with `py` (offline) and `args` as given, and
+/// returns the JSON object it prints as its last stdout line.
+pub fn run_reference(py: &str, script: &str, args: &[String]) -> Result<serde_json::Value> {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../bench")
         .join(script);
-    let mut cmd = std::process::Command::new(py);
-    cmd.arg(&path).env("HF_HUB_OFFLINE", "1");
-    for (k, v) in args {
-        cmd.args([k, v.as_str()]);
-    }
-    let o = cmd
+    let o = std::process::Command::new(py)
+        .arg(&path)
+        .args(args)
+        .env("HF_HUB_OFFLINE", "1")
         .output()
         .with_context(|| format!("running {py} {}", path.display()))?;
     let line = String::from_utf8_lossy(&o.stdout)
