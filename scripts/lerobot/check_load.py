@@ -3,7 +3,8 @@
 
 Usage:
     HF_HUB_OFFLINE=1 python scripts/lerobot/check_load.py DATASET_DIR \
-        [--expected FIXTURE.expected.json] [--require-column NAME ...] [--require-episode-column NAME ...] [--strict]
+        [--expected FIXTURE.expected.json] [--require-column NAME ...] [--require-episode-column NAME ...] [--strict] \
+        [--video-backend pyav|torchcodec] [--dump-frames OUT_DIR]
 
 Loads DATASET_DIR with lerobot's own LeRobotDataset("local/x", root=DATASET_DIR) and checks:
   * metadata (fps, features, tasks, episodes, stats.json) loads and is self-consistent;
@@ -13,6 +14,8 @@ Loads DATASET_DIR with lerobot's own LeRobotDataset("local/x", root=DATASET_DIR)
   * every column of the data parquet files and of meta/episodes survives loading (extra columns included);
   * index / episode_index / frame_index / timestamp columns are consistent with meta/episodes and fps;
   * with --expected, the per-frame values and sample pixels match that JSON (see make_fixture.py).
+With --dump-frames, lerobot's decode of every camera at the first, middle and last frame goes to
+OUT_DIR/<camera key>/<episode>-<frame>.png (episode and frame index), for comparing decoders.
 Exits 0 when all checks pass, 1 with a list of failures otherwise, 2 when the dataset cannot be loaded at all.
 """
 
@@ -334,6 +337,21 @@ def pre_load_checks(root: Path) -> None:
                  "task strings (store the string as column __index_level_0__ with pandas index metadata)")
 
 
+def dump_frames(ds, out: Path) -> None:
+    """lerobot's decode of each camera at the first, middle and last frame, as 8-bit PNG."""
+    from PIL import Image
+
+    for idx in sorted({0, len(ds) // 2, len(ds) - 1}):
+        item = ds[idx]
+        name = f"{int(item['episode_index'])}-{int(item['frame_index'])}.png"
+        for key in ds.meta.camera_keys:
+            chw = item[key].numpy()
+            rgb = np.clip(np.rint(chw.transpose(1, 2, 0) * 255.0), 0, 255).astype(np.uint8)
+            (out / key).mkdir(parents=True, exist_ok=True)
+            Image.fromarray(rgb).save(out / key / name)
+    print(f"dumped frames to {out}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset_dir", type=Path)
@@ -343,6 +361,8 @@ def main() -> int:
     ap.add_argument("--require-episode-column", action="append", default=[],
                     help="a meta/episodes column that must survive loading (repeatable)")
     ap.add_argument("--strict", action="store_true", help="treat missing quantile stats as failures")
+    ap.add_argument("--video-backend", help="lerobot's video decoder (pyav or torchcodec; lerobot's default if unset)")
+    ap.add_argument("--dump-frames", type=Path, help="write decoded camera frames here as PNG")
     args = ap.parse_args()
     root = args.dataset_dir.resolve()
     print(f"lerobot {lerobot.__version__}, HF_HUB_OFFLINE={os.environ.get('HF_HUB_OFFLINE')}, dataset {root}")
@@ -351,7 +371,8 @@ def main() -> int:
         return 2
     pre_load_checks(root)
     try:
-        ds = LeRobotDataset("local/x", root=root)
+        kwargs = {"video_backend": args.video_backend} if args.video_backend else {}
+        ds = LeRobotDataset("local/x", root=root, **kwargs)
     except Exception as e:  # noqa: BLE001
         traceback.print_exc()
         causes, c = [], e
@@ -404,6 +425,8 @@ def main() -> int:
         if col not in ds.meta.episodes.column_names:
             fail(f"required meta/episodes column {col!r} missing after load")
     check_stats(ds, args.strict)
+    if args.dump_frames and len(ds) > 0:
+        dump_frames(ds, args.dump_frames)
     if args.expected:
         check_expected(ds, args.expected)
 

@@ -1,5 +1,5 @@
 //! LeRobotDataset on disk: write format v3.0 (parquet data files with camera frames as PNG
-//! `image` features, `meta/info.json`, `meta/episodes/`, `meta/tasks.parquet`,
+//! `image` features or H.264 `video` features, `meta/info.json`, `meta/episodes/`, `meta/tasks.parquet`,
 //! `meta/stats.json`) and read v3.0 and v2.1, cameras stored as images or as video (AV1 and
 //! H.264 mp4, [`video`]), with the metadata checked against the data on open, success and
 //! interventions taken from the data, and valuerl's ground-truth annotations (subgoals, error
@@ -17,6 +17,7 @@ mod info;
 mod read;
 mod table;
 pub mod video;
+mod video_write;
 mod write;
 
 pub use check::{resolve_template, OpenOptions, SuccessSource, TemplateValue};
@@ -25,7 +26,10 @@ pub use error::DataError;
 pub use info::{Feature, Info};
 pub use read::{Dataset, EncodedImage, FrameColumns, INTERVENTION_COLUMNS, MAX_IMAGE_SIDE};
 pub use table::{write_frame_table, TableColumn};
-pub use write::{encode_episode, DatasetWriter, EncodedEpisode, WriteSummary};
+pub use video_write::{encode_h264, H264Stream, ImageStorage, VideoCodec, GOP_FRAMES, H264_QP};
+pub use write::{
+    encode_episode, encode_episode_as, DatasetWriter, EncodedEpisode, EncodedImages, WriteSummary,
+};
 
 /// LeRobot's name for the low-dimensional object state (PushT's keypoints use it too).
 pub const ENV_STATE: &str = "observation.environment_state";

@@ -3,14 +3,17 @@
 //! The dataset is assembled in a staging directory beside `<out>` and put in place by one
 //! rename when [`DatasetWriter::finish`] succeeds ([`valuerl_fs::StagedDir`]), so an
 //! interrupted run never leaves a half-written dataset under the final name; the writer holds
-//! the dataset's lock ([`crate::lock`]) throughout.
+//! the dataset's lock ([`crate::lock`]) throughout. Cameras are stored as PNG `image` features
+//! in the data files, or as H.264 `video` features under `videos/` ([`ImageStorage`],
+//! [`crate::video_write`]).
 
 use crate::info::Info;
+use crate::video_write::{encode_h264, H264Stream, ImageStorage, Mp4Out, VideoCodec};
 use crate::{DataError, ENV_STATE};
 use arrow_array::builder::{Int64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
-    StringArray, StructArray, UInt64Array,
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array,
+    Int64Array, RecordBatch, StringArray, StructArray, UInt64Array,
 };
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::ArrowWriter;
@@ -23,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use valuerl_core::{EnvSpec, EpisodeMeta, FeatureStats, Frame};
 
-/// An episode whose camera frames are already PNG-encoded (encoding is the expensive part and
+/// An episode whose camera frames are already encoded (encoding is the expensive part and
 /// runs on the worker threads that simulate).
 #[derive(Debug, Clone)]
 pub struct EncodedEpisode {
@@ -31,10 +34,28 @@ pub struct EncodedEpisode {
     pub meta: EpisodeMeta,
     /// Frames without images.
     pub frames: Vec<Frame>,
-    /// PNG bytes per frame per camera.
-    pub png: Vec<Vec<Vec<u8>>>,
+    /// The camera frames, encoded.
+    pub images: EncodedImages,
     /// Pixel histograms per camera per channel, for `stats.json`.
     pub hist: Vec<[[u64; 256]; 3]>,
+}
+
+/// An episode's camera frames, encoded as the dataset stores them ([`ImageStorage`]).
+#[derive(Debug, Clone)]
+pub enum EncodedImages {
+    /// PNG bytes per frame per camera.
+    Png(Vec<Vec<Vec<u8>>>),
+    /// One stream per camera.
+    Video(Vec<H264Stream>),
+}
+
+impl EncodedImages {
+    fn storage(&self) -> ImageStorage {
+        match self {
+            EncodedImages::Png(_) => ImageStorage::Png,
+            EncodedImages::Video(_) => ImageStorage::Video(VideoCodec::H264),
+        }
+    }
 }
 
 fn png_encode(img: &valuerl_core::Image) -> Result<Vec<u8>, png::EncodingError> {
@@ -51,31 +72,73 @@ fn png_encode(img: &valuerl_core::Image) -> Result<Vec<u8>, png::EncodingError> 
 }
 
 /// PNG-encode an episode's frames and histogram its pixels. Deterministic.
-pub fn encode_episode(mut ep: valuerl_core::Episode) -> Result<EncodedEpisode, DataError> {
+pub fn encode_episode(ep: valuerl_core::Episode) -> Result<EncodedEpisode, DataError> {
+    encode_episode_as(ep, ImageStorage::Png, 1)
+}
+
+/// Encode an episode's frames as `storage` says (video at `fps` frames per second) and
+/// histogram its pixels. Deterministic.
+pub fn encode_episode_as(
+    mut ep: valuerl_core::Episode,
+    storage: ImageStorage,
+    fps: u32,
+) -> Result<EncodedEpisode, DataError> {
     let n_cams = ep.frames.first().map(|f| f.images.len()).unwrap_or(0);
     let mut hist = vec![[[0u64; 256]; 3]; n_cams];
-    let mut png = Vec::with_capacity(ep.frames.len());
-    for f in ep.frames.iter_mut() {
-        let mut per = Vec::with_capacity(n_cams);
-        for (c, img) in f.images.iter().enumerate() {
-            if let Some(h) = hist.get_mut(c) {
-                for px in img.rgb.chunks_exact(3) {
-                    h[0][px[0] as usize] += 1;
-                    h[1][px[1] as usize] += 1;
-                    h[2][px[2] as usize] += 1;
-                }
+    for f in &ep.frames {
+        for (img, h) in f.images.iter().zip(hist.iter_mut()) {
+            for px in img.rgb.chunks_exact(3) {
+                h[0][px[0] as usize] += 1;
+                h[1][px[1] as usize] += 1;
+                h[2][px[2] as usize] += 1;
             }
-            per.push(png_encode(img).map_err(|e| {
-                DataError::invalid("<memory>", "observation.images", e.to_string())
-            })?);
         }
+    }
+    let images = match storage {
+        ImageStorage::Png => {
+            let mut png = Vec::with_capacity(ep.frames.len());
+            for f in &ep.frames {
+                let per = f
+                    .images
+                    .iter()
+                    .map(|img| {
+                        png_encode(img).map_err(|e| {
+                            DataError::invalid("<memory>", "observation.images", e.to_string())
+                        })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                png.push(per);
+            }
+            EncodedImages::Png(png)
+        }
+        ImageStorage::Video(VideoCodec::H264) => {
+            let mut streams = Vec::with_capacity(n_cams);
+            for c in 0..n_cams {
+                let frames = ep
+                    .frames
+                    .iter()
+                    .map(|f| {
+                        f.images.get(c).ok_or_else(|| {
+                            DataError::invalid(
+                                "<memory>",
+                                "observation.images",
+                                "frames have different numbers of camera images",
+                            )
+                        })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
+                streams.push(encode_h264(&frames, fps)?);
+            }
+            EncodedImages::Video(streams)
+        }
+    };
+    for f in ep.frames.iter_mut() {
         f.images.clear();
-        png.push(per);
     }
     Ok(EncodedEpisode {
         meta: ep.meta,
         frames: ep.frames,
-        png,
+        images,
         hist,
     })
 }
@@ -91,7 +154,35 @@ pub struct WriteSummary {
     pub frames: usize,
 }
 
-type Written = (EpisodeMeta, usize, usize, usize);
+/// Where an episode went.
+struct Written {
+    meta: EpisodeMeta,
+    /// Its data file's index.
+    data_file: usize,
+    /// First and one-past-last global frame index.
+    from: usize,
+    to: usize,
+    /// Per camera, for video datasets: its video file and times within it.
+    videos: Vec<VideoSpan>,
+}
+
+/// An episode's place in a camera's video file.
+#[derive(Debug, Clone, Copy)]
+struct VideoSpan {
+    file_index: usize,
+    from_s: f64,
+    to_s: f64,
+}
+
+/// The video file a camera's episodes are appended to.
+#[derive(Default)]
+struct CameraVideo {
+    file_index: usize,
+    out: Option<Mp4Out>,
+}
+
+/// lerobot's `video_path` for v3.0 datasets.
+const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 
 /// Streams episodes into a new LeRobotDataset v3.0.
 pub struct DatasetWriter {
@@ -106,7 +197,13 @@ pub struct DatasetWriter {
     file_index: usize,
     file_bytes: usize,
     max_file_bytes: usize,
-    /// Per episode: metadata, data file index, first and one-past-last global frame index.
+    /// How cameras are stored.
+    storage: ImageStorage,
+    /// Per camera, for video datasets.
+    videos: Vec<CameraVideo>,
+    /// A video file is closed once it holds this many bytes (lerobot's
+    /// `video_files_size_in_mb`).
+    max_video_bytes: usize,
     episodes: Vec<Written>,
     tasks: Vec<String>,
     task_ids: HashMap<String, usize>,
@@ -136,10 +233,21 @@ fn props() -> WriterProperties {
 }
 
 impl DatasetWriter {
-    /// Start a dataset at `root` for episodes of `spec`. Fails if `root` exists unless
-    /// `overwrite` (the old dataset is replaced only when the new one is complete), and when
-    /// another process is writing the dataset (its lock, [`crate::lock`], names the pid).
+    /// Start a dataset at `root` for episodes of `spec`, cameras as PNG. Fails if `root` exists
+    /// unless `overwrite` (the old dataset is replaced only when the new one is complete), and
+    /// when another process is writing the dataset (its lock, [`crate::lock`], names the pid).
     pub fn create(root: &Path, spec: &EnvSpec, overwrite: bool) -> Result<Self, DataError> {
+        Self::create_with(root, spec, overwrite, ImageStorage::Png)
+    }
+
+    /// [`DatasetWriter::create`], cameras stored as `storage` says; appended episodes must be
+    /// encoded the same way ([`encode_episode_as`]).
+    pub fn create_with(
+        root: &Path,
+        spec: &EnvSpec,
+        overwrite: bool,
+        storage: ImageStorage,
+    ) -> Result<Self, DataError> {
         let lock = crate::lock(root)?;
         valuerl_fs::remove_leftovers_of(root)?;
         valuerl_fs::StagedDir::recover(root)?;
@@ -168,12 +276,14 @@ impl DatasetWriter {
             DataType::FixedSizeList(list_field(), spec.action_dim() as i32),
             true,
         )]);
-        for cam in &spec.cameras {
-            fields.push(Field::new(
-                format!("observation.images.{cam}"),
-                image_type(),
-                true,
-            ));
+        if storage == ImageStorage::Png {
+            for cam in &spec.cameras {
+                fields.push(Field::new(
+                    format!("observation.images.{cam}"),
+                    image_type(),
+                    true,
+                ));
+            }
         }
         fields.extend([
             Field::new("timestamp", DataType::Float32, true),
@@ -197,6 +307,13 @@ impl DatasetWriter {
             file_index: 0,
             file_bytes: 0,
             max_file_bytes: 100 * 1024 * 1024,
+            storage,
+            videos: spec
+                .cameras
+                .iter()
+                .map(|_| CameraVideo::default())
+                .collect(),
+            max_video_bytes: 200 * 1024 * 1024,
             episodes: Vec::new(),
             tasks: Vec::new(),
             task_ids: HashMap::new(),
@@ -212,6 +329,14 @@ impl DatasetWriter {
     fn data_rel(file_index: usize) -> String {
         format!(
             "data/chunk-{:03}/file-{:03}.parquet",
+            file_index / 1000,
+            file_index % 1000
+        )
+    }
+
+    fn video_rel(camera: &str, file_index: usize) -> String {
+        format!(
+            "videos/observation.images.{camera}/chunk-{:03}/file-{:03}.mp4",
             file_index / 1000,
             file_index % 1000
         )
@@ -245,12 +370,39 @@ impl DatasetWriter {
                     ),
                 ));
             }
-            if ep.png.get(t).map(|p| p.len()).unwrap_or(0) != self.spec.cameras.len() {
+            if let EncodedImages::Png(png) = &ep.images {
+                if png.get(t).map(|p| p.len()).unwrap_or(0) != self.spec.cameras.len() {
+                    return Err(DataError::invalid(
+                        &where_,
+                        "observation.images",
+                        format!(
+                            "episode {ep_index} frame {t}: expected {} camera images",
+                            self.spec.cameras.len()
+                        ),
+                    ));
+                }
+            }
+        }
+        if ep.images.storage() != self.storage {
+            return Err(DataError::invalid(
+                &where_,
+                "observation.images",
+                format!(
+                    "episode {ep_index} is encoded as {:?}, the dataset stores {:?}",
+                    ep.images.storage(),
+                    self.storage
+                ),
+            ));
+        }
+        if let EncodedImages::Video(streams) = &ep.images {
+            let side = self.spec.image_size;
+            let fits = |s: &H264Stream| s.samples.len() == n && s.width == side && s.height == side;
+            if streams.len() != self.spec.cameras.len() || !streams.iter().all(fits) {
                 return Err(DataError::invalid(
                     &where_,
                     "observation.images",
                     format!(
-                        "episode {ep_index} frame {t}: expected {} camera images",
+                        "episode {ep_index}: expected {} camera streams of {n} {side}x{side} frames",
                         self.spec.cameras.len()
                     ),
                 ));
@@ -317,17 +469,19 @@ impl DatasetWriter {
                 .collect(),
             self.spec.action_dim(),
         )?]);
-        for c in 0..self.spec.cameras.len() {
-            let bytes = BinaryArray::from_iter_values(ep.png.iter().map(|p| p[c].as_slice()));
-            self.file_bytes += ep.png.iter().map(|p| p[c].len()).sum::<usize>();
-            let paths = StringArray::from(vec![None::<&str>; n]);
-            let fields = match image_type() {
-                DataType::Struct(f) => f,
-                _ => Fields::empty(),
-            };
-            let s = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None)
-                .map_err(DataError::arrow(&where_))?;
-            cols.push(Arc::new(s));
+        if let EncodedImages::Png(png) = &ep.images {
+            for c in 0..self.spec.cameras.len() {
+                let bytes = BinaryArray::from_iter_values(png.iter().map(|p| p[c].as_slice()));
+                self.file_bytes += png.iter().map(|p| p[c].len()).sum::<usize>();
+                let paths = StringArray::from(vec![None::<&str>; n]);
+                let fields = match image_type() {
+                    DataType::Struct(f) => f,
+                    _ => Fields::empty(),
+                };
+                let s = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None)
+                    .map_err(DataError::arrow(&where_))?;
+                cols.push(Arc::new(s));
+            }
         }
         cols.push(Arc::new(Float32Array::from_iter_values(
             (0..n).map(|t| t as f32 / fps),
@@ -405,15 +559,66 @@ impl DatasetWriter {
                 }
             }
         }
-        self.episodes
-            .push((ep.meta.clone(), self.file_index, start, start + n));
+        let videos = match &ep.images {
+            EncodedImages::Video(streams) => self.append_videos(streams)?,
+            EncodedImages::Png(_) => Vec::new(),
+        };
+        self.episodes.push(Written {
+            meta: ep.meta.clone(),
+            data_file: self.file_index,
+            from: start,
+            to: start + n,
+            videos,
+        });
         self.frames += n;
         Ok(())
+    }
+
+    /// Append an episode's camera streams to each camera's current video file, starting a new
+    /// file when the current one is full or its parameter sets differ.
+    fn append_videos(&mut self, streams: &[H264Stream]) -> Result<Vec<VideoSpan>, DataError> {
+        let mut spans = Vec::with_capacity(streams.len());
+        for ((video, stream), cam) in self.videos.iter_mut().zip(streams).zip(&self.spec.cameras) {
+            if let Some(out) = video.out.take_if(|o| {
+                !o.accepts(stream) || o.bytes() + stream.bytes() > self.max_video_bytes
+            }) {
+                out.finish()?;
+                video.file_index += 1;
+            }
+            let out = match &mut video.out {
+                Some(out) => out,
+                None => {
+                    let path = self
+                        .stage
+                        .path()
+                        .join(Self::video_rel(cam, video.file_index));
+                    video
+                        .out
+                        .insert(Mp4Out::create(&path, stream, self.spec.fps)?)
+                }
+            };
+            let (from_s, to_s) = out.append(stream)?;
+            spans.push(VideoSpan {
+                file_index: video.file_index,
+                from_s,
+                to_s,
+            });
+        }
+        Ok(spans)
     }
 
     fn close_file(&mut self) -> Result<(), DataError> {
         if let Some((w, path)) = self.writer.take() {
             w.close().map_err(DataError::pq(&path))?;
+        }
+        Ok(())
+    }
+
+    fn close_videos(&mut self) -> Result<(), DataError> {
+        for video in &mut self.videos {
+            if let Some(out) = video.out.take() {
+                out.finish()?;
+            }
         }
         Ok(())
     }
@@ -436,10 +641,21 @@ impl DatasetWriter {
             json!({"dtype": "float32", "shape": [s.action_dim()], "names": s.action_names}),
         );
         for cam in &s.cameras {
-            features.insert(
-                format!("observation.images.{cam}"),
-                json!({"dtype": "image", "shape": [s.image_size, s.image_size, 3], "names": ["height", "width", "channels"]}),
-            );
+            let names = json!(["height", "width", "channels"]);
+            let shape = json!([s.image_size, s.image_size, 3]);
+            let feature = match self.storage {
+                ImageStorage::Png => json!({"dtype": "image", "shape": shape, "names": names}),
+                ImageStorage::Video(codec) => json!({
+                    "dtype": "video", "shape": shape, "names": names,
+                    "info": {
+                        "video.height": s.image_size, "video.width": s.image_size,
+                        "video.codec": codec.name(), "video.pix_fmt": "yuv420p",
+                        "video.is_depth_map": false, "video.fps": s.fps, "video.channels": 3,
+                        "has_audio": false
+                    }
+                }),
+            };
+            features.insert(format!("observation.images.{cam}"), feature);
         }
         for (k, dt) in [
             ("timestamp", "float32"),
@@ -469,7 +685,10 @@ impl DatasetWriter {
             fps: s.fps,
             splits,
             data_path: "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet".into(),
-            video_path: None,
+            video_path: match self.storage {
+                ImageStorage::Png => None,
+                ImageStorage::Video(_) => Some(VIDEO_PATH.into()),
+            },
             features,
             total_chunks: None,
             total_videos: None,
@@ -480,6 +699,7 @@ impl DatasetWriter {
     /// Write the metadata and move the dataset to its final place.
     pub fn finish(mut self) -> Result<WriteSummary, DataError> {
         self.close_file()?;
+        self.close_videos()?;
         let meta = self.stage.path().join("meta");
         write_json(
             &meta.join("info.json"),
@@ -547,7 +767,7 @@ impl DatasetWriter {
         let strlist = |f: &dyn Fn(&EpisodeMeta) -> Vec<String>| -> ArrayRef {
             let mut b = ListBuilder::new(StringBuilder::new());
             for e in eps {
-                for s in f(&e.0) {
+                for s in f(&e.meta) {
                     b.values().append_value(s);
                 }
                 b.append(true);
@@ -557,7 +777,7 @@ impl DatasetWriter {
         let intlist = |f: &dyn Fn(&EpisodeMeta) -> Vec<i64>| -> ArrayRef {
             let mut b = ListBuilder::new(Int64Builder::new());
             for e in eps {
-                for s in f(&e.0) {
+                for s in f(&e.meta) {
                     b.values().append_value(s);
                 }
                 b.append(true);
@@ -577,20 +797,60 @@ impl DatasetWriter {
             Field::new("meta/episodes/file_index", DataType::Int64, true),
         ];
         let mut cols: Vec<ArrayRef> = vec![
-            i64col(&|e| e.0.episode_index as i64),
+            i64col(&|e| e.meta.episode_index as i64),
             strlist(&|m| vec![m.instruction.clone()]),
-            i64col(&|e| e.0.length as i64),
-            i64col(&|e| (e.1 / 1000) as i64),
-            i64col(&|e| (e.1 % 1000) as i64),
-            i64col(&|e| e.2 as i64),
-            i64col(&|e| e.3 as i64),
+            i64col(&|e| e.meta.length as i64),
+            i64col(&|e| (e.data_file / 1000) as i64),
+            i64col(&|e| (e.data_file % 1000) as i64),
+            i64col(&|e| e.from as i64),
+            i64col(&|e| e.to as i64),
             i64col(&|_| 0),
             i64col(&|_| 0),
         ];
+        if let ImageStorage::Video(_) = self.storage {
+            for (c, cam) in self.spec.cameras.iter().enumerate() {
+                let key = format!("videos/observation.images.{cam}");
+                let span = |e: &Written| e.videos.get(c).copied();
+                fields.push(Field::new(
+                    format!("{key}/chunk_index"),
+                    DataType::Int64,
+                    true,
+                ));
+                cols.push(Arc::new(Int64Array::from_iter(
+                    eps.iter()
+                        .map(|e| span(e).map(|v| (v.file_index / 1000) as i64)),
+                )));
+                fields.push(Field::new(
+                    format!("{key}/file_index"),
+                    DataType::Int64,
+                    true,
+                ));
+                cols.push(Arc::new(Int64Array::from_iter(
+                    eps.iter()
+                        .map(|e| span(e).map(|v| (v.file_index % 1000) as i64)),
+                )));
+                fields.push(Field::new(
+                    format!("{key}/from_timestamp"),
+                    DataType::Float64,
+                    true,
+                ));
+                cols.push(Arc::new(Float64Array::from_iter(
+                    eps.iter().map(|e| span(e).map(|v| v.from_s)),
+                )));
+                fields.push(Field::new(
+                    format!("{key}/to_timestamp"),
+                    DataType::Float64,
+                    true,
+                ));
+                cols.push(Arc::new(Float64Array::from_iter(
+                    eps.iter().map(|e| span(e).map(|v| v.to_s)),
+                )));
+            }
+        }
         // valuerl's ground truth, namespaced.
         let opt_str = |f: &dyn Fn(&EpisodeMeta) -> Option<String>| -> ArrayRef {
             Arc::new(StringArray::from(
-                eps.iter().map(|e| f(&e.0)).collect::<Vec<_>>(),
+                eps.iter().map(|e| f(&e.meta)).collect::<Vec<_>>(),
             ))
         };
         fields.push(Field::new("valuerl/task", DataType::Utf8, true));
@@ -599,12 +859,12 @@ impl DatasetWriter {
         cols.push(opt_str(&|m| m.operator.clone()));
         fields.push(Field::new("valuerl/success", DataType::Boolean, true));
         cols.push(Arc::new(BooleanArray::from(
-            eps.iter().map(|e| e.0.success).collect::<Vec<_>>(),
+            eps.iter().map(|e| e.meta.success).collect::<Vec<_>>(),
         )));
         fields.push(Field::new("valuerl/success_frame", DataType::Int64, true));
         cols.push(Arc::new(Int64Array::from(
             eps.iter()
-                .map(|e| e.0.success_frame.map(|f| f as i64))
+                .map(|e| e.meta.success_frame.map(|f| f as i64))
                 .collect::<Vec<_>>(),
         )));
         fields.push(Field::new(
@@ -612,7 +872,7 @@ impl DatasetWriter {
             DataType::Int64,
             true,
         ));
-        cols.push(i64col(&|e| e.0.intervention_frames as i64));
+        cols.push(i64col(&|e| e.meta.intervention_frames as i64));
         fields.push(Field::new(
             "valuerl/subgoal_boundaries",
             ls(DataType::Int64),
@@ -652,7 +912,7 @@ impl DatasetWriter {
             fields.push(Field::new(name, DataType::UInt64, true));
             cols.push(Arc::new(UInt64Array::from(
                 eps.iter()
-                    .map(|e| e.0.seeds.as_ref().map(get))
+                    .map(|e| e.meta.seeds.as_ref().map(get))
                     .collect::<Vec<_>>(),
             )));
         }
@@ -768,7 +1028,10 @@ mod tests {
             enc.frames[0].images.is_empty(),
             "raw images are dropped after encoding"
         );
-        let back = image::load_from_memory(&enc.png[0][0]).unwrap().to_rgb8();
+        let EncodedImages::Png(png) = &enc.images else {
+            panic!("PNG expected")
+        };
+        let back = image::load_from_memory(&png[0][0]).unwrap().to_rgb8();
         assert_eq!(back.into_raw(), img.rgb);
     }
 }

@@ -12,7 +12,9 @@ use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use valuerl_core::{Episode, Image};
-use valuerl_data::{encode_episode, DataError, Dataset, DatasetWriter};
+use valuerl_data::{
+    encode_episode, encode_episode_as, DataError, Dataset, DatasetWriter, ImageStorage, VideoCodec,
+};
 use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
 
 /// Run seed of every simulated dataset in this file.
@@ -576,6 +578,106 @@ fn video_feature_is_refused_naming_the_feature() {
         msg.contains("observation.images.wrist") && msg.contains("video"),
         "{msg}"
     );
+}
+
+/// Every file under `root`, relative, with its bytes.
+fn files(root: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<(PathBuf, Vec<u8>)>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().to_path_buf();
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out);
+    out.sort();
+    out
+}
+
+/// A dataset written with its cameras as H.264 video (`dataset generate --video`): lerobot's
+/// v3.0 layout (one mp4 per camera holding every episode, `video` features with codec info,
+/// `videos/*` episode columns, no image columns in the data), byte-identical when written
+/// again, and the frames decode within 2 intensity levels on average of the rendered frames
+/// they were encoded from (4:2:0 H.264 at a fixed quantiser of 18 is lossy: measured mean
+/// 1.68, worst frame 3.29, 2026-12-22).
+#[test]
+fn video_dataset_round_trips_close_to_the_rendered_frames() {
+    let task = Task::ChipInsertion;
+    let eps = episodes(task);
+    let spec = valuerl_sim::task::spec(task, &SimOptions::default());
+    let storage = ImageStorage::Video(VideoCodec::H264);
+    let dir = tempfile::tempdir().unwrap();
+    let write_video = |root: &Path| {
+        let mut w = DatasetWriter::create_with(root, &spec, false, storage).unwrap();
+        for ep in eps {
+            w.append(&encode_episode_as(ep.clone(), storage, spec.fps).unwrap())
+                .unwrap();
+        }
+        w.finish().unwrap();
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    write_video(&a);
+    write_video(&b);
+    assert!(
+        files(&a) == files(&b),
+        "the same episodes give the same bytes"
+    );
+    // A PNG episode does not go into a video dataset.
+    let mut w = DatasetWriter::create_with(&dir.path().join("c"), &spec, false, storage).unwrap();
+    let e = w
+        .append(&encode_episode(eps[0].clone()).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("Png") && e.contains("Video"), "{e}");
+
+    let info = read_json(&a.join("meta/info.json"));
+    let videos: Vec<PathBuf> = files(&a)
+        .into_iter()
+        .map(|(p, _)| p)
+        .filter(|p| p.starts_with("videos"))
+        .collect();
+    assert_eq!(videos.len(), spec.cameras.len(), "{videos:?}");
+    for cam in &spec.cameras {
+        let f = &info["features"][format!("observation.images.{cam}")];
+        assert_eq!(f["dtype"], "video");
+        assert_eq!(f["info"]["video.codec"], "h264");
+        assert!(videos.contains(&PathBuf::from(format!(
+            "videos/observation.images.{cam}/chunk-000/file-000.mp4"
+        ))));
+    }
+    let ds = Dataset::open(&a).unwrap();
+    assert_eq!(ds.info.video_keys().len(), spec.cameras.len());
+    let (mut sum, mut n, mut worst) = (0.0, 0usize, 0.0f64);
+    for (e, ep) in eps.iter().enumerate() {
+        let back = ds.episode(e, true).unwrap();
+        assert_eq!(back.frames.len(), ep.frames.len());
+        for (t, (got, want)) in back.frames.iter().zip(&ep.frames).enumerate() {
+            assert_eq!(got.state, want.state, "episode {e} frame {t}");
+            assert_eq!(got.images.len(), want.images.len());
+            for (g, w) in got.images.iter().zip(&want.images) {
+                assert_eq!((g.width, g.height), (w.width, w.height));
+                let d: u64 = g
+                    .rgb
+                    .iter()
+                    .zip(&w.rgb)
+                    .map(|(x, y)| u64::from(x.abs_diff(*y)))
+                    .sum();
+                let d = d as f64 / g.rgb.len() as f64;
+                sum += d;
+                n += 1;
+                worst = worst.max(d);
+            }
+        }
+    }
+    let mean = sum / n as f64;
+    eprintln!("H.264 round trip: mean |diff| {mean:.3}, worst frame {worst:.3} over {n} images");
+    assert!(mean < 2.0, "mean |diff| {mean}");
+    assert!(worst < 4.0, "worst frame |diff| {worst}");
 }
 
 /// Asking for an episode the dataset does not have is an error giving the index and the count.

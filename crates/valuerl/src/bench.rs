@@ -280,6 +280,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 threads,
                 image_size: size,
                 overwrite: true,
+                video: None,
                 actuation_noise: None,
             };
             let t0 = Instant::now();

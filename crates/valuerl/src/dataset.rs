@@ -6,7 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use valuerl_core::run_indexed;
-use valuerl_data::{encode_episode, Dataset, DatasetWriter};
+use valuerl_data::{encode_episode_as, Dataset, DatasetWriter, ImageStorage, VideoCodec};
 use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
 
 #[derive(Subcommand, Debug)]
@@ -68,6 +68,11 @@ pub struct GenerateArgs {
     /// Replace an existing dataset at --out.
     #[arg(long)]
     pub overwrite: bool,
+    /// Store the cameras as video (lerobot's `video` features, one mp4 per camera under
+    /// `videos/`) instead of PNG images in the data files. The codec is h264 (the default
+    /// when the flag has no value).
+    #[arg(long, value_name = "CODEC", num_args = 0..=1, default_missing_value = "h264")]
+    pub video: Option<VideoCodec>,
     /// Chip insertion's arm tracking error while recording (the task's default, 0.1, when
     /// not given); a larger one records DART-style perturbed demonstrations.
     #[arg(long)]
@@ -153,7 +158,8 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
     } else {
         a.threads
     };
-    let mut writer = DatasetWriter::create(&a.out, &spec, a.overwrite)?;
+    let storage = a.video.map_or(ImageStorage::Png, ImageStorage::Video);
+    let mut writer = DatasetWriter::create_with(&a.out, &spec, a.overwrite, storage)?;
     let bar = if progress {
         let (len, unit) = match (n_episodes, target_frames) {
             (Some(n), _) => (n as u64, "episodes"),
@@ -189,7 +195,10 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
         let encoded = run_indexed(
             k,
             threads,
-            |i| encode_episode(demonstration(task, &opts, a.seed, start + i, &mix, None)),
+            |i| {
+                let ep = demonstration(task, &opts, a.seed, start + i, &mix, None);
+                encode_episode_as(ep, storage, spec.fps)
+            },
             |_| {
                 if by_episodes {
                     bar.inc(1)

@@ -1223,6 +1223,7 @@ fn generate_unit(
             threads: 0,
             image_size: 64,
             overwrite: true,
+            video: None,
             actuation_noise: cfg.demo_actuation_noise,
         };
         crate::dataset::generate(&g, true).map(|_| ())

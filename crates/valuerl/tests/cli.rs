@@ -542,6 +542,132 @@ fn written_dataset_loads_in_lerobot() {
     }
 }
 
+fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let sum: u64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(x, y)| u64::from(x.abs_diff(*y)))
+        .sum();
+    sum as f64 / a.as_raw().len() as f64
+}
+
+/// `dataset generate --video` writes the cameras as H.264 mp4: the same bytes at any thread
+/// count; `dataset frame` decodes them within 2 intensity levels on average of the PNG
+/// dataset's (lossless) frames; and, gated on `VALUERL_LEROBOT_PYTHON`, lerobot loads the
+/// dataset and its own decode (PyAV) of the first, middle and last frame matches valuerl's
+/// within 2 levels on average.
+#[test]
+fn generated_video_dataset_reads_back_and_loads_in_lerobot() {
+    let dir = tempfile::tempdir().unwrap();
+    let (video, video2, png) = (
+        dir.path().join("video"),
+        dir.path().join("video2"),
+        dir.path().join("png"),
+    );
+    let n = ["--episodes", "3"];
+    generate(&video, "chip-insertion", &n, "1", &["--video"]);
+    generate(&video2, "chip-insertion", &n, "2", &["--video", "h264"]);
+    generate(&png, "chip-insertion", &n, "2", &[]);
+    assert!(
+        tree(&video) == tree(&video2),
+        "thread count changed the video dataset"
+    );
+    let info: Value =
+        serde_json::from_str(&std::fs::read_to_string(video.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        info["features"]["observation.images.wrist"]["dtype"],
+        "video"
+    );
+    let e = fails(&[
+        "dataset",
+        "generate",
+        "--episodes",
+        "1",
+        "--video",
+        "av1",
+        "--out",
+        s(&dir.path().join("av1")),
+    ]);
+    assert!(e.contains("h264"), "{e}");
+
+    let frame = |ds: &Path, episode: &str, frame: &str, camera: &str| {
+        let out = dir.path().join(format!(
+            "{}-{episode}-{frame}-{camera}.png",
+            ds.file_name().unwrap().to_string_lossy()
+        ));
+        ok(&[
+            "dataset",
+            "frame",
+            s(ds),
+            "--episode",
+            episode,
+            "--frame",
+            frame,
+            "--camera",
+            camera,
+            "--out",
+            s(&out),
+        ]);
+        image::open(&out).unwrap().to_rgb8()
+    };
+    for (episode, f, camera) in [
+        ("0", "0", "wrist"),
+        ("1", "7", "scene"),
+        ("2", "30", "closeup"),
+    ] {
+        let d = mean_abs_diff(
+            &frame(&video, episode, f, camera),
+            &frame(&png, episode, f, camera),
+        );
+        assert!(
+            d < 2.0,
+            "episode {episode} frame {f} {camera}: mean |diff| {d}"
+        );
+    }
+
+    let Ok(python) = std::env::var("VALUERL_LEROBOT_PYTHON") else {
+        eprintln!("generated_video_dataset_reads_back_and_loads_in_lerobot: lerobot part not run; set VALUERL_LEROBOT_PYTHON to a python with lerobot==0.4.4");
+        return;
+    };
+    let dump = dir.path().join("lerobot-frames");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/lerobot/check_load.py");
+    let o = Command::new(&python)
+        .arg(&script)
+        .arg(&video)
+        .args(["--video-backend", "pyav", "--dump-frames", s(&dump)])
+        .env("HF_HUB_OFFLINE", "1")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "lerobot could not load the video dataset:\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let mut compared = 0;
+    for cam_dir in std::fs::read_dir(&dump).unwrap() {
+        let cam_dir = cam_dir.unwrap().path();
+        let key = cam_dir.file_name().unwrap().to_string_lossy().into_owned();
+        let camera = key.trim_start_matches("observation.images.").to_string();
+        for f in std::fs::read_dir(&cam_dir).unwrap() {
+            let f = f.unwrap().path();
+            let stem = f.file_stem().unwrap().to_string_lossy().into_owned();
+            let (episode, index) = stem.split_once('-').unwrap();
+            let theirs = image::open(&f).unwrap().to_rgb8();
+            let d = mean_abs_diff(&frame(&video, episode, index, &camera), &theirs);
+            assert!(
+                d < 2.0,
+                "{key} episode {episode} frame {index}: mean |diff| {d} from lerobot's decode"
+            );
+            compared += 1;
+        }
+    }
+    assert_eq!(compared, 9, "three frames of three cameras");
+}
+
 /// `value train` (tiny preset, a few steps), `value annotate` and `value plot` work end to
 /// end from the command line, and `metrics compute --dataset` then reads the `value` column.
 #[test]
