@@ -127,10 +127,34 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
     }
 }
 
-/// Generate a dataset; returns its root.
+/// What a generation writes: demonstrations of a task by a mix of scripted operators.
+#[derive(Debug, Clone)]
+pub struct Generation {
+    /// The task.
+    pub task: Task,
+    /// Rendering and dynamics options.
+    pub opts: SimOptions,
+    /// Operator profile fractions.
+    pub mix: OperatorMix,
+    /// Run seed.
+    pub seed: u64,
+    /// Episodes; `None`: until `target_frames` are reached.
+    pub episodes: Option<usize>,
+    /// Frames to reach when `episodes` is `None`.
+    pub target_frames: Option<usize>,
+    /// The dataset directory.
+    pub out: PathBuf,
+    /// Replace an existing dataset.
+    pub overwrite: bool,
+    /// How the cameras are stored.
+    pub storage: ImageStorage,
+    /// Worker threads (0 = all cores); results do not depend on it.
+    pub threads: usize,
+}
+
+/// Generate the dataset `a` asks for; returns its root.
 pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
     let task: Task = a.task.parse()?;
-    let mix: OperatorMix = a.mix.parse()?;
     let opts = SimOptions {
         image_size: a.image_size,
         render: true,
@@ -145,21 +169,43 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
         Ok((h * 3600.0 * spec.fps as f64).ceil() as usize)
     });
     let target_frames = target_frames.transpose()?;
-    let n_episodes = match (a.episodes, target_frames) {
+    let episodes = match (a.episodes, target_frames) {
         (Some(0), _) => bail!("--episodes 0: a dataset needs at least one episode"),
         (Some(n), _) => Some(n),
         (None, Some(_)) => None,
         (None, None) => Some(50),
     };
-    let threads = if a.threads == 0 {
+    write_generation(
+        &Generation {
+            task,
+            opts,
+            mix: a.mix.parse()?,
+            seed: a.seed,
+            episodes,
+            target_frames,
+            out: a.out.clone(),
+            overwrite: a.overwrite,
+            storage: a.video.map_or(ImageStorage::Png, ImageStorage::Video),
+            threads: a.threads,
+        },
+        progress,
+    )
+}
+
+/// Write the dataset `g` describes, with a progress bar when `progress`; returns its root.
+/// Shared by `dataset generate` and the study.
+pub fn write_generation(g: &Generation, progress: bool) -> Result<PathBuf> {
+    let (task, opts, mix, storage) = (g.task, &g.opts, &g.mix, g.storage);
+    let (n_episodes, target_frames) = (g.episodes, g.target_frames);
+    let spec = valuerl_sim::task::spec(task, opts);
+    let threads = if g.threads == 0 {
         std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1)
     } else {
-        a.threads
+        g.threads
     };
-    let storage = a.video.map_or(ImageStorage::Png, ImageStorage::Video);
-    let mut writer = DatasetWriter::create_with(&a.out, &spec, a.overwrite, storage)?;
+    let mut writer = DatasetWriter::create_with(&g.out, &spec, g.overwrite, storage)?;
     let bar = if progress {
         let (len, unit) = match (n_episodes, target_frames) {
             (Some(n), _) => (n as u64, "episodes"),
@@ -196,7 +242,7 @@ pub fn generate(a: &GenerateArgs, progress: bool) -> Result<PathBuf> {
             k,
             threads,
             |i| {
-                let ep = demonstration(task, &opts, a.seed, start + i, &mix, None);
+                let ep = demonstration(task, opts, g.seed, start + i, mix, None);
                 encode_episode_as(ep, storage, spec.fps)
             },
             |_| {

@@ -10,11 +10,9 @@ mod dataset;
 mod export;
 mod metrics;
 mod online;
-mod pipeline;
 mod policy;
-mod pool;
 mod quality;
-mod report;
+mod study;
 mod value;
 
 /// mimalloc instead of the system allocator: every tensor op allocates its output, and
@@ -56,7 +54,7 @@ enum Command {
     /// Evaluate a policy (or a scripted / random baseline) in simulation.
     Eval(policy::EvalArgs),
     /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
-    Run(pipeline::RunArgs),
+    Run(study::RunArgs),
     /// Regenerate the report of a finished run directory.
     Report(ReportArgs),
     /// Measure simulation, rendering and dataset-generation throughput.
@@ -98,18 +96,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Policy(c) => policy::run(c),
         Command::Online(c) => online::run(c),
         Command::Eval(a) => policy::eval(a),
-        Command::Run(a) => pipeline::run(a),
-        Command::Report(a) => pipeline::run(pipeline::RunArgs {
-            config: a
-                .run_dir
-                .join("config.toml")
-                .exists()
-                .then(|| a.run_dir.join("config.toml")),
-            out: a.run_dir,
-            from: Some("report".into()),
-            jobs: 0,
-            report_only: true,
-        }),
+        Command::Run(a) => study::run(a),
+        Command::Report(a) => study::report(&a.run_dir),
         Command::Bench(a) => bench::run(a),
     }
 }

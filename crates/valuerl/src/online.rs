@@ -5,7 +5,7 @@ use crate::common::bar;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::cell::RefCell;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use valuerl_online::run::{evaluate_online, round_dir};
 use valuerl_online::{
     load_adapter, run_online, Control, OnlineConfig, OnlineInputs, OnlinePolicy, OnlineSummary,
@@ -154,12 +154,22 @@ pub fn online_run(a: &RunArgs) -> Result<Option<OnlineSummary>> {
         offline: a.offline.clone(),
         base_eval: a.base_eval.clone(),
     };
+    run_with(&cfg, &inputs, &a.out)
+}
+
+/// Run (or resume) the online run `cfg` from `inputs` into `out`, with progress bars; `None`
+/// when stopped early. Shared by `online run` and the study.
+pub fn run_with(
+    cfg: &OnlineConfig,
+    inputs: &OnlineInputs,
+    out: &Path,
+) -> Result<Option<OnlineSummary>> {
     let current: RefCell<Option<indicatif::ProgressBar>> = RefCell::new(None);
     let shared = std::sync::Mutex::new(None::<indicatif::ProgressBar>);
     let s = run_online(
-        &cfg,
-        &inputs,
-        &a.out,
+        cfg,
+        inputs,
+        out,
         &mut |e| {
             match e {
                 RunEvent::Start { round, unit, total } => {
@@ -193,7 +203,7 @@ pub fn online_run(a: &RunArgs) -> Result<Option<OnlineSummary>> {
             }
         },
     )
-    .with_context(|| format!("online run {}", a.out.display()))?;
+    .with_context(|| format!("online run {}", out.display()))?;
     Ok(s)
 }
 

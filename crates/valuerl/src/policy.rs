@@ -143,10 +143,25 @@ pub fn train_config(a: &TrainArgs) -> Result<PolicyConfig> {
     Ok(cfg)
 }
 
-/// Train as the CLI does (also used by `valuerl run`).
+/// Train as `policy train` asks.
 pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
-    let mut cfg = train_config(a)?;
-    let data = valuerl_policy::data::load(&a.dataset, &mut cfg)?;
+    let cfg = train_config(a)?;
+    if a.overwrite {
+        let _lock = valuerl_nn::run_dir::lock(&a.out)?;
+        valuerl_nn::run_dir::clear(&a.out, &[])?;
+    }
+    train_with(cfg, &a.dataset, &a.out, a.resume)
+}
+
+/// Train the resolved `cfg` on `datasets` into the run directory `out` (resuming its
+/// checkpoint when `resume`), with a progress bar. Shared by `policy train` and the study.
+pub fn train_with(
+    mut cfg: PolicyConfig,
+    datasets: &[PathBuf],
+    out: &Path,
+    resume: bool,
+) -> Result<valuerl_policy::TrainOutcome> {
+    let data = valuerl_policy::data::load(datasets, &mut cfg)?;
     let frames: usize = data.episodes.iter().map(|e| e.action.len()).sum();
     crate::common::note(format!(
         "policy {}: {} episodes, {frames} frames; action {} / state {} / object state {} / {} cameras",
@@ -175,21 +190,18 @@ pub fn train(a: &TrainArgs) -> Result<valuerl_policy::TrainOutcome> {
         }
         Control::Continue
     };
-    if a.overwrite {
-        let _lock = valuerl_nn::run_dir::lock(&a.out)?;
-        valuerl_nn::run_dir::clear(&a.out, &[])?;
-    }
-    let out = valuerl_policy::train(&cfg, &data, &a.out, a.resume, &mut on_event)?;
+    let outcome = valuerl_policy::train(&cfg, &data, out, resume, &mut on_event)?;
     pb.finish_and_clear();
     crate::common::note(format!(
         "trained {} steps -> {}{}",
-        out.steps,
-        a.out.display(),
-        out.val_action_mse
+        outcome.steps,
+        out.display(),
+        outcome
+            .val_action_mse
             .map(|m| format!(" (val one-step action MSE {m:.4})"))
             .unwrap_or_default()
     ));
-    Ok(out)
+    Ok(outcome)
 }
 
 /// Parse `--baseline`.

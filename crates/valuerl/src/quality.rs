@@ -4,7 +4,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use valuerl_core::time::Fps;
 use valuerl_data::{add_frame_columns, ColumnValues};
 use valuerl_quality::{histograms_by_key, label, Histogram, Preset, Quality, QualityConfig, Rule};
@@ -54,8 +54,34 @@ pub struct LabelArgs {
 
 pub fn run(cmd: QualityCmd) -> Result<()> {
     match cmd {
-        QualityCmd::Label(a) => label_dataset(&a),
+        QualityCmd::Label(a) => {
+            let report = label_dataset(&a)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", table(&report));
+            }
+            Ok(())
+        }
     }
+}
+
+/// Label `dataset` in place with `preset` from its `value` column into `column`, T_max
+/// `t_max` (the study's labelling; `quality label` with those flags).
+pub fn label_values(dataset: &Path, preset: Preset, column: &str, t_max: f64) -> Result<()> {
+    label_dataset(&LabelArgs {
+        dataset: dataset.to_path_buf(),
+        preset: preset.to_string(),
+        value_column: "value".into(),
+        column: column.into(),
+        delta: None,
+        top: None,
+        c_fail: 2500.0,
+        success: Default::default(),
+        t_max: Some(t_max),
+        json: false,
+    })
+    .map(|_| ())
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -67,8 +93,9 @@ struct ProfileRow {
     low_fraction: Option<f64>,
 }
 
+/// What `quality label` prints.
 #[derive(Debug, serde::Serialize)]
-struct Report {
+pub struct Report {
     dataset: String,
     column: String,
     value_column: String,
@@ -111,7 +138,7 @@ fn config(a: &LabelArgs, preset: Preset, fps: Fps) -> Result<QualityConfig> {
     Ok(cfg)
 }
 
-fn label_dataset(a: &LabelArgs) -> Result<()> {
+fn label_dataset(a: &LabelArgs) -> Result<Report> {
     let preset: Preset = a.preset.parse()?;
     // Bad overrides are refused before the dataset is read.
     config(a, preset, Fps::REFERENCE)?;
@@ -194,12 +221,7 @@ fn label_dataset(a: &LabelArgs) -> Result<()> {
         per_profile: groups.into_iter().map(|(k, h)| (k, row(h))).collect(),
         all: row(all),
     };
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        print!("{}", table(&report));
-    }
-    Ok(())
+    Ok(report)
 }
 
 fn opt(x: Option<f64>) -> String {

@@ -3,7 +3,7 @@
 use crate::common::{bar, with_json_override};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use valuerl_value::config::PRESETS;
 use valuerl_value::train::{Control, Event};
 use valuerl_value::{Backbone, HistoryMode, ValueConfig};
@@ -172,17 +172,58 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.target.success_column = Some(c.clone());
     }
     let ratios = parse_ratio(a.ratio.as_deref(), a.dataset.len())?;
-    let first = valuerl_data::Dataset::open(&a.dataset[0])?;
-    valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
-    absolute_backbone_paths(&mut cfg.model.backbone)?;
-    cfg.validate()?;
     if a.overwrite {
         let _lock = valuerl_nn::run_dir::lock(&a.out)?;
         valuerl_nn::run_dir::clear(&a.out, &["feature_cache"])?;
     }
-    let load = bar(a.dataset.len() as u64, "loading");
+    let outcome = train_with(cfg, &a.dataset, &ratios, &a.out, a.resume, &a.preset)?;
+    if let Some(f) = &outcome.features {
+        println!(
+            "feature cache: {} camera streams read, {} computed ({} frames through the frozen tower)",
+            f.hits, f.misses, f.frames_encoded
+        );
+    }
+    println!(
+        "trained {} steps into {}; last validation: loss {}, VOC {}",
+        outcome.steps,
+        a.out.display(),
+        outcome
+            .val
+            .as_ref()
+            .and_then(|v| v.loss)
+            .map(|x| format!("{x:.4}"))
+            .unwrap_or_else(|| "n/a".into()),
+        outcome
+            .val
+            .as_ref()
+            .and_then(|v| v.voc)
+            .map(|x| format!("{x:.3}"))
+            .unwrap_or_else(|| "n/a".into())
+    );
+    Ok(())
+}
+
+/// Train `cfg` (cameras resolved against the first dataset, then validated) on `datasets`
+/// mixed by `ratios` into the run directory `out`, resuming its checkpoint when `resume`,
+/// with progress bars (`name` labels the log line). Shared by `value train` and the study.
+pub fn train_with(
+    mut cfg: ValueConfig,
+    datasets: &[PathBuf],
+    ratios: &[f64],
+    out: &Path,
+    resume: bool,
+    name: &str,
+) -> Result<valuerl_value::train::TrainOutcome> {
+    let Some(first) = datasets.first() else {
+        bail!("no dataset to train on");
+    };
+    let first = valuerl_data::Dataset::open(first)?;
+    valuerl_value::data::resolve_cameras(&mut cfg, &first)?;
+    absolute_backbone_paths(&mut cfg.model.backbone)?;
+    cfg.validate()?;
+    let load = bar(datasets.len() as u64, "loading");
     let mut data = Vec::new();
-    for d in &a.dataset {
+    for d in datasets {
         data.push(valuerl_value::data::load_dataset(d, &cfg)?);
         load.inc(1);
     }
@@ -193,7 +234,7 @@ fn train(a: TrainArgs) -> Result<()> {
         .sum();
     crate::common::note(format!(
         "training {} ({} history, {} backbone) on {} episodes / {frames} frames, {} steps of {}",
-        a.preset,
+        name,
         cfg.model.history,
         cfg.model.backbone.kind(),
         data.iter().map(|d| d.episodes.len()).sum::<usize>(),
@@ -222,38 +263,12 @@ fn train(a: TrainArgs) -> Result<()> {
         }
         Control::Continue
     };
-    let outcome =
-        valuerl_value::train::train(&cfg, &data, &ratios, &a.out, a.resume, &mut on_event)?;
+    let outcome = valuerl_value::train::train(&cfg, &data, ratios, out, resume, &mut on_event)?;
     pb.finish_and_clear();
-    if let Some(f) = &outcome.features {
-        println!(
-            "feature cache: {} camera streams read, {} computed ({} frames through the frozen tower)",
-            f.hits, f.misses, f.frames_encoded
-        );
-    }
-    println!(
-        "trained {} steps into {}; last validation: loss {}, VOC {}",
-        outcome.steps,
-        a.out.display(),
-        outcome
-            .val
-            .as_ref()
-            .and_then(|v| v.loss)
-            .map(|x| format!("{x:.4}"))
-            .unwrap_or_else(|| "n/a".into()),
-        outcome
-            .val
-            .as_ref()
-            .and_then(|v| v.voc)
-            .map(|x| format!("{x:.3}"))
-            .unwrap_or_else(|| "n/a".into())
-    );
-    Ok(())
+    Ok(outcome)
 }
 
 fn annotate(a: AnnotateArgs) -> Result<()> {
-    let (model, _store, cfg) =
-        valuerl_value::train::load_model(&a.model, &valuerl_nn::Device::Cpu)?;
     let mut overrides = valuerl_value::annotate::WindowOverrides::default();
     if let Some(n) = a.every {
         if n == 0 {
@@ -265,16 +280,8 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
         overrides.smoothing = Some(s.parse().map_err(|e| anyhow::anyhow!("--smooth: {e}"))?);
     }
     let ds = valuerl_data::Dataset::open(&a.dataset)?;
-    let pb = bar(ds.len() as u64, "annotate");
     let t0 = std::time::Instant::now();
-    let s = valuerl_value::annotate::annotate_dataset(
-        &model,
-        &cfg,
-        &a.dataset,
-        overrides,
-        &mut |k, _| pb.set_position(k as u64),
-    )?;
-    pb.finish_and_clear();
+    let s = annotate_with(&a.model, &a.dataset, overrides)?;
     let secs = t0.elapsed().as_secs_f64();
     println!(
         "annotated {} episodes / {} frames of {} at {} fps (value_raw at every frame; value from every {} frames, smoothing {}; {:.0} frames/s)",
@@ -287,6 +294,27 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
         s.frames as f64 / secs.max(1e-9)
     );
     Ok(())
+}
+
+/// Annotate `dataset` in place with the value run `model`, with a progress bar. Shared by
+/// `value annotate` and the study.
+pub fn annotate_with(
+    model: &Path,
+    dataset: &Path,
+    overrides: valuerl_value::annotate::WindowOverrides,
+) -> Result<valuerl_value::annotate::AnnotateSummary> {
+    let (model, _store, cfg) = valuerl_value::train::load_model(model, &valuerl_nn::Device::Cpu)?;
+    let ds = valuerl_data::Dataset::open(dataset)?;
+    let pb = bar(ds.len() as u64, "annotate");
+    let s = valuerl_value::annotate::annotate_dataset(
+        &model,
+        &cfg,
+        dataset,
+        overrides,
+        &mut |k, _| pb.set_position(k as u64),
+    )?;
+    pb.finish_and_clear();
+    Ok(s)
 }
 
 fn plot(a: PlotArgs) -> Result<()> {

@@ -3,8 +3,10 @@
 //! one seed, the pooled seeds' bootstrap for several: `pool.rs`), a verdict per finding
 //! computed from the intervals (never tuned), and the time per stage.
 
-use crate::pipeline::{LabelRow, MetricCi, StudyResults, IMAGE_ONLY};
-use crate::pool::Pooled;
+use super::config::{strict_policy_of, History, IMAGE_ONLY};
+use super::pool::Pooled;
+use super::results::{LabelRow, StageOperatorRow, StudyResults};
+use super::verdict::MetricCi;
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -200,7 +202,7 @@ fn online_section(
             0 => format!("report/{task}/online/round-0"),
             _ => format!("report/{task}/online/{v}/round-{round}"),
         };
-        Pooled::of(reports, crate::pipeline::seed_for(cfg.seed, &what))
+        Pooled::of(reports, super::plan::seed_for(cfg.seed, &what))
     };
     let mut head = "| variant |".to_string();
     let mut sep = "| --- |".to_string();
@@ -300,11 +302,42 @@ fn online_section(
     Ok(())
 }
 
-/// Write the report files under `root/report`.
-pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
+/// Table 1's downstream policy of the estimator named `h`: the quality-conditioned policy
+/// trained on its strict labels (none for the image-only reference).
+fn downstream(h: &str) -> Option<valuerl_policy::Variant> {
+    History::ALL
+        .into_iter()
+        .find(|x| x.name() == h)
+        .and_then(strict_policy_of)
+}
+
+/// The paper's name of a policy variant.
+fn display_name(v: valuerl_policy::Variant) -> &'static str {
+    use valuerl_policy::Variant;
+    match v {
+        Variant::Bc => "BC",
+        Variant::VgSoft => "VG-Soft",
+        Variant::VgStrict => "VG-Strict",
+        Variant::VgNh => "VG-NH",
+        Variant::VgLh => "VG-LH",
+    }
+}
+
+/// Write the report files under `root/report`; returns the summary to print (where the
+/// report is and its findings' verdicts).
+pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
     let dir = root.join("report");
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
     let cfg = &res.config;
+    // The config's names as the report prints them.
+    let tasks: Vec<String> = cfg.task_names().iter().map(|t| t.to_string()).collect();
+    let variants: Vec<String> = cfg.variants.iter().map(|v| v.name().to_string()).collect();
+    let histories: Vec<String> = cfg.histories.iter().map(|h| h.name().to_string()).collect();
+    let estimators: Vec<String> = cfg
+        .value_estimators()
+        .iter()
+        .map(|e| e.name().to_string())
+        .collect();
     let mut md = String::new();
     let _ = writeln!(md, "# valuerl study report\n");
     let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
@@ -317,7 +350,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
              per-seed rates follow each cell. The references' intervals are 95% Wilson intervals \
              over evaluation episodes",
             cfg.policy_seeds,
-            crate::pool::RESAMPLES
+            super::pool::RESAMPLES
         )
     } else {
         format!(
@@ -333,7 +366,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
          {intervals}. Reliability metrics come with 95% percentile-bootstrap intervals over the \
          scored episodes (200 resamples, seeded).\n",
         cfg.seed,
-        cfg.tasks,
+        tasks,
         cfg.episodes,
         cfg.mix,
         cfg.value_preset,
@@ -356,7 +389,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
     let pooled = pool_evals(res);
     let find = |task: &str, n: usize, v: &str| pooled.get(&(task.to_string(), n, v.to_string()));
     let mut findings = Vec::new();
-    for task in &cfg.tasks {
+    for task in &tasks {
         let _ = writeln!(md, "## {task}\n");
         // Table 1.
         let _ = writeln!(
@@ -391,11 +424,9 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         };
         for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
             let ci = ci_of(h);
-            let (pol, rep) = match h.as_str() {
-                "short" => ("VG-Strict", find(task, largest, "vg-strict")),
-                "none" => ("VG-NH", find(task, largest, "vg-nh")),
-                "long" => ("VG-LH", find(task, largest, "vg-lh")),
-                _ => ("-", None),
+            let (pol, rep) = match downstream(h) {
+                Some(v) => (display_name(v), find(task, largest, v.name())),
+                None => ("-", None),
             };
             let _ = writeln!(
                 md,
@@ -444,13 +475,10 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         // Rank correlation of each metric with downstream success across history variants.
         let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> = Vec::new();
         for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
-            let v = match h.as_str() {
-                "short" => "vg-strict",
-                "none" => "vg-nh",
-                "long" => "vg-lh",
-                _ => continue,
+            let Some(v) = downstream(h) else {
+                continue;
             };
-            if let Some(r) = find(task, largest, v) {
+            if let Some(r) = find(task, largest, v.name()) {
                 pairs.push((m, r.rate, r.subgoals_ci().map(|p| p.0)));
             }
         }
@@ -508,7 +536,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             "success rate",
         );
         chart.y_range = Some((0.0, 1.0));
-        for v in &cfg.variants {
+        for v in &variants {
             let mut row = format!("| {v} |");
             let mut pts = Vec::new();
             for &n in &cfg.episodes {
@@ -587,8 +615,7 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
             "### Subgoals completed (mean over evaluation episodes, 95% interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
         );
         let _ = writeln!(md, "{}", size_header(&cfg.episodes));
-        for v in cfg
-            .variants
+        for v in variants
             .iter()
             .map(String::as_str)
             .chain(["random", "scripted-expert"])
@@ -643,13 +670,13 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
                 let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
             }
         }
-        label_stage_section(&mut md, task, &cfg.histories, res);
-        label_separation_section(&mut md, task, &cfg.value_variants(), res);
+        label_stage_section(&mut md, task, &histories, res);
+        label_separation_section(&mut md, task, &estimators, res);
         let _ = writeln!(
             md,
             "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
         );
-        for h in &cfg.histories {
+        for h in &histories {
             let src = root.join(format!("metrics/{task}/{h}/value_curve.png"));
             if src.exists() {
                 let name = format!("{task}_{h}_value_curve.png");
@@ -673,10 +700,35 @@ pub fn write(root: &Path, res: &mut StudyResults) -> Result<()> {
         let _ = writeln!(md, "| {s} | {t:.1} |");
     }
     valuerl_fs::write(&dir.join("report.md"), md.as_bytes())?;
-    let mut json = serde_json::to_value(&*res)?;
+    let mut json = serde_json::to_value(res)?;
     json["findings"] = serde_json::json!(findings);
     valuerl_fs::write(&dir.join("report.json"), &serde_json::to_vec_pretty(&json)?)?;
-    Ok(())
+    Ok(summary(&dir, &findings))
+}
+
+/// Where the report is, and how many findings hold, do not hold, are inconclusive or were
+/// not tested (a finding reads `task: claim: verdict ...`).
+fn summary(dir: &Path, findings: &[String]) -> String {
+    let mut counts = [0usize; 4];
+    for f in findings {
+        let claim_and_verdict = f.split_once(": ").map_or(f.as_str(), |x| x.1);
+        let verdict = claim_and_verdict
+            .split_once(": ")
+            .map_or(claim_and_verdict, |x| x.1);
+        let k = ["holds", "does not hold", "inconclusive", "not tested"]
+            .iter()
+            .position(|v| verdict.starts_with(v))
+            .unwrap_or(2);
+        counts[k] += 1;
+    }
+    format!(
+        "report: {}\nfindings: {} hold, {} do not hold, {} inconclusive, {} not tested (listed in the report's Findings section)",
+        dir.join("report.md").display(),
+        counts[0],
+        counts[1],
+        counts[2],
+        counts[3]
+    )
 }
 
 /// Seeds as the report lists them (`0`, `0/1/2`).
@@ -802,7 +854,7 @@ fn pool_evals(res: &StudyResults) -> BTreeMap<SubjectKey, Pooled> {
         .into_iter()
         .filter_map(|(key, reports)| {
             let what = format!("report/{}/n{}-{}", key.0, key.1, key.2);
-            let seed = crate::pipeline::seed_for(res.config.seed, &what);
+            let seed = super::plan::seed_for(res.config.seed, &what);
             Pooled::of(reports, seed).map(|p| (key, p))
         })
         .collect()
@@ -882,7 +934,7 @@ fn label_stage_section(md: &mut String, task: &str, histories: &[String], res: &
 /// High shares per stage and operator: whether the labels rank the operators within a stage,
 /// where a stage-following label cannot hide it.
 fn stage_operator_section(md: &mut String, task: &str, histories: &[String], res: &StudyResults) {
-    let rows: Vec<&crate::pipeline::StageOperatorRow> = res
+    let rows: Vec<&StageOperatorRow> = res
         .labels_by_stage_operator
         .iter()
         .filter(|r| r.task == task)
@@ -966,7 +1018,7 @@ fn label_separation_section(
     estimators: &[String],
     res: &StudyResults,
 ) {
-    let rows: Vec<&crate::pipeline::StageOperatorRow> = res
+    let rows: Vec<&StageOperatorRow> = res
         .scored_labels_by_stage_operator
         .iter()
         .filter(|r| r.task == task)
@@ -1007,7 +1059,7 @@ fn label_separation_section(
 
 /// `(stages where the expert's High share is above the novice's, stages counted)` for
 /// estimator `h`.
-fn separation(rows: &[&crate::pipeline::StageOperatorRow], h: &str) -> (usize, usize) {
+fn separation(rows: &[&StageOperatorRow], h: &str) -> (usize, usize) {
     let mut stages: Vec<&str> = rows
         .iter()
         .filter(|r| r.history == h)

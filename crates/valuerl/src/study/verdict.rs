@@ -1,0 +1,82 @@
+//! The statistics behind the report's verdicts: bootstrap intervals of the reliability
+//! metrics (the policies' pooled intervals are in [`super::pool`]).
+
+use serde::{Deserialize, Serialize};
+
+/// 95% percentile-bootstrap intervals (episodes resampled with replacement) of the headline
+/// reliability metrics; a metric undefined in a resample is left out of that resample.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MetricCi {
+    /// Resamples drawn.
+    pub resamples: usize,
+    /// MOR (fraction).
+    pub mor: Option<(f64, f64)>,
+    /// Bump Ratio.
+    pub bump_ratio: Option<(f64, f64)>,
+    /// Bump Magnitude (frames).
+    pub bump_magnitude_frames: Option<(f64, f64)>,
+    /// Error Sensitivity (frames).
+    pub error_sensitivity_frames: Option<(f64, f64)>,
+    /// Error Slope (frames per frame).
+    pub error_slope_frames: Option<(f64, f64)>,
+    /// Spearman VOC.
+    pub voc_spearman: Option<(f64, f64)>,
+    /// Within-stage VOC.
+    #[serde(default)]
+    pub stage_voc: Option<(f64, f64)>,
+}
+
+/// See [`MetricCi`].
+pub fn bootstrap_ci(
+    input: &valuerl_metrics::MetricsInput,
+    params: &valuerl_metrics::MetricParams,
+    seed: u64,
+    resamples: usize,
+) -> MetricCi {
+    use rand::Rng;
+    let n = input.episodes.len();
+    let mut rng = valuerl_core::rng::stream_rng(seed);
+    let mut cols: [Vec<f64>; 7] = Default::default();
+    for _ in 0..resamples {
+        let eps = (0..n)
+            .map(|_| input.episodes[rng.gen_range(0..n.max(1))].clone())
+            .collect();
+        let Ok(r) =
+            valuerl_metrics::compute(&valuerl_metrics::MetricsInput { episodes: eps }, params)
+        else {
+            continue;
+        };
+        for (c, v) in cols.iter_mut().zip([
+            r.mor,
+            r.bump_ratio,
+            r.bump_magnitude_frames,
+            r.error_sensitivity_frames,
+            r.error_slope_frames,
+            r.voc_spearman,
+            r.stage_voc,
+        ]) {
+            if let Some(v) = v.filter(|v| v.is_finite()) {
+                c.push(v);
+            }
+        }
+    }
+    let ci = |mut v: Vec<f64>| -> Option<(f64, f64)> {
+        if v.len() < 20 {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let at = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        Some((at(0.025), at(0.975)))
+    };
+    let [a, b, c, d, e, f, g] = cols;
+    MetricCi {
+        resamples,
+        mor: ci(a),
+        bump_ratio: ci(b),
+        bump_magnitude_frames: ci(c),
+        error_sensitivity_frames: ci(d),
+        error_slope_frames: ci(e),
+        voc_spearman: ci(f),
+        stage_voc: ci(g),
+    }
+}
