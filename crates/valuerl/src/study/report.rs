@@ -239,47 +239,18 @@ fn online_section(
                 None => row.push_str(" - |"),
             }
         }
-        let mine: Vec<&&valuerl_online::OnlineSummary> =
-            runs.iter().filter(|s| s.variant.name() == *v).collect();
-        let (human, frames) = mine
+        let mine: Vec<&valuerl_online::OnlineSummary> = runs
             .iter()
-            .flat_map(|s| s.rounds.iter())
-            .filter_map(|r| r.collected.as_ref())
-            .fold((0, 0), |(h, f), c| {
-                (h + c.intervention_frames, f + c.frames)
-            });
-        let highs: Vec<f64> = mine
-            .iter()
-            .filter_map(|s| s.rounds.last().and_then(|r| r.online_high_fraction))
+            .copied()
+            .filter(|s| s.variant.name() == *v)
             .collect();
-        let high = if highs.is_empty() {
-            "-".to_string()
-        } else {
-            format!(
-                "{:.0}%",
-                100.0 * highs.iter().sum::<f64>() / highs.len() as f64
-            )
-        };
-        let _ = writeln!(
-            md,
-            "{row} {:.0}% | {high} |",
-            100.0 * human as f64 / frames.max(1) as f64
-        );
+        let _ = writeln!(md, "{row} {} |", online_shares(&mine));
         chart.series.push(valuerl_plot::Series::line(*v, pts));
     }
     let png = dir.join(format!("{task}_online_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![online success]({task}_online_success.png)\n");
-    let gate = root.join(format!("online/{task}/online-strict/gate.png"));
-    if gate.exists() {
-        let dst = dir.join(format!("{task}_gate.png"));
-        std::fs::copy(&gate, &dst).with_context(|| format!("{}", gate.display()))?;
-        let _ = writeln!(
-            md,
-            "Gate trace of Online-Strict's last adapter (seed {}) over evaluation episode 0 (Figure 7 analogue):\n\n![gate]({task}_gate.png)\n",
-            cfg.seed
-        );
-    }
+    gate_trace(md, dir, root, task, cfg.seed)?;
     let _ = writeln!(
         md,
         "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
@@ -298,6 +269,48 @@ fn online_section(
         _ => findings.push(format!(
             "{task}: online value-guided improvement beats DAgger: not tested (needs online-strict and dagger)"
         )),
+    }
+    Ok(())
+}
+
+/// The share of human frames over a variant's rounds and of D_on+ (High) in its last
+/// round, as the online table's last two cells.
+fn online_shares(runs: &[&valuerl_online::OnlineSummary]) -> String {
+    let (human, frames) = runs
+        .iter()
+        .flat_map(|s| s.rounds.iter())
+        .filter_map(|r| r.collected.as_ref())
+        .fold((0, 0), |(h, f), c| {
+            (h + c.intervention_frames, f + c.frames)
+        });
+    let highs: Vec<f64> = runs
+        .iter()
+        .filter_map(|s| s.rounds.last().and_then(|r| r.online_high_fraction))
+        .collect();
+    let high = if highs.is_empty() {
+        "-".to_string()
+    } else {
+        format!(
+            "{:.0}%",
+            100.0 * highs.iter().sum::<f64>() / highs.len() as f64
+        )
+    };
+    format!(
+        "{:.0}% | {high}",
+        100.0 * human as f64 / frames.max(1) as f64
+    )
+}
+
+/// Online-Strict's gate trace (Figure 7 analogue), copied into the report when it was made.
+fn gate_trace(md: &mut String, dir: &Path, root: &Path, task: &str, seed: u64) -> Result<()> {
+    let gate = root.join(format!("online/{task}/online-strict/gate.png"));
+    if gate.exists() {
+        let dst = dir.join(format!("{task}_gate.png"));
+        std::fs::copy(&gate, &dst).with_context(|| format!("{}", gate.display()))?;
+        let _ = writeln!(
+            md,
+            "Gate trace of Online-Strict's last adapter (seed {seed}) over evaluation episode 0 (Figure 7 analogue):\n\n![gate]({task}_gate.png)\n"
+        );
     }
     Ok(())
 }
@@ -387,305 +400,29 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
     }
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
     let pooled = pool_evals(res);
-    let find = |task: &str, n: usize, v: &str| pooled.get(&(task.to_string(), n, v.to_string()));
     let mut findings = Vec::new();
     for task in &tasks {
         let _ = writeln!(md, "## {task}\n");
-        // Table 1.
-        let _ = writeln!(
-            md,
-            "### Table 1 analogue: value reliability and downstream success\n"
-        );
-        let scored_on = res
-            .scored_on
-            .iter()
-            .find(|x| &x.0 == task)
-            .map_or("the largest training dataset", |x| x.1.as_str());
-        let _ = writeln!(
-            md,
-            "Scored on {scored_on}, from each estimator's raw per-frame prediction (`value_raw`; the error \
-             metrics smooth it once, Savitzky-Golay with the 30 Hz window converted to the data's fps). \
-             Stage VOC is the mean within-stage Spearman correlation of the value with time on successful \
-             episodes (not in the paper). `{}` is the study's value preset; `{IMAGE_ONLY}` is the image-only \
-             preset `{}` with the short history, the paper's kind of estimator, scored beside it.\n",
-            cfg.value_preset,
-            cfg.value_image_only_preset.as_deref().unwrap_or("-"),
-        );
-        let _ = writeln!(
-            md,
-            "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | stage VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
-        );
-        let ci_of = |h: &str| {
-            res.metric_ci
-                .iter()
-                .find(|x| &x.0 == task && x.1 == h)
-                .map(|x| x.2.clone())
-                .unwrap_or_default()
+        let sec = Section {
+            res,
+            cfg,
+            task,
+            largest,
+            pooled: &pooled,
+            variants: &variants,
+            histories: &histories,
+            estimators: &estimators,
+            dir: &dir,
+            root,
         };
-        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
-            let ci = ci_of(h);
-            let (pol, rep) = match downstream(h) {
-                Some(v) => (display_name(v), find(task, largest, v.name())),
-                None => ("-", None),
-            };
-            let _ = writeln!(
-                md,
-                "| {h} | {} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
-                with_ci(m.mor, ci.mor, 100.0, 1),
-                with_ci(m.bump_ratio, ci.bump_ratio, 1.0, 3),
-                with_ci(m.bump_magnitude_frames, ci.bump_magnitude_frames, 1.0, 2),
-                with_ci(
-                    m.error_sensitivity_frames,
-                    ci.error_sensitivity_frames,
-                    1.0,
-                    1
-                ),
-                with_ci(m.error_slope_frames, ci.error_slope_frames, 1.0, 2),
-                with_ci(m.voc_spearman, ci.voc_spearman, 1.0, 3),
-                with_ci(m.stage_voc, ci.stage_voc, 1.0, 3),
-                if h == IMAGE_ONLY {
-                    "-".to_string()
-                } else {
-                    rep.map(pct).unwrap_or_else(|| "not trained".into())
-                }
-            );
-        }
-        let _ = writeln!(
-            md,
-            "\nPaper (real robots, Table 1): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
-        );
-        let ablation: Vec<(String, MetricCi, valuerl_metrics::MetricsReport)> = res
-            .metrics
-            .iter()
-            .filter(|x| &x.0 == task && x.1 != IMAGE_ONLY)
-            .map(|x| (x.1.clone(), ci_of(&x.1), x.2.clone()))
-            .collect();
-        let (t1_verdict, lines) = table1_verdict(&ablation);
-        for l in &lines {
-            let _ = writeln!(md, "- {l}");
-        }
-        let _ = writeln!(
-            md,
-            "\n*Short history gives the most reliable values* (best, with its interval clear of every other \
-             history's, on a majority of the paper's five metrics): **{t1_verdict}**.\n"
-        );
-        findings.push(format!(
-            "{task}: short history gives the most reliable values (Table 1's five metrics, held out): {t1_verdict}"
-        ));
-        // Rank correlation of each metric with downstream success across history variants.
-        let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> = Vec::new();
-        for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
-            let Some(v) = downstream(h) else {
-                continue;
-            };
-            if let Some(r) = find(task, largest, v.name()) {
-                pairs.push((m, r.rate, r.subgoals_ci().map(|p| p.0)));
-            }
-        }
-        let _ = writeln!(
-            md,
-            "Spearman rank correlation of each reliability metric with downstream success (and, secondary, subgoals \
-             completed) across the {} history variants with a downstream policy ({} training seed{} each: {seeds}; \
-             {} evaluation episodes per seed):\n",
-            pairs.len(),
-            cfg.policy_seeds,
-            if cfg.policy_seeds == 1 { "" } else { "s" },
-            cfg.eval_episodes
-        );
-        let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
-        let subgoals: Option<Vec<f64>> = pairs.iter().map(|p| p.2).collect();
-        let metric_cols: [(&str, MetricOf); 6] = [
-            ("MOR", |m| m.mor),
-            ("Bump Ratio", |m| m.bump_ratio),
-            ("Bump Magnitude", |m| m.bump_magnitude_frames),
-            ("Error Sensitivity", |m| m.error_sensitivity_frames),
-            ("Error Slope", |m| m.error_slope_frames),
-            ("VOC", |m| m.voc_spearman),
-        ];
-        // One line per downstream measure: success, then subgoals completed (secondary).
-        let downstream: [(&str, Option<&Vec<f64>>); 2] =
-            [("success", Some(&success)), ("subgoals", subgoals.as_ref())];
-        for (what, ys) in downstream {
-            let mut cells = Vec::new();
-            for (name, get) in metric_cols {
-                let xs: Option<Vec<f64>> = pairs.iter().map(|p| get(p.0)).collect();
-                let cell = match (xs, ys) {
-                    _ if pairs.len() < 3 => "needs 3 variants".to_string(),
-                    (_, None) => format!("no {what} figures"),
-                    (_, Some(ys)) if ys.windows(2).all(|w| w[0] == w[1]) => {
-                        format!("undefined (equal {what})")
-                    }
-                    (Some(xs), Some(ys)) => valuerl_metrics::spearman(&xs, ys)
-                        .map(|r| format!("{r:+.2}"))
-                        .unwrap_or_else(|| "undefined".into()),
-                    (None, _) => "metric missing".into(),
-                };
-                cells.push(format!("{name}: {cell}"));
-            }
-            let _ = writeln!(md, "With downstream {what}: {}\n", cells.join("; "));
-        }
-        // Figure 5.
-        let _ = writeln!(
-            md,
-            "### Figure 5 analogue: offline success against data size\n"
-        );
-        let _ = writeln!(md, "{}", size_header(&cfg.episodes));
-        let mut chart = valuerl_plot::LineChart::new(
-            format!("{task}: success against data size"),
-            "demonstration episodes",
-            "success rate",
-        );
-        chart.y_range = Some((0.0, 1.0));
-        for v in &variants {
-            let mut row = format!("| {v} |");
-            let mut pts = Vec::new();
-            for &n in &cfg.episodes {
-                match find(task, n, v) {
-                    Some(r) => {
-                        let _ = write!(row, " {} |", pct(r));
-                        pts.push((n as f64, r.rate));
-                    }
-                    None => row.push_str(" - |"),
-                }
-            }
-            let _ = writeln!(md, "{row}");
-            chart
-                .series
-                .push(valuerl_plot::Series::line(v.clone(), pts));
-        }
-        for name in ["random", "scripted-expert"] {
-            if let Some(r) = find(task, 0, name) {
-                let _ = writeln!(md, "| {name} (reference) | {} |", pct(r));
-            }
-        }
-        let png = dir.join(format!("{task}_offline_success.png"));
-        valuerl_plot::line_chart_png(&png, &chart)?;
-        let _ = writeln!(md, "\n![offline success]({task}_offline_success.png)\n");
-        let _ = writeln!(md, "Paper, chip, 10/50/120 h: BC 4/22/20, VG-Soft 10/26/28, VG-NH 6/26/30, VG-Strict 10/36/46.\n");
-        if let (Some(vg), Some(bc)) = (find(task, largest, "vg-strict"), find(task, largest, "bc"))
-        {
-            findings.push(format!(
-                "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {}); by subgoals completed (secondary): {}",
-                verdict(vg, bc),
-                pct(vg),
-                pct(bc),
-                progress_verdict(vg.subgoals, bc.subgoals)
-            ));
-        }
-        let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
-        if let (Some(a0), Some(b0), Some(a1), Some(b1)) = (
-            find(task, smallest, "vg-strict"),
-            find(task, smallest, "bc"),
-            find(task, largest, "vg-strict"),
-            find(task, largest, "bc"),
-        ) {
-            // Each gap's variance under the normal approximation (independent evaluations):
-            // a success rate's and a mean's from their pooling (binomial or bootstrap).
-            let var_mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.2);
-            let mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.0);
-            let rate_gap = [
-                (a0.rate - b0.rate, a0.var + b0.var),
-                (a1.rate - b1.rate, a1.var + b1.var),
-            ];
-            let mean_gap = [
-                (mean(a0) - mean(b0), var_mean(a0) + var_mean(b0)),
-                (mean(a1) - mean(b1), var_mean(a1) + var_mean(b1)),
-            ];
-            let (rg, (rlo, rhi)) = growth(rate_gap);
-            let (mg, (mlo, mhi)) = growth(mean_gap);
-            findings.push(format!(
-                "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
-                gap_growth_verdict(rate_gap, largest > smallest),
-                100.0 * rate_gap[0].0,
-                100.0 * rate_gap[1].0,
-                100.0 * rg,
-                100.0 * rlo,
-                100.0 * rhi,
-                gap_growth_verdict(mean_gap, largest > smallest),
-                mean_gap[0].0,
-                mean_gap[1].0,
-                mg,
-                mlo,
-                mhi,
-            ));
-        }
-        // Progress: subgoals completed, which still ranks policies when few succeed.
-        let _ = writeln!(
-            md,
-            "### Subgoals completed (mean over evaluation episodes, 95% interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
-        );
-        let _ = writeln!(md, "{}", size_header(&cfg.episodes));
-        for v in variants
-            .iter()
-            .map(String::as_str)
-            .chain(["random", "scripted-expert"])
-        {
-            let mut row = format!("| {v} |");
-            let sizes: Vec<usize> = if v == "random" || v == "scripted-expert" {
-                vec![0]
-            } else {
-                cfg.episodes.clone()
-            };
-            for n in sizes {
-                match find(task, n, v) {
-                    Some(r) => {
-                        let _ = write!(row, " {} |", progress(r));
-                    }
-                    None => row.push_str(" - |"),
-                }
-            }
-            let _ = writeln!(md, "{row}");
-        }
-        let _ = writeln!(md);
-        // Failure breakdown.
-        let _ = writeln!(md, "### Failure breakdown by stage (n = {largest})\n");
-        let _ = writeln!(
-            md,
-            "| subject | failures by group | by final stage |\n| --- | --- | --- |"
-        );
-        for e in &res.evals {
-            if e.task == *task && (e.episodes == largest || e.episodes == 0) {
-                let who = match e.policy_seed {
-                    Some(s) if cfg.policy_seeds > 1 => format!("{} (seed {s})", e.subject),
-                    _ => e.subject.clone(),
-                };
-                let _ = writeln!(
-                    md,
-                    "| {who} | {:?} | {:?} |",
-                    e.report.failure_groups, e.report.failures_by_stage
-                );
-            }
-        }
-        // Labels.
-        let _ = writeln!(
-            md,
-            "\n### Strict label histograms (largest dataset), Low / Medium / High frames\n"
-        );
-        let _ = writeln!(
-            md,
-            "| history | operator | Low | Medium | High |\n| --- | --- | --- | --- | --- |"
-        );
-        for (t, h, p, c) in &res.labels {
-            if t == task {
-                let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
-            }
-        }
-        label_stage_section(&mut md, task, &histories, res);
-        label_separation_section(&mut md, task, &estimators, res);
-        let _ = writeln!(
-            md,
-            "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
-        );
-        for h in &histories {
-            let src = root.join(format!("metrics/{task}/{h}/value_curve.png"));
-            if src.exists() {
-                let name = format!("{task}_{h}_value_curve.png");
-                std::fs::copy(&src, dir.join(&name))
-                    .with_context(|| format!("{}", src.display()))?;
-                let _ = writeln!(md, "{h} history:\n\n![{h} value curve]({name})\n");
-            }
-        }
-        // Online.
+        table1_section(&mut md, &mut findings, &sec);
+        correlation_section(&mut md, &sec);
+        offline_section(&mut md, &sec)?;
+        offline_findings(&mut findings, &sec);
+        progress_section(&mut md, &sec);
+        failure_section(&mut md, &sec);
+        labels_section(&mut md, &sec);
+        value_curves_section(&mut md, &sec)?;
         online_section(&mut md, &mut findings, &dir, root, task, res)?;
     }
     let _ = writeln!(md, "## Findings\n");
@@ -729,6 +466,374 @@ fn summary(dir: &Path, findings: &[String]) -> String {
         counts[2],
         counts[3]
     )
+}
+
+/// What every section of one task's report reads.
+struct Section<'a> {
+    res: &'a StudyResults,
+    cfg: &'a super::config::StudyConfig,
+    task: &'a String,
+    largest: usize,
+    pooled: &'a BTreeMap<SubjectKey, Pooled>,
+    variants: &'a [String],
+    histories: &'a [String],
+    estimators: &'a [String],
+    /// The report directory.
+    dir: &'a Path,
+    /// The run directory.
+    root: &'a Path,
+}
+
+impl Section<'_> {
+    /// The pooled evaluation of subject `v` of `task` at `n` episodes.
+    fn find(&self, task: &str, n: usize, v: &str) -> Option<&Pooled> {
+        self.pooled.get(&(task.to_string(), n, v.to_string()))
+    }
+}
+
+/// Table 1 analogue: each estimator's reliability metrics with intervals, its downstream policy's
+/// success, and the verdict on "short history gives the most reliable values".
+fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) {
+    let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
+    let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
+    let _ = writeln!(
+        md,
+        "### Table 1 analogue: value reliability and downstream success\n"
+    );
+    let scored_on = res
+        .scored_on
+        .iter()
+        .find(|x| &x.0 == task)
+        .map_or("the largest training dataset", |x| x.1.as_str());
+    let _ = writeln!(
+        md,
+        "Scored on {scored_on}, from each estimator's raw per-frame prediction (`value_raw`; the error \
+         metrics smooth it once, Savitzky-Golay with the 30 Hz window converted to the data's fps). \
+         Stage VOC is the mean within-stage Spearman correlation of the value with time on successful \
+         episodes (not in the paper). `{}` is the study's value preset; `{IMAGE_ONLY}` is the image-only \
+         preset `{}` with the short history, the paper's kind of estimator, scored beside it.\n",
+        cfg.value_preset,
+        cfg.value_image_only_preset.as_deref().unwrap_or("-"),
+    );
+    let _ = writeln!(
+        md,
+        "| history | MOR % | Bump Ratio | Bump Mag (frames) | Sensitivity (frames) | Slope (frames/frame) | VOC | stage VOC | downstream policy | success (n = {largest}) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    );
+    let ci_of = |h: &str| {
+        res.metric_ci
+            .iter()
+            .find(|x| &x.0 == task && x.1 == h)
+            .map(|x| x.2.clone())
+            .unwrap_or_default()
+    };
+    for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+        let ci = ci_of(h);
+        let (pol, rep) = match downstream(h) {
+            Some(v) => (display_name(v), find(task, largest, v.name())),
+            None => ("-", None),
+        };
+        let _ = writeln!(
+            md,
+            "| {h} | {} | {} | {} | {} | {} | {} | {} | {pol} | {} |",
+            with_ci(m.mor, ci.mor, 100.0, 1),
+            with_ci(m.bump_ratio, ci.bump_ratio, 1.0, 3),
+            with_ci(m.bump_magnitude_frames, ci.bump_magnitude_frames, 1.0, 2),
+            with_ci(
+                m.error_sensitivity_frames,
+                ci.error_sensitivity_frames,
+                1.0,
+                1
+            ),
+            with_ci(m.error_slope_frames, ci.error_slope_frames, 1.0, 2),
+            with_ci(m.voc_spearman, ci.voc_spearman, 1.0, 3),
+            with_ci(m.stage_voc, ci.stage_voc, 1.0, 3),
+            if h == IMAGE_ONLY {
+                "-".to_string()
+            } else {
+                rep.map(pct).unwrap_or_else(|| "not trained".into())
+            }
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nPaper (real robots, Table 1): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
+    );
+    let ablation: Vec<(String, MetricCi, valuerl_metrics::MetricsReport)> = res
+        .metrics
+        .iter()
+        .filter(|x| &x.0 == task && x.1 != IMAGE_ONLY)
+        .map(|x| (x.1.clone(), ci_of(&x.1), x.2.clone()))
+        .collect();
+    let (t1_verdict, lines) = table1_verdict(&ablation);
+    for l in &lines {
+        let _ = writeln!(md, "- {l}");
+    }
+    let _ = writeln!(
+        md,
+        "\n*Short history gives the most reliable values* (best, with its interval clear of every other \
+         history's, on a majority of the paper's five metrics): **{t1_verdict}**.\n"
+    );
+    findings.push(format!(
+        "{task}: short history gives the most reliable values (Table 1's five metrics, held out): {t1_verdict}"
+    ));
+}
+
+/// Spearman rank correlation of each reliability metric with downstream success (and
+/// subgoals completed) across the history variants.
+fn correlation_section(md: &mut String, s: &Section<'_>) {
+    let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
+    let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
+    let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
+    // Rank correlation of each metric with downstream success across history variants.
+    let mut pairs: Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> = Vec::new();
+    for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
+        let Some(v) = downstream(h) else {
+            continue;
+        };
+        if let Some(r) = find(task, largest, v.name()) {
+            pairs.push((m, r.rate, r.subgoals_ci().map(|p| p.0)));
+        }
+    }
+    let _ = writeln!(
+        md,
+        "Spearman rank correlation of each reliability metric with downstream success (and, secondary, subgoals \
+         completed) across the {} history variants with a downstream policy ({} training seed{} each: {seeds}; \
+         {} evaluation episodes per seed):\n",
+        pairs.len(),
+        cfg.policy_seeds,
+        if cfg.policy_seeds == 1 { "" } else { "s" },
+        cfg.eval_episodes
+    );
+    let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+    let subgoals: Option<Vec<f64>> = pairs.iter().map(|p| p.2).collect();
+    let metric_cols: [(&str, MetricOf); 6] = [
+        ("MOR", |m| m.mor),
+        ("Bump Ratio", |m| m.bump_ratio),
+        ("Bump Magnitude", |m| m.bump_magnitude_frames),
+        ("Error Sensitivity", |m| m.error_sensitivity_frames),
+        ("Error Slope", |m| m.error_slope_frames),
+        ("VOC", |m| m.voc_spearman),
+    ];
+    // One line per downstream measure: success, then subgoals completed (secondary).
+    let downstream: [(&str, Option<&Vec<f64>>); 2] =
+        [("success", Some(&success)), ("subgoals", subgoals.as_ref())];
+    for (what, ys) in downstream {
+        let mut cells = Vec::new();
+        for (name, get) in metric_cols {
+            let xs: Option<Vec<f64>> = pairs.iter().map(|p| get(p.0)).collect();
+            let cell = match (xs, ys) {
+                _ if pairs.len() < 3 => "needs 3 variants".to_string(),
+                (_, None) => format!("no {what} figures"),
+                (_, Some(ys)) if ys.windows(2).all(|w| w[0] == w[1]) => {
+                    format!("undefined (equal {what})")
+                }
+                (Some(xs), Some(ys)) => valuerl_metrics::spearman(&xs, ys)
+                    .map(|r| format!("{r:+.2}"))
+                    .unwrap_or_else(|| "undefined".into()),
+                (None, _) => "metric missing".into(),
+            };
+            cells.push(format!("{name}: {cell}"));
+        }
+        let _ = writeln!(md, "With downstream {what}: {}\n", cells.join("; "));
+    }
+}
+
+/// Figure 5 analogue: offline success against data size, as a table and a plot.
+fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
+    let (cfg, task) = (s.cfg, s.task);
+    let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
+    let variants = s.variants;
+    let dir = s.dir;
+    let _ = writeln!(
+        md,
+        "### Figure 5 analogue: offline success against data size\n"
+    );
+    let _ = writeln!(md, "{}", size_header(&cfg.episodes));
+    let mut chart = valuerl_plot::LineChart::new(
+        format!("{task}: success against data size"),
+        "demonstration episodes",
+        "success rate",
+    );
+    chart.y_range = Some((0.0, 1.0));
+    for v in variants {
+        let mut row = format!("| {v} |");
+        let mut pts = Vec::new();
+        for &n in &cfg.episodes {
+            match find(task, n, v) {
+                Some(r) => {
+                    let _ = write!(row, " {} |", pct(r));
+                    pts.push((n as f64, r.rate));
+                }
+                None => row.push_str(" - |"),
+            }
+        }
+        let _ = writeln!(md, "{row}");
+        chart
+            .series
+            .push(valuerl_plot::Series::line(v.clone(), pts));
+    }
+    for name in ["random", "scripted-expert"] {
+        if let Some(r) = find(task, 0, name) {
+            let _ = writeln!(md, "| {name} (reference) | {} |", pct(r));
+        }
+    }
+    let png = dir.join(format!("{task}_offline_success.png"));
+    valuerl_plot::line_chart_png(&png, &chart)?;
+    let _ = writeln!(md, "\n![offline success]({task}_offline_success.png)\n");
+    let _ = writeln!(md, "Paper, chip, 10/50/120 h: BC 4/22/20, VG-Soft 10/26/28, VG-NH 6/26/30, VG-Strict 10/36/46.\n");
+    Ok(())
+}
+
+/// The offline findings: VG-Strict beats BC at the largest size, and its gap grows with data.
+fn offline_findings(findings: &mut Vec<String>, s: &Section<'_>) {
+    let (cfg, task, largest) = (s.cfg, s.task, s.largest);
+    let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
+    if let (Some(vg), Some(bc)) = (find(task, largest, "vg-strict"), find(task, largest, "bc")) {
+        findings.push(format!(
+            "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {}); by subgoals completed (secondary): {}",
+            verdict(vg, bc),
+            pct(vg),
+            pct(bc),
+            progress_verdict(vg.subgoals, bc.subgoals)
+        ));
+    }
+    let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
+    if let (Some(a0), Some(b0), Some(a1), Some(b1)) = (
+        find(task, smallest, "vg-strict"),
+        find(task, smallest, "bc"),
+        find(task, largest, "vg-strict"),
+        find(task, largest, "bc"),
+    ) {
+        // Each gap's variance under the normal approximation (independent evaluations):
+        // a success rate's and a mean's from their pooling (binomial or bootstrap).
+        let var_mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.2);
+        let mean = |r: &Pooled| r.subgoals.map_or(0.0, |s| s.0);
+        let rate_gap = [
+            (a0.rate - b0.rate, a0.var + b0.var),
+            (a1.rate - b1.rate, a1.var + b1.var),
+        ];
+        let mean_gap = [
+            (mean(a0) - mean(b0), var_mean(a0) + var_mean(b0)),
+            (mean(a1) - mean(b1), var_mean(a1) + var_mean(b1)),
+        ];
+        let (rg, (rlo, rhi)) = growth(rate_gap);
+        let (mg, (mlo, mhi)) = growth(mean_gap);
+        findings.push(format!(
+            "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
+            gap_growth_verdict(rate_gap, largest > smallest),
+            100.0 * rate_gap[0].0,
+            100.0 * rate_gap[1].0,
+            100.0 * rg,
+            100.0 * rlo,
+            100.0 * rhi,
+            gap_growth_verdict(mean_gap, largest > smallest),
+            mean_gap[0].0,
+            mean_gap[1].0,
+            mg,
+            mlo,
+            mhi,
+        ));
+    }
+}
+
+/// Subgoals completed per policy and data size.
+fn progress_section(md: &mut String, s: &Section<'_>) {
+    let (cfg, task) = (s.cfg, s.task);
+    let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
+    let variants = s.variants;
+    // Progress: subgoals completed, which still ranks policies when few succeed.
+    let _ = writeln!(
+        md,
+        "### Subgoals completed (mean over evaluation episodes, 95% interval)\n\nThe index of the furthest stage each episode reached (0: the first subgoal was never completed; a success ends at the last stage); a secondary measure that still separates policies when success rates are all near zero.\n"
+    );
+    let _ = writeln!(md, "{}", size_header(&cfg.episodes));
+    for v in variants
+        .iter()
+        .map(String::as_str)
+        .chain(["random", "scripted-expert"])
+    {
+        let mut row = format!("| {v} |");
+        let sizes: Vec<usize> = if v == "random" || v == "scripted-expert" {
+            vec![0]
+        } else {
+            cfg.episodes.clone()
+        };
+        for n in sizes {
+            match find(task, n, v) {
+                Some(r) => {
+                    let _ = write!(row, " {} |", progress(r));
+                }
+                None => row.push_str(" - |"),
+            }
+        }
+        let _ = writeln!(md, "{row}");
+    }
+    let _ = writeln!(md);
+}
+
+/// Failures per group and final stage of every subject at the largest size.
+fn failure_section(md: &mut String, s: &Section<'_>) {
+    let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
+    let _ = writeln!(md, "### Failure breakdown by stage (n = {largest})\n");
+    let _ = writeln!(
+        md,
+        "| subject | failures by group | by final stage |\n| --- | --- | --- |"
+    );
+    for e in &res.evals {
+        if e.task == *task && (e.episodes == largest || e.episodes == 0) {
+            let who = match e.policy_seed {
+                Some(s) if cfg.policy_seeds > 1 => format!("{} (seed {s})", e.subject),
+                _ => e.subject.clone(),
+            };
+            let _ = writeln!(
+                md,
+                "| {who} | {:?} | {:?} |",
+                e.report.failure_groups, e.report.failures_by_stage
+            );
+        }
+    }
+}
+
+/// Strict label histograms of the largest dataset, per operator, per stage, and their
+/// separation.
+fn labels_section(md: &mut String, s: &Section<'_>) {
+    let (res, task) = (s.res, s.task);
+    let (histories, estimators) = (s.histories, s.estimators);
+    let _ = writeln!(
+        md,
+        "\n### Strict label histograms (largest dataset), Low / Medium / High frames\n"
+    );
+    let _ = writeln!(
+        md,
+        "| history | operator | Low | Medium | High |\n| --- | --- | --- | --- | --- |"
+    );
+    for (t, h, p, c) in &res.labels {
+        if t == task {
+            let _ = writeln!(md, "| {h} | {p} | {} | {} | {} |", c[0], c[1], c[2]);
+        }
+    }
+    label_stage_section(md, task, histories, res);
+    label_separation_section(md, task, estimators, res);
+}
+
+/// Each history's value curve of a successful episode.
+fn value_curves_section(md: &mut String, s: &Section<'_>) -> Result<()> {
+    let task = s.task;
+    let (histories, dir, root) = (s.histories, s.dir, s.root);
+    let _ = writeln!(
+        md,
+        "\n### Value curves (a successful episode, subgoals marked, error segments shaded)\n"
+    );
+    for h in histories {
+        let src = root.join(format!("metrics/{task}/{h}/value_curve.png"));
+        if src.exists() {
+            let name = format!("{task}_{h}_value_curve.png");
+            std::fs::copy(&src, dir.join(&name)).with_context(|| format!("{}", src.display()))?;
+            let _ = writeln!(md, "{h} history:\n\n![{h} value curve]({name})\n");
+        }
+    }
+    // Online.
+    Ok(())
 }
 
 /// Seeds as the report lists them (`0`, `0/1/2`).
