@@ -1152,6 +1152,57 @@ fn online_run_and_gate_plot_from_the_cli() {
     assert!(e.contains("online-best"), "{e}");
 }
 
+/// The report without its time table (the only part that depends on how long units took).
+fn without_times(md: &str) -> &str {
+    md.split("## Time per stage").next().unwrap()
+}
+
+/// The study run unit by unit through `scripts/slurm/study.sh --local` (the commands a Slurm
+/// job array runs, one after another here) gives the report `md` of the run in one go; a
+/// unit whose earlier stages are not finished, or that does not exist, is refused.
+fn study_unit_by_unit_matches(config: &Path, md: &str, run: &Path) {
+    let e = fails(&[
+        "run",
+        "--config",
+        s(config),
+        "--out",
+        s(run),
+        "--unit",
+        "policy/chip-insertion/n6-bc",
+    ]);
+    assert!(
+        e.contains("not finished") && e.contains("data/chip-insertion-6"),
+        "{e}"
+    );
+    let e = fails(&[
+        "run",
+        "--config",
+        s(config),
+        "--out",
+        s(run),
+        "--unit",
+        "nope",
+    ]);
+    assert!(e.contains("--list-units"), "{e}");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/slurm/study.sh");
+    let o = Command::new("bash")
+        .arg(&script)
+        .arg(config)
+        .arg(run)
+        .arg("--local")
+        .env("VALUERL", env!("CARGO_BIN_EXE_valuerl"))
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let units = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    assert_eq!(without_times(&units), without_times(md));
+}
+
 /// `valuerl run --config configs/smoke.toml` end to end: every stage, the report with every
 /// table, a rerun that skips finished stages, `--from`, and `valuerl report`.
 #[test]
@@ -1161,6 +1212,7 @@ fn smoke_study_runs_end_to_end() {
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/smoke.toml");
     ok(&["run", "--config", s(&config), "--out", s(&run)]);
     let md = std::fs::read_to_string(run.join("report/report.md")).unwrap();
+    study_unit_by_unit_matches(&config, &md, &dir.path().join("units"));
     for needle in [
         "Table 1 analogue",
         "Figure 5 analogue",

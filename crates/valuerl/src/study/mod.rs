@@ -46,6 +46,14 @@ pub struct RunArgs {
     /// cores / jobs threads (0 = one per core). The results do not depend on it.
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
+    /// Print every unit of the study, one `STAGE NAME` line each in run order, and exit.
+    #[arg(long, conflicts_with_all = ["from", "unit"])]
+    pub list_units: bool,
+    /// Run only this unit (a NAME from `--list-units`), for a cluster job array: every unit
+    /// of the earlier stages must be finished; units of one stage may run at once. Write the
+    /// report afterwards with `valuerl report`.
+    #[arg(long, value_name = "NAME", conflicts_with = "from")]
+    pub unit: Option<String>,
 }
 
 /// `valuerl run`: every stage of every task, then the report.
@@ -58,24 +66,34 @@ pub fn run(a: RunArgs) -> Result<()> {
         None => Stage::Report,
     };
     let root = a.out.clone();
-    std::fs::create_dir_all(&root).with_context(|| format!("{}", root.display()))?;
-    // One `valuerl run` per run directory: a second fails at once, naming the first's pid.
-    let _lock = valuerl_nn::run_dir::lock(&root)?;
-    // The resolved config, so `valuerl report RUN` and reruns see exactly what ran.
-    valuerl_fs::write(&root.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
-    let jobs = match a.jobs {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
-        j => j,
-    };
     let plans: Vec<TaskPlan> = cfg
         .tasks
         .iter()
         .map(|&t| TaskPlan::new(&cfg, t, &root))
         .collect();
-    let all: Vec<Stage> = plans
+    let units: Vec<(Stage, PathBuf)> = plans
         .iter()
-        .flat_map(|p| p.unit_dirs().into_iter().map(|(s, _)| s))
+        .flat_map(|p| p.unit_dirs().into_iter().map(|(s, d)| (s, d.to_path_buf())))
         .collect();
+    if a.list_units {
+        for (stage, dir) in &units {
+            println!("{} {}", stage.name(), unit_name(&root, dir));
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(&root).with_context(|| format!("{}", root.display()))?;
+    let jobs = match a.jobs {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        j => j,
+    };
+    let all: Vec<Stage> = units.iter().map(|(s, _)| *s).collect();
+    if let Some(name) = &a.unit {
+        return run_unit(&cfg, &plans, &units, &root, name, jobs);
+    }
+    // One `valuerl run` per run directory: a second fails at once, naming the first's pid.
+    let _lock = valuerl_nn::run_dir::lock(&root)?;
+    // The resolved config, so `valuerl report RUN` and reruns see exactly what ran.
+    valuerl_fs::write(&root.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
     let r = Runner::new(&root, force_from, Mode::Run, jobs, &all);
     for plan in &plans {
         run_task(&r, &TaskStudy::new(&cfg, plan))?;
@@ -83,6 +101,52 @@ pub fn run(a: RunArgs) -> Result<()> {
     let results = StudyResults::collect(&root, &cfg)?;
     let summary = report::write(&root, &results)?;
     crate::common::note(summary);
+    Ok(())
+}
+
+/// A unit's name: its directory relative to the run.
+fn unit_name(root: &Path, dir: &Path) -> String {
+    dir.strip_prefix(root).unwrap_or(dir).display().to_string()
+}
+
+/// `valuerl run --unit NAME`: that unit alone, under its own lock, once every unit of the
+/// earlier stages is finished.
+fn run_unit(
+    cfg: &config::StudyConfig,
+    plans: &[TaskPlan],
+    units: &[(Stage, PathBuf)],
+    root: &Path,
+    name: &str,
+    jobs: usize,
+) -> Result<()> {
+    let Some((stage, dir)) = units.iter().find(|(_, d)| unit_name(root, d) == name) else {
+        anyhow::bail!("--unit {name:?}: no such unit (`valuerl run --list-units` lists them)");
+    };
+    if let Some((_, missing)) = units
+        .iter()
+        .find(|(s, d)| s < stage && units::done(d).is_none())
+    {
+        anyhow::bail!(
+            "--unit {name}: {} (an earlier stage's unit) is not finished; run the earlier              stages' units first",
+            unit_name(root, missing)
+        );
+    }
+    if let Some(parent) = dir.parent() {
+        std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
+    }
+    let _lock = valuerl_nn::run_dir::lock(dir)?;
+    // Every job of the array writes the same resolved config.
+    valuerl_fs::write(&root.join("config.toml"), toml::to_string(cfg)?.as_bytes())?;
+    let r = Runner::new(
+        root,
+        Stage::Report,
+        Mode::Only(dir.clone()),
+        jobs,
+        &[*stage],
+    );
+    for plan in plans {
+        run_task(&r, &TaskStudy::new(cfg, plan))?;
+    }
     Ok(())
 }
 

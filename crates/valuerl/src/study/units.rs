@@ -67,12 +67,15 @@ impl<'a> Unit<'a> {
 }
 
 /// What the runner does with a unit that is not done.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Mode {
     /// Run it.
     Run,
     /// Refuse (`valuerl report`: every unit must be finished under the run's config).
     Check,
+    /// Run only the unit in this directory and leave every other one as it is
+    /// (`valuerl run --unit`).
+    Only(PathBuf),
 }
 
 /// Units counted per stage, for the progress lines.
@@ -120,6 +123,11 @@ impl Runner {
     pub fn run(&self, units: Vec<Unit<'_>>) -> Result<()> {
         let mut pending = Vec::new();
         for u in units {
+            if let Mode::Only(dir) = &self.mode {
+                if &u.dir != dir {
+                    continue;
+                }
+            }
             if !self.is_done(&u)? {
                 pending.push(u);
             }
