@@ -123,3 +123,19 @@ impl DataError {
         }
     }
 }
+
+/// Open `path` for reading; a missing file is [`DataError::Missing`], naming it.
+pub(crate) fn open_file(path: &std::path::Path) -> Result<std::fs::File, DataError> {
+    std::fs::File::open(path).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            DataError::Missing {
+                path: path.to_path_buf(),
+            }
+        } else {
+            DataError::Io {
+                path: path.to_path_buf(),
+                source: e,
+            }
+        }
+    })
+}

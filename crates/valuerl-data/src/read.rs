@@ -4,6 +4,7 @@ use crate::check::{
     check_listing, resolve_template, EpisodeScan, Listed, OpenOptions, Scanned, SuccessSource,
     TemplateValue,
 };
+use crate::error::open_file;
 use crate::info::Info;
 use crate::video::{VideoCache, VideoFrame};
 use crate::{DataError, ENV_STATE};
@@ -64,22 +65,6 @@ pub struct FrameColumns {
 
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
     read_parquet_episode(path, None, &|_| true, &FooterCache::default())
-}
-
-/// Open `path` for reading; a missing file is [`DataError::Missing`], naming it.
-pub(crate) fn open_file(path: &Path) -> Result<File, DataError> {
-    File::open(path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            DataError::Missing {
-                path: path.to_path_buf(),
-            }
-        } else {
-            DataError::Io {
-                path: path.to_path_buf(),
-                source: e,
-            }
-        }
-    })
 }
 
 /// A data file's parsed footer, with the size and modification time it was read at.

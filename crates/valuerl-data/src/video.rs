@@ -222,7 +222,7 @@ impl VideoFile {
     /// Parse the video track of the mp4 at `path`. A malformed file, a file without a video
     /// track, or a codec other than AV1 and H.264 is an error naming the file.
     fn open(path: &Path, id: usize, cache: VideoCache) -> Result<VideoFile, DataError> {
-        let file = crate::read::open_file(path)?;
+        let file = crate::error::open_file(path)?;
         let len = file.metadata().map_err(DataError::io(path))?.len();
         let mut file = file;
         check_boxes(&mut file, len).map_err(|m| invalid(path, format!("malformed mp4: {m}")))?;

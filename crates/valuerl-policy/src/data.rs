@@ -13,7 +13,7 @@
 use crate::config::PolicyConfig;
 use crate::error::PolicyError;
 use crate::model::ContextInputs;
-use crate::policy::{prompt, quality_of_label, Quality};
+use crate::prompt::{prompt, quality_of_label, Quality};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -22,6 +22,7 @@ pub mod eval;
 pub mod karras;
 pub mod model;
 pub mod policy;
+pub mod prompt;
 pub mod train;
 
 pub use config::{

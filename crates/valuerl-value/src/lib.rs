@@ -19,9 +19,11 @@ pub mod config;
 pub mod data;
 mod error;
 pub mod features;
+pub mod loaded;
 pub mod model;
 pub mod spline;
 pub mod targets;
+pub mod tower;
 pub mod train;
 
 pub use backbone::{Backbone, Pretrained};

@@ -3,7 +3,7 @@
 use crate::backbone::Tower;
 use crate::config::{ModelConfig, StateEncoder};
 use crate::error::ValueError;
-use crate::features::FrozenTower;
+use crate::tower::FrozenTower;
 use valuerl_nn::{
     CrossBlock, Init, LayerNorm, Linear, Mlp, ParamBuilder, PerceiverResampler, Tensor,
     TextEncoder, VisionEncoder, D,
@@ -318,7 +318,7 @@ impl ValueEstimator {
         let (n, _, h, w) = pixels.dims4()?;
         let size = f.tower.vit.image_size;
         let x = if h != size || w != size {
-            crate::features::resize_bilinear(pixels, size)?
+            crate::tower::resize_bilinear(pixels, size)?
         } else {
             pixels.clone()
         };
