@@ -397,12 +397,6 @@ pub fn conv_patch_weight_to_linear(w: &Tensor) -> Result<Tensor> {
     Ok(w.contiguous()?.reshape((d, c * p1 * p2))?)
 }
 
-/// Writes `bytes` to `path` atomically and durably ([`valuerl_fs::write`]): an interrupted
-/// write never leaves a half-written file (run configs, checkpoint state).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    Ok(valuerl_fs::write(path, bytes)?)
-}
-
 /// On resume from the checkpoint taken after step `step`: keeps only the lines of the JSON
 /// lines log at `path` whose `"step"` is at most `step`, so the resumed run appends what the
 /// interrupted one had logged after its last checkpoint exactly once. A missing log is fine.
@@ -420,7 +414,7 @@ pub fn trim_log_to_step(path: &Path, step: u64) -> Result<()> {
         })
         .map(|l| format!("{l}\n"))
         .collect();
-    write_atomic(path, kept.as_bytes())
+    Ok(valuerl_fs::write(path, kept.as_bytes())?)
 }
 
 #[cfg(test)]

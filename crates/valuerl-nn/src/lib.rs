@@ -3,7 +3,9 @@
 //! upstream key names), layers composed from differentiable primitives (linear, layer
 //! norm, MLP, embeddings, multi-head attention, transformer blocks), a SigLIP-style vision
 //! encoder, a byte-level text encoder, a Perceiver resampler, and a resumable AdamW with
-//! gradient clipping and a warm-up/cosine learning-rate schedule.
+//! gradient clipping and a warm-up/cosine learning-rate schedule, and the one training loop
+//! the stages share ([`trainer`]: steps, clipping, the stop on non-finite values, the metrics
+//! log, validations, atomic checkpoints and exact resume).
 //!
 //! This is the only crate of the project that names the tensor backend (candle); the
 //! types stage crates need are re-exported here ([`Tensor`], [`Var`], [`Device`],
@@ -36,6 +38,7 @@ pub mod optim;
 pub mod perceiver;
 pub mod run_dir;
 pub mod text;
+pub mod trainer;
 pub mod vit;
 
 pub use candle_core::backprop::GradStore;
@@ -47,7 +50,7 @@ pub use candle_core as backend;
 pub use attention::{CrossBlock, MultiHeadAttention, TransformerBlock};
 pub use checkpoint::{
     load, load_frozen, load_frozen_mapped, load_into, load_trainable, save, save_trainable,
-    tensor_shapes, trim_log_to_step, write_atomic, LoadReport, UpstreamKey,
+    tensor_shapes, trim_log_to_step, LoadReport, UpstreamKey,
 };
 pub use error::{NnError, Result};
 pub use init::{named_rng, normal_tensor, uniform_tensor, Init, ParamBuilder, ParamStore};
@@ -58,6 +61,7 @@ pub use optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 pub use perceiver::{PerceiverConfig, PerceiverResampler, PerceiverVariant};
 pub use rand_chacha::ChaCha8Rng;
 pub use text::{ByteTokenizer, TextConfig, TextEncoder};
+pub use trainer::{Control, LoopConfig, Outcome, Stage, StepLoss, Trainer};
 pub use vit::{load_siglip_vision, siglip_vision_config, VisionEncoder, VitConfig};
 
 /// Helpers shared by the unit tests of this crate.

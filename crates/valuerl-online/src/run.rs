@@ -274,7 +274,7 @@ struct RunRecord {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OnlineError> {
-    Ok(valuerl_nn::write_atomic(path, bytes)?)
+    Ok(valuerl_fs::write(path, bytes)?)
 }
 
 fn write_json(path: &Path, v: &impl Serialize) -> Result<(), OnlineError> {

@@ -7,18 +7,21 @@
 //! A run directory holds `adapter.json` (configuration and widths), `metrics.jsonl`,
 //! `checkpoint/` (weights, optimiser, step) and, once finished, `model.safetensors`. Batches
 //! of step `s` come from a generator seeded by `(seed, s)`, so a resumed run is identical to
-//! an uninterrupted one.
+//! an uninterrupted one. The loop itself is the shared [`valuerl_nn::trainer`]; this module
+//! supplies the adapter's step loss and weights (`AdapterStage`).
 
 use crate::adapter::{AdapterConfig, ResidualAdapter};
 use crate::agent::TrainedAdapter;
 use crate::error::OnlineError;
-use crate::loss::{adapter_loss, AdapterLossConfig, SampleKind};
+use crate::loss::{adapter_loss, AdapterLossConfig, LossParts, SampleKind};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
-use valuerl_nn::{clip_grad_norm, named_rng, AdamW, AdamWConfig, Device, LrSchedule, ParamStore};
+use valuerl_nn::trainer::{Event as TrainEvent, Fields};
+use valuerl_nn::{
+    named_rng, AdamW, AdamWConfig, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss,
+    Trainer,
+};
 use valuerl_policy::data::{batch, draw_samples, PolicyData, Sample};
 use valuerl_policy::policy::sample_chunk;
 use valuerl_policy::{Policy, Quality};
@@ -151,10 +154,6 @@ fn build(
     Ok((net, store))
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OnlineError> {
-    Ok(valuerl_nn::write_atomic(path, bytes)?)
-}
-
 fn read_meta(dir: &Path) -> Result<AdapterMeta, OnlineError> {
     let p = dir.join("adapter.json");
     let text = std::fs::read_to_string(&p).map_err(OnlineError::io(&p))?;
@@ -179,14 +178,8 @@ pub fn load_adapter(dir: &Path) -> Result<TrainedAdapter, OnlineError> {
     })
 }
 
-/// Whether to go on after a step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Control {
-    /// Continue.
-    Continue,
-    /// Stop now (as if interrupted); a later resume continues from the last checkpoint.
-    Stop,
-}
+/// Whether to go on after a step (the shared loop's).
+pub use valuerl_nn::Control;
 
 /// What [`train_adapter`] did.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -270,17 +263,7 @@ pub fn train_adapter(
             "adapter training needs both online rollouts and offline demonstrations",
         ));
     }
-    std::fs::create_dir_all(out).map_err(OnlineError::io(out))?;
-    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
-    let checkpoint = if resume {
-        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
-    } else {
-        None
-    };
-    if checkpoint.is_none() {
-        valuerl_nn::run_dir::start_fresh(out, "state.json", &[])?;
-    }
-    let device = Device::Cpu;
+    let trainer = Trainer::open(out, resume, &[])?;
     let dims = dims_for(base);
     let (net, store) = build(adapter_cfg, dims, tr.seed)?;
     if let Some(a) = init {
@@ -296,175 +279,176 @@ pub fn train_adapter(
             ..AdamWConfig::default()
         },
     )?;
-    let sched = LrSchedule {
-        peak_lr: tr.lr,
-        warmup_steps: tr.warmup_steps,
-        decay_steps: tr.steps,
-        final_lr: tr.final_lr,
-    };
     let meta = AdapterMeta {
         adapter: adapter_cfg.clone(),
         loss: loss_cfg.clone(),
         train: tr.clone(),
         dims,
     };
-    write_atomic(
-        &out.join("adapter.json"),
-        &serde_json::to_vec_pretty(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?,
-    )?;
-    let log_path = out.join("metrics.jsonl");
-    let mut start = 0u64;
-    if let Some(ck) = &checkpoint {
-        let sp = ck.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(OnlineError::io(&sp))?;
-        let st: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| OnlineError::data(&sp, e.to_string()))?;
-        start = st["step"]
-            .as_u64()
-            .ok_or_else(|| OnlineError::data(&sp, "no step"))?;
-        if let Some(run) = st.get("run") {
-            let now =
-                serde_json::to_value(&meta).map_err(|e| OnlineError::data(&sp, e.to_string()))?;
-            valuerl_nn::run_dir::check_resume(run, &now, &sp)?;
-        }
-        let mut s = store;
-        valuerl_nn::load(&mut s, &ck.join("model.safetensors"))?;
-        opt.load_state(&ck.join("optimizer.safetensors"))?;
-        return run_steps(
-            base, data, &net, s, opt, sched, loss_cfg, tr, out, start, on_step,
-        );
-    }
-    let _ = std::fs::remove_file(&log_path);
-    let _ = device;
-    run_steps(
-        base, data, &net, store, opt, sched, loss_cfg, tr, out, start, on_step,
-    )
-}
-
-#[allow(clippy::too_many_arguments)]
-fn run_steps(
-    base: &Policy,
-    data: &AdapterData,
-    net: &ResidualAdapter,
-    store: ParamStore,
-    mut opt: AdamW,
-    sched: LrSchedule,
-    loss_cfg: &AdapterLossConfig,
-    tr: &AdapterTrainConfig,
-    out: &Path,
-    start: u64,
-    on_step: &mut dyn FnMut(u64, &crate::loss::LossParts) -> Control,
-) -> Result<AdapterOutcome, OnlineError> {
-    let device = Device::Cpu;
-    let log_path = out.join("metrics.jsonl");
-    if start > 0 {
-        valuerl_nn::trim_log_to_step(&log_path, start)?;
-    }
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .map_err(OnlineError::io(&log_path))?;
-    let vars = store.trainable_vars();
-    let bnet = base.net();
-    let bcfg = &base.meta().config;
-    let norm = base.normalizer();
-    let tok = |p: &[&str]| bnet.tokenize(p);
-    let prompt_q = bcfg.variant.quality_conditioned().then_some(Quality::High);
+    let identity =
+        serde_json::to_value(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?;
+    let config =
+        serde_json::to_vec_pretty(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?;
+    let schedule = LoopConfig {
+        steps: tr.steps,
+        schedule: LrSchedule {
+            peak_lr: tr.lr,
+            warmup_steps: tr.warmup_steps,
+            decay_steps: tr.steps,
+            final_lr: tr.final_lr,
+        },
+        grad_clip: tr.grad_clip,
+        batch_size: tr.batch_size,
+        log_every: tr.log_every,
+        val_every: None,
+        checkpoint_every: tr.checkpoint_every,
+    };
     let n_on = ((tr.batch_size as f64) * tr.online_ratio / (tr.online_ratio + 1.0))
         .round()
         .clamp(1.0, (tr.batch_size - 1) as f64) as usize;
-    let n_off = tr.batch_size - n_on;
-    let t0 = Instant::now();
-    let mut last = None;
-    let mut step = start;
-    while step < tr.steps {
-        let mut rng = named_rng(tr.seed, &format!("online/adapter/step-{step}"));
-        let mut samples: Vec<Sample> = draw_samples(&mut rng, &data.data, &data.online, n_on);
-        samples.extend(draw_samples(&mut rng, &data.data, &data.offline, n_off));
-        let kinds: Vec<SampleKind> = samples
-            .iter()
-            .map(|s| {
-                if s.episode < data.offline.len() {
-                    SampleKind::Offline
-                } else {
-                    let q = data.data.episodes[s.episode]
-                        .quality
-                        .as_ref()
-                        .and_then(|q| q.get(s.t).copied());
-                    if q == Some(Quality::High) {
-                        SampleKind::OnlineHigh
-                    } else {
-                        SampleKind::OnlineOther
-                    }
-                }
-            })
-            .collect();
+    let mut stage = AdapterStage {
+        base,
+        data,
+        net,
+        store,
+        loss_cfg,
+        seed: tr.seed,
+        n_on,
+        n_off: tr.batch_size - n_on,
+    };
+    let outcome = trainer.run(
+        &schedule,
+        &identity,
+        ("adapter.json", &config),
+        &mut stage,
+        &mut opt,
+        &mut |e| match e {
+            TrainEvent::Step { step, report, .. } => on_step(step, report),
+            TrainEvent::Val(_) => Control::Continue,
+        },
+    )?;
+    Ok(AdapterOutcome {
+        steps: outcome.steps,
+        finished: outcome.finished,
+        last: outcome.last,
+    })
+}
+
+/// The adapter's part of the shared training loop ([`valuerl_nn::trainer`]): batches mixing
+/// online and offline frames at `online_ratio : 1`, the frozen base's context and chunk
+/// outside autograd, the adapter loss (§3.3), and the adapter's weights.
+struct AdapterStage<'a> {
+    base: &'a Policy,
+    data: &'a AdapterData,
+    net: ResidualAdapter,
+    store: ParamStore,
+    loss_cfg: &'a AdapterLossConfig,
+    seed: u64,
+    /// Online and offline samples per batch.
+    n_on: usize,
+    n_off: usize,
+}
+
+impl AdapterStage<'_> {
+    /// Which part of the data sample `s` comes from: `D_off`, `D_on+` (High) or `D_on-`.
+    fn kind(&self, s: &Sample) -> SampleKind {
+        if s.episode < self.data.offline.len() {
+            return SampleKind::Offline;
+        }
+        let q = self.data.data.episodes[s.episode]
+            .quality
+            .as_ref()
+            .and_then(|q| q.get(s.t).copied());
+        if q == Some(Quality::High) {
+            SampleKind::OnlineHigh
+        } else {
+            SampleKind::OnlineOther
+        }
+    }
+}
+
+impl Stage for AdapterStage<'_> {
+    type Error = OnlineError;
+    type Report = LossParts;
+    type Val = ();
+
+    /// The adapter loss on the batch of step `done` (drawn, with the base's sampling noise,
+    /// from a generator seeded by `(seed, done)`).
+    fn loss(&mut self, done: u64) -> Result<StepLoss<LossParts>, OnlineError> {
+        let data = self.data;
+        let (bnet, bcfg) = (self.base.net(), &self.base.meta().config);
+        let tok = |p: &[&str]| bnet.tokenize(p);
+        let prompt_q = bcfg.variant.quality_conditioned().then_some(Quality::High);
+        let mut rng = named_rng(self.seed, &format!("online/adapter/step-{done}"));
+        let mut samples: Vec<Sample> = draw_samples(&mut rng, &data.data, &data.online, self.n_on);
+        samples.extend(draw_samples(
+            &mut rng,
+            &data.data,
+            &data.offline,
+            self.n_off,
+        ));
+        let kinds: Vec<SampleKind> = samples.iter().map(|s| self.kind(s)).collect();
         let qualities = vec![prompt_q; samples.len()];
-        let b = batch(&data.data, &samples, &qualities, norm, bcfg, &tok, &device)?;
+        let norm = self.base.normalizer();
+        let b = batch(
+            &data.data,
+            &samples,
+            &qualities,
+            norm,
+            bcfg,
+            &tok,
+            &Device::Cpu,
+        )?;
         // The frozen base: its context and its one-step chunk, outside autograd.
         let (ctx, mask, base_chunk) = valuerl_nn::inference(|| {
             let (ctx, mask) = bnet.context(&b.context)?;
-            let chunk = sample_chunk(bnet, &ctx, &mask, base.sampler, &mut rng)?;
+            let chunk = sample_chunk(bnet, &ctx, &mask, self.base.sampler, &mut rng)?;
             Ok::<_, valuerl_policy::PolicyError>((ctx, mask, chunk))
         })?;
-        let y = net.forward(&ctx, Some(&mask), &b.context.state, &base_chunk)?;
+        let y = self
+            .net
+            .forward(&ctx, Some(&mask), &b.context.state, &base_chunk)?;
         let step_mask = b.mask.squeeze(2)?;
-        let (loss, parts) =
-            adapter_loss(&y, &base_chunk, &b.actions, &kinds, &step_mask, loss_cfg)?;
-        if !parts.total.is_finite() {
-            return Err(OnlineError::data(
-                out,
-                format!("adapter loss became {} at step {step}", parts.total),
-            ));
-        }
-        let mut grads = loss.backward()?;
-        let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
-        let lr = sched.lr(step);
-        opt.set_lr(lr);
-        opt.step(&grads)?;
-        step += 1;
-        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
-            let sps = ((step - start) as f64 * tr.batch_size as f64)
-                / t0.elapsed().as_secs_f64().max(1e-9);
-            let mut v = serde_json::to_value(parts).unwrap_or_default();
-            v["step"] = step.into();
-            v["lr"] = lr.into();
-            v["grad_norm"] = f64::from(grad_norm).into();
-            v["samples_per_s"] = sps.into();
-            writeln!(log, "{v}").map_err(OnlineError::io(&log_path))?;
-        }
-        let control = on_step(step, &parts);
-        last = Some(parts);
-        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
-            let meta = read_meta(out)?;
-            let run =
-                serde_json::to_value(&meta).map_err(|e| OnlineError::data(out, e.to_string()))?;
-            valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), OnlineError> {
-                valuerl_nn::save(&store, &dir.join("model.safetensors"))?;
-                opt.save_state(&dir.join("optimizer.safetensors"))?;
-                write_atomic(
-                    &dir.join("state.json"),
-                    serde_json::json!({ "step": step, "run": run })
-                        .to_string()
-                        .as_bytes(),
-                )
-            })?;
-        }
-        if control == Control::Stop && step < tr.steps {
-            return Ok(AdapterOutcome {
-                steps: step,
-                finished: false,
-                last,
-            });
-        }
+        let (loss, parts) = adapter_loss(
+            &y,
+            &base_chunk,
+            &b.actions,
+            &kinds,
+            &step_mask,
+            self.loss_cfg,
+        )?;
+        let fields = match serde_json::to_value(parts) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => Fields::new(),
+        };
+        Ok(StepLoss {
+            loss,
+            value: parts.total,
+            fields,
+            report: parts,
+        })
     }
-    valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
-    valuerl_nn::save(&store, &out.join("model.safetensors"))?;
-    Ok(AdapterOutcome {
-        steps: step,
-        finished: true,
-        last,
-    })
+
+    fn stores(&self) -> Vec<&ParamStore> {
+        vec![&self.store]
+    }
+
+    fn save_checkpoint(&self, dir: &Path) -> Result<(), OnlineError> {
+        Ok(valuerl_nn::save(
+            &self.store,
+            &dir.join("model.safetensors"),
+        )?)
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<(), OnlineError> {
+        valuerl_nn::load(&mut self.store, &dir.join("model.safetensors"))?;
+        Ok(())
+    }
+
+    fn save_final(&self, out: &Path) -> Result<(), OnlineError> {
+        Ok(valuerl_nn::save(
+            &self.store,
+            &out.join("model.safetensors"),
+        )?)
+    }
 }

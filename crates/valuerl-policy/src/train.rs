@@ -12,6 +12,8 @@
 //! `val/action_mse`), `checkpoint/` (`model`, `ema`, `optimizer` safetensors and `state.json`)
 //! and the final `model.safetensors` / `ema.safetensors`. Batches, noise and dropout at step `s`
 //! come from generators seeded by `(seed, s)`, so `resume` continues a killed run exactly.
+//! The loop itself is the shared [`valuerl_nn::trainer`]; this module supplies the policy's
+//! step loss, its target and average updates, validation and weights (`PolicyStage`).
 
 use crate::config::PolicyConfig;
 use crate::data::{batch, draw_samples, split, Normalizer, PolicyData, Sample};
@@ -20,12 +22,12 @@ use crate::karras::{curriculum_n, karras_sigmas};
 use crate::model::ConsistencyNet;
 use crate::policy::{build, sample_chunk, write_normalizer, Dims, PolicyMeta, Quality};
 use rand::Rng;
-use serde::{Deserialize, Serialize};
-use std::io::Write;
+use serde::Serialize;
 use std::path::Path;
-use std::time::Instant;
+use valuerl_nn::trainer::{Event as TrainEvent, Fields};
 use valuerl_nn::{
-    clip_grad_norm, named_rng, normal_tensor, AdamW, Device, LrSchedule, ParamStore, Tensor,
+    named_rng, normal_tensor, AdamW, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss,
+    Tensor, Trainer,
 };
 
 /// What the trainer reports as it goes.
@@ -50,14 +52,8 @@ pub enum Event {
     },
 }
 
-/// Whether to go on after an event.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Control {
-    /// Continue.
-    Continue,
-    /// Stop now (as if interrupted); `resume` continues from the last checkpoint.
-    Stop,
-}
+/// Whether to go on after an event (the shared loop's).
+pub use valuerl_nn::Control;
 
 /// The outcome of [`train`].
 #[derive(Debug, Clone, PartialEq)]
@@ -68,16 +64,6 @@ pub struct TrainOutcome {
     pub finished: bool,
     /// Last validation error.
     pub val_action_mse: Option<f64>,
-}
-
-/// `checkpoint/state.json`: the step the checkpoint was taken after, and what the run was
-/// started with (config, data), which a resume must match.
-#[derive(Debug, Serialize, Deserialize)]
-struct State {
-    step: u64,
-    /// Absent in checkpoints written before the field (their resume is not checked).
-    #[serde(default)]
-    run: Option<serde_json::Value>,
 }
 
 /// What a resume of a run of `cfg` on `data` must match: every setting, the datasets and
@@ -117,7 +103,7 @@ fn content_fingerprint(data: &PolicyData) -> String {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
-    Ok(valuerl_nn::write_atomic(path, bytes)?)
+    Ok(valuerl_fs::write(path, bytes)?)
 }
 
 /// Masked mean squared error. Shapes: `a, b: [n, H, A]`, `mask: [n, H, 1]` -> scalar.
@@ -239,26 +225,17 @@ pub fn train_from(
     on_event: &mut dyn FnMut(&Event) -> Control,
 ) -> Result<TrainOutcome, PolicyError> {
     cfg.validate()?;
-    std::fs::create_dir_all(out).map_err(PolicyError::io(out))?;
-    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
-    let checkpoint = if resume {
-        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
-    } else {
-        None
-    };
-    if checkpoint.is_none() {
-        valuerl_nn::run_dir::start_fresh(out, "state.json", &[])?;
-    }
+    let trainer = Trainer::open(out, resume, &[])?;
     let identity = run_identity(cfg, data, init.is_some());
     let device = Device::Cpu;
     let dims = dims_of(data);
-    let (net, mut store) = build(cfg, dims, &device)?;
+    let (net, store) = build(cfg, dims, &device)?;
     // The target network starts as an exact copy (same seed, same names).
-    let (ema_net, mut ema_store) = build(cfg, dims, &device)?;
+    let (ema_net, ema_store) = build(cfg, dims, &device)?;
     let tr = &cfg.train;
     // The deployed weights: a Polyak average of the student (`train.average_decay`), or the
     // student itself.
-    let mut average = if tr.average_decay > 0.0 {
+    let average = if tr.average_decay > 0.0 {
         Some(build(cfg, dims, &device)?)
     } else {
         None
@@ -305,56 +282,102 @@ pub fn train_from(
         write_normalizer(a, &norm)?;
     }
     let mut opt = AdamW::new(&store, cfg.adamw())?;
-    let sched = LrSchedule {
-        peak_lr: tr.lr,
-        warmup_steps: tr.warmup_steps,
-        decay_steps: tr.steps,
-        final_lr: tr.final_lr,
-    };
-    let log_path = out.join("metrics.jsonl");
-    let mut start = 0u64;
-    if let Some(ck) = &checkpoint {
-        let sp = ck.join("state.json");
-        let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(PolicyError::io(&sp))?)
-            .map_err(|e| PolicyError::data(&sp, e.to_string()))?;
-        if let Some(run) = &st.run {
-            valuerl_nn::run_dir::check_resume(run, &identity, &sp)?;
-        }
-        valuerl_nn::load(&mut store, &ck.join("model.safetensors"))?;
-        valuerl_nn::load(&mut ema_store, &ck.join("ema.safetensors"))?;
-        if let Some((_, a)) = &mut average {
-            valuerl_nn::load(a, &ck.join("average.safetensors"))?;
-        }
-        opt.load_state(&ck.join("optimizer.safetensors"))?;
-        start = st.step;
-        valuerl_nn::trim_log_to_step(&log_path, start)?;
-    }
     let meta = meta_of(cfg, data);
-    write_atomic(
-        &out.join("policy.json"),
-        &serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?,
-    )?;
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .map_err(PolicyError::io(&log_path))?;
-    let mut log_line = |v: serde_json::Value| -> Result<(), PolicyError> {
-        writeln!(log, "{v}").map_err(PolicyError::io(&log_path))
+    let config =
+        serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?;
+    let schedule = LoopConfig {
+        steps: tr.steps,
+        schedule: LrSchedule {
+            peak_lr: tr.lr,
+            warmup_steps: tr.warmup_steps,
+            decay_steps: tr.steps,
+            final_lr: tr.final_lr,
+        },
+        grad_clip: tr.grad_clip,
+        batch_size: tr.batch_size,
+        log_every: tr.log_every,
+        val_every: Some(tr.val_every),
+        checkpoint_every: tr.checkpoint_every,
     };
-    let vars = store.trainable_vars();
-    let k = &cfg.consistency;
-    let tok = |p: &[&str]| net.tokenize(p);
-    let t0 = Instant::now();
-    let mut last_val = None;
-    let mut step = start;
-    while step < tr.steps {
-        let mut rng = named_rng(tr.seed, &format!("policy/train/step-{step}"));
-        let samples = draw_samples(&mut rng, data, &train_eps, tr.batch_size);
-        let qualities = prompt_qualities(data, &samples, cfg, &mut rng);
-        let b = batch(data, &samples, &qualities, &norm, cfg, &tok, &device)?;
+    let mut stage = PolicyStage {
+        cfg,
+        data,
+        norm,
+        train_eps,
+        val_eps,
+        net,
+        store,
+        ema_net,
+        ema_store,
+        average,
+        meta,
+        device,
+    };
+    let outcome = trainer.run(
+        &schedule,
+        &identity,
+        ("policy.json", &config),
+        &mut stage,
+        &mut opt,
+        &mut |e| match e {
+            TrainEvent::Step { step, loss, lr, .. } => on_event(&Event::Step { step, loss, lr }),
+            TrainEvent::Val(&(step, action_mse)) => on_event(&Event::Val { step, action_mse }),
+        },
+    )?;
+    Ok(TrainOutcome {
+        steps: outcome.steps,
+        finished: outcome.finished,
+        val_action_mse: outcome.val.map(|v| v.1),
+    })
+}
+
+/// The policy's part of the shared training loop ([`valuerl_nn::trainer`]): the consistency
+/// loss of the step's batch and noise, the target network's and the average's updates,
+/// validation of the deployed weights, and the three stores in checkpoints, snapshots and
+/// the final run.
+struct PolicyStage<'a> {
+    cfg: &'a PolicyConfig,
+    data: &'a PolicyData,
+    norm: Normalizer,
+    train_eps: Vec<usize>,
+    val_eps: Vec<usize>,
+    /// The student.
+    net: ConsistencyNet,
+    store: ParamStore,
+    /// The consistency target (an EMA of the student; same architecture as `net`).
+    ema_net: ConsistencyNet,
+    ema_store: ParamStore,
+    /// The deployed weights' Polyak average of the student, with `train.average_decay`.
+    average: Option<(ConsistencyNet, ParamStore)>,
+    meta: PolicyMeta,
+    device: Device,
+}
+
+impl Stage for PolicyStage<'_> {
+    type Error = PolicyError;
+    type Report = ();
+    /// `(step, validation action error)`.
+    type Val = (u64, f64);
+
+    /// `L = L_act + lambda_cons L_cons` (§3.2) on the batch, noise levels and noise of step
+    /// `done`, all drawn from one generator seeded by `(seed, done)`.
+    fn loss(&mut self, done: u64) -> Result<StepLoss<()>, PolicyError> {
+        let (cfg, tr, k, device) = (
+            self.cfg,
+            &self.cfg.train,
+            &self.cfg.consistency,
+            &self.device,
+        );
+        let net = &self.net;
+        let tok = |p: &[&str]| net.tokenize(p);
+        let mut rng = named_rng(tr.seed, &format!("policy/train/step-{done}"));
+        let samples = draw_samples(&mut rng, self.data, &self.train_eps, tr.batch_size);
+        let qualities = prompt_qualities(self.data, &samples, cfg, &mut rng);
+        let b = batch(
+            self.data, &samples, &qualities, &self.norm, cfg, &tok, device,
+        )?;
         // Adjacent noise levels on the descending Karras grid of the curriculum's size.
-        let n = curriculum_n(k, step);
+        let n = curriculum_n(k, done);
         let grid = karras_sigmas(n, k.train_sigma_min, k.sigma_max, k.rho);
         let mut s_i = Vec::with_capacity(samples.len());
         let mut s_next = Vec::with_capacity(samples.len());
@@ -364,12 +387,12 @@ pub fn train_from(
             s_next.push(grid[i + 1]);
         }
         let shape = b.actions.dims().to_vec();
-        let eps = normal_tensor(&mut rng, &shape, &device, b.actions.dtype())?;
+        let eps = normal_tensor(&mut rng, &shape, device, b.actions.dtype())?;
         let col = |v: &[f64]| -> Result<Tensor, PolicyError> {
             Ok(Tensor::from_vec(
                 v.iter().map(|&x| x as f32).collect::<Vec<_>>(),
                 (v.len(), 1, 1),
-                &device,
+                device,
             )?)
         };
         let x = (&b.actions + eps.broadcast_mul(&col(&s_i)?)?)?;
@@ -382,116 +405,118 @@ pub fn train_from(
             let ratio: Vec<f64> = s_next.iter().zip(&s_i).map(|(a, b)| a / b).collect();
             let x_next = (&x0d + (&x - &x0d)?.broadcast_mul(&col(&ratio)?)?)?;
             let target = {
-                let (ectx, emask) = ema_net.context(&b.context)?;
-                ema_net.denoise(&x_next, &s_next, &ectx, &emask)?.detach()
+                let (ectx, emask) = self.ema_net.context(&b.context)?;
+                self.ema_net
+                    .denoise(&x_next, &s_next, &ectx, &emask)?
+                    .detach()
             };
             let lc = consistency_loss(&x0, &target, &b.mask)?;
             ((&loss_act + (&lc * k.lambda_cons)?)?, Some(lc))
         } else {
             (loss_act.clone(), None)
         };
-        let loss_v = f64::from(loss.to_scalar::<f32>()?);
-        valuerl_nn::run_dir::ensure_finite(step + 1, "training loss", loss_v)?;
-        let mut grads = loss.backward()?;
-        let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
-        valuerl_nn::run_dir::ensure_finite(step + 1, "gradient norm", f64::from(grad_norm))?;
-        let lr = sched.lr(step);
-        opt.set_lr(lr);
-        opt.step(&grads)?;
-        ema_update(&ema_store, &store, k.ema_decay)?;
-        step += 1;
-        if let Some((_, a)) = &average {
-            ema_update(a, &store, average_decay_at(tr.average_decay, step))?;
-        }
-        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
-            let sps = ((step - start) as f64 * tr.batch_size as f64)
-                / t0.elapsed().as_secs_f64().max(1e-9);
-            let lc = match &loss_cons {
-                Some(t) => Some(f64::from(t.to_scalar::<f32>()?)),
-                None => None,
-            };
-            log_line(serde_json::json!({
-                "step": step, "loss": loss_v, "loss/act": f64::from(loss_act.to_scalar::<f32>()?),
-                "loss/cons": lc, "lr": lr, "grad_norm": grad_norm, "n_grid": n, "samples_per_s": sps
-            }))?;
-        }
-        let mut control = on_event(&Event::Step {
-            step,
-            loss: loss_v,
-            lr,
-        });
-        if (step.is_multiple_of(tr.val_every.max(1)) || step == tr.steps) && !val_eps.is_empty() {
-            let deployed = average.as_ref().map_or(&net, |(n, _)| n);
-            let mse = validate(deployed, data, &val_eps, &norm, cfg, &device, step)?;
-            log_line(serde_json::json!({"step": step, "val/action_mse": mse}))?;
-            if on_event(&Event::Val {
-                step,
-                action_mse: mse,
-            }) == Control::Stop
-            {
-                control = Control::Stop;
-            }
-            last_val = Some(mse);
-        }
-        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            ensure_finite_stores(step, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
-            let state = State {
-                step,
-                run: Some(identity.clone()),
-            };
-            valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), PolicyError> {
-                valuerl_nn::save(&store, &dir.join("model.safetensors"))?;
-                valuerl_nn::save(&ema_store, &dir.join("ema.safetensors"))?;
-                if let Some((_, a)) = &average {
-                    valuerl_nn::save(a, &dir.join("average.safetensors"))?;
-                }
-                opt.save_state(&dir.join("optimizer.safetensors"))?;
-                let sp = dir.join("state.json");
-                write_atomic(
-                    &sp,
-                    &serde_json::to_vec(&state)
-                        .map_err(|e| PolicyError::data(&sp, e.to_string()))?,
-                )
-            })?;
-        }
-        if tr.snapshot_every > 0 && step.is_multiple_of(tr.snapshot_every) {
-            write_snapshot(
-                out,
-                step,
-                &meta,
-                &store,
-                &ema_store,
-                average.as_ref().map(|a| &a.1),
+        let value = f64::from(loss.to_scalar::<f32>()?);
+        let lc = match &loss_cons {
+            Some(t) => Some(f64::from(t.to_scalar::<f32>()?)),
+            None => None,
+        };
+        let mut fields = Fields::new();
+        fields.insert("loss".into(), value.into());
+        fields.insert(
+            "loss/act".into(),
+            f64::from(loss_act.to_scalar::<f32>()?).into(),
+        );
+        fields.insert("loss/cons".into(), serde_json::json!(lc));
+        fields.insert("n_grid".into(), n.into());
+        Ok(StepLoss {
+            loss,
+            value,
+            fields,
+            report: (),
+        })
+    }
+
+    /// The target network's EMA, then the deployed average (its decay warming up with the
+    /// steps done).
+    fn after_update(&mut self, done: u64) -> Result<(), PolicyError> {
+        ema_update(&self.ema_store, &self.store, self.cfg.consistency.ema_decay)?;
+        if let Some((_, a)) = &self.average {
+            ema_update(
+                a,
+                &self.store,
+                average_decay_at(self.cfg.train.average_decay, done),
             )?;
         }
-        if control == Control::Stop && step < tr.steps {
-            return Ok(TrainOutcome {
-                steps: step,
-                finished: false,
-                val_action_mse: last_val,
-            });
-        }
+        Ok(())
     }
-    ensure_finite_stores(step, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
-    write_weights(out, &store, &ema_store, average.as_ref().map(|a| &a.1))?;
-    Ok(TrainOutcome {
-        steps: step,
-        finished: true,
-        val_action_mse: last_val,
-    })
-}
 
-/// Every weight of the student, the target and the average finite at `step`.
-fn ensure_finite_stores(
-    step: u64,
-    store: &ParamStore,
-    ema: &ParamStore,
-    average: Option<&ParamStore>,
-) -> Result<(), PolicyError> {
-    for s in [Some(store), Some(ema), average].into_iter().flatten() {
-        valuerl_nn::run_dir::ensure_finite_weights(step, s)?;
+    fn validate(&mut self, done: u64) -> Result<Option<((u64, f64), Fields)>, PolicyError> {
+        if self.val_eps.is_empty() {
+            return Ok(None);
+        }
+        let deployed = self.average.as_ref().map_or(&self.net, |(n, _)| n);
+        let mse = validate(
+            deployed,
+            self.data,
+            &self.val_eps,
+            &self.norm,
+            self.cfg,
+            &self.device,
+            done,
+        )?;
+        let mut fields = Fields::new();
+        fields.insert("val/action_mse".into(), mse.into());
+        Ok(Some(((done, mse), fields)))
     }
-    Ok(())
+
+    fn stores(&self) -> Vec<&ParamStore> {
+        let mut stores = vec![&self.store, &self.ema_store];
+        stores.extend(self.average.as_ref().map(|a| &a.1));
+        stores
+    }
+
+    fn save_checkpoint(&self, dir: &Path) -> Result<(), PolicyError> {
+        valuerl_nn::save(&self.store, &dir.join("model.safetensors"))?;
+        valuerl_nn::save(&self.ema_store, &dir.join("ema.safetensors"))?;
+        if let Some((_, a)) = &self.average {
+            valuerl_nn::save(a, &dir.join("average.safetensors"))?;
+        }
+        Ok(())
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<(), PolicyError> {
+        valuerl_nn::load(&mut self.store, &dir.join("model.safetensors"))?;
+        valuerl_nn::load(&mut self.ema_store, &dir.join("ema.safetensors"))?;
+        if let Some((_, a)) = &mut self.average {
+            valuerl_nn::load(a, &dir.join("average.safetensors"))?;
+        }
+        Ok(())
+    }
+
+    /// A self-contained snapshot every `train.snapshot_every` steps.
+    fn after_step(&mut self, out: &Path, done: u64) -> Result<(), PolicyError> {
+        let every = self.cfg.train.snapshot_every;
+        if every > 0 && done.is_multiple_of(every) {
+            write_snapshot(
+                out,
+                done,
+                &self.meta,
+                &self.store,
+                &self.ema_store,
+                self.average.as_ref().map(|a| &a.1),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn save_final(&self, out: &Path) -> Result<(), PolicyError> {
+        write_weights(
+            out,
+            &self.store,
+            &self.ema_store,
+            self.average.as_ref().map(|a| &a.1),
+        )
+    }
 }
 
 /// The directory of the snapshot at `step` under run directory `out`.

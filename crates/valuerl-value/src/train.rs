@@ -1,6 +1,8 @@
 //! Training (appendix A): AdamW, linear warm-up then cosine decay, gradient-norm clipping,
 //! several datasets mixed at given ratios, an episode-level validation split, validation loss
-//! and VOC logged as JSON lines, atomic checkpoints and exact resume.
+//! and VOC logged as JSON lines, atomic checkpoints and exact resume. The loop itself is the
+//! shared [`valuerl_nn::trainer`]; this module supplies the estimator's step loss, its
+//! validation and its weights (`ValueStage`).
 //!
 //! Run directory:
 //! - `config.json`: the resolved [`ValueConfig`] (cameras filled in) and the datasets used;
@@ -23,11 +25,10 @@ use crate::error::ValueError;
 use crate::features::{CacheStats, FeatureTable, FrozenTower};
 use crate::model::{decode, soft_cross_entropy, ValueEstimator};
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 use valuerl_core::rng::{mix64, stream_rng};
-use valuerl_nn::{clip_grad_norm, AdamW, Device, LrSchedule, ParamStore};
+use valuerl_nn::trainer::{Event as TrainEvent, Fields};
+use valuerl_nn::{AdamW, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss, Trainer};
 
 /// What the trainer reports as it goes.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -56,14 +57,8 @@ pub struct ValMetrics {
     pub voc: Option<f64>,
 }
 
-/// Whether to go on after an event.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Control {
-    /// Continue.
-    Continue,
-    /// Stop now (as if interrupted); a later `resume` continues from the last checkpoint.
-    Stop,
-}
+/// Whether to go on after an event (the shared loop's).
+pub use valuerl_nn::Control;
 
 /// The outcome of [`train`].
 #[derive(Debug, Clone, PartialEq)]
@@ -79,15 +74,6 @@ pub struct TrainOutcome {
 }
 
 #[derive(Debug, Serialize, Deserialize)]
-struct State {
-    step: u64,
-    /// What the run was started with (`RunConfig` and the data's size), which a resume must
-    /// match; absent in checkpoints written before the field (their resume is not checked).
-    #[serde(default)]
-    run: Option<serde_json::Value>,
-}
-
-#[derive(Debug, Serialize, Deserialize)]
 struct RunConfig {
     value: ValueConfig,
     datasets: Vec<PathBuf>,
@@ -95,10 +81,6 @@ struct RunConfig {
     /// Weight fingerprint of the frozen pretrained tower (absent when trained from scratch).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     backbone_fingerprint: Option<String>,
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ValueError> {
-    Ok(valuerl_nn::write_atomic(path, bytes)?)
 }
 
 /// Build the estimator and its parameters for `cfg` (cameras resolved). With a pretrained
@@ -159,17 +141,28 @@ pub fn load_model(
     dir: &Path,
     device: &Device,
 ) -> Result<(ValueEstimator, ParamStore, ValueConfig), ValueError> {
-    let cpath = dir.join("config.json");
-    let text = std::fs::read_to_string(&cpath).map_err(ValueError::io(&cpath))?;
-    let rc: RunConfig = serde_json::from_str(&text).map_err(|e| ValueError::Data {
-        path: cpath.clone(),
-        message: e.to_string(),
-    })?;
+    let (rc, cpath) = read_run_config(dir)?;
     let (mut model, mut store) = build(&rc.value, device)?;
     check_tower(&model, rc.backbone_fingerprint.as_deref(), &cpath)?;
     use_cache(&mut model, &rc.value, dir);
     valuerl_nn::load_trainable(&mut store, &run_weights(dir))?;
     Ok((model, store, rc.value))
+}
+
+/// The resolved config of the trained estimator in run directory `dir` (its `config.json`),
+/// without building the model.
+pub fn load_config(dir: &Path) -> Result<ValueConfig, ValueError> {
+    Ok(read_run_config(dir)?.0.value)
+}
+
+fn read_run_config(dir: &Path) -> Result<(RunConfig, PathBuf), ValueError> {
+    let cpath = dir.join("config.json");
+    let text = std::fs::read_to_string(&cpath).map_err(ValueError::io(&cpath))?;
+    let rc = serde_json::from_str(&text).map_err(|e| ValueError::Data {
+        path: cpath.clone(),
+        message: e.to_string(),
+    })?;
+    Ok((rc, cpath))
 }
 
 /// The loaded tower must be the one recorded in `recorded_in`.
@@ -292,25 +285,6 @@ fn validate(
     })
 }
 
-fn save_checkpoint(
-    out: &Path,
-    store: &ParamStore,
-    opt: &AdamW,
-    state: &State,
-) -> Result<(), ValueError> {
-    valuerl_nn::run_dir::ensure_finite_weights(state.step, store)?;
-    valuerl_nn::run_dir::save_checkpoint(out, |dir| -> Result<(), ValueError> {
-        valuerl_nn::save_trainable(store, &dir.join("model.safetensors"))?;
-        opt.save_state(&dir.join("optimizer.safetensors"))?;
-        let sp = dir.join("state.json");
-        let bytes = serde_json::to_vec(state).map_err(|e| ValueError::Data {
-            path: sp.clone(),
-            message: e.to_string(),
-        })?;
-        write_atomic(&sp, &bytes)
-    })
-}
-
 /// Train on `data` mixed at `ratios` into the run directory `out`. With `resume`, continue
 /// from `out/checkpoint` (the metrics log is cut back to the checkpoint's step).
 pub fn train(
@@ -354,16 +328,7 @@ pub fn train_from(
             ),
         ));
     }
-    std::fs::create_dir_all(out).map_err(ValueError::io(out))?;
-    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
-    let checkpoint = if resume {
-        valuerl_nn::run_dir::complete_checkpoint(out, "state.json")?
-    } else {
-        None
-    };
-    if checkpoint.is_none() {
-        valuerl_nn::run_dir::start_fresh(out, "state.json", &["feature_cache"])?;
-    }
+    let trainer = Trainer::open(out, resume, &["feature_cache"])?;
     let device = Device::Cpu;
     let (mut model, mut store) = build(cfg, &device)?;
     use_cache(&mut model, cfg, out);
@@ -380,26 +345,17 @@ pub fn train_from(
     }
     let tr = &cfg.train;
     let mut opt = AdamW::new(&store, tr.adamw())?;
-    let sched = LrSchedule {
-        peak_lr: tr.lr,
-        warmup_steps: tr.warmup_steps,
-        decay_steps: tr.steps,
-        final_lr: tr.final_lr,
-    };
-    let splits: Vec<(Vec<usize>, Vec<usize>)> = data
+    let (train_eps, val_eps): (Vec<Vec<usize>>, Vec<Vec<usize>>) = data
         .iter()
         .enumerate()
         .map(|(d, ds)| split(ds.episodes.len(), d, tr.seed, tr.val_fraction))
-        .collect();
-    let train_eps: Vec<Vec<usize>> = splits.iter().map(|s| s.0.clone()).collect();
-    let val_eps: Vec<Vec<usize>> = splits.iter().map(|s| s.1.clone()).collect();
+        .unzip();
     if train_eps.iter().all(|t| t.is_empty()) {
         return Err(ValueError::Data {
             path: out.to_path_buf(),
             message: "no training episodes after the validation split".into(),
         });
     }
-    let log_path = out.join("metrics.jsonl");
     let rc = RunConfig {
         value: cfg.clone(),
         datasets: data.iter().map(|d| d.root.clone()).collect(),
@@ -415,105 +371,157 @@ pub fn train_from(
             .collect::<Vec<_>>(),
         "initial_estimator": init,
     });
-    let mut start = 0u64;
-    if let Some(ck) = &checkpoint {
-        let sp = ck.join("state.json");
-        let st: State = serde_json::from_slice(&std::fs::read(&sp).map_err(ValueError::io(&sp))?)
-            .map_err(|e| ValueError::Data {
-            path: sp.clone(),
-            message: e.to_string(),
-        })?;
-        if let Some(run) = &st.run {
-            valuerl_nn::run_dir::check_resume(run, &identity, &sp)?;
-        }
-        valuerl_nn::load_trainable(&mut store, &ck.join("model.safetensors"))?;
-        opt.load_state(&ck.join("optimizer.safetensors"))?;
-        start = st.step;
-        valuerl_nn::trim_log_to_step(&log_path, start)?;
-    }
-    write_atomic(
-        &out.join("config.json"),
-        &serde_json::to_vec_pretty(&rc).map_err(|e| ValueError::Data {
-            path: out.to_path_buf(),
-            message: e.to_string(),
-        })?,
+    let config = serde_json::to_vec_pretty(&rc).map_err(|e| ValueError::Data {
+        path: out.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let schedule = LoopConfig {
+        steps: tr.steps,
+        schedule: LrSchedule {
+            peak_lr: tr.lr,
+            warmup_steps: tr.warmup_steps,
+            decay_steps: tr.steps,
+            final_lr: tr.final_lr,
+        },
+        grad_clip: tr.grad_clip,
+        batch_size: tr.batch_size,
+        log_every: tr.log_every,
+        val_every: Some(tr.val_every),
+        checkpoint_every: tr.checkpoint_every,
+    };
+    let mut stage = ValueStage {
+        cfg,
+        data,
+        ratios,
+        model,
+        store,
+        features: None,
+        train_eps,
+        val_eps,
+        device,
+    };
+    let outcome = trainer.run(
+        &schedule,
+        &identity,
+        ("config.json", &config),
+        &mut stage,
+        &mut opt,
+        &mut |e| match e {
+            TrainEvent::Step { step, loss, lr, .. } => on_event(&Event::Step { step, loss, lr }),
+            TrainEvent::Val(v) => on_event(&Event::Val(v.clone())),
+        },
     )?;
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .map_err(ValueError::io(&log_path))?;
-    let mut log_line = |v: serde_json::Value| -> Result<(), ValueError> {
-        writeln!(log, "{v}").map_err(ValueError::io(&log_path))
-    };
-    // Frozen tower: every frame's features once, before the first step (the cache makes a
-    // rerun skip the tower entirely).
-    let feats = match model.frozen() {
-        Some(_) => Some(FeatureTable::compute(&model, data, None)?),
-        None => None,
-    };
-    let feats = feats.as_ref();
-    let vars = store.trainable_vars();
-    let mut last_val = None;
-    let t0 = Instant::now();
-    let mut step = start;
-    while step < tr.steps {
-        let mut rng = stream_rng(mix64(tr.seed ^ 0x7472_6169_6e00) ^ step);
-        let samples = draw_samples(&mut rng, data, &train_eps, ratios, tr.batch_size);
-        let (x, targets, _) =
-            batch_with(data, feats, &samples, cfg, &|t| model.tokenize(t), &device)?;
-        let loss = soft_cross_entropy(&model.forward(&x)?, &targets)?;
-        let loss_v = f64::from(loss.to_scalar::<f32>()?);
-        valuerl_nn::run_dir::ensure_finite(step + 1, "training loss", loss_v)?;
-        let mut grads = loss.backward()?;
-        let grad_norm = clip_grad_norm(&mut grads, &vars, tr.grad_clip)?;
-        valuerl_nn::run_dir::ensure_finite(step + 1, "gradient norm", f64::from(grad_norm))?;
-        let lr = sched.lr(step);
-        opt.set_lr(lr);
-        opt.step(&grads)?;
-        step += 1;
-        if step.is_multiple_of(tr.log_every.max(1)) || step == tr.steps {
-            let sps = ((step - start) as f64 * tr.batch_size as f64)
-                / t0.elapsed().as_secs_f64().max(1e-9);
-            log_line(
-                serde_json::json!({"step": step, "loss/value": loss_v, "lr": lr, "grad_norm": grad_norm, "samples_per_s": sps}),
-            )?;
-        }
-        let mut control = on_event(&Event::Step {
-            step,
-            loss: loss_v,
-            lr,
-        });
-        if step.is_multiple_of(tr.val_every.max(1)) || step == tr.steps {
-            let v = validate(&model, data, feats, &val_eps, cfg, &device, step)?;
-            log_line(serde_json::json!({"step": step, "val/loss": v.loss, "val/voc": v.voc}))?;
-            if on_event(&Event::Val(v.clone())) == Control::Stop {
-                control = Control::Stop;
-            }
-            last_val = Some(v);
-        }
-        if step.is_multiple_of(tr.checkpoint_every.max(1)) || step == tr.steps {
-            let state = State {
-                step,
-                run: Some(identity.clone()),
-            };
-            save_checkpoint(out, &store, &opt, &state)?;
-        }
-        if control == Control::Stop && step < tr.steps {
-            return Ok(TrainOutcome {
-                steps: step,
-                finished: false,
-                val: last_val,
-                features: model.frozen().map(FrozenTower::stats),
-            });
-        }
-    }
-    valuerl_nn::run_dir::ensure_finite_weights(step, &store)?;
-    valuerl_nn::save_trainable(&store, &out.join("model.safetensors"))?;
     Ok(TrainOutcome {
-        steps: step,
-        finished: true,
-        val: last_val,
-        features: model.frozen().map(FrozenTower::stats),
+        steps: outcome.steps,
+        finished: outcome.finished,
+        val: outcome.val,
+        features: stage.model.frozen().map(FrozenTower::stats),
     })
+}
+
+/// The estimator's part of the shared training loop ([`valuerl_nn::trainer`]): the
+/// cross-entropy of a batch drawn by the step's own generator, validation, and the trainable
+/// weights in checkpoints and the final file.
+struct ValueStage<'a> {
+    cfg: &'a ValueConfig,
+    data: &'a [LoadedDataset],
+    ratios: &'a [f64],
+    model: ValueEstimator,
+    store: ParamStore,
+    /// The frozen tower's features of every frame, computed before the first step (the cache
+    /// makes a rerun skip the tower entirely); `None` until then, or without a frozen tower.
+    features: Option<FeatureTable>,
+    train_eps: Vec<Vec<usize>>,
+    val_eps: Vec<Vec<usize>>,
+    device: Device,
+}
+
+impl ValueStage<'_> {
+    /// Computes the frozen tower's features once, when the model has one.
+    fn ensure_features(&mut self) -> Result<(), ValueError> {
+        if self.features.is_none() && self.model.frozen().is_some() {
+            self.features = Some(FeatureTable::compute(&self.model, self.data, None)?);
+        }
+        Ok(())
+    }
+}
+
+impl Stage for ValueStage<'_> {
+    type Error = ValueError;
+    type Report = ();
+    type Val = ValMetrics;
+
+    /// Soft cross-entropy (appendix A) of the batch of step `done`, drawn from a generator
+    /// seeded by `(seed, done)`.
+    fn loss(&mut self, done: u64) -> Result<StepLoss<()>, ValueError> {
+        self.ensure_features()?;
+        let tr = &self.cfg.train;
+        let mut rng = stream_rng(mix64(tr.seed ^ 0x7472_6169_6e00) ^ done);
+        let samples = draw_samples(
+            &mut rng,
+            self.data,
+            &self.train_eps,
+            self.ratios,
+            tr.batch_size,
+        );
+        let model = &self.model;
+        let (x, targets, _) = batch_with(
+            self.data,
+            self.features.as_ref(),
+            &samples,
+            self.cfg,
+            &|t| model.tokenize(t),
+            &self.device,
+        )?;
+        let loss = soft_cross_entropy(&model.forward(&x)?, &targets)?;
+        let value = f64::from(loss.to_scalar::<f32>()?);
+        let mut fields = Fields::new();
+        fields.insert("loss/value".into(), value.into());
+        Ok(StepLoss {
+            loss,
+            value,
+            fields,
+            report: (),
+        })
+    }
+
+    fn validate(&mut self, done: u64) -> Result<Option<(ValMetrics, Fields)>, ValueError> {
+        self.ensure_features()?;
+        let v = validate(
+            &self.model,
+            self.data,
+            self.features.as_ref(),
+            &self.val_eps,
+            self.cfg,
+            &self.device,
+            done,
+        )?;
+        let mut fields = Fields::new();
+        fields.insert("val/loss".into(), serde_json::json!(v.loss));
+        fields.insert("val/voc".into(), serde_json::json!(v.voc));
+        Ok(Some((v, fields)))
+    }
+
+    fn stores(&self) -> Vec<&ParamStore> {
+        vec![&self.store]
+    }
+
+    fn save_checkpoint(&self, dir: &Path) -> Result<(), ValueError> {
+        Ok(valuerl_nn::save_trainable(
+            &self.store,
+            &dir.join("model.safetensors"),
+        )?)
+    }
+
+    fn load_checkpoint(&mut self, dir: &Path) -> Result<(), ValueError> {
+        valuerl_nn::load_trainable(&mut self.store, &dir.join("model.safetensors"))?;
+        Ok(())
+    }
+
+    fn save_final(&self, out: &Path) -> Result<(), ValueError> {
+        Ok(valuerl_nn::save_trainable(
+            &self.store,
+            &out.join("model.safetensors"),
+        )?)
+    }
 }
