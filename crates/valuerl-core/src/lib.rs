@@ -1,7 +1,8 @@
 //! The vocabulary every valuerl crate shares: episodes and their ground-truth annotations
 //! (stages, subgoal boundaries, error segments, human interventions), the gymnasium-like
 //! [`Env`] trait with [`Agent`]s that act in it, seeded random streams derived from one run
-//! seed, a deterministic parallel episode runner, normalisation statistics, and the
+//! seed, a deterministic parallel episode runner, shards of episode lists for cluster job
+//! arrays ([`Shard`]), normalisation statistics, and the
 //! conversion of windows given in frames at 30 Hz to a dataset's frame rate ([`time`]).
 //!
 //! This crate must not know about tensors, files or any specific task: simulated tasks live in
@@ -11,6 +12,7 @@ pub mod env;
 pub mod episode;
 pub mod rng;
 pub mod runner;
+pub mod shard;
 pub mod stats;
 pub mod time;
 
@@ -20,4 +22,5 @@ pub use env::{
 pub use episode::{AnnotationError, Episode, EpisodeMeta, ErrorSegment, Frame, OperatorProfile};
 pub use rng::{episode_seeds, stream_rng, EpisodeSeeds, Stream};
 pub use runner::{rollout, run_indexed, run_on_pools, PoolJob, RolloutMeta};
+pub use shard::{Shard, ShardError};
 pub use stats::FeatureStats;

@@ -12,7 +12,9 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use valuerl_core::rng::{episode_seeds, stream_rng};
 use valuerl_core::runner::{run_indexed, RolloutMeta};
-use valuerl_core::{ActionChunk, Agent, Env, Episode, Observation, OperatorProfile, StepInfo};
+use valuerl_core::{
+    ActionChunk, Agent, Env, Episode, Observation, OperatorProfile, Shard, StepInfo,
+};
 use valuerl_sim::task::{action_bounds, rollout_with};
 use valuerl_sim::{demonstration, OperatorMix, SimOptions, Task};
 
@@ -196,6 +198,41 @@ pub fn evaluate(
     if cfg.episodes == 0 {
         return Err(PolicyError::config("episodes", "must be at least 1"));
     }
+    let (results, is_policy) = rollouts(subject, cfg, Shard::all(), on_done)?;
+    let results = results.into_iter().map(|(_, ep, e)| (ep, e)).collect();
+    summarize(&subject.name(), is_policy, cfg, results)
+}
+
+/// The per-episode results of the episodes (layouts) of `shard` among the `cfg.episodes`,
+/// by index: each episode's layout and noise come from its own index, so the shards of a
+/// split together give exactly the episodes of [`evaluate`]; [`EvalReport::from_results`]
+/// makes the report from them. Nothing is recorded.
+pub fn evaluate_shard(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    shard: Shard,
+    on_done: &(dyn Fn(bool) + Sync),
+) -> Result<Vec<EpisodeResult>, PolicyError> {
+    let cfg = EvalConfig {
+        record: 0,
+        ..cfg.clone()
+    };
+    let (results, _) = rollouts(subject, &cfg, shard, on_done)?;
+    Ok(results
+        .into_iter()
+        .map(|(i, ep, error)| episode_result(i, &ep, error))
+        .collect())
+}
+
+/// The rollouts `(index, episode, error that ended it)` of the episodes of `shard`, in index
+/// order, and whether the subject is a learned policy.
+#[allow(clippy::type_complexity)]
+fn rollouts(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    shard: Shard,
+    on_done: &(dyn Fn(bool) + Sync),
+) -> Result<(Vec<(usize, Episode, Option<String>)>, bool), PolicyError> {
     enum Loaded {
         Policy(Box<Policy>),
         Scripted(OperatorProfile),
@@ -254,10 +291,17 @@ pub fn evaluate(
             }
         }
     };
-    let results = run_indexed(cfg.episodes, cfg.threads, run, |(ep, _)| {
-        on_done(ep.meta.success)
-    });
-    summarize(&subject.name(), is_policy, cfg, results)
+    let indices: Vec<usize> = shard.positions(cfg.episodes).collect();
+    let results = run_indexed(
+        indices.len(),
+        cfg.threads,
+        |k| {
+            let (ep, error) = run(indices[k]);
+            (indices[k], ep, error)
+        },
+        |(_, ep, _)| on_done(ep.meta.success),
+    );
+    Ok((results, is_policy))
 }
 
 /// The report of finished evaluation rollouts `(episode, error that ended it)` in episode
@@ -269,67 +313,102 @@ pub fn summarize(
     cfg: &EvalConfig,
     results: Vec<(Episode, Option<String>)>,
 ) -> Result<(EvalReport, Vec<Episode>), PolicyError> {
-    let task = cfg.task;
     let mut per_episode = Vec::with_capacity(results.len());
-    let mut failures_by_stage = BTreeMap::new();
-    let mut failure_groups = BTreeMap::new();
     let mut recorded = Vec::new();
     for (i, (ep, error)) in results.into_iter().enumerate() {
-        // The furthest subgoal reached is the one the episode failed to complete (a drop can
-        // send the world back to an earlier stage; that is not where progress stopped).
-        let stage = ep.frames.iter().map(|f| f.stage).max().unwrap_or(0);
-        let name = ep
-            .meta
-            .stage_names
-            .get(stage)
-            .cloned()
-            .unwrap_or_else(|| format!("stage {stage}"));
-        if !ep.meta.success {
-            *failures_by_stage.entry(name.clone()).or_insert(0) += 1;
-            *failure_groups
-                .entry(failure_group(task, stage, &name))
-                .or_insert(0) += 1;
-        }
-        per_episode.push(EpisodeResult {
-            index: i,
-            success: ep.meta.success,
-            length: ep.frames.len(),
-            final_stage: stage,
-            final_stage_name: name,
-            error,
-        });
+        per_episode.push(episode_result(i, &ep, error));
         if i < cfg.record {
             recorded.push(ep);
         }
     }
-    let n = per_episode.len();
-    if n == 0 {
-        return Err(PolicyError::config("episodes", "must be at least 1"));
+    Ok((
+        EvalReport::from_results(subject, is_policy, cfg, per_episode)?,
+        recorded,
+    ))
+}
+
+/// What the report keeps of episode `index`.
+fn episode_result(index: usize, ep: &Episode, error: Option<String>) -> EpisodeResult {
+    // The furthest subgoal reached is the one the episode failed to complete (a drop can
+    // send the world back to an earlier stage; that is not where progress stopped).
+    let stage = ep.frames.iter().map(|f| f.stage).max().unwrap_or(0);
+    let name = ep
+        .meta
+        .stage_names
+        .get(stage)
+        .cloned()
+        .unwrap_or_else(|| format!("stage {stage}"));
+    EpisodeResult {
+        index,
+        success: ep.meta.success,
+        length: ep.frames.len(),
+        final_stage: stage,
+        final_stage_name: name,
+        error,
     }
-    let successes = per_episode.iter().filter(|e| e.success).count();
-    let ci = valuerl_metrics::wilson_interval(successes as u64, n as u64, 1.959_963_984_540_054)?;
-    let lens: Vec<f64> = per_episode
-        .iter()
-        .filter(|e| e.success)
-        .map(|e| e.length as f64)
-        .collect();
-    let report = EvalReport {
-        subject: subject.to_string(),
-        task: task.name().to_string(),
-        sampler: is_policy.then(|| cfg.sampler.to_string()),
-        episodes: n,
-        successes,
-        success_rate: successes as f64 / n as f64,
-        success_ci95: ci,
-        mean_length: per_episode.iter().map(|e| e.length as f64).sum::<f64>() / n as f64,
-        mean_success_length: (!lens.is_empty())
-            .then(|| lens.iter().sum::<f64>() / lens.len() as f64),
-        failures_by_stage,
-        failure_groups,
-        seed: cfg.seed,
-        per_episode,
-    };
-    Ok((report, recorded))
+}
+
+impl EvalReport {
+    /// The report of the per-episode results of `subject` (indices `0..n`, each once, in any
+    /// order: the results of [`evaluate_shard`] over every shard of a split, concatenated);
+    /// `is_policy` records `cfg.sampler`.
+    pub fn from_results(
+        subject: &str,
+        is_policy: bool,
+        cfg: &EvalConfig,
+        mut per_episode: Vec<EpisodeResult>,
+    ) -> Result<EvalReport, PolicyError> {
+        let task = cfg.task;
+        per_episode.sort_by_key(|e| e.index);
+        let n = per_episode.len();
+        if n == 0 {
+            return Err(PolicyError::config("episodes", "must be at least 1"));
+        }
+        if let Some((k, e)) = per_episode.iter().enumerate().find(|(k, e)| e.index != *k) {
+            return Err(PolicyError::config(
+                "episodes",
+                format!(
+                    "the results of {n} episodes must have the indices 0..{n} once each, but \
+                     position {k} holds episode {}",
+                    e.index
+                ),
+            ));
+        }
+        let mut failures_by_stage = BTreeMap::new();
+        let mut failure_groups = BTreeMap::new();
+        for e in per_episode.iter().filter(|e| !e.success) {
+            *failures_by_stage
+                .entry(e.final_stage_name.clone())
+                .or_insert(0) += 1;
+            *failure_groups
+                .entry(failure_group(task, e.final_stage, &e.final_stage_name))
+                .or_insert(0) += 1;
+        }
+        let successes = per_episode.iter().filter(|e| e.success).count();
+        let ci =
+            valuerl_metrics::wilson_interval(successes as u64, n as u64, 1.959_963_984_540_054)?;
+        let lens: Vec<f64> = per_episode
+            .iter()
+            .filter(|e| e.success)
+            .map(|e| e.length as f64)
+            .collect();
+        Ok(EvalReport {
+            subject: subject.to_string(),
+            task: task.name().to_string(),
+            sampler: is_policy.then(|| cfg.sampler.to_string()),
+            episodes: n,
+            successes,
+            success_rate: successes as f64 / n as f64,
+            success_ci95: ci,
+            mean_length: per_episode.iter().map(|e| e.length as f64).sum::<f64>() / n as f64,
+            mean_success_length: (!lens.is_empty())
+                .then(|| lens.iter().sum::<f64>() / lens.len() as f64),
+            failures_by_stage,
+            failure_groups,
+            seed: cfg.seed,
+            per_episode,
+        })
+    }
 }
 
 /// A text table of reports (one row each).

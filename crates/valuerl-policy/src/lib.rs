@@ -30,7 +30,9 @@ pub use config::{
     Variant,
 };
 pub use error::PolicyError;
-pub use eval::{evaluate, summarize, EvalConfig, EvalReport, EvalSubject};
+pub use eval::{
+    evaluate, evaluate_shard, summarize, EpisodeResult, EvalConfig, EvalReport, EvalSubject,
+};
 pub use model::ConsistencyNet;
 pub use policy::{BaseOutput, Policy, PolicyAgent, Quality, Sampler};
 pub use train::{train, train_from, Control, Event, TrainOutcome};

@@ -277,8 +277,30 @@ fn evaluation_is_deterministic_across_thread_counts() {
         threads: 1,
         ..ecfg.clone()
     };
-    let (again, _) = evaluate(&EvalSubject::Policy(run), &one, &|_| {}).unwrap();
+    let (again, _) = evaluate(&EvalSubject::Policy(run.clone()), &one, &|_| {}).unwrap();
     assert_eq!(again, two, "evaluation depends on the thread count");
+    // Three shards evaluated apart, merged, give the same report.
+    let mut results = Vec::new();
+    for k in (0..3).rev() {
+        let shard = valuerl_core::Shard::new(k, 3).unwrap();
+        let part = valuerl_policy::evaluate_shard(
+            &EvalSubject::Policy(run.clone()),
+            &ecfg,
+            shard,
+            &|_| {},
+        )
+        .unwrap();
+        assert!(part.iter().all(|r| shard.contains(r.index)));
+        results.extend(part);
+    }
+    let subject = EvalSubject::Policy(run.clone()).name();
+    let merged =
+        valuerl_policy::EvalReport::from_results(&subject, true, &ecfg, results.clone()).unwrap();
+    assert_eq!(merged, two, "sharded evaluation differs");
+    results.pop();
+    results.push(results[0].clone());
+    let e = valuerl_policy::EvalReport::from_results(&subject, true, &ecfg, results).unwrap_err();
+    assert!(e.to_string().contains("once each"), "{e}");
     assert_eq!(two.per_episode.len(), 4);
     let failures: usize = two.failure_groups.values().sum();
     assert_eq!(failures, 4 - two.successes);

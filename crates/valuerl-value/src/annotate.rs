@@ -13,6 +13,7 @@ use crate::spline::cubic_spline_fill;
 use crate::train::predict;
 use std::collections::BTreeMap;
 use std::path::Path;
+use valuerl_core::Shard;
 use valuerl_data::{add_frame_columns, ColumnValues, Dataset};
 use valuerl_nn::Device;
 
@@ -121,7 +122,8 @@ pub fn windows_at(
 }
 
 /// Annotate the dataset at `root` in place. Episodes are loaded one at a time. The windows
-/// are converted to the dataset's fps ([`windows_at`]).
+/// are converted to the dataset's fps ([`windows_at`]). The same as [`predict_episodes`] on
+/// every shard of the dataset followed by [`write_annotation`].
 pub fn annotate_dataset(
     model: &ValueEstimator,
     cfg: &ValueConfig,
@@ -129,56 +131,114 @@ pub fn annotate_dataset(
     overrides: WindowOverrides,
     on_episode: &mut dyn FnMut(usize, usize),
 ) -> Result<AnnotateSummary, ValueError> {
-    let device = Device::Cpu;
     let ds = Dataset::open(root)?;
     let cfg = &windows_at(cfg, ds.info.fps, overrides, root)?;
-    let mut values = BTreeMap::new();
+    let raw = predict_episodes(model, cfg, &ds, Shard::all(), on_episode)?;
+    write_annotation(&ds, cfg, &raw)
+}
+
+/// The estimator's prediction at every frame of the episodes of `shard` (positions in the
+/// dataset's episode list), by episode index, each episode loaded on its own: what
+/// [`write_annotation`] writes as `value_raw` and makes `value` from. `cfg` is the estimator's
+/// config with the dataset's windows ([`windows_at`]). A prediction does not depend on which
+/// other episodes are predicted, so the shards of a split together predict exactly what one
+/// pass over the dataset does.
+pub fn predict_episodes(
+    model: &ValueEstimator,
+    cfg: &ValueConfig,
+    ds: &Dataset,
+    shard: Shard,
+    on_episode: &mut dyn FnMut(usize, usize),
+) -> Result<BTreeMap<usize, Vec<f64>>, ValueError> {
+    let device = Device::Cpu;
+    let idx = crate::data::camera_indices(ds, cfg)?;
+    let positions: Vec<usize> = shard.positions(ds.episodes.len()).collect();
     let mut raws = BTreeMap::new();
-    let mut remaining = BTreeMap::new();
-    let (mut frames, mut scored) = (0, 0);
-    let idx = crate::data::camera_indices(&ds, cfg)?;
-    let total = ds.episodes.len();
-    for (k, meta) in ds.episodes.iter().enumerate() {
-        let curve = match crate::data::load_episode(&ds, meta, &idx, cfg)? {
+    for (k, &p) in positions.iter().enumerate() {
+        let meta = &ds.episodes[p];
+        let raw = match crate::data::load_episode(ds, meta, &idx, cfg)? {
             Some(ep) => {
-                let n = ep.views.len();
                 let loaded = LoadedDataset {
-                    root: root.to_path_buf(),
+                    root: ds.root.clone(),
                     cameras: cfg.model.cameras.clone(),
                     history_view: crate::data::history_view(cfg),
                     image_size: cfg.model.vit.image_size,
                     episodes: vec![ep],
                     skipped: 0,
                 };
-                scored += scored_frames(n, cfg.annotate.every).len();
-                frames += n;
-                episode_curves(model, std::slice::from_ref(&loaded), 0, 0, cfg, &device)?
+                episode_curves(model, std::slice::from_ref(&loaded), 0, 0, cfg, &device)?.raw
             }
-            None => Curves {
-                raw: Vec::new(),
-                smoothed: Vec::new(),
-            },
+            None => Vec::new(),
         };
-        raws.insert(
-            meta.episode_index,
-            curve.raw.iter().map(|&v| v as f32).collect(),
-        );
-        let curve = curve.smoothed;
+        raws.insert(meta.episode_index, raw);
+        on_episode(k + 1, positions.len());
+    }
+    Ok(raws)
+}
+
+/// Writes `value_raw`, `value` and `remaining_time_frames` into `ds` (in place, keeping every
+/// other column) from the predictions `raw` of every one of its episodes (by episode index,
+/// as [`predict_episodes`] returns them, merged over shards). `cfg` as for
+/// [`predict_episodes`]. An episode missing from `raw`, or one `ds` does not have, is an error.
+pub fn write_annotation(
+    ds: &Dataset,
+    cfg: &ValueConfig,
+    raw: &BTreeMap<usize, Vec<f64>>,
+) -> Result<AnnotateSummary, ValueError> {
+    let bad = |message: String| ValueError::Data {
+        path: ds.root.clone(),
+        message,
+    };
+    if let Some(m) = ds
+        .episodes
+        .iter()
+        .find(|m| !raw.contains_key(&m.episode_index))
+    {
+        return Err(bad(format!(
+            "no prediction for episode {} (annotation shards missing?)",
+            m.episode_index
+        )));
+    }
+    if raw.len() != ds.episodes.len() {
+        return Err(bad(format!(
+            "predictions for {} episodes, but the dataset has {}",
+            raw.len(),
+            ds.episodes.len()
+        )));
+    }
+    let mut values = BTreeMap::new();
+    let mut raws = BTreeMap::new();
+    let mut remaining = BTreeMap::new();
+    let (mut frames, mut scored) = (0, 0);
+    for meta in &ds.episodes {
+        let e = meta.episode_index;
+        let r = &raw[&e];
+        if !r.is_empty() && r.len() != meta.length {
+            return Err(bad(format!(
+                "{} predictions for episode {e} of {} frames",
+                r.len(),
+                meta.length
+            )));
+        }
+        let curve = if r.is_empty() {
+            Vec::new()
+        } else {
+            scored += scored_frames(r.len(), cfg.annotate.every).len();
+            frames += r.len();
+            fill_and_smooth(r, cfg)?
+        };
+        raws.insert(e, r.iter().map(|&v| v as f32).collect());
         remaining.insert(
-            meta.episode_index,
+            e,
             curve
                 .iter()
                 .map(|v| ((1.0 - v) * cfg.target.t_max) as f32)
                 .collect(),
         );
-        values.insert(
-            meta.episode_index,
-            curve.into_iter().map(|v| v as f32).collect(),
-        );
-        on_episode(k + 1, total);
+        values.insert(e, curve.into_iter().map(|v| v as f32).collect());
     }
     add_frame_columns(
-        &ds,
+        ds,
         &[
             ("value".to_string(), ColumnValues::F32(values)),
             ("value_raw".to_string(), ColumnValues::F32(raws)),
@@ -189,7 +249,7 @@ pub fn annotate_dataset(
         ],
     )?;
     Ok(AnnotateSummary {
-        episodes: total,
+        episodes: ds.episodes.len(),
         frames,
         scored,
         used: cfg.annotate.clone(),

@@ -38,6 +38,20 @@ fn go(_: &Event) -> Control {
     Control::Continue
 }
 
+/// Copy the directory tree `from` to `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let dest = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_tree(&p, &dest);
+        } else {
+            std::fs::copy(&p, &dest).unwrap();
+        }
+    }
+}
+
 /// Train `cfg` on `root` into `dir/run` and load the run back: the model and its resolved
 /// config.
 fn train_and_load(
@@ -229,8 +243,40 @@ fn annotate_in_place() {
     let (model, mut cfg) = train_and_load(dir.path(), &root, &cfg);
     cfg.annotate.every = 25;
     let ep0_before = before.episode(0, true).unwrap();
+    let sharded = dir.path().join("sharded");
+    copy_tree(&root, &sharded);
     let s = annotate(&model, &cfg, &root);
     assert_eq!(s.episodes, 3);
+    // Two shards predicted apart and merged write the same bytes as one pass.
+    let ds = Dataset::open(&sharded).unwrap();
+    let wcfg = valuerl_value::annotate::windows_at(&cfg, ds.info.fps, Default::default(), &sharded)
+        .unwrap();
+    let mut raw = std::collections::BTreeMap::new();
+    for k in 0..2 {
+        let shard = valuerl_core::Shard::new(k, 2).unwrap();
+        let part =
+            valuerl_value::annotate::predict_episodes(&model, &wcfg, &ds, shard, &mut |_, _| {})
+                .unwrap();
+        assert_eq!(part.len(), if k == 0 { 2 } else { 1 });
+        raw.extend(part);
+    }
+    let mut missing = raw.clone();
+    missing.remove(&1);
+    let e = valuerl_value::annotate::write_annotation(&ds, &wcfg, &missing).unwrap_err();
+    assert!(e.to_string().contains("no prediction for episode 1"), "{e}");
+    let s2 = valuerl_value::annotate::write_annotation(&ds, &wcfg, &raw).unwrap();
+    assert_eq!((s2.frames, s2.scored), (s.frames, s.scored));
+    for f in [
+        "data/chunk-000/file-000.parquet",
+        "meta/info.json",
+        "meta/stats.json",
+    ] {
+        assert_eq!(
+            std::fs::read(root.join(f)).unwrap(),
+            std::fs::read(sharded.join(f)).unwrap(),
+            "{f}"
+        );
+    }
     let after = Dataset::open(&root).unwrap();
     assert!(after.info.features.contains_key("value"));
     assert!(after.info.features.contains_key("remaining_time_frames"));

@@ -239,6 +239,43 @@ pub fn eval_subject(
     Ok(report)
 }
 
+/// The per-episode results of the episodes of `shard` (the study's sharded evaluation
+/// units), with a progress bar.
+pub fn eval_shard(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    shard: valuerl_core::Shard,
+) -> Result<Vec<valuerl_policy::EpisodeResult>> {
+    let n = shard.positions(cfg.episodes).count();
+    let pb = bar(n as u64, &format!("eval {} {shard}", cfg.task.name()));
+    let done = |_ok: bool| pb.inc(1);
+    let results = valuerl_policy::evaluate_shard(subject, cfg, shard, &done)?;
+    pb.finish_and_clear();
+    Ok(results)
+}
+
+/// The report of [`eval_subject`] from the results of every episode (merged over the shards
+/// of [`eval_shard`]): every one of the `cfg.episodes` must be there once.
+pub fn eval_from_results(
+    subject: &EvalSubject,
+    cfg: &EvalConfig,
+    results: Vec<valuerl_policy::EpisodeResult>,
+) -> Result<EvalReport> {
+    if results.len() != cfg.episodes {
+        bail!(
+            "{} evaluated episodes, but the evaluation has {}",
+            results.len(),
+            cfg.episodes
+        );
+    }
+    let is_policy = matches!(subject, EvalSubject::Policy(_));
+    let report = EvalReport::from_results(&subject.name(), is_policy, cfg, results)?;
+    if let Some(e) = report.per_episode.iter().find_map(|e| e.error.clone()) {
+        bail!("the policy could not act: {e}");
+    }
+    Ok(report)
+}
+
 pub fn eval(a: EvalArgs) -> Result<()> {
     let subject = match (&a.policy, &a.baseline) {
         (Some(p), None) => EvalSubject::Policy(p.clone()),

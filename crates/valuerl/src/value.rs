@@ -317,6 +317,40 @@ pub fn annotate_with(
     Ok(s)
 }
 
+/// The first half of [`annotate_with`] for one shard of `dataset`'s episodes: the value run
+/// `model`'s prediction at every frame of them, by episode index (the study's sharded
+/// annotation units).
+pub fn predict_shard(
+    model: &Path,
+    dataset: &Path,
+    shard: valuerl_core::Shard,
+    overrides: valuerl_value::annotate::WindowOverrides,
+) -> Result<std::collections::BTreeMap<usize, Vec<f64>>> {
+    let (model, _store, cfg) = valuerl_value::train::load_model(model, &valuerl_nn::Device::Cpu)?;
+    let ds = valuerl_data::Dataset::open(dataset)?;
+    let cfg = valuerl_value::annotate::windows_at(&cfg, ds.info.fps, overrides, dataset)?;
+    let pb = bar(shard.positions(ds.len()).count() as u64, "annotate");
+    let raw = valuerl_value::annotate::predict_episodes(&model, &cfg, &ds, shard, &mut |k, _| {
+        pb.set_position(k as u64)
+    })?;
+    pb.finish_and_clear();
+    Ok(raw)
+}
+
+/// The second half of [`annotate_with`]: writes the annotation of `dataset` from the
+/// predictions `raw` of every episode (merged over the shards of [`predict_shard`]).
+pub fn annotate_from(
+    model: &Path,
+    dataset: &Path,
+    raw: &std::collections::BTreeMap<usize, Vec<f64>>,
+    overrides: valuerl_value::annotate::WindowOverrides,
+) -> Result<valuerl_value::annotate::AnnotateSummary> {
+    let cfg = valuerl_value::train::load_config(model)?;
+    let ds = valuerl_data::Dataset::open(dataset)?;
+    let cfg = valuerl_value::annotate::windows_at(&cfg, ds.info.fps, overrides, dataset)?;
+    Ok(valuerl_value::annotate::write_annotation(&ds, &cfg, raw)?)
+}
+
 fn plot(a: PlotArgs) -> Result<()> {
     let source = crate::metrics::Source {
         input: None,

@@ -1157,10 +1157,31 @@ fn without_times(md: &str) -> &str {
     md.split("## Time per stage").next().unwrap()
 }
 
-/// The study run unit by unit through `scripts/slurm/study.sh --local` (the commands a Slurm
-/// job array runs, one after another here) gives the report `md` of the run in one go; a
-/// unit whose earlier stages are not finished, or that does not exist, is refused.
-fn study_unit_by_unit_matches(config: &Path, md: &str, run: &Path) {
+/// Every file under `dir`, relative path and bytes, in order.
+fn tree_bytes(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().to_path_buf();
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The study run unit by unit through `SHARDS=2 scripts/slurm/study.sh --local` (the commands
+/// a Slurm job array runs, one after another here; annotation and evaluation units in two
+/// shards each, then merged) gives the report `md` of the run in one go at `one_go`, and the
+/// same annotated datasets and evaluations byte for byte; a unit whose earlier stages are
+/// not finished, or that does not exist, is refused, and so is a shard of a unit that has none.
+fn study_unit_by_unit_matches(config: &Path, md: &str, one_go: &Path, run: &Path) {
     let e = fails(&[
         "run",
         "--config",
@@ -1191,6 +1212,7 @@ fn study_unit_by_unit_matches(config: &Path, md: &str, run: &Path) {
         .arg(run)
         .arg("--local")
         .env("VALUERL", env!("CARGO_BIN_EXE_valuerl"))
+        .env("SHARDS", "2")
         .output()
         .unwrap();
     assert!(
@@ -1201,6 +1223,40 @@ fn study_unit_by_unit_matches(config: &Path, md: &str, run: &Path) {
     );
     let units = std::fs::read_to_string(run.join("report/report.md")).unwrap();
     assert_eq!(without_times(&units), without_times(md));
+    // The merged units came from their shards, and equal the units run whole.
+    for unit in [
+        "annotated/chip-insertion/n12-short",
+        "eval/chip-insertion/random",
+    ] {
+        for k in 0..2 {
+            let shard = run.join(unit).join(format!("shards/{k}-of-2.json"));
+            assert!(shard.is_file(), "{} missing", shard.display());
+        }
+    }
+    let data = "annotated/chip-insertion/n12-short/dataset/data";
+    assert_eq!(tree_bytes(&run.join(data)), tree_bytes(&one_go.join(data)));
+    for eval in ["random", "n12-vg-strict"] {
+        // The same bytes but for the policy's path (the run directory's name).
+        let f = format!("eval/chip-insertion/{eval}/eval.json");
+        let read = |r: &Path| {
+            std::fs::read_to_string(r.join(&f))
+                .unwrap()
+                .replace(s(r), "RUN")
+        };
+        assert_eq!(read(run), read(one_go), "{f}");
+    }
+    let e = fails(&[
+        "run",
+        "--config",
+        s(config),
+        "--out",
+        s(run),
+        "--unit",
+        "policy/chip-insertion/n6-bc",
+        "--shard",
+        "0/2",
+    ]);
+    assert!(e.contains("cannot be split into shards"), "{e}");
 }
 
 /// `valuerl run --config configs/smoke.toml` end to end: every stage, the report with every
@@ -1212,7 +1268,7 @@ fn smoke_study_runs_end_to_end() {
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/smoke.toml");
     ok(&["run", "--config", s(&config), "--out", s(&run)]);
     let md = std::fs::read_to_string(run.join("report/report.md")).unwrap();
-    study_unit_by_unit_matches(&config, &md, &dir.path().join("units"));
+    study_unit_by_unit_matches(&config, &md, &run, &dir.path().join("units"));
     for needle in [
         "Table 1 analogue",
         "Figure 5 analogue",

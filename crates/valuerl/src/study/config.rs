@@ -462,6 +462,9 @@ impl StudyConfig {
         if !self.online_variants.is_empty() && !self.variants.contains(&Variant::VgStrict) {
             bail!("online_variants need the vg-strict policy variant");
         }
+        if !self.online_variants.is_empty() && !self.histories.contains(&History::Short) {
+            bail!("online_variants need the \"short\" history variant (their offline data)");
+        }
         Ok(())
     }
 }

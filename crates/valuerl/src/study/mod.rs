@@ -17,6 +17,7 @@ pub mod plan;
 pub mod pool;
 pub mod report;
 pub mod results;
+pub mod shards;
 pub mod stages;
 pub mod units;
 pub mod verdict;
@@ -54,6 +55,11 @@ pub struct RunArgs {
     /// report afterwards with `valuerl report`.
     #[arg(long, value_name = "NAME", conflicts_with = "from")]
     pub unit: Option<String>,
+    /// With --unit: compute only part I of N of the unit's episodes (annotation and
+    /// evaluation units; parts count from 0), into the unit's `shards/`. The unit run without
+    /// --shard afterwards merges a complete set (byte-identical to running it whole).
+    #[arg(long, value_name = "I/N", requires = "unit")]
+    pub shard: Option<valuerl_core::Shard>,
 }
 
 /// `valuerl run`: every stage of every task, then the report.
@@ -88,7 +94,7 @@ pub fn run(a: RunArgs) -> Result<()> {
     };
     let all: Vec<Stage> = units.iter().map(|(s, _)| *s).collect();
     if let Some(name) = &a.unit {
-        return run_unit(&cfg, &plans, &units, &root, name, jobs);
+        return run_unit(&cfg, &plans, &units, &root, name, a.shard, jobs);
     }
     // One `valuerl run` per run directory: a second fails at once, naming the first's pid.
     let _lock = valuerl_nn::run_dir::lock(&root)?;
@@ -109,14 +115,15 @@ fn unit_name(root: &Path, dir: &Path) -> String {
     dir.strip_prefix(root).unwrap_or(dir).display().to_string()
 }
 
-/// `valuerl run --unit NAME`: that unit alone, under its own lock, once every unit of the
-/// earlier stages is finished.
+/// `valuerl run --unit NAME [--shard I/N]`: that unit (or that shard of it) alone, under its
+/// own lock (the shard's), once every unit of the earlier stages is finished.
 fn run_unit(
     cfg: &config::StudyConfig,
     plans: &[TaskPlan],
     units: &[(Stage, PathBuf)],
     root: &Path,
     name: &str,
+    shard: Option<valuerl_core::Shard>,
     jobs: usize,
 ) -> Result<()> {
     let Some((stage, dir)) = units.iter().find(|(_, d)| unit_name(root, d) == name) else {
@@ -127,23 +134,24 @@ fn run_unit(
         .find(|(s, d)| s < stage && units::done(d).is_none())
     {
         anyhow::bail!(
-            "--unit {name}: {} (an earlier stage's unit) is not finished; run the earlier              stages' units first",
+            "--unit {name}: {} (an earlier stage's unit) is not finished; run the earlier \
+             stages' units first",
             unit_name(root, missing)
         );
     }
     if let Some(parent) = dir.parent() {
         std::fs::create_dir_all(parent).with_context(|| format!("{}", parent.display()))?;
     }
-    let _lock = valuerl_nn::run_dir::lock(dir)?;
+    let (_lock, mode) = match shard {
+        Some(s) => (
+            valuerl_fs::Lock::try_exclusive(&shards::lock_path(dir, s))?,
+            Mode::Shard(dir.clone(), s),
+        ),
+        None => (valuerl_nn::run_dir::lock(dir)?, Mode::Only(dir.clone())),
+    };
     // Every job of the array writes the same resolved config.
     valuerl_fs::write(&root.join("config.toml"), toml::to_string(cfg)?.as_bytes())?;
-    let r = Runner::new(
-        root,
-        Stage::Report,
-        Mode::Only(dir.clone()),
-        jobs,
-        &[*stage],
-    );
+    let r = Runner::new(root, Stage::Report, mode, jobs, &[*stage]);
     for plan in plans {
         run_task(&r, &TaskStudy::new(cfg, plan))?;
     }

@@ -189,21 +189,57 @@ fn online_section(
             .and_then(|r| r.collected.as_ref())
             .map_or(0, |c| c.rollouts)
     );
-    // A variant's round, pooled over its replicates.
-    let pooled = |v: &str, round: usize| -> Option<Pooled> {
-        let reports: Vec<(Option<u64>, &valuerl_policy::EvalReport)> = res
-            .online_evals
-            .iter()
-            .filter(|e| e.task == task && e.variant == v && e.round == round)
-            .map(|e| (Some(e.seed), &e.report))
-            .collect();
-        // Round 0 is the same base policies for every variant: the same resamples.
-        let what = match round {
-            0 => format!("report/{task}/online/round-0"),
-            _ => format!("report/{task}/online/{v}/round-{round}"),
-        };
-        Pooled::of(reports, super::plan::seed_for(cfg.seed, &what))
+    let pooled = |v: &str, round: usize| pooled_round(res, task, v, round);
+    online_table(md, dir, task, &runs, rounds, &pooled)?;
+    gate_trace(md, dir, root, task, cfg.seed)?;
+    let _ = writeln!(
+        md,
+        "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
+    );
+    let last = rounds.saturating_sub(1);
+    match (pooled("online-strict", last), pooled("dagger", last)) {
+        (Some(a), Some(b)) if rounds > 0 => {
+            findings.push(format!(
+                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {last}: {} ({} vs {}); by subgoals completed (secondary): {}",
+                verdict(&a, &b),
+                pct(&a),
+                pct(&b),
+                progress_verdict(a.subgoals, b.subgoals)
+            ));
+        }
+        _ => findings.push(format!(
+            "{task}: online value-guided improvement beats DAgger: not tested (needs online-strict and dagger)"
+        )),
+    }
+    Ok(())
+}
+
+/// Variant `v`'s success in online round `round` of `task`, pooled over its replicates.
+fn pooled_round(res: &StudyResults, task: &str, v: &str, round: usize) -> Option<Pooled> {
+    let reports: Vec<(Option<u64>, &valuerl_policy::EvalReport)> = res
+        .online_evals
+        .iter()
+        .filter(|e| e.task == task && e.variant == v && e.round == round)
+        .map(|e| (Some(e.seed), &e.report))
+        .collect();
+    // Round 0 is the same base policies for every variant: the same resamples.
+    let what = match round {
+        0 => format!("report/{task}/online/round-0"),
+        _ => format!("report/{task}/online/{v}/round-{round}"),
     };
+    Pooled::of(reports, super::plan::seed_for(res.config.seed, &what))
+}
+
+/// The online table (success per round, human frames, D_on+ share, a row per variant) and
+/// its chart.
+fn online_table(
+    md: &mut String,
+    dir: &Path,
+    task: &str,
+    runs: &[&valuerl_online::OnlineSummary],
+    rounds: usize,
+    pooled: &dyn Fn(&str, usize) -> Option<Pooled>,
+) -> Result<()> {
     let mut head = "| variant |".to_string();
     let mut sep = "| --- |".to_string();
     for k in 0..rounds {
@@ -218,7 +254,7 @@ fn online_section(
     );
     chart.y_range = Some((0.0, 1.0));
     let mut variants: Vec<&str> = Vec::new();
-    for s in &runs {
+    for s in runs {
         if !variants.contains(&s.variant.name()) {
             variants.push(s.variant.name());
         }
@@ -250,26 +286,6 @@ fn online_section(
     let png = dir.join(format!("{task}_online_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![online success]({task}_online_success.png)\n");
-    gate_trace(md, dir, root, task, cfg.seed)?;
-    let _ = writeln!(
-        md,
-        "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
-    );
-    let last = rounds.saturating_sub(1);
-    match (pooled("online-strict", last), pooled("dagger", last)) {
-        (Some(a), Some(b)) if rounds > 0 => {
-            findings.push(format!(
-                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {last}: {} ({} vs {}); by subgoals completed (secondary): {}",
-                verdict(&a, &b),
-                pct(&a),
-                pct(&b),
-                progress_verdict(a.subgoals, b.subgoals)
-            ));
-        }
-        _ => findings.push(format!(
-            "{task}: online value-guided improvement beats DAgger: not tested (needs online-strict and dagger)"
-        )),
-    }
     Ok(())
 }
 
@@ -352,6 +368,55 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
         .map(|e| e.name().to_string())
         .collect();
     let mut md = String::new();
+    preamble(&mut md, res, &tasks);
+    let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
+    let pooled = pool_evals(res);
+    let mut findings = Vec::new();
+    for task in &tasks {
+        let _ = writeln!(md, "## {task}\n");
+        let sec = Section {
+            res,
+            cfg,
+            task,
+            largest,
+            pooled: &pooled,
+            variants: &variants,
+            histories: &histories,
+            estimators: &estimators,
+            dir: &dir,
+            root,
+        };
+        table1_section(&mut md, &mut findings, &sec);
+        correlation_section(&mut md, &sec);
+        offline_section(&mut md, &sec)?;
+        offline_findings(&mut findings, &sec);
+        progress_section(&mut md, &sec);
+        failure_section(&mut md, &sec);
+        labels_section(&mut md, &sec);
+        value_curves_section(&mut md, &sec)?;
+        online_section(&mut md, &mut findings, &dir, root, task, res)?;
+    }
+    let _ = writeln!(md, "## Findings\n");
+    for f in &findings {
+        let _ = writeln!(md, "- {f}");
+    }
+    let _ = writeln!(
+        md,
+        "\n## Time per stage\n\n| stage | seconds |\n| --- | --- |"
+    );
+    for (s, t) in &res.timings {
+        let _ = writeln!(md, "| {s} | {t:.1} |");
+    }
+    valuerl_fs::write(&dir.join("report.md"), md.as_bytes())?;
+    let mut json = serde_json::to_value(res)?;
+    json["findings"] = serde_json::json!(findings);
+    valuerl_fs::write(&dir.join("report.json"), &serde_json::to_vec_pretty(&json)?)?;
+    Ok(summary(&dir, &findings))
+}
+
+/// The report's title and what the run was: settings, how intervals are made, the machine.
+fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
+    let cfg = &res.config;
     let _ = writeln!(md, "# valuerl study report\n");
     let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
     let intervals = if cfg.policy_seeds > 1 {
@@ -398,49 +463,6 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
              elsewhere (the matmul microkernels round differently; see docs/policy.md).\n"
         );
     }
-    let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
-    let pooled = pool_evals(res);
-    let mut findings = Vec::new();
-    for task in &tasks {
-        let _ = writeln!(md, "## {task}\n");
-        let sec = Section {
-            res,
-            cfg,
-            task,
-            largest,
-            pooled: &pooled,
-            variants: &variants,
-            histories: &histories,
-            estimators: &estimators,
-            dir: &dir,
-            root,
-        };
-        table1_section(&mut md, &mut findings, &sec);
-        correlation_section(&mut md, &sec);
-        offline_section(&mut md, &sec)?;
-        offline_findings(&mut findings, &sec);
-        progress_section(&mut md, &sec);
-        failure_section(&mut md, &sec);
-        labels_section(&mut md, &sec);
-        value_curves_section(&mut md, &sec)?;
-        online_section(&mut md, &mut findings, &dir, root, task, res)?;
-    }
-    let _ = writeln!(md, "## Findings\n");
-    for f in &findings {
-        let _ = writeln!(md, "- {f}");
-    }
-    let _ = writeln!(
-        md,
-        "\n## Time per stage\n\n| stage | seconds |\n| --- | --- |"
-    );
-    for (s, t) in &res.timings {
-        let _ = writeln!(md, "| {s} | {t:.1} |");
-    }
-    valuerl_fs::write(&dir.join("report.md"), md.as_bytes())?;
-    let mut json = serde_json::to_value(res)?;
-    json["findings"] = serde_json::json!(findings);
-    valuerl_fs::write(&dir.join("report.json"), &serde_json::to_vec_pretty(&json)?)?;
-    Ok(summary(&dir, &findings))
 }
 
 /// Where the report is, and how many findings hold, do not hold, are inconclusive or were

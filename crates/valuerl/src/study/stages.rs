@@ -5,13 +5,14 @@
 
 use super::config::{Estimator, StudyConfig};
 use super::plan::{seed_for, Data, Reference, Stage, TaskPlan};
+use super::shards;
 use super::units::{Runner, Unit};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use valuerl_core::{EnvSpec, OperatorProfile};
 use valuerl_online::{OnlineConfig, OnlineInputs};
-use valuerl_policy::{EvalConfig, EvalSubject, PolicyConfig};
+use valuerl_policy::{EpisodeResult, EvalConfig, EvalSubject, PolicyConfig};
 use valuerl_quality::Preset;
 use valuerl_value::ValueConfig;
 
@@ -173,12 +174,24 @@ pub fn annotate(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<
             .context("the annotating estimator")?
             .dir
             .join("model");
-        let (ds, t_max) = (c.dir.join("dataset"), s.cfg.t_max);
+        let (dir, ds, t_max) = (c.dir.clone(), c.dir.join("dataset"), s.cfg.t_max);
+        let (shard_src, shard_model, shard_dir) = (src.clone(), model.clone(), dir.clone());
         let unit = Unit::new(Stage::Annotate, &c.dir, &inputs, move || {
             copy_dir(&src, &ds)?;
-            crate::value::annotate_with(&model, &ds, Default::default())?;
+            match shards::read_complete(&dir)? {
+                Some(parts) => {
+                    let raw = shards::Predictions::merge(parts)?;
+                    crate::value::annotate_from(&model, &ds, &raw, Default::default())?
+                }
+                None => crate::value::annotate_with(&model, &ds, Default::default())?,
+            };
             crate::quality::label_values(&ds, Preset::Strict, "quality", t_max)?;
             crate::quality::label_values(&ds, Preset::Soft, "quality_soft", t_max)
+        })
+        .with_shards(move |shard| {
+            let raw =
+                crate::value::predict_shard(&shard_model, &shard_src, shard, Default::default())?;
+            shards::write(&shard_dir, shard, &shards::Predictions::new(&raw))
         });
         fp.copies.insert(c.name.clone(), unit.fingerprint.clone());
         units.push(unit);
@@ -300,11 +313,22 @@ fn eval_unit<'a>(
     subject: EvalSubject,
     ecfg: &'a EvalConfig,
 ) -> Unit<'a> {
-    let out = dir.join("eval.json");
+    let (unit_dir, out) = (dir.to_path_buf(), dir.join("eval.json"));
+    let (shard_subject, shard_dir) = (subject.clone(), dir.to_path_buf());
     Unit::new(Stage::Eval, dir, inputs, move || {
-        let rep = crate::policy::eval_subject(&subject, ecfg, None)?;
+        let rep = match shards::read_complete::<Vec<EpisodeResult>>(&unit_dir)? {
+            Some(parts) => {
+                let results = parts.into_iter().flatten().collect();
+                crate::policy::eval_from_results(&subject, ecfg, results)?
+            }
+            None => crate::policy::eval_subject(&subject, ecfg, None)?,
+        };
         valuerl_fs::write(&out, &serde_json::to_vec_pretty(&rep)?)?;
         Ok(())
+    })
+    .with_shards(move |shard| {
+        let results = crate::policy::eval_shard(&shard_subject, ecfg, shard)?;
+        shards::write(&shard_dir, shard, &results)
     })
 }
 
@@ -313,10 +337,17 @@ fn eval_unit<'a>(
 /// then the gate trace of Online-Strict's first replicate.
 pub fn online(r: &Runner, s: &TaskStudy<'_>, fp: &Fingerprints) -> Result<()> {
     let cfg = s.cfg;
-    let Some(offline) = s.plan.copy(&format!("n{}-short", cfg.largest())) else {
+    if s.plan.online.is_empty() {
         return Ok(());
-    };
-    let offline = offline.dir.join("dataset");
+    }
+    // The offline data of every online run: the largest dataset labelled by the short-history
+    // estimator (what VG-Strict trained on).
+    let offline = s
+        .plan
+        .copy(&format!("n{}-short", cfg.largest()))
+        .context("the online runs need the short history's annotated copy")?
+        .dir
+        .join("dataset");
     let mut units = Vec::new();
     for o in &s.plan.online {
         let base = s

@@ -12,6 +12,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
+use valuerl_core::Shard;
 
 /// The fingerprint of a unit's inputs.
 pub fn fingerprint(v: &impl Serialize) -> String {
@@ -37,6 +38,9 @@ pub fn done(dir: &Path) -> Option<Done> {
 /// The work of a unit, to run on another thread.
 pub type Job<'a> = Box<dyn FnOnce() -> Result<()> + Send + 'a>;
 
+/// The work of one shard of a unit split by episode (see [`super::shards`]).
+pub type ShardJob<'a> = Box<dyn FnOnce(Shard) -> Result<()> + Send + 'a>;
+
 /// A unit of work: its stage, directory, input fingerprint and the work that makes it.
 pub struct Unit<'a> {
     /// Its stage.
@@ -47,6 +51,8 @@ pub struct Unit<'a> {
     pub fingerprint: String,
     /// What makes it.
     pub job: Job<'a>,
+    /// What makes one shard of it, for units split by episode (annotation, evaluation).
+    pub shard: Option<ShardJob<'a>>,
 }
 
 impl<'a> Unit<'a> {
@@ -62,7 +68,15 @@ impl<'a> Unit<'a> {
             dir: dir.to_path_buf(),
             fingerprint: fingerprint(inputs),
             job: Box::new(job),
+            shard: None,
         }
+    }
+
+    /// The unit, also runnable one shard of its episodes at a time: `job` makes the shard it
+    /// is given; the unit's own job then merges a complete set.
+    pub fn with_shards(mut self, job: impl FnOnce(Shard) -> Result<()> + Send + 'a) -> Self {
+        self.shard = Some(Box::new(job));
+        self
     }
 }
 
@@ -76,6 +90,8 @@ pub enum Mode {
     /// Run only the unit in this directory and leave every other one as it is
     /// (`valuerl run --unit`).
     Only(PathBuf),
+    /// Run only this shard of the unit in this directory (`valuerl run --unit --shard`).
+    Shard(PathBuf, Shard),
 }
 
 /// Units counted per stage, for the progress lines.
@@ -121,6 +137,12 @@ impl Runner {
     /// fails; the finished ones are marked done (a rerun resumes at the failed ones) and the
     /// first error is returned.
     pub fn run(&self, units: Vec<Unit<'_>>) -> Result<()> {
+        if let Mode::Shard(dir, shard) = &self.mode {
+            return match units.into_iter().find(|u| &u.dir == dir) {
+                Some(u) => self.run_shard(u, *shard),
+                None => Ok(()),
+            };
+        }
         let mut pending = Vec::new();
         for u in units {
             if let Mode::Only(dir) = &self.mode {
@@ -177,19 +199,61 @@ impl Runner {
                 self.root.display()
             );
         }
-        let _ = std::fs::remove_file(u.dir.join("done.json"));
+        self.prepare(u.stage, &u.dir, &u.fingerprint)?;
+        Ok(false)
+    }
+
+    /// Makes the directory `dir` of a unit of `stage` that is not done ready to run.
+    fn prepare(&self, stage: Stage, dir: &Path, fingerprint: &str) -> Result<()> {
+        let forced = stage >= self.force_from;
+        let _ = std::fs::remove_file(dir.join("done.json"));
         // An interrupted unit with the same inputs resumes from what it left (training
         // checkpoints); one whose inputs changed, or that `--from` forces, starts from an
         // empty directory (resuming a finished training would redo nothing).
-        let started = u.dir.join("started.json");
-        let same =
-            std::fs::read_to_string(&started).ok().as_deref() == Some(u.fingerprint.as_str());
-        if (forced || !same) && u.dir.exists() {
-            std::fs::remove_dir_all(&u.dir).with_context(|| format!("{}", u.dir.display()))?;
+        let started = dir.join("started.json");
+        let same = std::fs::read_to_string(&started).ok().as_deref() == Some(fingerprint);
+        if (forced || !same) && dir.exists() {
+            std::fs::remove_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
         }
-        std::fs::create_dir_all(&u.dir).with_context(|| format!("{}", u.dir.display()))?;
-        valuerl_fs::write(&started, u.fingerprint.as_bytes())?;
-        Ok(false)
+        std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+        valuerl_fs::write(&started, fingerprint.as_bytes())?;
+        Ok(())
+    }
+
+    /// One shard of unit `u` (nothing when the unit is done). The shards of a unit run at once
+    /// in separate processes: each holds its own shard's lock, and the unit's lock only while
+    /// it makes the directory ready (so one of them clears a stale directory, and none
+    /// clears another's shard).
+    fn run_shard(&self, u: Unit<'_>, shard: Shard) -> Result<()> {
+        let Some(job) = u.shard else {
+            bail!(
+                "{} cannot be split into shards: only annotation and evaluation units can",
+                self.name(&u.dir)
+            );
+        };
+        if done(&u.dir).is_some_and(|d| d.fingerprint == u.fingerprint) {
+            crate::common::note(format!(
+                "[{}] {} is done; shard {shard} has nothing to do",
+                u.stage.name(),
+                self.name(&u.dir)
+            ));
+            return Ok(());
+        }
+        {
+            let _unit = lock_waiting(&u.dir)?;
+            self.prepare(u.stage, &u.dir, &u.fingerprint)?;
+        }
+        let t0 = Instant::now();
+        let label = format!("{} shard {shard}", self.name(&u.dir));
+        crate::common::note(format!("[{}] {label} started", u.stage.name()));
+        job(shard).with_context(|| label.clone())?;
+        crate::common::note(format!(
+            "[{}] {label} done in {}; merge with `--unit {}` once every shard is done",
+            u.stage.name(),
+            duration(t0.elapsed().as_secs_f64()),
+            self.name(&u.dir)
+        ));
+        Ok(())
     }
 
     /// Run pending units `jobs` at a time, each on its own rayon pool sharing the cores
@@ -321,6 +385,22 @@ impl Runner {
             s.push_str(&format!(" (+ {}, not yet measured)", unknown.join(", ")));
         }
         s
+    }
+}
+
+/// The lock of unit directory `dir`, waiting up to a minute for another process to release it
+/// (the shards of one unit take it in turn, each for a moment).
+fn lock_waiting(dir: &Path) -> Result<valuerl_fs::Lock> {
+    let mut tries = 0;
+    loop {
+        match valuerl_nn::run_dir::lock(dir) {
+            Ok(lock) => return Ok(lock),
+            Err(valuerl_nn::NnError::Fs(valuerl_fs::FsError::Locked { .. })) if tries < 600 => {
+                tries += 1;
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+            Err(e) => return Err(e.into()),
+        }
     }
 }
 
