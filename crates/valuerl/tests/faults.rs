@@ -2,7 +2,7 @@
 //! (`VALUERL_FAULT_AFTER_OPS=N` aborts it just before its N-th atomic write, rename or
 //! removal, as `kill -9` would: no unwinding, no cleanup) during `dataset generate`,
 //! `quality label` and `value annotate` (in-place rewrites of a dataset), `value train` and
-//! `policy train`.
+//! `policy train`, and at points spread over a whole `valuerl run` of a tiny study.
 //! After every kill:
 //! - each output is either the old one or the complete new one, never a mixture;
 //! - rerunning the same command (with `--resume` for training) finishes;
@@ -337,4 +337,115 @@ fn kills_at_every_durable_operation_lose_nothing() {
         g >= 3 && l >= 3 && v >= 5 && a >= 3 && p >= 5,
         "{g} {l} {v} {a} {p}"
     );
+}
+
+/// A study small enough to run a few times in a test: one task, one data size, the short
+/// history, VG-Strict, one online variant for one round.
+const TINY_STUDY: &str = r#"
+seed = 0
+tasks = ["chip-insertion"]
+episodes = [4]
+mix = "expert=0.5,novice=0.5"
+value_preset = "sim"
+value_steps = 4
+value_eval_episodes = 2
+t_max = 1000.0
+c_fail = 500.0
+histories = ["short"]
+policy_preset = "tiny"
+policy_steps = 4
+policy_seeds = 1
+variants = ["vg-strict"]
+eval_episodes = 2
+online_variants = ["online-strict"]
+online_rounds = 1
+online_rollouts = 1
+online_steps = 3
+online_value_steps = 3
+online_seeds = 1
+"#;
+
+/// A study run's outputs with the run directory's path replaced by `RUN`, without what
+/// records time, paths or pids by design: `done.json` / `started.json` (wall time,
+/// fingerprints of inputs that name paths), training logs, lock files (the holder's pid), and
+/// the report's time table and timings.
+fn study_outputs(out: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let by_design = |p: &Path| {
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        matches!(name, "done.json" | "started.json" | "metrics.jsonl") || name.ends_with(".lock")
+    };
+    tree(out, &[])
+        .into_iter()
+        .filter(|(p, _)| !by_design(p))
+        .map(|(p, bytes)| {
+            let bytes = match String::from_utf8(bytes) {
+                Ok(text) => {
+                    let text = text.replace(s(out), "RUN");
+                    let text = match p.to_str() {
+                        Some("report/report.md") => {
+                            text.split("## Time per stage").next().unwrap().to_string()
+                        }
+                        Some("report/report.json") => {
+                            let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+                            v.as_object_mut().unwrap().remove("timings");
+                            v.to_string()
+                        }
+                        _ => text,
+                    };
+                    text.into_bytes()
+                }
+                Err(e) => e.into_bytes(),
+            };
+            (p, bytes)
+        })
+        .collect()
+}
+
+/// `valuerl run` on a tiny study, killed before durable operation 1, 2, 3, 5, 8, 13, ... (the
+/// Fibonacci numbers, until a run finishes before its kill point, so every stage is reached)
+/// and rerun: the rerun finishes and every output equals an uninterrupted run's.
+#[test]
+fn a_killed_study_run_resumes_to_the_same_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path();
+    let cfg = w.join("tiny.toml");
+    std::fs::write(&cfg, TINY_STUDY).unwrap();
+    let study = |out: &Path| strings(&["run", "--config", s(&cfg), "--out", s(out)]);
+    let reference = w.join("reference");
+    let a = study(&reference);
+    assert!(!run(
+        &a.iter().map(String::as_str).collect::<Vec<_>>(),
+        None
+    ));
+    let want = study_outputs(&reference);
+    let mut points = Vec::new();
+    let (mut n, mut previous) = (1, 1);
+    loop {
+        let out = w.join(format!("killed-{n}"));
+        let a = study(&out);
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        if !run(&a, Some(n)) {
+            break;
+        }
+        points.push(n);
+        assert!(
+            !run(&a, None),
+            "the rerun after a kill before operation {n}"
+        );
+        let got = study_outputs(&out);
+        let differ: Vec<&PathBuf> = want
+            .keys()
+            .chain(got.keys())
+            .filter(|p| want.get(*p) != got.get(*p))
+            .collect();
+        assert!(
+            differ.is_empty(),
+            "killed before operation {n}, then rerun: these outputs differ from an \
+             uninterrupted run's: {differ:?}"
+        );
+        std::fs::remove_dir_all(&out).unwrap();
+        (n, previous) = (n + previous, n);
+    }
+    eprintln!("valuerl run: killed before operations {points:?}, zero losses");
+    assert!(points.len() >= 8, "{points:?}");
 }
