@@ -2,12 +2,14 @@
 //! (stages, subgoal boundaries, error segments, human interventions), the gymnasium-like
 //! [`Env`] trait with [`Agent`]s that act in it, seeded random streams derived from one run
 //! seed, a deterministic parallel episode runner, shards of episode lists for cluster job
-//! arrays ([`Shard`]), normalisation statistics, and the
+//! arrays ([`Shard`]), layered configuration ([`config`]: presets overridden by JSON),
+//! normalisation statistics, and the
 //! conversion of windows given in frames at 30 Hz to a dataset's frame rate ([`time`]).
 //!
 //! This crate must not know about tensors, files or any specific task: simulated tasks live in
 //! `valuerl-sim`, datasets on disk in `valuerl-data`.
 
+pub mod config;
 pub mod env;
 pub mod episode;
 pub mod rng;

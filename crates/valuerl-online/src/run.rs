@@ -153,6 +153,21 @@ impl Default for OnlineConfig {
 }
 
 impl OnlineConfig {
+    /// The defaults with the adapter and loss of preset `name` (`paper`, `reference-code`,
+    /// `tiny`; see [`AdapterConfig::preset`]); `reference-code` also mixes offline : online
+    /// frames 1 : 2 as the release does (the paper: 1 : 3).
+    pub fn preset(name: &str) -> Result<Self, OnlineError> {
+        let mut cfg = OnlineConfig {
+            adapter: AdapterConfig::preset(name)?,
+            loss: AdapterLossConfig::preset(name)?,
+            ..OnlineConfig::default()
+        };
+        if name == "reference-code" {
+            cfg.train.online_ratio = 2.0;
+        }
+        Ok(cfg)
+    }
+
     /// Checks every field, naming the first bad one.
     pub fn validate(&self) -> Result<(), OnlineError> {
         if self.rounds == 0 {

@@ -33,26 +33,13 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
     b
 }
 
-/// Deep-merges `over` into `base` (objects merge key by key, anything else replaces).
-fn merge(base: &mut serde_json::Value, over: &serde_json::Value) {
-    match (base, over) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
-            for (k, v) in o {
-                merge(b.entry(k.clone()).or_insert(serde_json::Value::Null), v);
-            }
-        }
-        (b, o) => *b = o.clone(),
-    }
-}
-
-/// `cfg` with the fields of the JSON file at `path` (any subset) overriding its own.
+/// `cfg` with the fields of the JSON file at `path` (any subset) overriding its own
+/// ([`valuerl_core::config::with_overrides`]); errors name the file.
 pub fn with_json_override<T: Serialize + DeserializeOwned>(cfg: T, path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
     let over: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{}", path.display()))?;
-    let mut base = serde_json::to_value(&cfg)?;
-    merge(&mut base, &over);
-    serde_json::from_value(base).with_context(|| format!("{}", path.display()))
+    valuerl_core::config::with_overrides(&cfg, &over).with_context(|| format!("{}", path.display()))
 }
 
 /// Where a command finds each episode's success in a dataset that valuerl did not write.

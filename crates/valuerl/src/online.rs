@@ -112,14 +112,8 @@ pub fn config_of(a: &RunArgs) -> Result<OnlineConfig> {
     let mut cfg = OnlineConfig {
         variant: a.variant.parse::<OnlineVariant>()?,
         task: a.task.parse::<Task>()?,
-        ..OnlineConfig::default()
+        ..OnlineConfig::preset(&a.preset)?
     };
-    cfg.adapter = valuerl_online::AdapterConfig::preset(&a.preset)?;
-    cfg.loss = valuerl_online::AdapterLossConfig::preset(&a.preset)?;
-    if a.preset == "reference-code" {
-        // The release mixes offline : online 1 : 2.
-        cfg.train.online_ratio = 2.0;
-    }
     if let Some(p) = &a.config {
         cfg = crate::common::with_json_override(cfg, p)?;
     }

@@ -374,10 +374,8 @@ pub fn online(r: &Runner, s: &TaskStudy<'_>, fp: &Fingerprints) -> Result<()> {
         let mut oc = OnlineConfig {
             variant: o.variant,
             task: s.plan.task,
-            ..OnlineConfig::default()
+            ..OnlineConfig::preset("paper")?
         };
-        oc.adapter = valuerl_online::AdapterConfig::preset("paper")?;
-        oc.loss = valuerl_online::AdapterLossConfig::preset("paper")?;
         oc.dagger_steps = cfg.online_steps;
         oc.value_steps = cfg.online_value_steps;
         oc.eval_seed = s.eval.seed;
