@@ -41,6 +41,16 @@ impl Variant {
             Variant::VgLh => "vg-lh",
         }
     }
+    /// The name the paper's tables use (`VG-Strict`).
+    pub fn paper_name(self) -> &'static str {
+        match self {
+            Variant::Bc => "BC",
+            Variant::VgSoft => "VG-Soft",
+            Variant::VgStrict => "VG-Strict",
+            Variant::VgNh => "VG-NH",
+            Variant::VgLh => "VG-LH",
+        }
+    }
     /// Whether the variant conditions on the quality prompt.
     pub fn quality_conditioned(self) -> bool {
         self != Variant::Bc

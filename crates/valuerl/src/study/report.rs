@@ -340,18 +340,6 @@ fn downstream(h: &str) -> Option<valuerl_policy::Variant> {
         .and_then(strict_policy_of)
 }
 
-/// The paper's name of a policy variant.
-fn display_name(v: valuerl_policy::Variant) -> &'static str {
-    use valuerl_policy::Variant;
-    match v {
-        Variant::Bc => "BC",
-        Variant::VgSoft => "VG-Soft",
-        Variant::VgStrict => "VG-Strict",
-        Variant::VgNh => "VG-NH",
-        Variant::VgLh => "VG-LH",
-    }
-}
-
 /// Write the report files under `root/report`; returns the summary to print (where the
 /// report is and its findings' verdicts).
 pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
@@ -551,7 +539,7 @@ fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) 
     for (_, h, m) in res.metrics.iter().filter(|x| &x.0 == task) {
         let ci = ci_of(h);
         let (pol, rep) = match downstream(h) {
-            Some(v) => (display_name(v), find(task, largest, v.name())),
+            Some(v) => (v.paper_name(), find(task, largest, v.name())),
             None => ("-", None),
         };
         let _ = writeln!(
