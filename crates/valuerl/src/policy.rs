@@ -105,7 +105,8 @@ pub struct EvalArgs {
     /// Quality prompt of value-guided policies (the paper deploys high).
     #[arg(long, default_value = "high")]
     pub quality: String,
-    /// Write contact sheets of the first K rollouts.
+    /// Write contact sheets of the first K rollouts, and the rollouts as a LeRobot dataset
+    /// (`<out>.rollouts/dataset`, or `rollouts/dataset` without `--out`).
     #[arg(long, default_value_t = 0)]
     pub record: usize,
     /// Write the report as JSON here (default: print a table only).
@@ -232,11 +233,42 @@ pub fn eval_subject(
             valuerl_plot::contact_sheet_png(&path, &sheet)?;
             eprintln!("wrote {}", path.display());
         }
+        let data = write_rollouts(cfg, recorded, &dir.join("dataset"))?;
+        eprintln!("wrote {}", data.display());
     }
     if let Some(e) = report.per_episode.iter().find_map(|e| e.error.clone()) {
         bail!("the policy could not act: {e}");
     }
     Ok(report)
+}
+
+/// The recorded rollouts as a LeRobot dataset at `out` (replaced when it exists): every frame's
+/// state, object state, action and camera views as the policy met them, so a rollout can be
+/// inspected, plotted or annotated like any demonstration.
+fn write_rollouts(
+    cfg: &EvalConfig,
+    recorded: Vec<valuerl_core::Episode>,
+    out: &Path,
+) -> Result<PathBuf> {
+    let opts = valuerl_sim::SimOptions {
+        image_size: recorded
+            .first()
+            .and_then(|ep| ep.frames.first())
+            .and_then(|f| f.images.first())
+            .map_or(cfg.image_size, |im| im.width),
+        render: true,
+        actuation_noise: None,
+    };
+    let spec = valuerl_sim::task::spec(cfg.task, &opts);
+    let mut writer = valuerl_data::DatasetWriter::create(out, &spec, true)?;
+    for ep in recorded {
+        let index = ep.meta.episode_index;
+        let ep = valuerl_data::encode_episode_as(ep, valuerl_data::ImageStorage::Png, spec.fps)?;
+        writer
+            .append(&ep)
+            .with_context(|| format!("writing rollout {index}"))?;
+    }
+    Ok(writer.finish()?.root)
 }
 
 /// The per-episode results of the episodes of `shard` (the study's sharded evaluation
