@@ -225,6 +225,28 @@ mod tests {
         );
     }
 
+    /// A recorded identity read back from its file equals the one computed afresh, floats
+    /// included: statistics are f32 values widened to f64, whose shortest decimal form often
+    /// has 17 digits (1.7367908954620361), which serde_json parses exactly only with its
+    /// `float_roundtrip` feature. Found by the study's kill points: a rerun refused to resume
+    /// a value run over `model.state_norm`.
+    #[test]
+    fn a_recorded_identity_reads_back_equal_floats_included() {
+        let mut x = 0x2545_f491_u32;
+        let floats: Vec<f64> = std::iter::once(f64::from(1.736_790_9_f32))
+            .chain((0..2000).map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                f64::from(f32::from_bits(x & 0x3fff_ffff | 0x0080_0000) * 100.0)
+            }))
+            .collect();
+        let now = json!({"model": {"state_norm": [{"mean": floats}]}});
+        let text = serde_json::to_string(&now).unwrap();
+        let saved: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(first_difference(&saved, &now, ""), None);
+    }
+
     #[test]
     fn a_checkpoint_is_replaced_whole_and_found_after_an_interrupted_commit() {
         let d = tempfile::tempdir().unwrap();

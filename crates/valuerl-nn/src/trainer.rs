@@ -107,7 +107,10 @@ pub struct Outcome<R, V> {
     pub steps: u64,
     /// Whether every configured step is done.
     pub finished: bool,
-    /// The report of the last step this invocation took.
+    /// The report of the last step: the last one this invocation took, or, when it took none
+    /// (a resume of a finished run, or of a checkpoint it then stopped at), the one the
+    /// checkpoint recorded, so that what a caller makes of a finished run does not depend
+    /// on whether the process that finished it lived to use it.
     pub last: Option<R>,
     /// The last validation this invocation ran.
     pub val: Option<V>,
@@ -117,8 +120,8 @@ pub struct Outcome<R, V> {
 pub trait Stage {
     /// The stage's error (every loop error converts into it).
     type Error: From<NnError>;
-    /// What a step reports to the caller.
-    type Report: Clone;
+    /// What a step reports to the caller (recorded in each checkpoint).
+    type Report: Clone + Serialize + serde::de::DeserializeOwned;
     /// What a validation reports.
     type Val: Clone;
 
@@ -167,6 +170,9 @@ struct State {
     /// written before the field (their resume is not checked).
     #[serde(default)]
     run: Option<Value>,
+    /// The report of the step the checkpoint was taken after (absent in older checkpoints).
+    #[serde(default)]
+    last: Option<Value>,
 }
 
 /// A run directory opened for training: locked (and tidied of what killed writers left) for
@@ -228,7 +234,7 @@ impl Trainer {
         opt: &mut AdamW,
         on_event: &mut OnEvent<'_, S::Report, S::Val>,
     ) -> std::result::Result<Outcome<S::Report, S::Val>, S::Error> {
-        let start = self.restore(identity, stage, opt)?;
+        let (start, restored) = self.restore(identity, stage, opt)?;
         valuerl_fs::write(&self.out.join(config.0), config.1).map_err(NnError::from)?;
         let mut log = MetricsLog::open(&self.out.join("metrics.jsonl"))?;
         let vars = opt.vars();
@@ -236,7 +242,7 @@ impl Trainer {
         let mut outcome = Outcome {
             steps: start,
             finished: false,
-            last: None,
+            last: restored,
             val: None,
         };
         let mut step = start;
@@ -271,6 +277,7 @@ impl Trainer {
                 report: &s.report,
             });
             outcome.last = Some(s.report);
+            let report = outcome.last.as_ref();
             if cfg.val_every.is_some_and(|every| cfg.due(every, step)) {
                 if let Some((v, fields)) = stage.validate(step)? {
                     let mut line = Fields::new();
@@ -284,7 +291,7 @@ impl Trainer {
                 }
             }
             if cfg.due(cfg.checkpoint_every, step) {
-                self.checkpoint(step, identity, stage, opt)?;
+                self.checkpoint(step, identity, report, stage, opt)?;
             }
             stage.after_step(&self.out, step)?;
             outcome.steps = step;
@@ -300,15 +307,16 @@ impl Trainer {
     }
 
     /// On resume: the checkpoint's identity checked, weights and optimiser restored, the log
-    /// cut back; the steps already done (0 for a fresh run).
+    /// cut back; the steps already done (0 for a fresh run) and the report the checkpoint
+    /// recorded.
     fn restore<S: Stage>(
         &self,
         identity: &Value,
         stage: &mut S,
         opt: &mut AdamW,
-    ) -> std::result::Result<u64, S::Error> {
+    ) -> std::result::Result<(u64, Option<S::Report>), S::Error> {
         let Some(ck) = &self.checkpoint else {
-            return Ok(0);
+            return Ok((0, None));
         };
         let sp = ck.join("state.json");
         let bytes = std::fs::read(&sp).map_err(|source| NnError::Io {
@@ -322,10 +330,19 @@ impl Trainer {
         if let Some(run) = &state.run {
             run_dir::check_resume(run, identity, &sp)?;
         }
+        let last = match state.last {
+            Some(v) => Some(
+                serde_json::from_value(v).map_err(|e| NnError::BadCheckpoint {
+                    file: sp.clone(),
+                    message: format!("last: {e}"),
+                })?,
+            ),
+            None => None,
+        };
         stage.load_checkpoint(ck)?;
         opt.load_state(&ck.join("optimizer.safetensors"))?;
         crate::trim_log_to_step(&self.out.join("metrics.jsonl"), state.step)?;
-        Ok(state.step)
+        Ok((state.step, last))
     }
 
     /// The checkpoint after `step` steps, as one unit (see [`run_dir::save_checkpoint`]).
@@ -333,13 +350,19 @@ impl Trainer {
         &self,
         step: u64,
         identity: &Value,
+        last: Option<&S::Report>,
         stage: &S,
         opt: &AdamW,
     ) -> std::result::Result<(), S::Error> {
         ensure_finite_stores(step, stage)?;
+        let last = last
+            .map(serde_json::to_value)
+            .transpose()
+            .map_err(|e| NnError::Config(e.to_string()))?;
         let state = State {
             step,
             run: Some(identity.clone()),
+            last,
         };
         let bytes = serde_json::to_vec(&state).map_err(|e| NnError::Config(e.to_string()))?;
         run_dir::save_checkpoint(&self.out, |dir| -> std::result::Result<(), S::Error> {
@@ -567,6 +590,12 @@ mod tests {
         assert_eq!(first.steps, 6);
         let (stage, second) = train(&parts, true, 12, None);
         assert!(second.finished);
+        assert_eq!(second.last, Some(11));
+        // Reopening the finished run takes no step and reports the last one from the final
+        // checkpoint, as the run that finished it did.
+        let (again, third) = train(&parts, true, 12, None);
+        assert!(third.finished && again.seen.is_empty());
+        assert_eq!(third.last, Some(11));
         // Resumed from the checkpoint after step 4: steps 4.. again.
         assert_eq!(stage.seen, (4..12).collect::<Vec<_>>());
         assert_eq!(

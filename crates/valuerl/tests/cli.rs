@@ -965,7 +965,10 @@ fn policy_train_and_eval_from_the_cli() {
     let rec = valuerl_data::Dataset::open(&dir.path().join("eval.rollouts/dataset")).unwrap();
     assert_eq!(rec.len(), 1);
     let ep = rec.episode(0, true).unwrap();
-    assert_eq!(ep.frames.len() as u64, v["per_episode"][0]["length"].as_u64().unwrap());
+    assert_eq!(
+        ep.frames.len() as u64,
+        v["per_episode"][0]["length"].as_u64().unwrap()
+    );
     assert!(!ep.frames[0].images.is_empty());
     let random = ok(&["eval", "--baseline", "random", "--episodes", "2", "--json"]);
     let r: Value = serde_json::from_str(&random).unwrap();

@@ -2,7 +2,7 @@
 //! (`VALUERL_FAULT_AFTER_OPS=N` aborts it just before its N-th atomic write, rename or
 //! removal, as `kill -9` would: no unwinding, no cleanup) during `dataset generate`,
 //! `quality label` and `value annotate` (in-place rewrites of a dataset), `value train` and
-//! `policy train`, and at points spread over a whole `valuerl run` of a tiny study.
+//! `policy train`, and every 1 to 4 operations over a whole `valuerl run` of a tiny study.
 //! After every kill:
 //! - each output is either the old one or the complete new one, never a mixture;
 //! - rerunning the same command (with `--resume` for training) finishes;
@@ -219,7 +219,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
 
     // value train, then policy train, each resumed after the kill.
     let cfg = w.join("ckpt.json");
-    std::fs::write(&cfg, r#"{"train": {"checkpoint_every": 2}}"#).unwrap();
+    std::fs::write(&cfg, r#"{"train": {"checkpoint_every": 1}}"#).unwrap();
     let value = |out: &Path, resume: bool| {
         let mut a = strings(&[
             "value",
@@ -229,7 +229,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
             "--preset",
             "tiny",
             "--steps",
-            "5",
+            "10",
             "--config",
             s(&cfg),
             "--out",
@@ -300,7 +300,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
             "--preset",
             "tiny",
             "--steps",
-            "5",
+            "10",
             "--config",
             s(&cfg),
             "--out",
@@ -334,7 +334,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
         g + l + v + a + p
     );
     assert!(
-        g >= 3 && l >= 3 && v >= 5 && a >= 3 && p >= 5,
+        g >= 3 && l >= 3 && v >= 30 && a >= 3 && p >= 30,
         "{g} {l} {v} {a} {p}"
     );
 }
@@ -401,9 +401,10 @@ fn study_outputs(out: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
         .collect()
 }
 
-/// `valuerl run` on a tiny study, killed before durable operation 1, 2, 3, 5, 8, 13, ... (the
-/// Fibonacci numbers, until a run finishes before its kill point, so every stage is reached)
-/// and rerun: the rerun finishes and every output equals an uninterrupted run's.
+/// `valuerl run` on a tiny study, killed before durable operation 1 and then every 1 to 4
+/// operations further (a fixed seeded sequence, until a run finishes before its kill point, so
+/// every stage is reached) and rerun: the rerun finishes and every output equals an
+/// uninterrupted run's.
 #[test]
 fn a_killed_study_run_resumes_to_the_same_outputs() {
     let dir = tempfile::tempdir().unwrap();
@@ -419,7 +420,16 @@ fn a_killed_study_run_resumes_to_the_same_outputs() {
     ));
     let want = study_outputs(&reference);
     let mut points = Vec::new();
-    let (mut n, mut previous) = (1, 1);
+    // The gaps between kill points: splitmix64 of a fixed seed, 1 to 4 operations each.
+    let mut state = 0x5eed_u64;
+    let mut gap = move || {
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        1 + (z ^ (z >> 31)) % 4
+    };
+    let mut n = 1;
     loop {
         let out = w.join(format!("killed-{n}"));
         let a = study(&out);
@@ -444,8 +454,11 @@ fn a_killed_study_run_resumes_to_the_same_outputs() {
              uninterrupted run's: {differ:?}"
         );
         std::fs::remove_dir_all(&out).unwrap();
-        (n, previous) = (n + previous, n);
+        n += gap();
     }
-    eprintln!("valuerl run: killed before operations {points:?}, zero losses");
-    assert!(points.len() >= 8, "{points:?}");
+    eprintln!(
+        "valuerl run: killed before {} operations {points:?}, zero losses",
+        points.len()
+    );
+    assert!(points.len() >= 30, "{points:?}");
 }
