@@ -382,7 +382,10 @@ fn trained_policy_beats_random_actions() {
 /// on novice ones): on the quick study's mixed data (400 episodes, 40% expert, DART-style
 /// perturbed), VG-Strict conditioned on High succeeds more often than BC on the same data,
 /// with the two 95% intervals apart. Measured (seed 0, 30000 steps, 200 layouts): VG-Strict
-/// 65% [58, 71] vs BC 27% [21, 34]; at 6000 steps both were near 0. About 4 minutes on 2
+/// 65% [58, 71] vs BC 27% [21, 34]; at 6000 steps both were near 0. On the simulator of
+/// 2026-12-22 the same VG-Strict training (through the CLI, same data, labels, steps and
+/// layouts) gave 47.5% [40.7, 54.4] (seeds 1 and 2: 4.5%, 27.5%; docs/policy.md); BC was not
+/// re-measured. About 4 minutes on 2
 /// cores (the two trainings run at once), so gated:
 /// `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// quality_conditioning`.
