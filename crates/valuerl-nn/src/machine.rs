@@ -6,7 +6,8 @@
 //! their reduction order, see [`crate::kernels`]); `gemm` does not: an AVX-512 and an AVX2
 //! machine sum a dot product in different orders, and different cache sizes split the
 //! inner dimension into different blocks. So outputs are byte-identical on the same CPU
-//! family and cache layout, and only statistically equivalent across them. Reports record a
+//! family and cache layout, and at best statistically equivalent across them (the default
+//! study's policy recipe is not yet even that: docs/policy.md). Reports record a
 //! [`Machine`] so a reader can tell which case two runs are in.
 
 use serde::{Deserialize, Serialize};

@@ -447,8 +447,10 @@ fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
         let _ = writeln!(
             md,
             "Computed on {m}. The same config and seed give byte-identical outputs on a machine \
-             whose `gemm` kernels and cache sizes are these, and statistically equivalent ones \
-             elsewhere (the matmul microkernels round differently; see docs/policy.md).\n"
+             whose `gemm` kernels and cache sizes are these. Elsewhere the matmul microkernels \
+             round differently, and the policy recipe is sensitive enough to rounding that one \
+             run's success can move by more than its interval (docs/policy.md): compare \
+             variants over seeds.\n"
         );
     }
 }
