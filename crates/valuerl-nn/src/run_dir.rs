@@ -232,14 +232,10 @@ mod tests {
     /// a value run over `model.state_norm`.
     #[test]
     fn a_recorded_identity_reads_back_equal_floats_included() {
-        let mut x = 0x2545_f491_u32;
+        use rand::Rng;
+        let mut rng = crate::named_rng(7, "float round trip");
         let floats: Vec<f64> = std::iter::once(f64::from(1.736_790_9_f32))
-            .chain((0..2000).map(|_| {
-                x ^= x << 13;
-                x ^= x >> 17;
-                x ^= x << 5;
-                f64::from(f32::from_bits(x & 0x3fff_ffff | 0x0080_0000) * 100.0)
-            }))
+            .chain((0..2000).map(|_| f64::from(rng.gen_range(-200.0_f32..200.0))))
             .collect();
         let now = json!({"model": {"state_norm": [{"mean": floats}]}});
         let text = serde_json::to_string(&now).unwrap();

@@ -420,15 +420,9 @@ fn a_killed_study_run_resumes_to_the_same_outputs() {
     ));
     let want = study_outputs(&reference);
     let mut points = Vec::new();
-    // The gaps between kill points: splitmix64 of a fixed seed, 1 to 4 operations each.
-    let mut state = 0x5eed_u64;
-    let mut gap = move || {
-        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        1 + (z ^ (z >> 31)) % 4
-    };
+    // The gaps between kill points: 1 to 4 operations each, from a fixed seed.
+    let mut rng = valuerl_core::rng::stream_rng(0x5eed);
+    let mut gap = move || rand::Rng::gen_range(&mut rng, 1..=4_u64);
     let mut n = 1;
     loop {
         let out = w.join(format!("killed-{n}"));
