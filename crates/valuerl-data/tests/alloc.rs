@@ -51,19 +51,6 @@ fn peak_during<T>(f: impl FnOnce() -> T) -> (T, usize) {
     (out, PEAK.load(Ordering::Relaxed).saturating_sub(before))
 }
 
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let q = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_tree(&p, &q);
-        } else {
-            std::fs::copy(&p, &q).unwrap();
-        }
-    }
-}
-
 /// An edit of `info.json`.
 type Edit = Box<dyn FnOnce(&mut Value)>;
 
@@ -71,7 +58,7 @@ type Edit = Box<dyn FnOnce(&mut Value)>;
 fn fixture_with(dir: &Path, name: &str, edit: impl FnOnce(&mut Value)) -> std::path::PathBuf {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot_v30_images");
     let root = dir.join(name);
-    copy_tree(&src, &root);
+    valuerl_fs::copy_tree(&src, &root).unwrap();
     let info = root.join("meta/info.json");
     let mut v: Value = serde_json::from_slice(&std::fs::read(&info).unwrap()).unwrap();
     edit(&mut v);

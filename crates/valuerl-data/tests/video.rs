@@ -134,7 +134,7 @@ fn successes_come_from_lerobots_next_reward() {
 fn work_without_cameras_never_decodes() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
-    copy_dir(&fixtures().join("lerobot_v30_av1"), &root);
+    valuerl_fs::copy_tree(&fixtures().join("lerobot_v30_av1"), &root).unwrap();
     std::fs::remove_dir_all(root.join("videos")).unwrap();
     let ds = Dataset::open(&root).unwrap();
     let ep = ds.episode(1, false).unwrap();
@@ -152,7 +152,7 @@ fn damaged_videos_are_errors_naming_the_file() {
     for codec in ["h264", "av1"] {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("ds");
-        copy_dir(&fixtures().join(format!("lerobot_v30_{codec}")), &root);
+        valuerl_fs::copy_tree(&fixtures().join(format!("lerobot_v30_{codec}")), &root).unwrap();
         let mp4 = root.join("videos/observation.images.front/chunk-000/file-000.mp4");
         let good = std::fs::read(&mp4).unwrap();
         let mut state = 0x9e37_79b9_7f4a_7c15_u64;
@@ -200,7 +200,7 @@ fn a_from_timestamp_off_the_frame_grid_is_refused() {
     use std::sync::Arc;
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("ds");
-    copy_dir(&fixtures().join("lerobot_v30_av1"), &root);
+    valuerl_fs::copy_tree(&fixtures().join("lerobot_v30_av1"), &root).unwrap();
     let meta = root.join("meta/episodes/chunk-000/file-000.parquet");
     let batches: Vec<RecordBatch> =
         ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&meta).unwrap())
@@ -226,19 +226,6 @@ fn a_from_timestamp_off_the_frame_grid_is_refused() {
         e.contains("episode 1") && e.contains("no frame at 0.6500"),
         "{e}"
     );
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let q = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &q);
-        } else {
-            std::fs::copy(&p, &q).unwrap();
-        }
-    }
 }
 
 /// A v2.1 dataset (one mp4 per episode and camera under

@@ -185,6 +185,24 @@ fn sync_tree(dir: &Path) -> Result<(), FsError> {
 
 /// Mirrors the tree `src` into the existing directory `dst`: directories created, files hard
 /// linked (copied where linking fails).
+/// Copies the directory tree `src` to `dst` (created with its parents; files already there
+/// are overwritten), file by file. Not a durable operation: for working copies, such as a
+/// dataset that a later step rewrites in place, or a test's fixture.
+pub fn copy_tree(src: &Path, dst: &Path) -> Result<(), FsError> {
+    std::fs::create_dir_all(dst).map_err(io("create directory", dst))?;
+    for entry in std::fs::read_dir(src).map_err(io("read directory", src))? {
+        let entry = entry.map_err(io("read directory", src))?;
+        let from = entry.path();
+        let to = dst.join(entry.file_name());
+        if entry.file_type().map_err(io("stat", &from))?.is_dir() {
+            copy_tree(&from, &to)?;
+        } else {
+            std::fs::copy(&from, &to).map_err(io("copy", &from))?;
+        }
+    }
+    Ok(())
+}
+
 fn link_tree(src: &Path, dst: &Path) -> Result<(), FsError> {
     for entry in std::fs::read_dir(src).map_err(io("read directory", src))? {
         let entry = entry.map_err(io("read directory", src))?;

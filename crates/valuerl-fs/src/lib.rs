@@ -23,8 +23,8 @@ mod fault;
 mod lock;
 
 pub use atomic::{
-    remove_dir_all_durable, remove_leftovers, remove_leftovers_of, rename, sync_dir, write,
-    write_with, StagedDir,
+    copy_tree, remove_dir_all_durable, remove_leftovers, remove_leftovers_of, rename, sync_dir,
+    write, write_with, StagedDir,
 };
 pub use error::FsError;
 pub use lock::Lock;

@@ -38,20 +38,6 @@ fn go(_: &Event) -> Control {
     Control::Continue
 }
 
-/// Copy the directory tree `from` to `to`.
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let dest = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_tree(&p, &dest);
-        } else {
-            std::fs::copy(&p, &dest).unwrap();
-        }
-    }
-}
-
 /// Train `cfg` on `root` into `dir/run` and load the run back: the model and its resolved
 /// config.
 fn train_and_load(
@@ -244,7 +230,7 @@ fn annotate_in_place() {
     cfg.annotate.every = 25;
     let ep0_before = before.episode(0, true).unwrap();
     let sharded = dir.path().join("sharded");
-    copy_tree(&root, &sharded);
+    valuerl_fs::copy_tree(&root, &sharded).unwrap();
     let s = annotate(&model, &cfg, &root);
     assert_eq!(s.episodes, 3);
     // Two shards predicted apart and merged write the same bytes as one pass.

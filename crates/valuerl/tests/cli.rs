@@ -1434,20 +1434,6 @@ fn smoke_study_runs_end_to_end() {
     assert!(e.contains("nope"), "{e}");
 }
 
-/// Every file under `from` copied to `to`.
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let q = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &q);
-        } else {
-            std::fs::copy(&p, &q).unwrap();
-        }
-    }
-}
-
 /// Columns of a parquet file: name -> values as f64 (booleans as 0 / 1).
 fn parquet_columns(path: &Path) -> BTreeMap<String, Vec<f64>> {
     use arrow_array::cast::AsArray;
@@ -1486,7 +1472,7 @@ fn video_dataset_trains_annotates_and_exports() {
     let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../valuerl-data/tests/fixtures");
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("ds");
-    copy_dir(&fixtures.join("lerobot_v30_av1"), &ds);
+    valuerl_fs::copy_tree(&fixtures.join("lerobot_v30_av1"), &ds).unwrap();
     let run = dir.path().join("run");
     ok(&[
         "value",

@@ -67,19 +67,6 @@ fn tree(root: &Path, skip: &[&str]) -> BTreeMap<PathBuf, Vec<u8>> {
     out
 }
 
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let q = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_tree(&p, &q);
-        } else {
-            std::fs::copy(&p, &q).unwrap();
-        }
-    }
-}
-
 /// Kills `args` (which write `out`) at every durable operation in turn, starting each time
 /// from a copy of `before` (or nothing); after each kill `out` must equal `before` or
 /// `after`, and rerunning `rerun` must give `after`. Returns the number of kill points.
@@ -96,7 +83,7 @@ fn kill_everywhere(
     for n in 1.. {
         let out = work.join(format!("{name}-{n}"));
         if let Some(b) = before {
-            copy_tree(b, &out);
+            valuerl_fs::copy_tree(b, &out).unwrap();
         }
         let args = command(&out);
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -206,7 +193,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
         ])
     };
     let labelled = w.join("labelled");
-    copy_tree(&new, &labelled);
+    valuerl_fs::copy_tree(&new, &labelled).unwrap();
     assert!(!run(
         &label(&labelled)
             .iter()
@@ -272,7 +259,7 @@ fn kills_at_every_durable_operation_lose_nothing() {
         ])
     };
     let annotated = w.join("annotated");
-    copy_tree(&new, &annotated);
+    valuerl_fs::copy_tree(&new, &annotated).unwrap();
     assert!(!run(
         &annotate(&annotated)
             .iter()

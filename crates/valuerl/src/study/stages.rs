@@ -9,7 +9,7 @@ use super::shards;
 use super::units::{Runner, Unit};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use valuerl_core::{EnvSpec, OperatorProfile};
 use valuerl_online::{OnlineConfig, OnlineInputs};
 use valuerl_policy::{EpisodeResult, EvalConfig, EvalSubject, PolicyConfig};
@@ -428,15 +428,5 @@ fn copy_dir(from: &Path, to: &Path) -> Result<()> {
     if to.exists() {
         std::fs::remove_dir_all(to)?;
     }
-    std::fs::create_dir_all(to)?;
-    for e in std::fs::read_dir(from).with_context(|| format!("{}", from.display()))? {
-        let e = e?;
-        let dst: PathBuf = to.join(e.file_name());
-        if e.file_type()?.is_dir() {
-            copy_dir(&e.path(), &dst)?;
-        } else {
-            std::fs::copy(e.path(), &dst)?;
-        }
-    }
-    Ok(())
+    Ok(valuerl_fs::copy_tree(from, to)?)
 }
