@@ -19,6 +19,7 @@ pub mod config;
 pub mod data;
 mod error;
 pub mod features;
+pub mod live;
 pub mod loaded;
 pub mod model;
 pub mod spline;

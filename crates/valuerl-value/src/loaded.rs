@@ -76,7 +76,7 @@ pub(crate) fn push_view(
     Ok(())
 }
 
-fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
+pub(crate) fn push_image(out: &mut Vec<f32>, rgb: &[u8], size: usize) {
     // HWC u8 -> CHW.
     for c in 0..3 {
         for i in 0..size * size {

@@ -449,3 +449,68 @@ fn bad_input_is_an_error() {
         "{err}"
     );
 }
+
+/// A live episode streamed frame by frame gets the values that annotation writes as
+/// `value_raw` (a history of two past frames and both state features, so the history
+/// window and the state tokens are exercised), within the rounding of a batch of one.
+#[test]
+fn a_live_episode_gets_the_annotated_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(&dir.path().join("ds"), 2, "expert=1", 4);
+    let ds = Dataset::open(&root).unwrap();
+    let mut cfg = tiny_cfg(&ds);
+    cfg.model.history = valuerl_value::HistoryMode::Stack(2);
+    cfg.model.state_features = valuerl_value::config::SIM_STATE_FEATURES
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    resolve_cameras(&mut cfg, &ds).unwrap();
+    cfg.train.steps = 3;
+    cfg.train.batch_size = 2;
+    let (model, cfg) = train_and_load(dir.path(), &root, &cfg);
+    let data = vec![load_dataset(&root, &cfg).unwrap()];
+    let keys: Vec<String> = ds.info.image_keys();
+    let cams: Vec<usize> = cfg
+        .model
+        .cameras
+        .iter()
+        .map(|c| {
+            keys.iter()
+                .position(|k| *k == format!("observation.images.{c}"))
+                .unwrap()
+        })
+        .collect();
+    let ep = ds.episode(1, true).unwrap();
+    let samples: Vec<_> = (0..ep.frames.len())
+        .map(|t| valuerl_value::data::Sample {
+            dataset: 0,
+            episode: 1,
+            frame: t,
+        })
+        .collect();
+    let want = predict(&model, &data, &samples, &cfg, &valuerl_nn::Device::Cpu).unwrap();
+    let mut live = valuerl_value::live::LiveEpisode::new(&cfg);
+    assert!(live.estimate(&model, &cfg, &ep.meta.instruction).is_err());
+    for (t, f) in ep.frames.iter().enumerate() {
+        let frame = valuerl_value::live::LiveFrame {
+            views: cams.iter().map(|&c| f.images[c].rgb.clone()).collect(),
+            state: vec![f.state.clone(), f.environment_state.clone()],
+        };
+        live.push(frame, &cfg).unwrap();
+        let got = live.estimate(&model, &cfg, &ep.meta.instruction).unwrap();
+        assert!(
+            (got.value - want[t]).abs() < 1e-5,
+            "frame {t}: live {} vs annotated {}",
+            got.value,
+            want[t]
+        );
+        assert!((got.remaining_frames - (1.0 - got.value) * cfg.target.t_max).abs() < 1e-9);
+    }
+    assert_eq!(live.len(), ep.frames.len());
+    // A frame that does not fit the estimator is refused.
+    let short = valuerl_value::live::LiveFrame {
+        views: vec![vec![0; 3]],
+        state: vec![],
+    };
+    assert!(live.push(short, &cfg).is_err());
+}

@@ -12,6 +12,7 @@ mod metrics;
 mod online;
 mod policy;
 mod quality;
+mod serve;
 mod study;
 mod value;
 
@@ -53,6 +54,8 @@ enum Command {
     Online(online::OnlineCmd),
     /// Evaluate a policy (or a scripted / random baseline) in simulation.
     Eval(policy::EvalArgs),
+    /// Serve a policy (with its adapter and value estimator) over openpi's websocket protocol.
+    Serve(serve::ServeArgs),
     /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
     Run(study::RunArgs),
     /// Regenerate the report of a finished run directory.
@@ -96,6 +99,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Policy(c) => policy::run(c),
         Command::Online(c) => online::run(c),
         Command::Eval(a) => policy::eval(a),
+        Command::Serve(a) => serve::run(a),
         Command::Run(a) => study::run(a),
         Command::Report(a) => study::report(&a.run_dir),
         Command::Bench(a) => bench::run(a),
