@@ -16,4 +16,6 @@ pub mod render;
 pub mod task;
 
 pub use intervener::InterveneParams;
-pub use task::{demonstration, rollout_intervened, OperatorMix, SimOptions, Task, TaskError};
+pub use task::{
+    demonstration, make_env, rollout_intervened, OperatorMix, SimOptions, Task, TaskError,
+};

@@ -219,6 +219,15 @@ fn block_cfg(o: &SimOptions) -> BlockConfig {
     }
 }
 
+/// A fresh environment of `task` with `opts` (for drivers outside this crate's rollouts,
+/// such as `valuerl env`); reset it with an episode's layout seed.
+pub fn make_env(task: Task, opts: &SimOptions) -> Box<dyn Env> {
+    match task {
+        Task::ChipInsertion => Box::new(ChipEnv::new(chip_cfg(opts))),
+        Task::BlockDisassembly => Box::new(BlockEnv::new(block_cfg(opts))),
+    }
+}
+
 /// Roll out any agent that can act in both tasks (a learned policy, a random baseline) in
 /// `task` for one episode: the layout comes from `meta.seeds.layout`, the agent is reset with
 /// `meta.seeds.operator`.

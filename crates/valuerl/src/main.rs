@@ -7,6 +7,7 @@ mod bench_policy;
 mod bench_value;
 mod common;
 mod dataset;
+mod env_stdio;
 mod export;
 mod metrics;
 mod online;
@@ -56,6 +57,8 @@ enum Command {
     Eval(policy::EvalArgs),
     /// Serve a policy (with its adapter and value estimator) over openpi's websocket protocol.
     Serve(serve::ServeArgs),
+    /// Drive a simulated task over stdin / stdout (JSON lines), for Python clients.
+    Env(env_stdio::EnvArgs),
     /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
     Run(study::RunArgs),
     /// Regenerate the report of a finished run directory.
@@ -100,6 +103,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Online(c) => online::run(c),
         Command::Eval(a) => policy::eval(a),
         Command::Serve(a) => serve::run(a),
+        Command::Env(a) => env_stdio::run(a),
         Command::Run(a) => study::run(a),
         Command::Report(a) => study::report(&a.run_dir),
         Command::Bench(a) => bench::run(a),

@@ -1672,3 +1672,272 @@ fn video_dataset_trains_annotates_and_exports() {
     let said = String::from_utf8_lossy(&o.stdout);
     assert!(said.contains("num_frames 19"), "{said}");
 }
+
+/// A generated 4-episode chip dataset and a tiny BC policy trained 4 steps on it.
+fn served_policy(dir: &Path) -> (PathBuf, PathBuf) {
+    let ds = dir.join("ds");
+    generate(
+        &ds,
+        "chip-insertion",
+        &["--episodes", "4"],
+        "2",
+        &["--mix", "expert=0.5,novice=0.5"],
+    );
+    let run = dir.join("policy");
+    ok(&[
+        "policy",
+        "train",
+        "--dataset",
+        s(&ds),
+        "--variant",
+        "bc",
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--out",
+        s(&run),
+    ]);
+    (ds, run)
+}
+
+/// A `valuerl serve` child, killed when dropped (a failing test leaves no server behind).
+struct Served(Option<std::process::Child>);
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// `valuerl serve` on a free loopback port: the child and the address it printed.
+fn spawn_server(policy: &Path) -> (Served, std::net::SocketAddr) {
+    use std::io::BufRead;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_valuerl"))
+        .args(["serve", "--policy", s(policy), "--port", "0", "--seed", "7"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.as_mut().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .split("ws://")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .parse()
+        .unwrap();
+    (Served(Some(child)), addr)
+}
+
+/// SIGINT, then the exit status and the rest of stdout.
+fn interrupt(mut served: Served) -> (bool, String) {
+    use std::io::Read;
+    let mut child = served.0.take().unwrap();
+    let st = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let status = child.wait().unwrap();
+    let mut rest = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut rest)
+        .unwrap();
+    (status.success(), rest)
+}
+
+/// `valuerl env` steps the simulated task over JSON lines; `valuerl serve` answers the health
+/// check and a websocket client, refuses to bind beyond loopback without a key, and stops
+/// cleanly on SIGINT.
+#[test]
+fn serve_and_env_from_the_cli() {
+    use std::io::{BufRead, Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let (_ds, policy) = served_policy(dir.path());
+    let mut env = Command::new(env!("CARGO_BIN_EXE_valuerl"))
+        .args(["env", "--task", "chip-insertion", "--seed", "5"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = env.stdin.take().unwrap();
+    let mut lines = std::io::BufReader::new(env.stdout.take().unwrap()).lines();
+    let mut call = |req: &str| -> Value {
+        stdin.write_all(format!("{req}\n").as_bytes()).unwrap();
+        serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap()
+    };
+    let spec = call(r#"{"cmd": "spec"}"#);
+    let dim = spec["spec"]["action_names"].as_array().unwrap().len();
+    assert!(call(r#"{"cmd": "step", "action": []}"#)["error"]
+        .as_str()
+        .unwrap()
+        .contains("reset before"));
+    let r = call(r#"{"cmd": "reset", "episode": 3}"#);
+    let obs = &r["obs"];
+    assert!(obs["observation.state"].is_array());
+    let img = &obs["observation.images.scene"];
+    assert_eq!(img["shape"], serde_json::json!([64, 64, 3]));
+    assert_eq!(
+        img["rgb_base64"].as_str().unwrap().len(),
+        64 * 64 * 3 / 3 * 4
+    );
+    let zero = vec![0.0; dim];
+    let st = call(&serde_json::json!({"cmd": "step", "action": zero}).to_string());
+    assert_eq!(st["terminated"], false);
+    assert!(st["info"]["stage_name"].is_string());
+    assert!(call(r#"{"cmd": "step", "action": [1]}"#)["error"].is_string());
+    assert!(call("not json")["error"]
+        .as_str()
+        .unwrap()
+        .contains("not JSON"));
+    stdin.write_all(b"{\"cmd\": \"close\"}\n").unwrap();
+    assert!(env.wait().unwrap().success());
+
+    let (child, addr) = spawn_server(&policy);
+    let mut h = std::net::TcpStream::connect(addr).unwrap();
+    h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut resp = String::new();
+    h.read_to_string(&mut resp).unwrap();
+    assert!(
+        resp.starts_with("HTTP/1.1 200") && resp.ends_with("OK\n"),
+        "{resp}"
+    );
+    let (mut ws, _) = tungstenite::connect(format!("ws://{addr}")).unwrap();
+    let meta = match ws.read().unwrap() {
+        tungstenite::Message::Binary(b) => valuerl_serve::msgpack::decode(&b).unwrap(),
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(
+        meta.get("fps"),
+        Some(&valuerl_serve::msgpack::Item::Float(10.0))
+    );
+    assert!(meta.get("valuerl_version").is_some());
+    let (shutdown_ok, rest) = interrupt(child);
+    assert!(shutdown_ok && rest.contains("server stopped"), "{rest}");
+    let e = fails(&[
+        "serve",
+        "--policy",
+        s(&policy),
+        "--host",
+        "0.0.0.0",
+        "--port",
+        "0",
+    ]);
+    assert!(e.contains("--api-key"), "{e}");
+}
+
+/// openpi's own client against `valuerl serve`: the metadata, action chunks equal to the
+/// in-process policy's, an error raised as RuntimeError with the connection kept, and the
+/// closed loop of `scripts/openpi/run_policy.py` in the simulated task. Gated: set
+/// `VALUERL_OPENPI_PYTHON=/path/to/python` with `openpi-client` installed (see
+/// scripts/openpi/README.md).
+#[test]
+fn openpi_client_drives_the_served_policy() {
+    let Ok(python) = std::env::var("VALUERL_OPENPI_PYTHON") else {
+        eprintln!(
+            "openpi_client_drives_the_served_policy: not run; set VALUERL_OPENPI_PYTHON to a \
+             python with openpi-client installed"
+        );
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (ds, policy) = served_policy(dir.path());
+    let data = valuerl_data::Dataset::open(&ds).unwrap();
+    let ep = data.episode(0, false).unwrap();
+    let frames: Vec<_> = ep.frames.iter().take(6).collect();
+    let requests: Vec<Value> = frames
+        .iter()
+        .map(|f| {
+            serde_json::json!({
+                "observation.state": f.state,
+                "observation.environment_state": f.environment_state,
+            })
+        })
+        .collect();
+    let req_path = dir.path().join("requests.json");
+    std::fs::write(&req_path, serde_json::to_vec(&requests).unwrap()).unwrap();
+    let (child, addr) = spawn_server(&policy);
+    let scripts = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/openpi");
+    let out_path = dir.path().join("replies.json");
+    let st = Command::new(&python)
+        .arg(scripts.join("check_client.py"))
+        .args([
+            "--port",
+            &addr.port().to_string(),
+            "--requests",
+            s(&req_path),
+        ])
+        .args(["--out", s(&out_path)])
+        .status()
+        .unwrap();
+    assert!(st.success(), "check_client.py failed");
+    let got: Value = serde_json::from_slice(&std::fs::read(&out_path).unwrap()).unwrap();
+    let mut pol = valuerl_policy::Policy::load(&policy).unwrap();
+    let (h, d) = (pol.meta().config.model.horizon, pol.meta().dims.action);
+    assert_eq!(
+        got["metadata"]["action"]["shape"],
+        serde_json::json!([h, d])
+    );
+    assert!(got["metadata"]["observation"]["observation.state"].is_object());
+    let instruction = pol.meta().instructions[0].clone();
+    let chunk_of = |v: &Value| -> Vec<f32> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap() as f32)
+            })
+            .collect()
+    };
+    for (k, f) in frames.iter().enumerate() {
+        let obs = valuerl_core::Observation {
+            state: f.state.clone(),
+            environment_state: f.environment_state.clone(),
+            images: Vec::new(),
+        };
+        pol.reset(valuerl_serve::Engine::noise_seed(7, k as u64));
+        let want = pol
+            .predict_action_chunk(&obs, &instruction)
+            .unwrap()
+            .concat();
+        let reply = &got["replies"][k];
+        assert_eq!(reply["shape"], serde_json::json!([h, d]));
+        assert_eq!(chunk_of(&reply["actions"]), want, "request {k}");
+        assert!(reply["timing"]["infer_ms"].is_number());
+    }
+    let err = got["error"].as_str().expect("a RuntimeError");
+    assert!(err.contains("has shape [1]"), "{err}");
+    assert_eq!(chunk_of(&got["after_error"]).len(), h * d);
+    // The closed loop: openpi-client, the server and the simulated task.
+    let loop_out = dir.path().join("loop.json");
+    let st = Command::new(&python)
+        .arg(scripts.join("run_policy.py"))
+        .args(["--port", &addr.port().to_string(), "--episodes", "2"])
+        .args([
+            "--valuerl",
+            env!("CARGO_BIN_EXE_valuerl"),
+            "--json",
+            s(&loop_out),
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success(), "run_policy.py failed");
+    let l: Value = serde_json::from_slice(&std::fs::read(&loop_out).unwrap()).unwrap();
+    assert_eq!(l["episodes"].as_array().unwrap().len(), 2);
+    assert!(l["episodes"][0]["steps"].as_u64().unwrap() > 0);
+    let (shutdown_ok, _) = interrupt(child);
+    assert!(shutdown_ok);
+}
