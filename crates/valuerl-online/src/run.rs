@@ -369,6 +369,7 @@ pub fn evaluate_online(
         quality: policy.base.quality,
         record: 0,
         image_size,
+        guidance: policy.base.guidance,
     };
     let (report, _) = valuerl_policy::summarize("online", true, &ecfg, eps)?;
     Ok((report, traces))

@@ -60,6 +60,14 @@ pub struct EvalConfig {
     pub record: usize,
     /// Camera image size of recorded rollouts (a policy that uses images gets its own size).
     pub image_size: u32,
+    /// Classifier-free guidance weight over the quality prompt ([`Policy::guidance`]);
+    /// 1 (the paper's plain conditioning) is left out of the serialised config.
+    #[serde(skip_serializing_if = "is_one")]
+    pub guidance: f64,
+}
+
+fn is_one(w: &f64) -> bool {
+    *w == 1.0
 }
 
 impl Default for EvalConfig {
@@ -73,6 +81,7 @@ impl Default for EvalConfig {
             quality: Quality::High,
             record: 0,
             image_size: 64,
+            guidance: 1.0,
         }
     }
 }
@@ -243,6 +252,7 @@ fn rollouts(
             let mut p = Policy::load(dir)?;
             p.sampler = cfg.sampler;
             p.quality = cfg.quality;
+            p.guidance = cfg.guidance;
             Loaded::Policy(Box::new(p))
         }
         EvalSubject::Scripted(p) => Loaded::Scripted(*p),

@@ -246,6 +246,13 @@ pub struct Policy {
     pub sampler: Sampler,
     /// Quality prompt asked for at deployment (always High in the paper).
     pub quality: Quality,
+    /// Classifier-free guidance weight `w` over the quality prompt (Ho & Salimans 2022; as a
+    /// policy-improvement operator, Frans et al. 2025): a value-guided policy's chunk becomes
+    /// `x_Medium + w (x_quality - x_Medium)`, both sampled from the same noise, Medium being
+    /// the prompt that quality dropout trains as the unconditional one. `1` (the default) is
+    /// the paper's plain conditioning, one network call; `w > 1` costs a second call. Ignored
+    /// by policies without a quality prompt.
+    pub guidance: f64,
     queue: VecDeque<Vec<f32>>,
     rng: ChaCha8Rng,
     device: Device,
@@ -297,6 +304,7 @@ impl Policy {
             norm,
             sampler: Sampler::default(),
             quality: Quality::High,
+            guidance: 1.0,
             queue: VecDeque::new(),
             rng: valuerl_nn::named_rng(0, "policy/noise"),
             device,
@@ -442,6 +450,15 @@ impl Policy {
             self.prompt_cache = Some((p, t, m));
         }
         let sampler = self.sampler;
+        let guided = self.guidance != 1.0
+            && self.quality != Quality::Medium
+            && self.meta.config.variant.quality_conditioned();
+        let unconditional = if guided {
+            Some(self.context_inputs(obs, instruction, Quality::Medium)?)
+        } else {
+            None
+        };
+        let w = self.guidance;
         let net = &self.net;
         let rng = &mut self.rng;
         let (text, text_mask) = match &self.prompt_cache {
@@ -450,7 +467,13 @@ impl Policy {
         };
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
             let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
-            let chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
+            let same_noise = rng.clone();
+            let mut chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
+            if let Some(xu) = &unconditional {
+                let (cu, mu) = net.context(xu)?;
+                let base = sample_chunk(net, &cu, &mu, sampler, &mut same_noise.clone())?;
+                chunk = (&base + ((&chunk - &base)? * w)?)?;
+            }
             Ok(BaseOutput {
                 context,
                 mask,

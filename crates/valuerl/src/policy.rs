@@ -105,6 +105,10 @@ pub struct EvalArgs {
     /// Quality prompt of value-guided policies (the paper deploys high).
     #[arg(long, default_value = "high")]
     pub quality: String,
+    /// Classifier-free guidance weight over the quality prompt of value-guided policies
+    /// (chunk = Medium + W (quality - Medium), same noise; 1 = plain conditioning).
+    #[arg(long, default_value_t = 1.0)]
+    pub guidance: f64,
     /// Write contact sheets of the first K rollouts, and the rollouts as a LeRobot dataset
     /// (`<out>.rollouts/dataset`, or `rollouts/dataset` without `--out`).
     #[arg(long, default_value_t = 0)]
@@ -323,6 +327,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         quality: valuerl_policy::policy::parse_quality(&a.quality)?,
         record: a.record,
         image_size: 64,
+        guidance: a.guidance,
     };
     let record_dir = a.out.as_ref().map(|o| o.with_extension("rollouts"));
     let record_dir = if a.record > 0 {
