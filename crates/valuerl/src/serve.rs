@@ -121,9 +121,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
 }
 
 fn dataset_fps(policy: &std::path::Path) -> Result<f64> {
-    let p = valuerl_policy::Policy::load(policy)?;
-    let root = p
-        .meta()
+    let path = policy.join("policy.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let meta: valuerl_policy::policy::PolicyMeta =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let root = meta
         .datasets
         .first()
         .context("the policy records no training dataset")?;

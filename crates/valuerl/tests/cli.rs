@@ -1066,29 +1066,7 @@ fn value_train_with_a_frozen_siglip_tower() {
 #[test]
 fn online_run_and_gate_plot_from_the_cli() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("ds");
-    generate(
-        &ds,
-        "chip-insertion",
-        &["--episodes", "4"],
-        "2",
-        &["--mix", "expert=0.5,novice=0.5"],
-    );
-    let policy = dir.path().join("policy");
-    ok(&[
-        "policy",
-        "train",
-        "--dataset",
-        s(&ds),
-        "--variant",
-        "bc",
-        "--preset",
-        "tiny",
-        "--steps",
-        "4",
-        "--out",
-        s(&policy),
-    ]);
+    let (ds, policy) = bc_policy(dir.path());
     let value = dir.path().join("value");
     ok(&[
         "value",
@@ -1674,7 +1652,7 @@ fn video_dataset_trains_annotates_and_exports() {
 }
 
 /// A generated 4-episode chip dataset and a tiny BC policy trained 4 steps on it.
-fn served_policy(dir: &Path) -> (PathBuf, PathBuf) {
+fn bc_policy(dir: &Path) -> (PathBuf, PathBuf) {
     let ds = dir.join("ds");
     generate(
         &ds,
@@ -1762,7 +1740,7 @@ fn interrupt(mut served: Served) -> (bool, String) {
 fn serve_and_env_from_the_cli() {
     use std::io::{BufRead, Read, Write};
     let dir = tempfile::tempdir().unwrap();
-    let (_ds, policy) = served_policy(dir.path());
+    let (_ds, policy) = bc_policy(dir.path());
     let mut env = Command::new(env!("CARGO_BIN_EXE_valuerl"))
         .args(["env", "--task", "chip-insertion", "--seed", "5"])
         .stdin(std::process::Stdio::piped())
@@ -1851,7 +1829,7 @@ fn openpi_client_drives_the_served_policy() {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    let (ds, policy) = served_policy(dir.path());
+    let (ds, policy) = bc_policy(dir.path());
     let data = valuerl_data::Dataset::open(&ds).unwrap();
     let ep = data.episode(0, false).unwrap();
     let frames: Vec<_> = ep.frames.iter().take(6).collect();
