@@ -83,6 +83,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
                 Item::Str(meta.instructions.first().cloned().unwrap_or_default()),
             ),
             ("variant".into(), Item::Str(meta.config.variant.to_string())),
+            ("preset".into(), Item::Str(preset_of(&meta.config).into())),
             (
                 "n_action_steps".into(),
                 Item::Int(meta.config.model.n_action_steps as i64),
@@ -118,6 +119,20 @@ pub fn run(a: ServeArgs) -> Result<()> {
     server.run()?;
     println!("server stopped");
     Ok(())
+}
+
+/// The named preset whose network the policy has (cameras aside, which training fills in),
+/// or `custom`.
+fn preset_of(cfg: &valuerl_policy::PolicyConfig) -> &'static str {
+    ["paper", "reference-code", "low-dim", "tiny"]
+        .into_iter()
+        .find(|name| {
+            valuerl_policy::PolicyConfig::preset(name).is_ok_and(|mut p| {
+                p.model.cameras.clone_from(&cfg.model.cameras);
+                p.model == cfg.model && p.consistency == cfg.consistency
+            })
+        })
+        .unwrap_or("custom")
 }
 
 fn dataset_fps(policy: &std::path::Path) -> Result<f64> {

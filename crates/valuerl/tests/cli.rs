@@ -1800,6 +1800,10 @@ fn serve_and_env_from_the_cli() {
         Some(&valuerl_serve::msgpack::Item::Float(10.0))
     );
     assert!(meta.get("valuerl_version").is_some());
+    assert_eq!(
+        meta.get("preset"),
+        Some(&valuerl_serve::msgpack::Item::Str("tiny".into()))
+    );
     let (shutdown_ok, rest) = interrupt(child);
     assert!(shutdown_ok && rest.contains("server stopped"), "{rest}");
     let e = fails(&[
