@@ -215,10 +215,7 @@ impl Server {
                 Ok((stream, _peer)) => {
                     conns.retain(|h| !h.is_finished());
                     if self.shared.active.load(Ordering::SeqCst) >= self.shared.max_connections {
-                        let mut s = stream;
-                        let _ = s.set_nonblocking(false);
-                        let _ =
-                            http_reply(&mut s, "503 Service Unavailable", "too many connections\n");
+                        refuse_busy(stream);
                         continue;
                     }
                     self.shared.active.fetch_add(1, Ordering::SeqCst);
@@ -273,6 +270,18 @@ fn worker(mut engine: Engine, spec: ServeSpec, rx: &Mutex<Receiver<Job>>) {
         Ok(pool) => pool.install(|| run(&mut engine)),
         Err(_) => run(&mut engine),
     }
+}
+
+/// Answers `503` to a connection over the limit. The request is read first (at most 16 KiB,
+/// 100 ms, so an overload cannot hold the accept loop), because closing a socket with unread
+/// input resets it and the client could lose the answer.
+fn refuse_busy(mut s: TcpStream) {
+    let _ = s.set_nonblocking(false);
+    let _ = s.set_read_timeout(Some(Duration::from_millis(100)));
+    let mut buf = vec![0u8; MAX_HEAD];
+    let _ = s.read(&mut buf);
+    let _ = http_reply(&mut s, "503 Service Unavailable", "too many connections\n");
+    let _ = s.shutdown(std::net::Shutdown::Write);
 }
 
 fn http_reply(s: &mut TcpStream, status: &str, body: &str) -> std::io::Result<()> {

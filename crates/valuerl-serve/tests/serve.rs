@@ -584,3 +584,36 @@ fn shutdown_closes_connections_with_going_away() {
     run.handle.join().unwrap();
     assert!(TcpStream::connect(run.addr).is_err(), "no longer listening");
 }
+
+/// Beyond `max_connections` a client is answered 503 over HTTP; once a connection closes,
+/// the next client is served again.
+#[test]
+fn connections_beyond_the_limit_are_refused_until_one_closes() {
+    let run = start(
+        engine(false, false),
+        ServeConfig {
+            max_connections: 1,
+            ..ServeConfig::default()
+        },
+    );
+    let (first, _) = connect(run.addr);
+    match tungstenite::connect(format!("ws://{}", run.addr)) {
+        Err(tungstenite::Error::Http(r)) => assert_eq!(r.status().as_u16(), 503),
+        other => panic!("expected 503, got {:?}", other.map(|_| ())),
+    }
+    drop(first);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    loop {
+        match tungstenite::connect(format!("ws://{}", run.addr)) {
+            Ok((mut ws, _)) => {
+                assert!(matches!(ws.read().unwrap(), Message::Binary(_)));
+                break;
+            }
+            Err(_) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+            Err(e) => panic!("still refused after the first client left: {e}"),
+        }
+    }
+    run.stop();
+}
