@@ -250,7 +250,7 @@ pub struct Policy {
     /// policy-improvement operator, Frans et al. 2025): a value-guided policy's chunk becomes
     /// `x_Medium + w (x_quality - x_Medium)`, both sampled from the same noise, Medium being
     /// the prompt that quality dropout trains as the unconditional one. `1` (the default) is
-    /// the paper's plain conditioning, one network call; `w > 1` costs a second call. Ignored
+    /// the paper's plain conditioning, one network call; any other `w` costs a second call. Ignored
     /// by policies without a quality prompt.
     pub guidance: f64,
     queue: VecDeque<Vec<f32>>,
@@ -467,11 +467,11 @@ impl Policy {
         };
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
             let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
-            let same_noise = rng.clone();
+            let mut same_noise = rng.clone();
             let mut chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
             if let Some(xu) = &unconditional {
                 let (cu, mu) = net.context(xu)?;
-                let base = sample_chunk(net, &cu, &mu, sampler, &mut same_noise.clone())?;
+                let base = sample_chunk(net, &cu, &mu, sampler, &mut same_noise)?;
                 chunk = (&base + ((&chunk - &base)? * w)?)?;
             }
             Ok(BaseOutput {

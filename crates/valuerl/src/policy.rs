@@ -318,6 +318,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         (None, Some(b)) => baseline(b)?,
         _ => bail!("give --policy DIR or --baseline random|expert|average|novice"),
     };
+    if !a.guidance.is_finite() {
+        bail!("--guidance {}: must be a finite number", a.guidance);
+    }
     let cfg = EvalConfig {
         task: Task::from_str(&a.task)?,
         episodes: a.episodes,

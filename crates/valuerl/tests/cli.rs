@@ -996,6 +996,16 @@ fn policy_train_and_eval_from_the_cli() {
         "1",
     ]);
     assert!(e.contains("ddim:0"), "{e}");
+    let e = fails(&[
+        "eval",
+        "--policy",
+        s(&run),
+        "--guidance",
+        "NaN",
+        "--episodes",
+        "1",
+    ]);
+    assert!(e.contains("--guidance"), "{e}");
 }
 
 /// `valuerl value train --backbone siglip:PATH`: a frozen upstream-named tower is loaded and
