@@ -51,6 +51,7 @@ pub fn run(a: EnvArgs) -> Result<()> {
         render: !a.no_render,
         actuation_noise: None,
     };
+    opts.validate()?;
     let mut env = make_env(task, &opts);
     let stdin = std::io::stdin();
     let mut input = stdin.lock();

@@ -58,6 +58,14 @@ enum Command {
     /// Serve a policy (with its adapter and value estimator) over openpi's websocket protocol.
     Serve(serve::ServeArgs),
     /// Drive a simulated task over stdin / stdout (JSON lines), for Python clients.
+    ///
+    /// One request per line, one reply line each: `{"cmd": "spec"}` -> `{"spec": ..}`;
+    /// `{"cmd": "reset", "episode": I}` -> `{"obs", "info"}` (the layout of episode I of
+    /// `valuerl eval --seed S`); `{"cmd": "step", "action": [..]}` -> `{"obs", "reward",
+    /// "terminated", "truncated", "info"}`; `{"cmd": "close"}`. Observations are keyed by
+    /// LeRobot feature name, cameras as `{"shape": [H, W, 3], "rgb_base64": ..}`; a request
+    /// that cannot be carried out gets `{"error": ..}`. `scripts/openpi/valuerl_env.py` wraps
+    /// it for Python.
     Env(env_stdio::EnvArgs),
     /// The whole study: data, value ablation, metrics, labels, policies, evaluation, report.
     Run(study::RunArgs),

@@ -1790,6 +1790,9 @@ fn serve_and_env_from_the_cli() {
     stdin.write_all(b"{\"cmd\": \"close\"}\n").unwrap();
     assert!(env.wait().unwrap().success());
 
+    let e = fails(&["env", "--image-size", "50"]);
+    assert!(e.contains("image size 50"), "{e}");
+
     let (child, addr) = spawn_server(&policy);
     let mut h = std::net::TcpStream::connect(addr).unwrap();
     h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
