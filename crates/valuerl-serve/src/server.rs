@@ -419,6 +419,41 @@ fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
     }
 }
 
+/// Closes a connection whose input can no longer be parsed (the rest of an oversized
+/// message is still arriving): the close frame, then the socket's write side, then the
+/// client's remaining bytes read and discarded (bounded by size and time) so that the
+/// socket is not closed with unread input, which would reset it and could lose the error
+/// frame and the close on the client's side.
+fn close_unread(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str, shared: &Shared) {
+    let _ = ws.close(Some(CloseFrame {
+        code,
+        reason: reason.into(),
+    }));
+    let _ = ws.flush();
+    let s = ws.get_mut();
+    let _ = s.shutdown(std::net::Shutdown::Write);
+    let limit = shared
+        .ws
+        .max_message_size
+        .unwrap_or(16 << 20)
+        .saturating_mul(4);
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut read = 0usize;
+    while read < limit && Instant::now() < deadline {
+        match s.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => read += n,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => break,
+        }
+    }
+}
+
 /// One connection, from the request head to the close.
 fn connection(stream: TcpStream, shared: &Shared) {
     let _ = stream.set_nonblocking(false);
@@ -453,7 +488,7 @@ fn connection(stream: TcpStream, shared: &Shared) {
                     "request refused: {e} (the server's limit is {} bytes)",
                     shared.ws.max_message_size.unwrap_or(0)
                 )));
-                close(&mut ws, CloseCode::Size, "message too big");
+                close_unread(&mut ws, CloseCode::Size, "message too big", shared);
                 return;
             }
             Err(_) => return,

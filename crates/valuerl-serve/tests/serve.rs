@@ -421,6 +421,7 @@ fn bad_requests_get_an_error_and_the_server_keeps_serving() {
     }
     assert!(texts.iter().any(|t| t.contains("65536 bytes")), "{texts:?}");
     assert_eq!(code, Some(1009));
+    drop(big);
     // The first connection and a new one are still served.
     assert!(infer(&mut ws, good.clone()).is_ok());
     let (mut other, _) = connect(run.addr);
