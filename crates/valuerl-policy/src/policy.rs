@@ -101,6 +101,15 @@ pub struct PolicyMeta {
     pub binary_actions: Vec<crate::data::BinaryAction>,
 }
 
+impl PolicyMeta {
+    /// The metadata of the run directory `dir` (its `policy.json`), without the weights.
+    pub fn read(dir: &Path) -> Result<PolicyMeta, PolicyError> {
+        let path = dir.join("policy.json");
+        let text = std::fs::read_to_string(&path).map_err(PolicyError::io(&path))?;
+        serde_json::from_str(&text).map_err(|e| PolicyError::data(&path, e.to_string()))
+    }
+}
+
 /// The network plus its normalisation buffers (frozen parameters under `normalizer.*`, so
 /// a checkpoint carries them, as LeRobot's policies do).
 pub fn build(
@@ -264,10 +273,7 @@ impl Policy {
     /// Load from a run directory (`policy.json` + `model.safetensors`, or the latest
     /// checkpoint of an unfinished run).
     pub fn load(dir: &Path) -> Result<Policy, PolicyError> {
-        let mpath = dir.join("policy.json");
-        let text = std::fs::read_to_string(&mpath).map_err(PolicyError::io(&mpath))?;
-        let meta: PolicyMeta =
-            serde_json::from_str(&text).map_err(|e| PolicyError::data(&mpath, e.to_string()))?;
+        let meta = PolicyMeta::read(dir)?;
         let device = Device::Cpu;
         let (net, mut store) = build(&meta.config, meta.dims, &device)?;
         // The deployed weights: the final ones, else the last checkpoint's (its weight average

@@ -233,9 +233,8 @@ impl Server {
                         }
                     }
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(5));
-                }
+                // Nothing to accept yet (the listener is non-blocking), or a failed accept
+                // (the client gave up): look again shortly.
                 Err(_) => std::thread::sleep(Duration::from_millis(5)),
             }
         }
@@ -310,11 +309,7 @@ fn read_head(s: &mut TcpStream) -> Option<(Vec<u8>, Vec<u8>)> {
         match s.read(&mut chunk) {
             Ok(0) => return None,
             Ok(n) => buf.extend_from_slice(&chunk[..n]),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+            Err(e) if timed_out(&e) => {}
             Err(_) => return None,
         }
     }
@@ -395,6 +390,15 @@ fn handshake(mut s: TcpStream, shared: &Shared) -> Result<WebSocket<TcpStream>, 
     ))
 }
 
+/// A read that ran into the socket's timeout (set so that blocked reads look at the
+/// shutdown flag or a deadline), not a failure.
+fn timed_out(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+    )
+}
+
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
@@ -409,11 +413,7 @@ fn close(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str) {
     while Instant::now() < deadline {
         match ws.read() {
             Ok(_) => {}
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+            Err(tungstenite::Error::Io(e)) if timed_out(&e) => {}
             Err(_) => break,
         }
     }
@@ -444,11 +444,7 @@ fn close_unread(ws: &mut WebSocket<TcpStream>, code: CloseCode, reason: &str, sh
         match s.read(&mut buf) {
             Ok(0) => break,
             Ok(n) => read += n,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+            Err(e) if timed_out(&e) => {}
             Err(_) => break,
         }
     }
@@ -475,14 +471,7 @@ fn connection(stream: TcpStream, shared: &Shared) {
         }
         let msg = match ws.read() {
             Ok(m) => m,
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                continue
-            }
+            Err(tungstenite::Error::Io(e)) if timed_out(&e) => continue,
             Err(tungstenite::Error::Capacity(e)) => {
                 let _ = ws.send(Message::text(format!(
                     "request refused: {e} (the server's limit is {} bytes)",

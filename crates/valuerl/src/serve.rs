@@ -136,11 +136,7 @@ fn preset_of(cfg: &valuerl_policy::PolicyConfig) -> &'static str {
 }
 
 fn dataset_fps(policy: &std::path::Path) -> Result<f64> {
-    let path = policy.join("policy.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let meta: valuerl_policy::policy::PolicyMeta =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let meta = valuerl_policy::policy::PolicyMeta::read(policy)?;
     let root = meta
         .datasets
         .first()
