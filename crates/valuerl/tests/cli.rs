@@ -1310,6 +1310,21 @@ fn smoke_study_runs_end_to_end() {
         .as_str()
         .unwrap()
         .contains("never trained on"));
+    // The paper's numbers come from one table, each with its source; the report quotes them
+    // (Table 2's one round, not invented per-round figures).
+    let paper = json["paper_numbers"].as_array().unwrap();
+    assert!(paper.len() > 50);
+    assert!(paper
+        .iter()
+        .all(|n| n["source"].is_string() && n["text"].is_string()));
+    assert!(
+        md.contains("Paper (Table 2, chip-insertion, after one round): dagger 20%"),
+        "{md}"
+    );
+    assert!(
+        md.contains("online-strict 46% -> 86% over three rounds"),
+        "{md}"
+    );
     // The machine that decides the run's rounding.
     assert!(json["machine"]["gemm_kernel"].is_string());
     assert!(!json["machine"]["cpu"].as_str().unwrap().is_empty());

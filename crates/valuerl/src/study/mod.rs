@@ -10,9 +10,11 @@
 //! [`config`] parses and checks the config once; [`plan`] lays out every unit from it;
 //! [`stages`] runs them through [`units`] (fingerprinted, resumable, `--jobs` at a time);
 //! [`results`] reads the finished units back and [`report`] writes the report from them
-//! alone, with the statistics in [`verdict`] and [`pool`].
+//! alone, with the statistics in [`verdict`] and [`pool`] and the paper's own numbers from
+//! [`paper`].
 
 pub mod config;
+pub mod paper;
 pub mod plan;
 pub mod pool;
 pub mod report;

@@ -158,6 +158,7 @@ fn online_section(
         .collect();
     if runs.is_empty() {
         let _ = writeln!(md, "Not run (`online_variants` is empty).\n");
+        paper_online(md, task);
         findings.push(format!(
             "{task}: online value-guided improvement beats DAgger: not tested (no online variants configured)"
         ));
@@ -192,10 +193,7 @@ fn online_section(
     let pooled = |v: &str, round: usize| pooled_round(res, task, v, round);
     online_table(md, dir, task, &runs, rounds, &pooled)?;
     gate_trace(md, dir, root, task, cfg.seed)?;
-    let _ = writeln!(
-        md,
-        "Paper, chip, rounds 1-3: DAgger 50/54/62, Online-Soft 52/64/72, Online-NH 48/58/66, Online-Strict 62/78/86 (from 46%).\n"
-    );
+    paper_online(md, task);
     let last = rounds.saturating_sub(1);
     match (pooled("online-strict", last), pooled("dagger", last)) {
         (Some(a), Some(b)) if rounds > 0 => {
@@ -212,6 +210,13 @@ fn online_section(
         )),
     }
     Ok(())
+}
+
+/// The paper's online figures for `task` (see [`super::paper`]).
+fn paper_online(md: &mut String, task: &str) {
+    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
+        let _ = writeln!(md, "{}\n", super::paper::online_line(t));
+    }
 }
 
 /// Variant `v`'s success in online round `round` of `task`, pooled over its replicates.
@@ -398,6 +403,7 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
     valuerl_fs::write(&dir.join("report.md"), md.as_bytes())?;
     let mut json = serde_json::to_value(res)?;
     json["findings"] = serde_json::json!(findings);
+    json["paper_numbers"] = serde_json::to_value(super::paper::numbers())?;
     valuerl_fs::write(&dir.join("report.json"), &serde_json::to_vec_pretty(&json)?)?;
     Ok(summary(&dir, &findings))
 }
@@ -566,10 +572,9 @@ fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) 
             }
         );
     }
-    let _ = writeln!(
-        md,
-        "\nPaper (real robots, Table 1): No 95.2 / 0.073 / 0.74 / 35.2 / 0.54, chip 28%; Short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, chip 46%; Long 95.1 / 0.069 / 0.66 / 35.8 / 0.58, chip 30%.\n"
-    );
+    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
+        let _ = writeln!(md, "\n{}\n", super::paper::table1_line(t));
+    }
     let ablation: Vec<(String, MetricCi, valuerl_metrics::MetricsReport)> = res
         .metrics
         .iter()
@@ -692,7 +697,9 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
     let png = dir.join(format!("{task}_offline_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![offline success]({task}_offline_success.png)\n");
-    let _ = writeln!(md, "Paper, chip, 10/50/120 h: BC 4/22/20, VG-Soft 10/26/28, VG-NH 6/26/30, VG-Strict 10/36/46.\n");
+    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
+        let _ = writeln!(md, "{}\n", super::paper::scaling_line(t));
+    }
     Ok(())
 }
 
