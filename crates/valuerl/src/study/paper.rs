@@ -44,11 +44,11 @@ impl Source {
     pub fn label(self) -> &'static str {
         match self {
             Source::Table1 => "Table 1",
-            Source::Introduction => "introduction",
+            Source::Introduction => "Introduction",
             Source::Figure5aAsRead => "Figure 5a, values as read from the figure",
             Source::Table2 => "Table 2",
-            Source::Section4_3 => "section 4.3",
-            Source::AppendixA => "appendix A",
+            Source::Section4_3 => "Section 4.3",
+            Source::AppendixA => "Appendix A",
         }
     }
 
@@ -491,7 +491,7 @@ pub fn scaling_line(task: Task) -> String {
     let gain = text_of(Quantity::OfflineGain { task }).unwrap_or("-");
     format!(
         "Paper ({}; the text gives only the 120 h gain), success % at 10/50/120 h of {}: {}. \
-         The {} states value-guided pretraining's gain over BC as {gain}%.",
+         {}: value-guided pretraining improves offline success over BC by {gain}%.",
         Source::Figure5aAsRead.label(),
         task.name(),
         series.join(", "),
@@ -680,7 +680,7 @@ mod tests {
         assert!(table1_line(BLOCK).contains("short 95.6 / 0.067 / 0.70 / 41.1 / 0.62, success 60%"));
         assert!(scaling_line(BLOCK).contains("VG-Soft 26/50/60"));
         assert!(online_line(BLOCK).contains("online-soft 84%"));
-        assert!(!online_line(BLOCK).contains("section 4.3"));
+        assert!(!online_line(BLOCK).contains("Section 4.3"));
     }
 
     /// `numbers_after` reads LaTeX cells and slashed series.

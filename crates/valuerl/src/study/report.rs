@@ -132,9 +132,69 @@ fn difference_verdict(a: (f64, f64), b: (f64, f64), scale: f64, digits: usize) -
     )
 }
 
-/// [`difference_verdict`] on two subjects' success rates, in points.
+/// [`difference_verdict`] on two subjects' success rates, in points, with the smallest
+/// difference from `b` the comparison could detect ([`detectable`]).
 fn verdict(a: &Pooled, b: &Pooled) -> String {
-    difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0)
+    format!(
+        "{}; detectable: {:.0} points",
+        difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0),
+        100.0 * detectable(a, b)
+    )
+}
+
+/// The number of independent episodes a pooled rate is worth: its binomial variance over its
+/// pooled variance (fewer than its episodes when the seeds disagree), or its episodes when the
+/// rate is 0 or 1 (no spread to measure).
+fn effective_episodes(p: &Pooled) -> f64 {
+    let binomial = p.rate * (1.0 - p.rate);
+    let episodes = p.episodes.max(1) as f64;
+    if p.var > 0.0 && binomial > 0.0 {
+        (binomial / p.var).clamp(1.0, episodes)
+    } else {
+        episodes
+    }
+}
+
+/// The smallest improvement `d` over `base`'s rate that a comparison of `a` with `base`
+/// detects (the difference's 95% interval clear of zero) with 80% power:
+/// `d = (z_0.975 + z_0.8) sqrt(p (1 - p) / n_base + (p + d) (1 - p - d) / n_a)` with `p` the
+/// base rate and `n` each side's [`effective_episodes`], solved by fixed-point iteration. It
+/// comes from the base rate, the evaluation episodes and, through the pooled variance, the
+/// seeds.
+fn detectable(a: &Pooled, base: &Pooled) -> f64 {
+    let k = 1.959_964 + 0.841_621;
+    let (na, nb) = (effective_episodes(a), effective_episodes(base));
+    let p = base.rate.clamp(0.0, 1.0);
+    let mut d: f64 = 0.5;
+    for _ in 0..200 {
+        let q = (p + d).min(1.0);
+        let next = k * (p * (1.0 - p) / nb + q * (1.0 - q) / na).sqrt();
+        if (next - d).abs() < 1e-9 {
+            break;
+        }
+        d = next;
+    }
+    d
+}
+
+/// The finding "`a_name` beats `b_name`" (`claim`) from their pooled success (primary) and
+/// subgoals completed (secondary), or `not tested` naming what is missing.
+fn pairwise_finding(
+    task: &str,
+    claim: &str,
+    (a_name, a): (&str, Option<&Pooled>),
+    (b_name, b): (&str, Option<&Pooled>),
+) -> String {
+    match (a, b) {
+        (Some(a), Some(b)) => format!(
+            "{task}: {claim}: {} ({a_name} {} vs {b_name} {}); by subgoals completed (secondary): {}",
+            verdict(a, b),
+            pct(a),
+            pct(b),
+            progress_verdict(a.subgoals, b.subgoals)
+        ),
+        _ => format!("{task}: {claim}: not tested (needs {a_name} and {b_name})"),
+    }
 }
 
 /// Figure 6 / Table 2 analogue: success per round of each online variant (pooled over its
@@ -194,22 +254,56 @@ fn online_section(
     online_table(md, dir, task, &runs, rounds, &pooled)?;
     gate_trace(md, dir, root, task, cfg.seed)?;
     paper_online(md, task);
+    online_power(md, pooled("online-strict", 0).as_ref());
     let last = rounds.saturating_sub(1);
-    match (pooled("online-strict", last), pooled("dagger", last)) {
-        (Some(a), Some(b)) if rounds > 0 => {
-            findings.push(format!(
-                "{task}: online value-guided improvement (Online-Strict) beats DAgger after round {last}: {} ({} vs {}); by subgoals completed (secondary): {}",
-                verdict(&a, &b),
-                pct(&a),
-                pct(&b),
-                progress_verdict(a.subgoals, b.subgoals)
-            ));
-        }
-        _ => findings.push(format!(
-            "{task}: online value-guided improvement beats DAgger: not tested (needs online-strict and dagger)"
-        )),
-    }
+    let at = |v: &str, round: usize| pooled(v, round).filter(|_| rounds > 1);
+    let (strict, nh, dagger) = (
+        at("online-strict", last),
+        at("online-nh", last),
+        at("dagger", last),
+    );
+    findings.push(pairwise_finding(
+        task,
+        &format!("online value-guided improvement (Online-Strict) beats DAgger after round {last}"),
+        ("online-strict", strict.as_ref()),
+        ("dagger", dagger.as_ref()),
+    ));
+    findings.push(pairwise_finding(
+        task,
+        &format!(
+            "more reliable values give better online improvement (Online-Strict beats Online-NH after round {last})"
+        ),
+        ("online-strict", strict.as_ref()),
+        ("online-nh", nh.as_ref()),
+    ));
+    findings.push(pairwise_finding(
+        task,
+        &format!("DAgger falls over the rounds (its round 0 beats its round {last})"),
+        ("dagger round 0", at("dagger", 0).as_ref()),
+        (&format!("dagger round {last}"), dagger.as_ref()),
+    ));
     Ok(())
+}
+
+/// What the online comparison can detect: the smallest difference (80% power) between two
+/// variants at the base policy's success rate with this run's evaluation episodes and seeds,
+/// against the 15 points the paper's one-round differences are about.
+fn online_power(md: &mut String, base: Option<&Pooled>) {
+    let Some(b) = base else {
+        return;
+    };
+    let d = 100.0 * detectable(b, b);
+    let enough = if d <= 15.0 {
+        "so a 15-point difference between variants is detectable"
+    } else {
+        "so this run cannot reliably detect a 15-point difference between variants (that needs more evaluation episodes or online seeds)"
+    };
+    let _ = writeln!(
+        md,
+        "Power: at the base policy's {:.0}% success over {} evaluation episodes, two online variants must differ by {d:.0} points to be told apart with 80% power (5% two-sided), {enough}.\n",
+        100.0 * b.rate,
+        b.episodes
+    );
 }
 
 /// The paper's online figures for `task` (see [`super::paper`]).
@@ -380,7 +474,7 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
             root,
         };
         table1_section(&mut md, &mut findings, &sec);
-        correlation_section(&mut md, &sec);
+        correlation_section(&mut md, &mut findings, &sec);
         offline_section(&mut md, &sec)?;
         offline_findings(&mut findings, &sec);
         progress_section(&mut md, &sec);
@@ -597,7 +691,7 @@ fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) 
 
 /// Spearman rank correlation of each reliability metric with downstream success (and
 /// subgoals completed) across the history variants.
-fn correlation_section(md: &mut String, s: &Section<'_>) {
+fn correlation_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) {
     let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
     let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
     let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
@@ -653,6 +747,56 @@ fn correlation_section(md: &mut String, s: &Section<'_>) {
         }
         let _ = writeln!(md, "With downstream {what}: {}\n", cells.join("; "));
     }
+    findings.push(format!(
+        "{task}: more reliable values predict downstream success (rank correlation of Table 1's five metrics with success across history variants): {}",
+        correlation_verdict(&pairs)
+    ));
+}
+
+/// Fewest variants a rank correlation gets an interval from.
+const MIN_CORRELATION_VARIANTS: usize = 5;
+
+/// The verdict on "reliability metrics predict downstream success" from `(metrics, success,
+/// _)` per variant: `too few variants` below [`MIN_CORRELATION_VARIANTS`]; else each paper
+/// metric's Spearman correlation with its 95% Fisher-z interval (standard error
+/// `sqrt(1.06 / (n - 3))`, Fieller, Hartley and Pearson 1957), and `holds` when a majority of
+/// the five have an interval clear of zero in the direction the paper marks as better
+/// (positive for MOR, Sensitivity and Slope, negative for the bumps), `does not hold` when a
+/// majority are clear the other way, else `inconclusive`.
+fn correlation_verdict(pairs: &[(&valuerl_metrics::MetricsReport, f64, Option<f64>)]) -> String {
+    let n = pairs.len();
+    if n < MIN_CORRELATION_VARIANTS {
+        return format!(
+            "too few variants ({n} with a downstream policy; an interval needs at least {MIN_CORRELATION_VARIANTS})"
+        );
+    }
+    let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
+    let half = 1.959_964 * (1.06 / (n as f64 - 3.0)).sqrt();
+    let (mut agree, mut against, mut cells) = (0, 0, Vec::new());
+    for (name, value, _, higher) in TABLE1_METRICS {
+        let xs: Option<Vec<f64>> = pairs.iter().map(|p| value(p.0)).collect();
+        let Some(r) = xs.and_then(|xs| valuerl_metrics::spearman(&xs, &success)) else {
+            cells.push(format!("{name} undefined"));
+            continue;
+        };
+        let z = r.clamp(-0.999_999, 0.999_999).atanh();
+        let (lo, hi) = ((z - half).tanh(), (z + half).tanh());
+        let sign = if higher { 1.0 } else { -1.0 };
+        if sign * lo > 0.0 && sign * hi > 0.0 {
+            agree += 1;
+        } else if sign * lo < 0.0 && sign * hi < 0.0 {
+            against += 1;
+        }
+        cells.push(format!("{name} {r:+.2} [{lo:+.2}, {hi:+.2}]"));
+    }
+    let v = if agree >= 3 {
+        "holds"
+    } else if against >= 3 {
+        "does not hold"
+    } else {
+        "inconclusive"
+    };
+    format!("{v} ({n} variants: {})", cells.join("; "))
 }
 
 /// Figure 5 analogue: offline success against data size, as a table and a plot.
@@ -703,19 +847,49 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
     Ok(())
 }
 
-/// The offline findings: VG-Strict beats BC at the largest size, and its gap grows with data.
+/// The offline findings: value guidance (VG-Strict) beats BC at every data size and its gap
+/// grows with data; more reliable values give better policies (VG-Strict beats VG-NH and
+/// VG-LH); the best threshold is task-dependent (strict on chip insertion, soft on block
+/// disassembly, paper section 4.2).
 fn offline_findings(findings: &mut Vec<String>, s: &Section<'_>) {
     let (cfg, task, largest) = (s.cfg, s.task, s.largest);
     let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
-    if let (Some(vg), Some(bc)) = (find(task, largest, "vg-strict"), find(task, largest, "bc")) {
-        findings.push(format!(
-            "{task}: value-guided pretraining (VG-Strict) beats BC at {largest} episodes: {} ({} vs {}); by subgoals completed (secondary): {}",
-            verdict(vg, bc),
-            pct(vg),
-            pct(bc),
-            progress_verdict(vg.subgoals, bc.subgoals)
+    let mut sizes = cfg.episodes.clone();
+    sizes.sort_unstable();
+    for &n in &sizes {
+        findings.push(pairwise_finding(
+            task,
+            &format!("value-guided pretraining (VG-Strict) beats BC at {n} episodes"),
+            ("vg-strict", find(task, n, "vg-strict")),
+            ("bc", find(task, n, "bc")),
         ));
     }
+    for (other, paper, history) in [
+        ("vg-nh", "VG-NH", "no-history"),
+        ("vg-lh", "VG-LH", "long-history"),
+    ] {
+        findings.push(pairwise_finding(
+            task,
+            &format!(
+                "more reliable values give better policies (VG-Strict, short-history labels, beats {paper}, {history} labels, at {largest} episodes)"
+            ),
+            ("vg-strict", find(task, largest, "vg-strict")),
+            (other, find(task, largest, other)),
+        ));
+    }
+    // The paper's section 4.2: strict on chip insertion, soft on block disassembly.
+    let (better, worse, claim) = match task.parse::<valuerl_sim::Task>() {
+        Ok(valuerl_sim::Task::BlockDisassembly) => {
+            ("vg-soft", "vg-strict", "VG-Soft beats VG-Strict")
+        }
+        _ => ("vg-strict", "vg-soft", "VG-Strict beats VG-Soft"),
+    };
+    findings.push(pairwise_finding(
+        task,
+        &format!("the best quality threshold is task-dependent ({claim} at {largest} episodes)"),
+        (better, find(task, largest, better)),
+        (worse, find(task, largest, worse)),
+    ));
     let smallest = cfg.episodes.iter().copied().min().unwrap_or(0);
     if let (Some(a0), Some(b0), Some(a1), Some(b1)) = (
         find(task, smallest, "vg-strict"),
@@ -1236,6 +1410,67 @@ fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> &'static str
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A metrics report whose five paper metrics are `good` (higher is better for MOR,
+    /// Sensitivity and Slope; the bumps get `-good`).
+    fn metrics_with(good: f64) -> valuerl_metrics::MetricsReport {
+        let input = valuerl_metrics::MetricsInput {
+            episodes: vec![valuerl_metrics::EpisodeValues::new(vec![0.1, 0.2], true)],
+        };
+        let mut r =
+            valuerl_metrics::compute(&input, &valuerl_metrics::MetricParams::default()).unwrap();
+        r.mor = Some(good);
+        r.bump_ratio = Some(-good);
+        r.bump_magnitude_frames = Some(-good);
+        r.error_sensitivity_frames = Some(good);
+        r.error_slope_frames = Some(good);
+        r
+    }
+
+    /// Fewer than five variants give no interval; eight with metrics ordered as their success
+    /// hold, ordered against it do not hold, unrelated ones are inconclusive.
+    #[test]
+    fn correlation_verdict_needs_five_variants_and_clear_intervals() {
+        let reports: Vec<valuerl_metrics::MetricsReport> =
+            (0..8).map(|i| metrics_with(i as f64)).collect();
+        let rows = |success: &dyn Fn(usize) -> f64| -> Vec<(&valuerl_metrics::MetricsReport, f64, Option<f64>)> {
+            reports.iter().enumerate().map(|(i, m)| (m, success(i), None)).collect()
+        };
+        let few = rows(&|i| i as f64);
+        assert!(correlation_verdict(&few[..3]).starts_with("too few variants (3 with"));
+        let v = correlation_verdict(&rows(&|i| i as f64));
+        assert!(v.starts_with("holds (8 variants: MOR +1.00"), "{v}");
+        assert!(correlation_verdict(&rows(&|i| -(i as f64))).starts_with("does not hold"));
+        let zigzag = [3.0, 7.0, 1.0, 5.0, 0.0, 6.0, 2.0, 4.0];
+        let v = correlation_verdict(&rows(&|i| zigzag[i]));
+        assert!(v.starts_with("inconclusive"), "{v}");
+    }
+
+    /// The smallest detectable improvement: two single-seed 100-episode evaluations at a 20%
+    /// base rate detect about 17 points; at 0% over 12 episodes, about 40; seeds that
+    /// disagree (a pooled variance above the binomial one) raise it.
+    #[test]
+    fn detectable_difference_at_80_percent_power() {
+        let pooled = |rate: f64, episodes: usize, var: f64| Pooled {
+            per_seed: vec![(Some(0), rate)],
+            successes: (rate * episodes as f64).round() as usize,
+            episodes,
+            rate,
+            ci: (0.0, 1.0),
+            var,
+            subgoals: None,
+        };
+        let p = pooled(0.2, 100, 0.2 * 0.8 / 100.0);
+        let d = detectable(&p, &p);
+        let k = 1.959_964 + 0.841_621;
+        let q: f64 = 0.2 + d;
+        assert!((d - k * (0.0016 + q * (1.0 - q) / 100.0).sqrt()).abs() < 1e-6);
+        assert!((0.16..0.19).contains(&d), "{d}");
+        let zero = pooled(0.0, 12, 0.0);
+        assert!((0.35..0.45).contains(&detectable(&zero, &zero)));
+        let spread = pooled(0.2, 100, 4.0 * 0.0016);
+        assert!(detectable(&spread, &spread) > d + 0.1);
+    }
 
     /// Short holds when best with clear intervals on 3 of the 5 metrics; overlapping
     /// intervals make it inconclusive.
