@@ -157,4 +157,10 @@ pub trait Agent<E: Env + ?Sized> {
     fn intervening(&self) -> bool {
         false
     }
+    /// Whether the last chunk returned by [`Agent::act`] was a flawed action of a scripted
+    /// operator: a hesitation pause, or part of a careless attempt (a premature grasp, a
+    /// rushed alignment, a misplacement). Policies and ideal controllers are never flagged.
+    fn suboptimal(&self) -> bool {
+        false
+    }
 }

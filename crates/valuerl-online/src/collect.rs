@@ -17,7 +17,7 @@ use valuerl_core::rng::episode_seeds;
 use valuerl_core::runner::{run_indexed, RolloutMeta};
 use valuerl_core::{Episode, Observation, OperatorProfile};
 use valuerl_data::{add_frame_columns, encode_episode, ColumnValues, Dataset, DatasetWriter};
-use valuerl_sim::{rollout_intervened, InterveneParams, SimOptions, Task};
+use valuerl_sim::{rollout_intervened, InterveneParams, Intervened, SimOptions, Task};
 
 /// Name of the per-frame column holding the policy's own action (equal to `action` where the
 /// policy acted; where the human acted, what the policy would have done in that state).
@@ -29,7 +29,10 @@ pub const POLICY_ACTION: &str = "action.policy";
 pub struct CollectConfig {
     /// Rollouts per round (paper: 500 on the real robot).
     pub rollouts: usize,
-    /// Skill of the scripted human who intervenes (the paper's operators are experts).
+    /// Skill of the scripted human who intervenes: `average` by default, whose corrections
+    /// contain hesitation and careless attempts, as people's do (the paper attributes DAgger's
+    /// collapse to the suboptimal behaviour in human corrections, section 4.3); `expert` for
+    /// nearly ideal corrections, `novice` for worse ones.
     pub human: OperatorProfile,
     /// When the human takes over and hands back.
     pub intervene: InterveneParams,
@@ -41,7 +44,7 @@ impl Default for CollectConfig {
     fn default() -> Self {
         CollectConfig {
             rollouts: 20,
-            human: OperatorProfile::Expert,
+            human: OperatorProfile::Average,
             intervene: InterveneParams::default(),
             threads: 0,
         }
@@ -61,6 +64,18 @@ pub struct CollectSummary {
     pub intervention_frames: usize,
     /// Rollouts in which the human took over at least once.
     pub rollouts_with_intervention: usize,
+    /// Frames the human chose whose action was flawed: a hesitation pause or part of a
+    /// careless attempt (`valuerl_core::Agent::suboptimal`).
+    #[serde(default)]
+    pub suboptimal_intervention_frames: usize,
+}
+
+impl CollectSummary {
+    /// The share of the human's frames that were flawed (`None` without human frames).
+    pub fn suboptimal_share(&self) -> Option<f64> {
+        (self.intervention_frames > 0)
+            .then(|| self.suboptimal_intervention_frames as f64 / self.intervention_frames as f64)
+    }
 }
 
 /// The stream name of round `round`'s rollouts (distinct from evaluation layouts).
@@ -99,15 +114,18 @@ pub fn collect(
     };
     let spec = valuerl_sim::task::spec(task, &opts);
     let name = stream(task, round);
-    let run = |i: usize| -> Result<(Episode, Vec<Vec<f32>>), OnlineError> {
+    let run = |i: usize| -> Result<(Episode, Vec<Vec<f32>>, usize), OnlineError> {
         let seeds = episode_seeds(seed, &name, i as u64);
         let meta = RolloutMeta {
             episode_index: i,
             operator: Some("policy".into()),
             seeds,
         };
-        let (ep, mut p) =
-            rollout_intervened(task, &opts, meta, policy.clone(), cfg.human, cfg.intervene);
+        let Intervened {
+            episode: ep,
+            policy: mut p,
+            suboptimal_frames,
+        } = rollout_intervened(task, &opts, meta, policy.clone(), cfg.human, cfg.intervene);
         if let Some(e) = &p.last_error {
             return Err(OnlineError::Rollout {
                 index: i,
@@ -137,10 +155,10 @@ pub fn collect(
                 proposals.push(f.action.clone());
             }
         }
-        Ok((ep, proposals))
+        Ok((ep, proposals, suboptimal_frames))
     };
     let results = run_indexed(cfg.rollouts, cfg.threads, run, |r| {
-        on_done(r.as_ref().is_ok_and(|(ep, _)| ep.meta.success))
+        on_done(r.as_ref().is_ok_and(|(ep, _, _)| ep.meta.success))
     });
     let mut summary = CollectSummary {
         rollouts: 0,
@@ -148,11 +166,13 @@ pub fn collect(
         frames: 0,
         intervention_frames: 0,
         rollouts_with_intervention: 0,
+        suboptimal_intervention_frames: 0,
     };
     let mut w = DatasetWriter::create(out, &spec, true)?;
     let mut proposals = BTreeMap::new();
     for r in results {
-        let (ep, prop) = r?;
+        let (ep, prop, suboptimal) = r?;
+        summary.suboptimal_intervention_frames += suboptimal;
         summary.rollouts += 1;
         summary.successes += usize::from(ep.meta.success);
         summary.frames += ep.frames.len();

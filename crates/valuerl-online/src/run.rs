@@ -179,6 +179,12 @@ impl OnlineConfig {
                 "must be at least 1",
             ));
         }
+        if self.collect.human == valuerl_core::OperatorProfile::Policy {
+            return Err(OnlineError::config(
+                "collect.human",
+                "must be a human profile: expert, average or novice",
+            ));
+        }
         if self.eval_episodes == 0 {
             return Err(OnlineError::config("eval_episodes", "must be at least 1"));
         }

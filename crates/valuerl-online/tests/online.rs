@@ -136,6 +136,10 @@ fn one_value_guided_round_trains_an_adapter_evaluates_and_resumes_exactly() {
     let c = r1.collected.as_ref().unwrap();
     assert_eq!(c.rollouts, 3);
     assert!(c.intervention_frames > 0, "the human intervened: {c:?}");
+    // The default human is an average operator: some of its corrections are flawed.
+    assert_eq!(cfg.collect.human, valuerl_core::OperatorProfile::Average);
+    assert!(c.suboptimal_intervention_frames <= c.intervention_frames);
+    assert!(c.suboptimal_share().is_some());
     assert!(r1.online_high_fraction.is_some());
     assert_eq!(r1.episodes, 3);
     assert!(full.join("round-1/adapter/model.safetensors").exists());

@@ -834,6 +834,8 @@ pub struct BlockOperator {
     wrong_plate: bool,
     last_error_seen: bool,
     reopen: [bool; 2],
+    /// Whether the last action was flawed (see [`Agent::suboptimal`]).
+    flawed: bool,
 }
 
 impl BlockOperator {
@@ -849,6 +851,7 @@ impl BlockOperator {
             careless: false,
             wrong_plate: false,
             last_error_seen: false,
+            flawed: false,
             reopen: [false; 2],
         }
     }
@@ -1116,11 +1119,13 @@ impl Agent<BlockEnv> for BlockOperator {
         self.wrong_plate = false;
         self.last_error_seen = false;
         self.reopen = [false; 2];
+        self.flawed = false;
     }
 
     fn act(&mut self, env: &BlockEnv, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
         let w = env.world();
         if self.noise[0].paused(&mut self.rng) {
+            self.flawed = true;
             return Some(ActionChunk {
                 actions: vec![vec![
                     0.0,
@@ -1142,8 +1147,14 @@ impl Agent<BlockEnv> for BlockOperator {
             self.careless = chance(&mut self.rng, self.params.rush_rate / 6.0);
             self.wrong_plate = chance(&mut self.rng, self.params.misplace_rate / 6.0);
         }
+        self.flawed = self.careless || self.wrong_plate;
         let a = self.decide(w)?;
         Some(ActionChunk { actions: vec![a] })
+    }
+
+    /// A hesitation pause, or an action while a careless or wrong-plate subgoal is under way.
+    fn suboptimal(&self) -> bool {
+        self.flawed
     }
 }
 

@@ -1017,6 +1017,8 @@ pub struct ChipOperator {
     reopening: bool,
     retreat: u32,
     last_error_seen: bool,
+    /// Whether the last action was flawed (see [`Agent::suboptimal`]).
+    flawed: bool,
     failures: u32,
 }
 
@@ -1038,6 +1040,7 @@ impl ChipOperator {
             reopening: false,
             retreat: 0,
             last_error_seen: false,
+            flawed: false,
             failures: 0,
         }
     }
@@ -1250,17 +1253,20 @@ impl Agent<ChipEnv> for ChipOperator {
         self.retreat = 0;
         self.last_error_seen = false;
         self.failures = 0;
+        self.flawed = false;
         self.new_attempt(self.params.premature_grasp_rate);
     }
 
     fn act(&mut self, env: &ChipEnv, _obs: &Observation, _info: &StepInfo) -> Option<ActionChunk> {
         let w = env.world();
         if self.noise.paused(&mut self.rng) {
+            self.flawed = true;
             return Some(ActionChunk {
                 actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, w.grip_cmd]],
             });
         }
         self.noise.advance(&mut self.rng);
+        self.flawed = self.attempt == Attempt::Careless;
         let a = self.decide(w)?;
         if w.pcb_held()
             && self.attempt == Attempt::Fresh
@@ -1270,6 +1276,12 @@ impl Agent<ChipEnv> for ChipOperator {
             self.attempt = Attempt::Careless;
         }
         Some(ActionChunk { actions: vec![a] })
+    }
+
+    /// A hesitation pause, or an action of a careless attempt (premature grasp, rushed
+    /// alignment, misplaced PCB).
+    fn suboptimal(&self) -> bool {
+        self.flawed
     }
 }
 

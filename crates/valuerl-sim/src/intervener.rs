@@ -3,7 +3,8 @@
 //! It watches a policy act. When an error starts, or when the policy makes no progress for
 //! [`InterveneParams::stuck_steps`] steps, it takes over after a reaction delay, acts with a
 //! scripted operator (whose drift and mistakes make the correction imperfect), and hands back
-//! once the next subgoal is reached with no error unresolved.
+//! once the next subgoal is reached with no error unresolved. It counts the human frames
+//! that were flawed ([`Agent::suboptimal`]: hesitation, careless attempts).
 
 use crate::profile::chance;
 use rand::Rng;
@@ -54,6 +55,7 @@ pub struct Intervener<P, H> {
     acting: bool,
     was_error: bool,
     interventions: usize,
+    suboptimal_frames: usize,
     /// Steps covered by the last returned chunk (time advances by it).
     last_len: usize,
 }
@@ -74,6 +76,7 @@ impl<P, H> Intervener<P, H> {
             acting: false,
             was_error: false,
             interventions: 0,
+            suboptimal_frames: 0,
             last_len: 0,
         }
     }
@@ -81,6 +84,12 @@ impl<P, H> Intervener<P, H> {
     /// Number of take-overs in the current episode.
     pub fn interventions(&self) -> usize {
         self.interventions
+    }
+
+    /// Frames of the current episode in which the human acted and the action was flawed
+    /// (the human acts one frame per call).
+    pub fn suboptimal_frames(&self) -> usize {
+        self.suboptimal_frames
     }
 }
 
@@ -100,6 +109,7 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
         self.acting = false;
         self.was_error = false;
         self.interventions = 0;
+        self.suboptimal_frames = 0;
         self.last_len = 0;
     }
 
@@ -141,6 +151,7 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
             if let Some(chunk) = self.human.act(env, obs, info) {
                 self.acting = true;
                 self.last_len = 1;
+                self.suboptimal_frames += usize::from(self.human.suboptimal());
                 // The human acts one step at a time.
                 return Some(ActionChunk {
                     actions: chunk.actions.into_iter().take(1).collect(),
@@ -164,6 +175,10 @@ impl<E: Env, P: Agent<E>, H: Agent<E>> Agent<E> for Intervener<P, H> {
 
     fn intervening(&self) -> bool {
         self.acting
+    }
+
+    fn suboptimal(&self) -> bool {
+        self.acting && self.human.suboptimal()
     }
 }
 
@@ -189,6 +204,54 @@ mod tests {
                 actions: vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0]; 8],
             })
         }
+    }
+
+    /// The share of the human's frames flagged suboptimal over intervened rollouts of a
+    /// stuck policy, and the number of human frames.
+    fn suboptimal_share(profile: OperatorProfile, episodes: u64) -> (f64, usize) {
+        let mut env = ChipEnv::new(ChipConfig {
+            render: false,
+            ..Default::default()
+        });
+        let (mut flawed, mut human) = (0, 0);
+        for i in 0..episodes {
+            let mut agent =
+                Intervener::new(Idle, ChipOperator::new(profile), InterveneParams::default());
+            let seeds = episode_seeds(11, "chip-insertion", i);
+            let meta = RolloutMeta {
+                episode_index: i as usize,
+                operator: Some("policy".into()),
+                seeds: valuerl_core::EpisodeSeeds {
+                    operator: seeds.intervener,
+                    ..seeds
+                },
+            };
+            let ep = rollout(&mut env, &mut agent, meta);
+            flawed += agent.suboptimal_frames();
+            human += ep.meta.intervention_frames;
+        }
+        (flawed as f64 / human.max(1) as f64, human)
+    }
+
+    /// Corrections carry the profile's flaws: an average human's share of flagged frames is at
+    /// least its hesitation share (14.8%, less a tolerance for the pauses' correlation) and
+    /// includes careless attempts on top (measured: 17.1% of 3362 frames); an expert's is a
+    /// few percent (1.4%); a novice's is higher (41.7%).
+    #[test]
+    fn corrections_are_suboptimal_at_the_profiles_rate() {
+        use crate::profile::ProfileParams;
+        let (average, n) = suboptimal_share(OperatorProfile::Average, 60);
+        assert!(n > 2000, "{n} human frames");
+        let hesitation = ProfileParams::of(OperatorProfile::Average).hesitation_share();
+        assert!((hesitation - 0.148).abs() < 0.001, "{hesitation}");
+        assert!(
+            average > hesitation - 0.04 && average < hesitation + 0.15,
+            "average: {average} of {n} human frames flagged (hesitation alone {hesitation})"
+        );
+        let (expert, _) = suboptimal_share(OperatorProfile::Expert, 60);
+        assert!(expert < 0.06, "expert: {expert}");
+        let (novice, _) = suboptimal_share(OperatorProfile::Novice, 60);
+        assert!(novice > average, "novice {novice} vs average {average}");
     }
 
     #[test]

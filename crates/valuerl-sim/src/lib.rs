@@ -17,5 +17,6 @@ pub mod task;
 
 pub use intervener::InterveneParams;
 pub use task::{
-    demonstration, make_env, rollout_intervened, OperatorMix, SimOptions, Task, TaskError,
+    demonstration, make_env, rollout_intervened, Intervened, OperatorMix, SimOptions, Task,
+    TaskError,
 };

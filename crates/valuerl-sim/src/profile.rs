@@ -80,6 +80,19 @@ impl ProfileParams {
     }
 }
 
+impl ProfileParams {
+    /// The long-run share of an operator's steps spent in hesitation pauses: a free step
+    /// starts a pause with probability `r = pause_rate`, and a pause lasts that step plus a
+    /// uniform `[3, pause_max_steps]` more (mean `m` in all), so the share is
+    /// `r m / ((1 - r) + r m)` (expert 1.1%, average 14.8%, novice 34.2%). Careless attempts
+    /// come on top of it in [`valuerl_core::Agent::suboptimal`].
+    pub fn hesitation_share(&self) -> f64 {
+        let r = f64::from(self.pause_rate);
+        let m = 1.0 + (3.0 + f64::from(self.pause_max_steps.max(3))) / 2.0;
+        r * m / ((1.0 - r) + r * m)
+    }
+}
+
 /// The operator's perception and motor noise: drifting offsets, pauses.
 #[derive(Debug, Clone)]
 pub struct Noise {

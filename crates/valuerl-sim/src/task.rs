@@ -277,7 +277,7 @@ pub fn demonstration(
 /// `human` operator of that profile takes over when the robot errs or is stuck and hands back
 /// after the next subgoal. Frames the human chose are flagged `intervention`. The layout comes
 /// from `meta.seeds.layout`; the intervener (and through it the policy and the human) is
-/// reset with `meta.seeds.intervener`. Returns the episode and the policy (for its state).
+/// reset with `meta.seeds.intervener`.
 pub fn rollout_intervened<P>(
     task: Task,
     opts: &SimOptions,
@@ -285,7 +285,7 @@ pub fn rollout_intervened<P>(
     policy: P,
     human: OperatorProfile,
     params: InterveneParams,
-) -> (Episode, P)
+) -> Intervened<P>
 where
     P: Agent<ChipEnv> + Agent<BlockEnv>,
 {
@@ -294,13 +294,32 @@ where
     match task {
         Task::ChipInsertion => {
             let mut a = Intervener::new(policy, ChipOperator::new(human), params);
-            let ep = rollout(&mut ChipEnv::new(chip_cfg(opts)), &mut a, meta);
-            (ep, a.policy)
+            let episode = rollout(&mut ChipEnv::new(chip_cfg(opts)), &mut a, meta);
+            Intervened {
+                episode,
+                suboptimal_frames: a.suboptimal_frames(),
+                policy: a.policy,
+            }
         }
         Task::BlockDisassembly => {
             let mut a = Intervener::new(policy, BlockOperator::new(human), params);
-            let ep = rollout(&mut BlockEnv::new(block_cfg(opts)), &mut a, meta);
-            (ep, a.policy)
+            let episode = rollout(&mut BlockEnv::new(block_cfg(opts)), &mut a, meta);
+            Intervened {
+                episode,
+                suboptimal_frames: a.suboptimal_frames(),
+                policy: a.policy,
+            }
         }
     }
+}
+
+/// What [`rollout_intervened`] returns.
+#[derive(Debug, Clone)]
+pub struct Intervened<P> {
+    /// The episode (frames the human chose are flagged `intervention`).
+    pub episode: Episode,
+    /// The policy, for its state after the episode.
+    pub policy: P,
+    /// Human frames whose action was flawed (hesitation, a careless attempt).
+    pub suboptimal_frames: usize,
 }

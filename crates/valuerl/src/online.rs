@@ -45,6 +45,10 @@ pub struct RunArgs {
     /// Rollouts collected per round.
     #[arg(long)]
     pub rollouts_per_round: Option<usize>,
+    /// Skill of the scripted human who intervenes: average (the default; corrections with
+    /// hesitation and careless attempts), expert or novice.
+    #[arg(long)]
+    pub human: Option<String>,
     /// online-strict, online-soft, online-nh or dagger.
     #[arg(long, default_value = "online-strict")]
     pub variant: String,
@@ -122,6 +126,11 @@ pub fn config_of(a: &RunArgs) -> Result<OnlineConfig> {
     }
     if let Some(n) = a.rollouts_per_round {
         cfg.collect.rollouts = n;
+    }
+    if let Some(h) = &a.human {
+        cfg.collect.human = h
+            .parse::<valuerl_core::OperatorProfile>()
+            .map_err(|e| anyhow::anyhow!("--human: {e}"))?;
     }
     if let Some(n) = a.eval_episodes {
         cfg.eval_episodes = n;
@@ -203,22 +212,24 @@ pub fn run_with(
 
 fn table(s: &OnlineSummary) -> String {
     let mut out = format!(
-        "{:<14} {:>5} {:>9} {:>17} {:>9} {:>11} {:>8}\n",
-        "variant", "round", "success", "95% CI", "rollouts", "human frac", "High"
+        "{:<14} {:>5} {:>9} {:>17} {:>9} {:>11} {:>8} {:>8}\n",
+        "variant", "round", "success", "95% CI", "rollouts", "human frac", "flawed", "High"
     );
     for r in &s.rounds {
-        let (n, human) = match &r.collected {
+        let (n, human, flawed) = match &r.collected {
             Some(c) => (
                 c.rollouts.to_string(),
                 format!(
                     "{:.1}%",
                     100.0 * c.intervention_frames as f64 / c.frames.max(1) as f64
                 ),
+                c.suboptimal_share()
+                    .map_or("-".into(), |f| format!("{:.1}%", 100.0 * f)),
             ),
-            None => ("-".into(), "-".into()),
+            None => ("-".into(), "-".into(), "-".into()),
         };
         out += &format!(
-            "{:<14} {:>5} {:>8.1}% {:>7.1}%-{:>6.1}% {:>9} {:>11} {:>8}\n",
+            "{:<14} {:>5} {:>8.1}% {:>7.1}%-{:>6.1}% {:>9} {:>11} {:>8} {:>8}\n",
             s.variant.name(),
             r.round,
             100.0 * r.success_rate,
@@ -226,6 +237,7 @@ fn table(s: &OnlineSummary) -> String {
             100.0 * r.success_ci95.1,
             n,
             human,
+            flawed,
             r.online_high_fraction
                 .map(|f| format!("{:.1}%", 100.0 * f))
                 .unwrap_or_else(|| "-".into())

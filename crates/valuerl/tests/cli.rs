@@ -1116,6 +1116,8 @@ fn online_run_and_gate_plot_from_the_cli() {
         "3",
         "--threads",
         "2",
+        "--human",
+        "novice",
         "--config",
         s(&over),
         "--out",
@@ -1123,12 +1125,16 @@ fn online_run_and_gate_plot_from_the_cli() {
     ];
     let table = ok(&args);
     assert!(
-        table.contains("online-strict") && table.contains("95% CI"),
+        table.contains("online-strict") && table.contains("95% CI") && table.contains("flawed"),
         "{table}"
     );
     let v: Value =
         serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(v["rounds"].as_array().unwrap().len(), 2);
+    let record: Value =
+        serde_json::from_slice(&std::fs::read(out.join("online.json")).unwrap()).unwrap();
+    assert_eq!(record["config"]["collect"]["human"], "novice", "{record}");
+    assert!(v["rounds"][1]["collected"]["suboptimal_intervention_frames"].is_u64());
     // Rerunning the finished run is a no-op.
     let again = ok(&args);
     assert_eq!(again, table);
@@ -1147,6 +1153,17 @@ fn online_run_and_gate_plot_from_the_cli() {
         s(&out),
     ]);
     assert!(e.contains("online-best"), "{e}");
+    let e = fails(&[
+        "online",
+        "run",
+        "--policy",
+        s(&policy),
+        "--human",
+        "policy",
+        "--out",
+        s(&out),
+    ]);
+    assert!(e.contains("collect.human"), "{e}");
 }
 
 /// The report without its time table (the only part that depends on how long units took).

@@ -6,6 +6,7 @@
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use valuerl_core::OperatorProfile;
 use valuerl_online::OnlineVariant;
 use valuerl_policy::Variant;
 use valuerl_sim::task::{OperatorMix, Task};
@@ -83,6 +84,10 @@ pub struct StudyConfig {
     pub online_rounds: usize,
     /// Rollouts per round (paper: 500 on the real robot).
     pub online_rollouts: usize,
+    /// Skill of the scripted human who corrects the online rollouts: `average` (hesitation and
+    /// careless attempts in the corrections, the suboptimal behaviour the paper blames for
+    /// DAgger's collapse), `expert` or `novice`.
+    pub online_human: OperatorProfile,
     /// Adapter (or DAgger retraining) gradient steps per round (paper: at most 900).
     pub online_steps: u64,
     /// Value fine-tuning steps per round.
@@ -118,6 +123,7 @@ impl Default for StudyConfig {
             online_variants: OnlineVariant::ALL.to_vec(),
             online_rounds: 2,
             online_rollouts: 20,
+            online_human: OperatorProfile::Average,
             online_steps: 600,
             online_value_steps: 200,
             online_seeds: 2,
@@ -401,6 +407,9 @@ impl StudyConfig {
         valuerl_policy::PolicyConfig::preset(&self.policy_preset)
             .map_err(|e| anyhow::anyhow!("policy_preset: {e}"))?;
         self.check_sizes()?;
+        if self.online_human == OperatorProfile::Policy {
+            bail!("online_human: must be a human profile: expert, average or novice");
+        }
         self.check_estimators_exist()
     }
 

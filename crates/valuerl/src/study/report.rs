@@ -242,16 +242,19 @@ fn online_section(
     };
     let _ = writeln!(
         md,
-        "Every variant starts from the VG-Strict policy of the largest data size (round 0) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with the scripted expert intervening. {replicates}.\n",
+        "Every variant starts from the VG-Strict policy of the largest data size (round 0) and evaluates on the offline evaluation's layouts (seed {}). Each round: {} rollouts with a scripted {} operator intervening (its hesitation pauses alone are {:.0}% of its steps; careless attempts come on top). {replicates}.\n",
         runs[0].eval_seed,
         runs[0]
             .rounds
             .get(1)
             .and_then(|r| r.collected.as_ref())
-            .map_or(0, |c| c.rollouts)
+            .map_or(0, |c| c.rollouts),
+        cfg.online_human.name(),
+        100.0 * valuerl_sim::profile::ProfileParams::of(cfg.online_human).hesitation_share()
     );
     let pooled = |v: &str, round: usize| pooled_round(res, task, v, round);
     online_table(md, dir, task, &runs, rounds, &pooled)?;
+    corrections_table(md, &runs, rounds);
     gate_trace(md, dir, root, task, cfg.seed)?;
     paper_online(md, task);
     online_power(md, pooled("online-strict", 0).as_ref());
@@ -386,6 +389,56 @@ fn online_table(
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![online success]({task}_online_success.png)\n");
     Ok(())
+}
+
+/// The human's corrections per round of each variant, over its online runs: the share of the
+/// rollouts' frames the human chose and the share of those that were flawed (hesitation, a
+/// careless attempt).
+fn corrections_table(md: &mut String, runs: &[&valuerl_online::OnlineSummary], rounds: usize) {
+    let mut head = "| variant |".to_string();
+    let mut sep = "| --- |".to_string();
+    for k in 1..rounds {
+        let _ = write!(head, " round {k} |");
+        sep.push_str(" --- |");
+    }
+    let _ = writeln!(
+        md,
+        "Human corrections per round (collected before the round's training): the share of rollout frames the human chose, and how many of those were flawed (hesitation or a careless attempt).\n\n{head}\n{sep}"
+    );
+    let mut variants: Vec<&str> = Vec::new();
+    for s in runs {
+        if !variants.contains(&s.variant.name()) {
+            variants.push(s.variant.name());
+        }
+    }
+    for v in variants {
+        let mut row = format!("| {v} |");
+        for k in 1..rounds {
+            let (human, frames, flawed) = runs
+                .iter()
+                .filter(|s| s.variant.name() == v)
+                .filter_map(|s| s.rounds.get(k).and_then(|r| r.collected.as_ref()))
+                .fold((0, 0, 0), |(h, f, b), c| {
+                    (
+                        h + c.intervention_frames,
+                        f + c.frames,
+                        b + c.suboptimal_intervention_frames,
+                    )
+                });
+            if frames == 0 {
+                row.push_str(" - |");
+            } else {
+                let _ = write!(
+                    row,
+                    " {:.0}% human, {:.0}% of it flawed |",
+                    100.0 * human as f64 / frames as f64,
+                    100.0 * flawed as f64 / human.max(1) as f64
+                );
+            }
+        }
+        let _ = writeln!(md, "{row}");
+    }
+    let _ = writeln!(md);
 }
 
 /// The share of human frames over a variant's rounds and of D_on+ (High) in its last

@@ -381,6 +381,7 @@ pub fn online(r: &Runner, s: &TaskStudy<'_>, fp: &Fingerprints) -> Result<()> {
         oc.eval_seed = s.eval.seed;
         oc.rounds = cfg.online_rounds;
         oc.collect.rollouts = cfg.online_rollouts;
+        oc.collect.human = cfg.online_human;
         oc.eval_episodes = cfg.eval_episodes;
         oc.train.steps = cfg.online_steps;
         oc.seed = o.seed;
