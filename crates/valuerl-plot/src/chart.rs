@@ -34,6 +34,8 @@ pub struct Series {
     pub style: SeriesStyle,
     /// Line width or marker radius in pixels (0 means the default: 2 px lines, 4 px markers).
     pub width: u32,
+    /// Error bars `(x, low, high)`, drawn as capped vertical lines in the series' colour.
+    pub errors: Vec<(f64, f64, f64)>,
 }
 
 impl Series {
@@ -45,6 +47,7 @@ impl Series {
             color: None,
             style: SeriesStyle::Line,
             width: 0,
+            errors: Vec::new(),
         }
     }
 
@@ -65,6 +68,12 @@ impl Series {
     /// The same series with another style.
     pub fn with_style(mut self, s: SeriesStyle) -> Self {
         self.style = s;
+        self
+    }
+
+    /// The same series with error bars `(x, low, high)`.
+    pub fn with_errors(mut self, errors: Vec<(f64, f64, f64)>) -> Self {
+        self.errors = errors;
         self
     }
 }
@@ -131,6 +140,8 @@ pub enum LegendPosition {
     /// Bottom right corner.
     #[default]
     LowerRight,
+    /// To the right of the plot, off the data.
+    Outside,
     /// No legend.
     Hidden,
 }
@@ -162,6 +173,8 @@ pub struct LineChart {
     pub size: (u32, u32),
     /// Legend placement.
     pub legend: LegendPosition,
+    /// x ticks only at whole numbers (rounds, counts), labelled without decimals.
+    pub integer_x: bool,
 }
 
 impl LineChart {
@@ -184,6 +197,7 @@ impl LineChart {
             y_range: None,
             size: (1000, 500),
             legend: LegendPosition::default(),
+            integer_x: false,
         }
     }
 }
@@ -206,6 +220,12 @@ fn span(mut lo: f64, mut hi: f64, pad: f64) -> (f64, f64) {
 
 /// The axis ranges a chart will use.
 pub(crate) fn ranges(chart: &LineChart) -> (f64, f64, f64, f64) {
+    let bars: Vec<(f64, f64)> = chart
+        .series
+        .iter()
+        .flat_map(|s| s.errors.iter())
+        .flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)])
+        .collect();
     let pts = chart
         .series
         .iter()
@@ -216,6 +236,7 @@ pub(crate) fn ranges(chart: &LineChart) -> (f64, f64, f64, f64) {
                 .iter()
                 .flat_map(|b| b.upper.iter().chain(b.lower.iter())),
         )
+        .chain(bars.iter())
         .filter(|p| finite(p));
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
@@ -295,10 +316,88 @@ pub(crate) fn render(path: &Path, chart: &LineChart) -> Result<Vec<u8>, PlotErro
     {
         let root = BitMapBackend::with_buffer(&mut buf, chart.size).into_drawing_area();
         root.fill(&WHITE).map_err(draw_err(path))?;
-        draw_chart(path, &root, chart)?;
+        if chart.legend == LegendPosition::Outside {
+            let (plot, legend) =
+                root.split_horizontally(chart.size.0.saturating_sub(outside_legend_width(chart)));
+            draw_chart(path, &plot, chart)?;
+            draw_outside_legend(path, &legend, chart)?;
+        } else {
+            draw_chart(path, &root, chart)?;
+        }
         root.present().map_err(draw_err(path))?;
     }
     Ok(buf)
+}
+
+/// Width of a 13 px label character, an upper bound for the bundled font (pixels).
+const LABEL_CHAR_PX: i32 = 7;
+/// Height of a row of vertical-line labels (pixels).
+const LABEL_ROW_PX: i32 = 15;
+
+/// Width of the legend column of [`LegendPosition::Outside`]: its longest entry, at most a
+/// third of the figure (pixels).
+fn outside_legend_width(chart: &LineChart) -> u32 {
+    let chars = legend_entries(chart)
+        .iter()
+        .map(|(n, _, _)| n.chars().count())
+        .max()
+        .unwrap_or(0) as u32;
+    (40 + 8 * chars).min(chart.size.0 / 3)
+}
+
+/// The chart's legend entries in drawing order: `(name, colour, kind)` with kind 0 a line,
+/// 1 a marker, 2 a filled patch.
+fn legend_entries(chart: &LineChart) -> Vec<(String, RGBColor, u8)> {
+    let mut out: Vec<(String, RGBColor, u8)> = Vec::new();
+    let mut push = |name: &str, color: RGBColor, kind: u8| {
+        if !name.is_empty() && !out.iter().any(|(n, _, _)| n == name) {
+            out.push((name.to_string(), color, kind));
+        }
+    };
+    for r in &chart.shaded {
+        if let Some(l) = &r.label {
+            push(l, r.color.unwrap_or(Rgb::RED).into(), 2);
+        }
+    }
+    for b in &chart.bands {
+        push(&b.name, b.color.into(), 2);
+    }
+    for (i, s) in chart.series.iter().enumerate() {
+        let kind = u8::from(s.style == SeriesStyle::Markers);
+        push(
+            &s.name,
+            s.color.unwrap_or_else(|| Rgb::palette(i)).into(),
+            kind,
+        );
+    }
+    out
+}
+
+/// The legend of [`LegendPosition::Outside`], one entry per row down the right column.
+fn draw_outside_legend(
+    path: &Path,
+    area: &DrawingArea<BitMapBackend<'_>, Shift>,
+    chart: &LineChart,
+) -> Result<(), PlotError> {
+    let e = draw_err(path);
+    for (k, (name, color, kind)) in legend_entries(chart).into_iter().enumerate() {
+        let y = 60 + 22 * k as i32;
+        match kind {
+            0 => area.draw(&PathElement::new(
+                vec![(4, y), (24, y)],
+                color.stroke_width(2),
+            )),
+            1 => area.draw(&Circle::new((14, y), 4, color.filled())),
+            _ => area.draw(&Rectangle::new(
+                [(4, y - 6), (24, y + 6)],
+                color.mix(0.4).filled(),
+            )),
+        }
+        .map_err(&e)?;
+        area.draw(&Text::new(name, (30, y - 8), (FAMILY, 14).into_font()))
+            .map_err(&e)?;
+    }
+    Ok(())
 }
 
 fn draw_chart(
@@ -315,11 +414,19 @@ fn draw_chart(
         .y_label_area_size(64)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(&e)?;
-    let x_decimals = axis_decimals(x1 - x0);
+    let integer_x = chart.integer_x && x1 - x0 <= 20.0;
+    let x_decimals = if integer_x { 0 } else { axis_decimals(x1 - x0) };
     let y_decimals = axis_decimals(y1 - y0);
     let fx = move |v: &f64| format!("{:.*}", x_decimals, v);
     let fy = move |v: &f64| format!("{:.*}", y_decimals, v);
+    // At most one tick per whole number: the tick finder then picks a whole-number step.
+    let x_ticks = if integer_x {
+        (x1.floor() - x0.ceil()).max(0.0) as usize + 1
+    } else {
+        10
+    };
     cc.configure_mesh()
+        .x_labels(x_ticks)
         .x_label_formatter(&fx)
         .y_label_formatter(&fy)
         .x_desc(chart.x_label.as_str())
@@ -389,7 +496,9 @@ fn draw_chart(
         }
     }
 
-    // Vertical lines with labels at the top.
+    // Vertical lines with labels at the top; a label that would run into the previous one
+    // on its row goes down a row.
+    let mut row_ends: Vec<i32> = Vec::new();
     for v in chart.vlines.iter().filter(|v| v.x.is_finite()) {
         let color: RGBColor = v.color.unwrap_or(Rgb::GREY).into();
         cc.draw_series(std::iter::once(PathElement::new(
@@ -398,9 +507,20 @@ fn draw_chart(
         )))
         .map_err(&e)?;
         if let Some(text) = &v.label {
+            let left = cc.backend_coord(&(v.x, y1)).0 + 4;
+            let right = left + LABEL_CHAR_PX * text.chars().count() as i32 + 6;
+            let row = match row_ends.iter().position(|&end| end < left) {
+                Some(r) => r,
+                None => {
+                    row_ends.push(i32::MIN);
+                    row_ends.len() - 1
+                }
+            };
+            row_ends[row] = right;
             let style = TextStyle::from((FAMILY, 13).into_font()).color(&color);
             cc.draw_series(std::iter::once(
-                EmptyElement::at((v.x, y1)) + Text::new(text.clone(), (4, 4), style),
+                EmptyElement::at((v.x, y1))
+                    + Text::new(text.clone(), (4, 4 + LABEL_ROW_PX * row as i32), style),
             ))
             .map_err(&e)?;
         }
@@ -443,15 +563,50 @@ fn draw_chart(
         }
     }
 
+    // Error bars, in their series' colours.
+    for (i, s) in chart.series.iter().enumerate() {
+        let color: RGBColor = s.color.unwrap_or_else(|| Rgb::palette(i)).into();
+        let cap = 0.008 * (x1 - x0);
+        for &(x, lo, hi) in s
+            .errors
+            .iter()
+            .filter(|b| b.0.is_finite() && b.1.is_finite() && b.2.is_finite())
+        {
+            let lines = [
+                vec![(x, lo), (x, hi)],
+                vec![(x - cap, lo), (x + cap, lo)],
+                vec![(x - cap, hi), (x + cap, hi)],
+            ];
+            cc.draw_series(
+                lines
+                    .into_iter()
+                    .map(|l| PathElement::new(l, color.stroke_width(2))),
+            )
+            .map_err(&e)?;
+        }
+    }
+
+    // Annotations; one that would overlap an earlier one moves down a row (at most five).
+    let mut boxes: Vec<(i32, i32, i32)> = Vec::new();
     for a in &chart.annotations {
         if a.x.is_finite() && a.y.is_finite() {
+            let (left, top) = cc.backend_coord(&(a.x, a.y));
+            let right = left + LABEL_CHAR_PX * a.text.chars().count() as i32;
+            let mut row = 0;
+            while row < 5
+                && boxes.iter().any(|&(l, r, t)| {
+                    left < r && l < right && (t - (top + LABEL_ROW_PX * row)).abs() < LABEL_ROW_PX
+                })
+            {
+                row += 1;
+            }
+            boxes.push((left, right, top + LABEL_ROW_PX * row));
             let color: RGBColor = a.color.into();
             let style = TextStyle::from((FAMILY, 13).into_font()).color(&color);
-            cc.draw_series(std::iter::once(Text::new(
-                a.text.clone(),
-                (a.x, a.y),
-                style,
-            )))
+            cc.draw_series(std::iter::once(
+                EmptyElement::at((a.x, a.y))
+                    + Text::new(a.text.clone(), (0, LABEL_ROW_PX * row), style),
+            ))
             .map_err(&e)?;
         }
     }
@@ -461,7 +616,7 @@ fn draw_chart(
         LegendPosition::UpperRight => Some(SeriesLabelPosition::UpperRight),
         LegendPosition::LowerLeft => Some(SeriesLabelPosition::LowerLeft),
         LegendPosition::LowerRight => Some(SeriesLabelPosition::LowerRight),
-        LegendPosition::Hidden => None,
+        LegendPosition::Outside | LegendPosition::Hidden => None,
     };
     let has_labels = chart.series.iter().any(|s| !s.name.is_empty())
         || chart.shaded.iter().any(|r| r.label.is_some())
@@ -520,6 +675,12 @@ mod tests {
         assert!((y0 - 0.45).abs() < 1e-12 && (y1 - 1.55).abs() < 1e-12);
         c.y_range = Some((0.0, 10.0));
         assert_eq!(ranges(&c).3, 10.0);
+        // Error bars count: a bar up to 4 widens [0.45, 1.55] to hold it.
+        let mut c = LineChart::new("t", "x", "y");
+        c.series
+            .push(Series::from_values("a", &[1.0, 1.0]).with_errors(vec![(1.0, 0.5, 4.0)]));
+        let (_, _, y0, y1) = ranges(&c);
+        assert!(y0 < 0.5 && y1 > 4.0, "{y0} {y1}");
     }
 
     #[test]

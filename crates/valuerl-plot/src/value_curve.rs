@@ -113,7 +113,7 @@ impl ValueCurveFigure {
         let t_max = f64::from(self.params.t_max);
         let mut c = LineChart::new(self.title.clone(), "frame", "value");
         c.size = self.size;
-        c.legend = LegendPosition::LowerRight;
+        c.legend = LegendPosition::Outside;
         let n = self.values.len();
         c.x_range = Some((0.0, (n.max(2) - 1) as f64));
 

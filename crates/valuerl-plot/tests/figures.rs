@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 
 use valuerl_metrics::{MetricParams, VRef};
 use valuerl_plot::{
-    contact_sheet_png, line_chart_png, value_curve_png, ContactSheet, FrameImage, LineChart,
-    PlotError, Rgb, Series, ShadedRange, Tile, ValueCurveFigure,
+    contact_sheet_png, line_chart_png, value_curve_png, ContactSheet, FrameImage, LegendPosition,
+    LineChart, PlotError, Rgb, Series, ShadedRange, Tile, ValueCurveFigure,
 };
 
 fn out_dir() -> (Option<tempfile::TempDir>, PathBuf) {
@@ -170,6 +170,30 @@ fn line_chart_is_drawn() {
         .filter(|e| e.file_name().to_string_lossy().ends_with(".tmp"))
         .collect();
     assert!(stray.is_empty());
+}
+
+/// A chart with error bars, whole-number x ticks and the legend beside the plot: the bars are
+/// drawn in the series' colour, the legend column to the right of the plot holds the series'
+/// colour and the plot area none of it.
+#[test]
+fn error_bars_and_an_outside_legend_are_drawn() {
+    let (_keep, dir) = out_dir();
+    let path = dir.join("rounds.png");
+    let mut c = LineChart::new("success per round", "round", "success rate");
+    let purple = Rgb(150, 40, 200);
+    c.series.push(
+        Series::line("online-strict", vec![(0.0, 0.2), (1.0, 0.4), (2.0, 0.5)])
+            .with_color(purple)
+            .with_errors(vec![(0.0, 0.1, 0.3), (1.0, 0.3, 0.5), (2.0, 0.4, 0.95)]),
+    );
+    c.integer_x = true;
+    c.legend = LegendPosition::Outside;
+    c.size = (800, 400);
+    line_chart_png(&path, &c).unwrap();
+    let img = decode(&path);
+    let in_legend = (660..800).any(|x| (0..400).any(|y| img.get_pixel(x, y).0 == [150, 40, 200]));
+    assert!(in_legend, "the legend swatch lies right of the plot");
+    assert!(has_color_near(&img, purple, 0));
 }
 
 #[test]

@@ -355,15 +355,21 @@ fn online_table(
         "success rate",
     );
     chart.y_range = Some((0.0, 1.0));
+    chart.integer_x = true;
+    chart.legend = valuerl_plot::LegendPosition::Outside;
+    chart.x_range = Some((-0.3, rounds.max(2) as f64 - 0.7));
     let mut variants: Vec<&str> = Vec::new();
     for s in runs {
         if !variants.contains(&s.variant.name()) {
             variants.push(s.variant.name());
         }
     }
-    for v in &variants {
+    for (i, v) in variants.iter().enumerate() {
         let mut row = format!("| {v} |");
         let mut pts = Vec::new();
+        let mut bars = Vec::new();
+        let x_of =
+            |round: usize| round as f64 + dodge(i, variants.len(), rounds.max(2) as f64 - 1.0);
         for round in 0..rounds {
             match pooled(v, round) {
                 Some(p) => {
@@ -372,7 +378,8 @@ fn online_table(
                         .map(|x| format!("<br>subgoals {}", progress_cell(Some(x))))
                         .unwrap_or_default();
                     let _ = write!(row, " {}{subgoals} |", pct(&p));
-                    pts.push((round as f64, p.rate));
+                    pts.push((x_of(round), p.rate));
+                    bars.push((x_of(round), p.ci.0, p.ci.1));
                 }
                 None => row.push_str(" - |"),
             }
@@ -383,12 +390,20 @@ fn online_table(
             .filter(|s| s.variant.name() == *v)
             .collect();
         let _ = writeln!(md, "{row} {} |", online_shares(&mine));
-        chart.series.push(valuerl_plot::Series::line(*v, pts));
+        chart
+            .series
+            .push(valuerl_plot::Series::line(*v, pts).with_errors(bars));
     }
     let png = dir.join(format!("{task}_online_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![online success]({task}_online_success.png)\n");
     Ok(())
+}
+
+/// The x offset of series `i` of `n` in a figure whose x axis spans `span`, so that their
+/// error bars at the same x sit side by side (1.5% of the span apart).
+fn dodge(i: usize, n: usize, span: f64) -> f64 {
+    (i as f64 - (n.max(1) - 1) as f64 / 2.0) * 0.015 * span
 }
 
 /// The human's corrections per round of each variant, over its online runs: the share of the
@@ -869,14 +884,25 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
         "success rate",
     );
     chart.y_range = Some((0.0, 1.0));
-    for v in variants {
+    chart.legend = valuerl_plot::LegendPosition::Outside;
+    chart.integer_x = true;
+    let (lo, hi) = (
+        cfg.episodes.iter().copied().min().unwrap_or(0) as f64,
+        cfg.episodes.iter().copied().max().unwrap_or(0) as f64,
+    );
+    let pad = 0.08 * (hi - lo).max(1.0);
+    chart.x_range = Some((lo - pad, hi + pad));
+    for (i, v) in variants.iter().enumerate() {
         let mut row = format!("| {v} |");
         let mut pts = Vec::new();
+        let mut bars = Vec::new();
+        let x_of = |n: usize| n as f64 + dodge(i, variants.len(), (hi - lo).max(1.0));
         for &n in &cfg.episodes {
             match find(task, n, v) {
                 Some(r) => {
                     let _ = write!(row, " {} |", pct(r));
-                    pts.push((n as f64, r.rate));
+                    pts.push((x_of(n), r.rate));
+                    bars.push((x_of(n), r.ci.0, r.ci.1));
                 }
                 None => row.push_str(" - |"),
             }
@@ -884,7 +910,7 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
         let _ = writeln!(md, "{row}");
         chart
             .series
-            .push(valuerl_plot::Series::line(v.clone(), pts));
+            .push(valuerl_plot::Series::line(v.clone(), pts).with_errors(bars));
     }
     for name in ["random", "scripted-expert"] {
         if let Some(r) = find(task, 0, name) {
