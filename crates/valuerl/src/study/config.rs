@@ -527,6 +527,34 @@ mod tests {
         }
     }
 
+    /// Every shipped config parses and validates; the online human is an average operator
+    /// unless a config says otherwise.
+    #[test]
+    fn every_shipped_config_reads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let cfg =
+                    read_config(Some(&p)).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                assert_eq!(
+                    cfg.online_human,
+                    OperatorProfile::Average,
+                    "{}",
+                    p.display()
+                );
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "{n} configs");
+        let e = toml::from_str::<StudyConfig>("online_human = \"policy\"")
+            .unwrap()
+            .validate()
+            .unwrap_err();
+        assert!(e.to_string().contains("online_human"), "{e}");
+    }
+
     /// The paper's histories: 5 and 30 frames at 30 Hz span 2 and 10 frames at 10 Hz, or
     /// 5 and 30 consecutive frames.
     #[test]
