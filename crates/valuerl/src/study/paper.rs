@@ -201,28 +201,24 @@ const BLOCK: Task = Task::BlockDisassembly;
 
 /// A Table 1 row: `[MOR, Bump Ratio, Bump Magnitude, Sensitivity, Slope, chip %, block %]`.
 fn table1(history: History, anchor: &'static str, t: [&'static str; 7]) -> [PaperNumber; 7] {
-    let metric = |metric: Metric, text: &'static str, field: usize| PaperNumber {
-        quantity: Quantity::Reliability { history, metric },
-        text,
+    let at = |quantity: Quantity, field: usize| PaperNumber {
+        quantity,
+        text: t[field],
         source: Source::Table1,
         anchor,
         field,
     };
-    let success = |task: Task, text: &'static str, field: usize| PaperNumber {
-        quantity: Quantity::HistorySuccess { history, task },
-        text,
-        source: Source::Table1,
-        anchor,
-        field,
-    };
+    let metric =
+        |metric: Metric, field: usize| at(Quantity::Reliability { history, metric }, field);
+    let success = |task: Task, field: usize| at(Quantity::HistorySuccess { history, task }, field);
     [
-        metric(Metric::Mor, t[0], 0),
-        metric(Metric::BumpRatio, t[1], 1),
-        metric(Metric::BumpMagnitude, t[2], 2),
-        metric(Metric::ErrorSensitivity, t[3], 3),
-        metric(Metric::ErrorSlope, t[4], 4),
-        success(CHIP, t[5], 5),
-        success(BLOCK, t[6], 6),
+        metric(Metric::Mor, 0),
+        metric(Metric::BumpRatio, 1),
+        metric(Metric::BumpMagnitude, 2),
+        metric(Metric::ErrorSensitivity, 3),
+        metric(Metric::ErrorSlope, 4),
+        success(CHIP, 5),
+        success(BLOCK, 6),
     ]
 }
 
@@ -341,7 +337,7 @@ const RESULT: &str = "improves from 46\\% to";
 /// Appendix A's one-take runs.
 const ONE_TAKE: &str = "The block-disassembly task achieves an";
 
-fn stated_numbers() -> [PaperNumber; 11] {
+fn stated_numbers() -> [PaperNumber; 5] {
     [
         stated(
             Quantity::OfflineGain { task: CHIP },
@@ -372,48 +368,23 @@ fn stated_numbers() -> [PaperNumber; 11] {
             RESULT,
             0,
         ),
-        stated(
-            Quantity::OneTakeSuccess { task: BLOCK },
-            "82.9",
-            Source::AppendixA,
-            ONE_TAKE,
-            0,
-        ),
-        stated(
-            Quantity::OneTakeSuccesses { task: BLOCK },
-            "58",
-            Source::AppendixA,
-            ONE_TAKE,
-            1,
-        ),
-        stated(
-            Quantity::OneTakeEpisodes { task: BLOCK },
-            "70",
-            Source::AppendixA,
-            ONE_TAKE,
-            2,
-        ),
-        stated(
-            Quantity::OneTakeSuccess { task: CHIP },
-            "85.7",
-            Source::AppendixA,
-            ONE_TAKE,
-            3,
-        ),
-        stated(
-            Quantity::OneTakeSuccesses { task: CHIP },
-            "30",
-            Source::AppendixA,
-            ONE_TAKE,
-            4,
-        ),
-        stated(
-            Quantity::OneTakeEpisodes { task: CHIP },
-            "35",
-            Source::AppendixA,
-            ONE_TAKE,
-            5,
-        ),
+    ]
+}
+
+/// Appendix A's one-take run of `task`: success rate, successes and episodes, the first at
+/// field `first` after [`ONE_TAKE`].
+fn one_take(task: Task, first: usize, t: [&'static str; 3]) -> [PaperNumber; 3] {
+    let at = |quantity: Quantity, k: usize| PaperNumber {
+        quantity,
+        text: t[k],
+        source: Source::AppendixA,
+        anchor: ONE_TAKE,
+        field: first + k,
+    };
+    [
+        at(Quantity::OneTakeSuccess { task }, 0),
+        at(Quantity::OneTakeSuccesses { task }, 1),
+        at(Quantity::OneTakeEpisodes { task }, 2),
     ]
 }
 
@@ -424,6 +395,9 @@ pub fn numbers() -> Vec<PaperNumber> {
     out.extend(rows_figure5().into_iter().flatten());
     out.extend(rows_table2().into_iter().flatten());
     out.extend(stated_numbers());
+    // The appendix names block disassembly's run first.
+    out.extend(one_take(BLOCK, 0, ["82.9", "58", "70"]));
+    out.extend(one_take(CHIP, 3, ["85.7", "30", "35"]));
     out
 }
 
