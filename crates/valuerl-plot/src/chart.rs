@@ -586,14 +586,14 @@ fn draw_chart(
         }
     }
 
-    // Annotations; one that would overlap an earlier one moves down a row (at most five).
+    // Annotations; one that would overlap an earlier one moves down a row (at most twelve).
     let mut boxes: Vec<(i32, i32, i32)> = Vec::new();
     for a in &chart.annotations {
         if a.x.is_finite() && a.y.is_finite() {
             let (left, top) = cc.backend_coord(&(a.x, a.y));
             let right = left + LABEL_CHAR_PX * a.text.chars().count() as i32;
             let mut row = 0;
-            while row < 5
+            while row < 12
                 && boxes.iter().any(|&(l, r, t)| {
                     left < r && l < right && (t - (top + LABEL_ROW_PX * row)).abs() < LABEL_ROW_PX
                 })
