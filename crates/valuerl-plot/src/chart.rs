@@ -71,6 +71,11 @@ impl Series {
         self
     }
 
+    /// Its colour as series `i` of a chart: its own, else the palette's `i`-th.
+    pub(crate) fn color_at(&self, i: usize) -> Rgb {
+        self.color.unwrap_or_else(|| Rgb::palette(i))
+    }
+
     /// The same series with error bars `(x, low, high)`.
     pub fn with_errors(mut self, errors: Vec<(f64, f64, f64)>) -> Self {
         self.errors = errors;
@@ -364,11 +369,7 @@ fn legend_entries(chart: &LineChart) -> Vec<(String, RGBColor, u8)> {
     }
     for (i, s) in chart.series.iter().enumerate() {
         let kind = u8::from(s.style == SeriesStyle::Markers);
-        push(
-            &s.name,
-            s.color.unwrap_or_else(|| Rgb::palette(i)).into(),
-            kind,
-        );
+        push(&s.name, s.color_at(i).into(), kind);
     }
     out
 }
@@ -528,7 +529,7 @@ fn draw_chart(
 
     // Series.
     for (i, s) in chart.series.iter().enumerate() {
-        let color: RGBColor = s.color.unwrap_or_else(|| Rgb::palette(i)).into();
+        let color: RGBColor = s.color_at(i).into();
         let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(finite).collect();
         let anno = match s.style {
             SeriesStyle::Line => {
@@ -565,7 +566,7 @@ fn draw_chart(
 
     // Error bars, in their series' colours.
     for (i, s) in chart.series.iter().enumerate() {
-        let color: RGBColor = s.color.unwrap_or_else(|| Rgb::palette(i)).into();
+        let color: RGBColor = s.color_at(i).into();
         let cap = 0.008 * (x1 - x0);
         for &(x, lo, hi) in s
             .errors

@@ -493,17 +493,13 @@ pub fn online_line(task: Task) -> String {
         task.name(),
         round1.join(", ")
     );
-    if let (Some(start), Some(rollouts), Some(end)) = (
-        (task == CHIP)
-            .then(|| text_of(Quantity::OnlineStart))
-            .flatten(),
-        (task == CHIP)
-            .then(|| text_of(Quantity::OnlineRollouts))
-            .flatten(),
-        (task == CHIP)
-            .then(|| text_of(Quantity::OnlineStrictRound3))
-            .flatten(),
-    ) {
+    // Section 4.3 reports chip insertion only.
+    let section4_3 = (
+        text_of(Quantity::OnlineStart),
+        text_of(Quantity::OnlineRollouts),
+        text_of(Quantity::OnlineStrictRound3),
+    );
+    if let (CHIP, (Some(start), Some(rollouts), Some(end))) = (task, section4_3) {
         let _ = write!(
             line,
             " {}: online-strict {start}% -> {end}% over three rounds of {rollouts} rollouts \

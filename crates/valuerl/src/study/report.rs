@@ -205,9 +205,10 @@ fn online_section(
     findings: &mut Vec<String>,
     dir: &Path,
     root: &Path,
-    task: &str,
+    kind: valuerl_sim::Task,
     res: &StudyResults,
 ) -> Result<()> {
+    let task = kind.name();
     let _ = writeln!(md, "### Figure 6 / Table 2 analogue: online improvement\n");
     let cfg = &res.config;
     let runs: Vec<&valuerl_online::OnlineSummary> = res
@@ -218,7 +219,7 @@ fn online_section(
         .collect();
     if runs.is_empty() {
         let _ = writeln!(md, "Not run (`online_variants` is empty).\n");
-        paper_online(md, task);
+        paper_online(md, kind);
         findings.push(format!(
             "{task}: online value-guided improvement beats DAgger: not tested (no online variants configured)"
         ));
@@ -256,7 +257,7 @@ fn online_section(
     online_table(md, dir, task, &runs, rounds, &pooled)?;
     corrections_table(md, &runs, rounds);
     gate_trace(md, dir, root, task, cfg.seed)?;
-    paper_online(md, task);
+    paper_online(md, kind);
     online_power(md, pooled("online-strict", 0).as_ref());
     let last = rounds.saturating_sub(1);
     let at = |v: &str, round: usize| pooled(v, round).filter(|_| rounds > 1);
@@ -310,10 +311,8 @@ fn online_power(md: &mut String, base: Option<&Pooled>) {
 }
 
 /// The paper's online figures for `task` (see [`super::paper`]).
-fn paper_online(md: &mut String, task: &str) {
-    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
-        let _ = writeln!(md, "{}\n", super::paper::online_line(t));
-    }
+fn paper_online(md: &mut String, kind: valuerl_sim::Task) {
+    let _ = writeln!(md, "{}\n", super::paper::online_line(kind));
 }
 
 /// Variant `v`'s success in online round `round` of `task`, pooled over its replicates.
@@ -358,12 +357,7 @@ fn online_table(
     chart.integer_x = true;
     chart.legend = valuerl_plot::LegendPosition::Outside;
     chart.x_range = Some((-0.3, rounds.max(2) as f64 - 0.7));
-    let mut variants: Vec<&str> = Vec::new();
-    for s in runs {
-        if !variants.contains(&s.variant.name()) {
-            variants.push(s.variant.name());
-        }
-    }
+    let variants = online_variants(runs);
     for (i, v) in variants.iter().enumerate() {
         let mut row = format!("| {v} |");
         let mut pts = Vec::new();
@@ -400,6 +394,17 @@ fn online_table(
     Ok(())
 }
 
+/// The online variants of `runs`, each once, in the order of their first run.
+fn online_variants(runs: &[&valuerl_online::OnlineSummary]) -> Vec<&'static str> {
+    let mut variants: Vec<&'static str> = Vec::new();
+    for s in runs {
+        if !variants.contains(&s.variant.name()) {
+            variants.push(s.variant.name());
+        }
+    }
+    variants
+}
+
 /// The x offset of series `i` of `n` in a figure whose x axis spans `span`, so that their
 /// error bars at the same x sit side by side (1.5% of the span apart).
 fn dodge(i: usize, n: usize, span: f64) -> f64 {
@@ -420,12 +425,7 @@ fn corrections_table(md: &mut String, runs: &[&valuerl_online::OnlineSummary], r
         md,
         "Human corrections per round (collected before the round's training): the share of rollout frames the human chose, and how many of those were flawed (hesitation or a careless attempt).\n\n{head}\n{sep}"
     );
-    let mut variants: Vec<&str> = Vec::new();
-    for s in runs {
-        if !variants.contains(&s.variant.name()) {
-            variants.push(s.variant.name());
-        }
-    }
+    let variants = online_variants(runs);
     for v in variants {
         let mut row = format!("| {v} |");
         for k in 1..rounds {
@@ -527,12 +527,13 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
     let largest = cfg.episodes.iter().copied().max().unwrap_or(0);
     let pooled = pool_evals(res);
     let mut findings = Vec::new();
-    for task in &tasks {
+    for (task, &kind) in tasks.iter().zip(&cfg.tasks) {
         let _ = writeln!(md, "## {task}\n");
         let sec = Section {
             res,
             cfg,
             task,
+            kind,
             largest,
             pooled: &pooled,
             variants: &variants,
@@ -549,7 +550,7 @@ pub fn write(root: &Path, res: &StudyResults) -> Result<String> {
         failure_section(&mut md, &sec);
         labels_section(&mut md, &sec);
         value_curves_section(&mut md, &sec)?;
-        online_section(&mut md, &mut findings, &dir, root, task, res)?;
+        online_section(&mut md, &mut findings, &dir, root, kind, res)?;
     }
     let _ = writeln!(md, "## Findings\n");
     for f in &findings {
@@ -653,6 +654,8 @@ struct Section<'a> {
     res: &'a StudyResults,
     cfg: &'a super::config::StudyConfig,
     task: &'a String,
+    /// The task `task` names.
+    kind: valuerl_sim::Task,
     largest: usize,
     pooled: &'a BTreeMap<SubjectKey, Pooled>,
     variants: &'a [String],
@@ -734,9 +737,7 @@ fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) 
             }
         );
     }
-    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
-        let _ = writeln!(md, "\n{}\n", super::paper::table1_line(t));
-    }
+    let _ = writeln!(md, "\n{}\n", super::paper::table1_line(s.kind));
     let ablation: Vec<(String, MetricCi, valuerl_metrics::MetricsReport)> = res
         .metrics
         .iter()
@@ -920,9 +921,7 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
     let png = dir.join(format!("{task}_offline_success.png"));
     valuerl_plot::line_chart_png(&png, &chart)?;
     let _ = writeln!(md, "\n![offline success]({task}_offline_success.png)\n");
-    if let Ok(t) = task.parse::<valuerl_sim::Task>() {
-        let _ = writeln!(md, "{}\n", super::paper::scaling_line(t));
-    }
+    let _ = writeln!(md, "{}\n", super::paper::scaling_line(s.kind));
     Ok(())
 }
 
@@ -957,11 +956,9 @@ fn offline_findings(findings: &mut Vec<String>, s: &Section<'_>) {
         ));
     }
     // The paper's section 4.2: strict on chip insertion, soft on block disassembly.
-    let (better, worse, claim) = match task.parse::<valuerl_sim::Task>() {
-        Ok(valuerl_sim::Task::BlockDisassembly) => {
-            ("vg-soft", "vg-strict", "VG-Soft beats VG-Strict")
-        }
-        _ => ("vg-strict", "vg-soft", "VG-Strict beats VG-Soft"),
+    let (better, worse, claim) = match s.kind {
+        valuerl_sim::Task::BlockDisassembly => ("vg-soft", "vg-strict", "VG-Soft beats VG-Strict"),
+        valuerl_sim::Task::ChipInsertion => ("vg-strict", "vg-soft", "VG-Strict beats VG-Soft"),
     };
     findings.push(pairwise_finding(
         task,
