@@ -48,6 +48,14 @@ pub struct BenchArgs {
     /// DDIM steps of the policy-latency comparison.
     #[arg(long, default_value_t = 10)]
     pub ddim_steps: usize,
+    /// Timed steps of the policy-training benchmark per preset, after a few untimed ones (0
+    /// skips it): `valuerl_policy::train` on synthetic chip-insertion data, against
+    /// `bench/policy_torch.py --train-steps` when a torch Python is given.
+    #[arg(long, default_value_t = 30)]
+    pub policy_train_steps: u64,
+    /// Policy presets of the training benchmark (comma-separated; `tiny` is the study's).
+    #[arg(long, value_delimiter = ',', default_value = "tiny,low-dim")]
+    pub policy_train_presets: Vec<String>,
     /// Rollouts of the online-collection benchmark (0 skips stage 4's benchmark).
     #[arg(long, default_value_t = 8)]
     pub online_rollouts: usize,
@@ -341,6 +349,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
             a.ddim_steps,
             torch_python,
         )?);
+    }
+    if a.policy_train_steps > 0 {
+        for preset in &a.policy_train_presets {
+            rows.extend(crate::bench_policy::run_train(
+                preset,
+                a.policy_train_steps,
+                torch_python,
+            )?);
+        }
     }
     if a.online_rollouts > 0 {
         rows.extend(crate::bench_online::run(
