@@ -6,7 +6,7 @@
 use super::config::{strict_policy_of, History, IMAGE_ONLY};
 use super::pool::Pooled;
 use super::results::{LabelRow, StageOperatorRow, StudyResults};
-use super::verdict::MetricCi;
+use super::verdict::{Finding, Judged, MetricCi, Verdict};
 use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -75,7 +75,7 @@ fn progress_verdict(a: Subgoals, b: Subgoals) -> String {
     match (a, b) {
         (Some((ma, ia, va)), Some((mb, ib, vb))) => format!(
             "{} ({} vs {})",
-            difference_verdict((ma, va), (mb, vb), 1.0, 2),
+            difference_verdict((ma, va), (mb, vb), 1.0, 2).text,
             progress_cell(Some((ma, ia))),
             progress_cell(Some((mb, ib)))
         ),
@@ -111,34 +111,44 @@ fn with_ci(v: Option<f64>, ci: Option<(f64, f64)>, scale: f64, digits: usize) ->
 /// for independent evaluations; the subjects share layouts, so with outcomes correlated across
 /// them this is conservative), `does not hold (reversed)` when it lies below, else
 /// `inconclusive`; followed by the difference and its interval, times `scale` (100: points).
-fn difference_verdict(a: (f64, f64), b: (f64, f64), scale: f64, digits: usize) -> String {
+fn difference_verdict(a: (f64, f64), b: (f64, f64), scale: f64, digits: usize) -> Judged {
     let d = a.0 - b.0;
     let half = 1.96 * (a.1 + b.1).sqrt();
-    let v = if d - half > 0.0 {
-        "holds"
+    let (verdict, words) = if d - half > 0.0 {
+        (Verdict::Holds, "holds")
     } else if d + half < 0.0 {
-        "does not hold (reversed)"
+        (Verdict::DoesNotHold, "does not hold (reversed)")
     } else {
-        "inconclusive (the difference's interval spans zero)"
+        (
+            Verdict::Inconclusive,
+            "inconclusive (the difference's interval spans zero)",
+        )
     };
-    format!(
-        "{v}, difference {:+.*} [{:+.*}, {:+.*}]",
-        digits,
-        scale * d,
-        digits,
-        scale * (d - half),
-        digits,
-        scale * (d + half)
+    Judged::new(
+        verdict,
+        format!(
+            "{words}, difference {:+.*} [{:+.*}, {:+.*}]",
+            digits,
+            scale * d,
+            digits,
+            scale * (d - half),
+            digits,
+            scale * (d + half)
+        ),
     )
 }
 
 /// [`difference_verdict`] on two subjects' success rates, in points, with the smallest
 /// difference from `b` the comparison could detect ([`detectable`]).
-fn verdict(a: &Pooled, b: &Pooled) -> String {
-    format!(
-        "{}; detectable: {:.0} points",
-        difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0),
-        100.0 * detectable(a, b)
+fn verdict(a: &Pooled, b: &Pooled) -> Judged {
+    let j = difference_verdict((a.rate, a.var), (b.rate, b.var), 100.0, 0);
+    Judged::new(
+        j.verdict,
+        format!(
+            "{}; detectable: {:.0} points",
+            j.text,
+            100.0 * detectable(a, b)
+        ),
     )
 }
 
@@ -184,17 +194,27 @@ fn pairwise_finding(
     claim: &str,
     (a_name, a): (&str, Option<&Pooled>),
     (b_name, b): (&str, Option<&Pooled>),
-) -> String {
-    match (a, b) {
-        (Some(a), Some(b)) => format!(
-            "{task}: {claim}: {} ({a_name} {} vs {b_name} {}); by subgoals completed (secondary): {}",
-            verdict(a, b),
-            pct(a),
-            pct(b),
-            progress_verdict(a.subgoals, b.subgoals)
+) -> Finding {
+    let judged = match (a, b) {
+        (Some(a), Some(b)) => {
+            let j = verdict(a, b);
+            Judged::new(
+                j.verdict,
+                format!(
+                    "{} ({a_name} {} vs {b_name} {}); by subgoals completed (secondary): {}",
+                    j.text,
+                    pct(a),
+                    pct(b),
+                    progress_verdict(a.subgoals, b.subgoals)
+                ),
+            )
+        }
+        _ => Judged::new(
+            Verdict::NotTested,
+            format!("not tested (needs {a_name} and {b_name})"),
         ),
-        _ => format!("{task}: {claim}: not tested (needs {a_name} and {b_name})"),
-    }
+    };
+    Finding::new(task, claim, judged)
 }
 
 /// Figure 6 / Table 2 analogue: success per round of each online variant (pooled over its
@@ -202,7 +222,7 @@ fn pairwise_finding(
 /// DAgger".
 fn online_section(
     md: &mut String,
-    findings: &mut Vec<String>,
+    findings: &mut Vec<Finding>,
     dir: &Path,
     root: &Path,
     kind: valuerl_sim::Task,
@@ -220,8 +240,13 @@ fn online_section(
     if runs.is_empty() {
         let _ = writeln!(md, "Not run (`online_variants` is empty).\n");
         paper_online(md, kind);
-        findings.push(format!(
-            "{task}: online value-guided improvement beats DAgger: not tested (no online variants configured)"
+        findings.push(Finding::new(
+            task,
+            "online value-guided improvement beats DAgger",
+            Judged::new(
+                Verdict::NotTested,
+                "not tested (no online variants configured)",
+            ),
         ));
         return Ok(());
     }
@@ -625,20 +650,9 @@ fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
 }
 
 /// Where the report is, and how many findings hold, do not hold, are inconclusive or were
-/// not tested (a finding reads `task: claim: verdict ...`).
-fn summary(dir: &Path, findings: &[String]) -> String {
-    let mut counts = [0usize; 4];
-    for f in findings {
-        let claim_and_verdict = f.split_once(": ").map_or(f.as_str(), |x| x.1);
-        let verdict = claim_and_verdict
-            .split_once(": ")
-            .map_or(claim_and_verdict, |x| x.1);
-        let k = ["holds", "does not hold", "inconclusive", "not tested"]
-            .iter()
-            .position(|v| verdict.starts_with(v))
-            .unwrap_or(2);
-        counts[k] += 1;
-    }
+/// not tested.
+fn summary(dir: &Path, findings: &[Finding]) -> String {
+    let counts = Verdict::ALL.map(|v| findings.iter().filter(|f| f.verdict == v).count());
     format!(
         "report: {}\nfindings: {} hold, {} do not hold, {} inconclusive, {} not tested (listed in the report's Findings section)",
         dir.join("report.md").display(),
@@ -676,7 +690,7 @@ impl Section<'_> {
 
 /// Table 1 analogue: each estimator's reliability metrics with intervals, its downstream policy's
 /// success, and the verdict on "short history gives the most reliable values".
-fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) {
+fn table1_section(md: &mut String, findings: &mut Vec<Finding>, s: &Section<'_>) {
     let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
     let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
     let _ = writeln!(
@@ -751,16 +765,19 @@ fn table1_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) 
     let _ = writeln!(
         md,
         "\n*Short history gives the most reliable values* (best, with its interval clear of every other \
-         history's, on a majority of the paper's five metrics): **{t1_verdict}**.\n"
+         history's, on a majority of the paper's five metrics): **{}**.\n",
+        t1_verdict.text
     );
-    findings.push(format!(
-        "{task}: short history gives the most reliable values (Table 1's five metrics, held out): {t1_verdict}"
+    findings.push(Finding::new(
+        task,
+        "short history gives the most reliable values (Table 1's five metrics, held out)",
+        t1_verdict,
     ));
 }
 
 /// Spearman rank correlation of each reliability metric with downstream success (and
 /// subgoals completed) across the history variants.
-fn correlation_section(md: &mut String, findings: &mut Vec<String>, s: &Section<'_>) {
+fn correlation_section(md: &mut String, findings: &mut Vec<Finding>, s: &Section<'_>) {
     let (res, cfg, task, largest) = (s.res, s.cfg, s.task, s.largest);
     let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
     let seeds = seed_list(&cfg.replicate_seeds(cfg.policy_seeds));
@@ -816,9 +833,10 @@ fn correlation_section(md: &mut String, findings: &mut Vec<String>, s: &Section<
         }
         let _ = writeln!(md, "With downstream {what}: {}\n", cells.join("; "));
     }
-    findings.push(format!(
-        "{task}: more reliable values predict downstream success (rank correlation of Table 1's five metrics with success across history variants): {}",
-        correlation_verdict(&pairs)
+    findings.push(Finding::new(
+        task,
+        "more reliable values predict downstream success (rank correlation of Table 1's five metrics with success across history variants)",
+        correlation_verdict(&pairs),
     ));
 }
 
@@ -832,11 +850,14 @@ const MIN_CORRELATION_VARIANTS: usize = 5;
 /// the five have an interval clear of zero in the direction the paper marks as better
 /// (positive for MOR, Sensitivity and Slope, negative for the bumps), `does not hold` when a
 /// majority are clear the other way, else `inconclusive`.
-fn correlation_verdict(pairs: &[(&valuerl_metrics::MetricsReport, f64, Option<f64>)]) -> String {
+fn correlation_verdict(pairs: &[(&valuerl_metrics::MetricsReport, f64, Option<f64>)]) -> Judged {
     let n = pairs.len();
     if n < MIN_CORRELATION_VARIANTS {
-        return format!(
-            "too few variants ({n} with a downstream policy; an interval needs at least {MIN_CORRELATION_VARIANTS})"
+        return Judged::new(
+            Verdict::NotTested,
+            format!(
+                "too few variants ({n} with a downstream policy; an interval needs at least {MIN_CORRELATION_VARIANTS})"
+            ),
         );
     }
     let success: Vec<f64> = pairs.iter().map(|p| p.1).collect();
@@ -858,14 +879,17 @@ fn correlation_verdict(pairs: &[(&valuerl_metrics::MetricsReport, f64, Option<f6
         }
         cells.push(format!("{name} {r:+.2} [{lo:+.2}, {hi:+.2}]"));
     }
-    let v = if agree >= 3 {
-        "holds"
+    let (verdict, words) = if agree >= 3 {
+        (Verdict::Holds, "holds")
     } else if against >= 3 {
-        "does not hold"
+        (Verdict::DoesNotHold, "does not hold")
     } else {
-        "inconclusive"
+        (Verdict::Inconclusive, "inconclusive")
     };
-    format!("{v} ({n} variants: {})", cells.join("; "))
+    Judged::new(
+        verdict,
+        format!("{words} ({n} variants: {})", cells.join("; ")),
+    )
 }
 
 /// Figure 5 analogue: offline success against data size, as a table and a plot.
@@ -929,7 +953,7 @@ fn offline_section(md: &mut String, s: &Section<'_>) -> Result<()> {
 /// grows with data; more reliable values give better policies (VG-Strict beats VG-NH and
 /// VG-LH); the best threshold is task-dependent (strict on chip insertion, soft on block
 /// disassembly, paper section 4.2).
-fn offline_findings(findings: &mut Vec<String>, s: &Section<'_>) {
+fn offline_findings(findings: &mut Vec<Finding>, s: &Section<'_>) {
     let (cfg, task, largest) = (s.cfg, s.task, s.largest);
     let find = |task: &str, n: usize, v: &str| s.find(task, n, v);
     let mut sizes = cfg.episodes.clone();
@@ -987,20 +1011,25 @@ fn offline_findings(findings: &mut Vec<String>, s: &Section<'_>) {
         ];
         let (rg, (rlo, rhi)) = growth(rate_gap);
         let (mg, (mlo, mhi)) = growth(mean_gap);
-        findings.push(format!(
-            "{task}: the VG-Strict - BC gap grows with data: {} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
-            gap_growth_verdict(rate_gap, largest > smallest),
+        let (verdict, words) = gap_growth_verdict(rate_gap, largest > smallest);
+        let text = format!(
+            "{words} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
             100.0 * rate_gap[0].0,
             100.0 * rate_gap[1].0,
             100.0 * rg,
             100.0 * rlo,
             100.0 * rhi,
-            gap_growth_verdict(mean_gap, largest > smallest),
+            gap_growth_verdict(mean_gap, largest > smallest).1,
             mean_gap[0].0,
             mean_gap[1].0,
             mg,
             mlo,
             mhi,
+        );
+        findings.push(Finding::new(
+            task,
+            "the VG-Strict - BC gap grows with data",
+            Judged::new(verdict, text),
         ));
     }
 }
@@ -1150,7 +1179,7 @@ type Scored<'a> = (&'a str, f64, Option<(f64, f64)>);
 /// Returns the verdict and one line per metric.
 pub(crate) fn table1_verdict(
     rows: &[(String, MetricCi, valuerl_metrics::MetricsReport)],
-) -> (&'static str, Vec<String>) {
+) -> (Judged, Vec<String>) {
     let mut short_wins = 0;
     let mut other_wins = 0;
     let mut lines = Vec::new();
@@ -1193,11 +1222,17 @@ pub(crate) fn table1_verdict(
         ));
     }
     let verdict = if short_wins >= 3 {
-        "holds"
+        Judged::new(Verdict::Holds, "holds")
     } else if other_wins >= 3 {
-        "does not hold (another history is clearly best on most metrics)"
+        Judged::new(
+            Verdict::DoesNotHold,
+            "does not hold (another history is clearly best on most metrics)",
+        )
     } else {
-        "inconclusive (short is not clearly best on a majority of the five metrics)"
+        Judged::new(
+            Verdict::Inconclusive,
+            "inconclusive (short is not clearly best on a majority of the five metrics)",
+        )
     };
     (verdict, lines)
 }
@@ -1470,16 +1505,16 @@ fn growth(gaps: [(f64, f64); 2]) -> (f64, (f64, f64)) {
 /// above zero and value guidance is ahead at the larger size (a negative gap that shrinks is
 /// no growing advantage), `does not hold` when the interval lies at or below zero or the gap
 /// at the larger size is not positive, else `inconclusive`.
-fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> &'static str {
+fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> (Verdict, &'static str) {
     let (_, (lo, hi)) = growth(gaps);
     if !sizes_differ {
-        "does not hold"
+        (Verdict::DoesNotHold, "does not hold")
     } else if lo > 0.0 && gaps[1].0 > 0.0 {
-        "holds"
+        (Verdict::Holds, "holds")
     } else if hi <= 0.0 || gaps[1].0 <= 0.0 {
-        "does not hold"
+        (Verdict::DoesNotHold, "does not hold")
     } else {
-        "inconclusive (interval spans zero)"
+        (Verdict::Inconclusive, "inconclusive (interval spans zero)")
     }
 }
 
@@ -1513,13 +1548,19 @@ mod tests {
             reports.iter().enumerate().map(|(i, m)| (m, success(i), None)).collect()
         };
         let few = rows(&|i| i as f64);
-        assert!(correlation_verdict(&few[..3]).starts_with("too few variants (3 with"));
+        let v = correlation_verdict(&few[..3]);
+        assert_eq!(v.verdict, Verdict::NotTested);
+        assert!(v.text.starts_with("too few variants (3 with"), "{v:?}");
         let v = correlation_verdict(&rows(&|i| i as f64));
-        assert!(v.starts_with("holds (8 variants: MOR +1.00"), "{v}");
-        assert!(correlation_verdict(&rows(&|i| -(i as f64))).starts_with("does not hold"));
+        assert_eq!(v.verdict, Verdict::Holds);
+        assert!(v.text.starts_with("holds (8 variants: MOR +1.00"), "{v:?}");
+        let v = correlation_verdict(&rows(&|i| -(i as f64)));
+        assert_eq!(v.verdict, Verdict::DoesNotHold);
+        assert!(v.text.starts_with("does not hold"), "{v:?}");
         let zigzag = [3.0, 7.0, 1.0, 5.0, 0.0, 6.0, 2.0, 4.0];
         let v = correlation_verdict(&rows(&|i| zigzag[i]));
-        assert!(v.starts_with("inconclusive"), "{v}");
+        assert_eq!(v.verdict, Verdict::Inconclusive);
+        assert!(v.text.starts_with("inconclusive"), "{v:?}");
     }
 
     /// The smallest detectable improvement: two single-seed 100-episode evaluations at a 20%
@@ -1581,14 +1622,16 @@ mod tests {
             ("long".to_string(), ci(0.3, 0.4), report(0.35, 0.35)),
         ];
         let (v, lines) = table1_verdict(&rows);
-        assert_eq!(v, "holds", "{lines:?}");
+        assert_eq!(v, Judged::new(Verdict::Holds, "holds"), "{lines:?}");
         assert_eq!(lines.len(), 5);
         // The same point estimates with overlapping intervals: inconclusive.
         let rows: Vec<_> = rows
             .into_iter()
             .map(|(h, _, m)| (h, ci(0.0, 1.0), m))
             .collect();
-        assert!(table1_verdict(&rows).0.starts_with("inconclusive"));
+        let v = table1_verdict(&rows).0;
+        assert_eq!(v.verdict, Verdict::Inconclusive);
+        assert!(v.text.starts_with("inconclusive"), "{v:?}");
     }
 
     #[test]
@@ -1597,13 +1640,50 @@ mod tests {
         // .05*.95/200) = 2.9 points, so the interval is about [+3, +15].
         let e = |p: f64| (p, p * (1.0 - p) / 200.0);
         let v = difference_verdict(e(0.14), e(0.05), 100.0, 0);
-        assert_eq!(v, "holds, difference +9 [+3, +15]");
-        assert!(difference_verdict(e(0.05), e(0.14), 100.0, 0).starts_with("does not hold"));
+        assert_eq!(
+            v,
+            Judged::new(Verdict::Holds, "holds, difference +9 [+3, +15]")
+        );
+        let v = difference_verdict(e(0.05), e(0.14), 100.0, 0);
+        assert_eq!(v.verdict, Verdict::DoesNotHold);
+        assert!(v.text.starts_with("does not hold"), "{v:?}");
         // 12% vs 11%: noise.
-        assert!(difference_verdict(e(0.12), e(0.11), 100.0, 0).starts_with("inconclusive"));
+        let v = difference_verdict(e(0.12), e(0.11), 100.0, 0);
+        assert_eq!(v.verdict, Verdict::Inconclusive);
+        assert!(v.text.starts_with("inconclusive"), "{v:?}");
         // Two intervals that overlap can still give a difference clear of zero: 20% [15, 26]
         // vs 12% [8, 17] (Wilson) overlap, but the difference is +8 [+1, +15].
-        assert!(difference_verdict(e(0.20), e(0.12), 100.0, 0).starts_with("holds"));
+        assert_eq!(
+            difference_verdict(e(0.20), e(0.12), 100.0, 0).verdict,
+            Verdict::Holds
+        );
+    }
+
+    /// The summary counts the findings by their typed verdict, whatever their text says.
+    #[test]
+    fn the_summary_counts_typed_verdicts() {
+        let f = |v: Verdict, claim: &str| {
+            Finding::new(
+                "chip-insertion",
+                claim,
+                Judged::new(v, "holds: a text that misleads"),
+            )
+        };
+        let findings = [
+            f(Verdict::Holds, "a: b"),
+            f(Verdict::Inconclusive, "c"),
+            f(Verdict::Inconclusive, "d"),
+            f(Verdict::NotTested, "e"),
+        ];
+        let s = summary(Path::new("r"), &findings);
+        assert!(
+            s.ends_with("findings: 1 hold, 0 do not hold, 2 inconclusive, 1 not tested (listed in the report's Findings section)"),
+            "{s}"
+        );
+        assert_eq!(
+            findings[0].to_string(),
+            "chip-insertion: a: b: holds: a text that misleads"
+        );
     }
 
     #[test]
@@ -1612,12 +1692,12 @@ mod tests {
         let v = |p: f64| 2.0 * p * (1.0 - p) / 200.0;
         assert_eq!(
             gap_growth_verdict([(0.0, v(0.1)), (0.01, v(0.1))], true),
-            "inconclusive (interval spans zero)"
+            (Verdict::Inconclusive, "inconclusive (interval spans zero)")
         );
         // +0 -> +30 points at the same variance: the interval is about +-8.3 points.
         assert_eq!(
             gap_growth_verdict([(0.0, v(0.1)), (0.3, v(0.1))], true),
-            "holds"
+            (Verdict::Holds, "holds")
         );
         let (d, (lo, hi)) = growth([(0.0, v(0.1)), (0.3, v(0.1))]);
         assert!(
@@ -1626,15 +1706,15 @@ mod tests {
         // A gap that stays negative, or clearly shrinks, does not hold.
         assert_eq!(
             gap_growth_verdict([(-0.3, v(0.1)), (-0.05, v(0.1))], true),
-            "does not hold"
+            (Verdict::DoesNotHold, "does not hold")
         );
         assert_eq!(
             gap_growth_verdict([(0.3, v(0.1)), (0.0, v(0.1))], true),
-            "does not hold"
+            (Verdict::DoesNotHold, "does not hold")
         );
         assert_eq!(
             gap_growth_verdict([(0.0, 0.0), (0.3, 0.0)], false),
-            "does not hold"
+            (Verdict::DoesNotHold, "does not hold")
         );
     }
 }

@@ -1,7 +1,85 @@
-//! The statistics behind the report's verdicts: bootstrap intervals of the reliability
-//! metrics (the policies' pooled intervals are in [`super::pool`]).
+//! The report's verdicts and the statistics behind them: the typed [`Verdict`] of every
+//! [`Finding`], and bootstrap intervals of the reliability metrics (the policies' pooled
+//! intervals are in [`super::pool`]).
 
 use serde::{Deserialize, Serialize};
+
+/// What the measurements say about one claim.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Verdict {
+    /// The claim's interval clears zero in the paper's direction.
+    Holds,
+    /// It clears zero the other way, or the claim's precondition fails.
+    DoesNotHold,
+    /// The interval spans zero.
+    Inconclusive,
+    /// The run lacks what the claim needs (a variant, a data size, enough variants).
+    NotTested,
+}
+
+impl Verdict {
+    /// Every verdict, in the order the summary counts them.
+    pub const ALL: [Verdict; 4] = [
+        Verdict::Holds,
+        Verdict::DoesNotHold,
+        Verdict::Inconclusive,
+        Verdict::NotTested,
+    ];
+}
+
+/// A verdict with the text that states it and its evidence (which begins with the verdict's
+/// words, as the report prints it: `holds, difference +9 [+3, +15]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Judged {
+    /// The verdict.
+    pub verdict: Verdict,
+    /// The verdict as printed, with its evidence.
+    pub text: String,
+}
+
+impl Judged {
+    /// A verdict and its text.
+    pub fn new(verdict: Verdict, text: impl Into<String>) -> Self {
+        Judged {
+            verdict,
+            text: text.into(),
+        }
+    }
+}
+
+/// One of the paper's claims tested on one task: the report's Findings list and
+/// `report.json`'s `findings`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Finding {
+    /// The task's name (`chip-insertion`).
+    pub task: String,
+    /// The claim, as the paper makes it, with the comparison that tests it.
+    pub claim: String,
+    /// The verdict.
+    pub verdict: Verdict,
+    /// The verdict with its evidence: differences, intervals, detectable difference.
+    pub text: String,
+}
+
+impl Finding {
+    /// The finding `claim` on `task` judged `judged`.
+    pub fn new(task: &str, claim: impl Into<String>, judged: Judged) -> Self {
+        Finding {
+            task: task.to_string(),
+            claim: claim.into(),
+            verdict: judged.verdict,
+            text: judged.text,
+        }
+    }
+}
+
+impl std::fmt::Display for Finding {
+    /// `task: claim: verdict and evidence`, one line of the report's Findings.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}: {}", self.task, self.claim, self.text)
+    }
+}
 
 /// 95% percentile-bootstrap intervals (episodes resampled with replacement) of the headline
 /// reliability metrics; a metric undefined in a resample is left out of that resample.
