@@ -367,9 +367,8 @@ def train(a, net):
     net.train()
     ema = copy.deepcopy(net).requires_grad_(False)  # the target starts as an exact copy
     average = copy.deepcopy(ema) if a.average_decay > 0 else None
-    params = [p for p in net.parameters()]
-    ema_params = [p for p in ema.parameters()]
-    avg_params = [p for p in average.parameters()] if average is not None else []
+    params, ema_params = list(net.parameters()), list(ema.parameters())
+    avg_params = list(average.parameters()) if average is not None else []
     impl = {"default": {}, "foreach": {"foreach": True}, "fused": {"fused": True}}[a.adamw]
     opt = torch.optim.AdamW(params, lr=a.lr, betas=(0.9, a.beta2), eps=1e-8,
                             weight_decay=a.weight_decay, **impl)
@@ -454,7 +453,8 @@ def main():
         ("mlp-ratio", float, 2.0, "MLP hidden = round(W * ratio); also the text encoder's"),
         ("text-dim", int, 64, None), ("text-depth", int, 1, None), ("text-heads", int, 2, None),
         ("text-max-len", int, 96, None), ("horizon", int, 16, None), ("action-dim", int, 6, None),
-        ("state-dim", int, 6, None), ("env-dim", int, 21, "0 = no object-state token"),
+        ("state-dim", int, 6, None),
+        ("env-dim", int, 38, "chip-insertion's object state; 0 = no object-state token"),
         ("sigma-features", int, 32, None), ("ddim-steps", int, 10, "k of the DDIM sampler"),
         ("context-to-actions", int, 1, "1: add the pooled context to the action tokens"),
         ("calls", int, 100, "timed calls per sampler"),

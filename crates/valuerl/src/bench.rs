@@ -373,7 +373,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for (n, x, u) in &rows {
-            if *u == "x" || *u == "ms" {
+            if *u == "x" || *u == "ms" || *u == "loss" {
                 println!("{n:<56} {x:>14.2} {u}");
             } else {
                 println!("{n:<56} {x:>14.0} {u}");

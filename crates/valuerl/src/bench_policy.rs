@@ -131,7 +131,14 @@ fn model_args(cfg: &PolicyConfig, dims: Dims) -> Vec<String> {
         .into_iter()
         .flat_map(|(k, v)| [k.to_string(), v])
         .collect();
-    args.push(if m.pool_text { "--pool-text" } else { "--no-pool-text" }.into());
+    args.push(
+        if m.pool_text {
+            "--pool-text"
+        } else {
+            "--no-pool-text"
+        }
+        .into(),
+    );
     args
 }
 
@@ -142,7 +149,8 @@ fn twin(py: &str, args: &[String], params: usize) -> Result<serde_json::Value> {
     let py_params = v["params"].as_f64().unwrap_or(f64::NAN);
     if py_params != params as f64 {
         return Err(anyhow!(
-            "bench/policy_torch.py built {py_params} parameters, valuerl {params}: the architectures differ"
+            "bench/policy_torch.py built {py_params} parameters, valuerl {params}: \
+             the architectures differ"
         ));
     }
     Ok(v)
@@ -239,19 +247,19 @@ const SYNTH_FRAMES: usize = 200;
 /// state, object state and actions and per-frame quality labels uniform over Low / Medium /
 /// High (so a batch has up to three distinct prompts, as labelled data has).
 pub fn synthetic_policy_data(dims: Dims) -> PolicyData {
-    let mut rng = stream_rng(0x0070_6f6c_6963_7974);
-    let mut rows = |d: usize| -> Vec<Vec<f32>> {
+    fn rows(rng: &mut impl Rng, d: usize) -> Vec<Vec<f32>> {
         (0..SYNTH_FRAMES)
             .map(|_| (0..d).map(|_| rng.gen_range(-1.0..1.0)).collect())
             .collect()
-    };
+    }
+    let mut rng = stream_rng(0x0070_6f6c_6963_7974);
     let mut episodes = Vec::with_capacity(SYNTH_EPISODES);
     for e in 0..SYNTH_EPISODES {
-        let (state, environment_state, action) =
-            (rows(dims.state), rows(dims.env), rows(dims.action));
-        let quality = rows(1)
-            .iter()
-            .map(|r| Quality::ALL[(((r[0] + 1.0) * 1.5) as usize).min(2)])
+        let state = rows(&mut rng, dims.state);
+        let environment_state = rows(&mut rng, dims.env);
+        let action = rows(&mut rng, dims.action);
+        let quality = (0..SYNTH_FRAMES)
+            .map(|_| Quality::ALL[rng.gen_range(0..Quality::ALL.len())])
             .collect();
         let meta = EpisodeMeta {
             episode_index: e,
@@ -380,17 +388,19 @@ fn train_args(cfg: &PolicyConfig, steps: u64, threads: usize) -> Vec<(&'static s
         ("--quality-dropout", k.quality_dropout.to_string()),
         ("--episode-len", SYNTH_FRAMES.to_string()),
         ("--instruction", INSTRUCTION.to_string()),
+        // valuerl's AdamW updates each parameter in one fused pass; PyTorch's CPU equivalent.
+        ("--adamw", "fused".to_string()),
     ]
 }
 
 /// Policy training throughput of `preset` (value-guided, chip-insertion widths; `tiny` is
 /// the study's): valuerl's steps/s and median ms per step over `steps` timed steps of
-/// [`time_training`]; with `python` (an interpreter with torch), also the twin's
-/// `bench/policy_torch.py --train-steps` on the same network (parameter counts checked
-/// equal), batch, loss, optimiser, schedule and thread count, and the ratio valuerl /
-/// PyTorch. The twin's first-step loss must lie within a factor of 10 of valuerl's (both
-/// start from random weights on unit-variance inputs, so they agree only roughly; a factor
-/// beyond that means a different loss).
+/// [`time_training`], and its first-step loss; with `python` (an interpreter with torch),
+/// also the twin's `bench/policy_torch.py --train-steps` on the same network (parameter
+/// counts checked equal), batch, loss, optimiser, schedule and thread count, its first-step
+/// loss and the ratio valuerl / PyTorch. The twin's first-step loss must lie within a factor
+/// of 10 of valuerl's (both start from random weights on unit-variance inputs, so they agree
+/// only roughly; a factor beyond that means a different loss).
 pub fn run_train(preset: &str, steps: u64, python: Option<&str>) -> Result<Vec<Row>> {
     let mut cfg = PolicyConfig::preset(preset)?;
     cfg.variant = Variant::VgStrict;
@@ -407,6 +417,11 @@ pub fn run_train(preset: &str, steps: u64, python: Option<&str>) -> Result<Vec<R
     let mut rows: Vec<Row> = vec![
         (format!("{what}, valuerl"), ours.steps_per_s, "steps/s"),
         (format!("{what}, valuerl, median"), ours.ms_median, "ms"),
+        (
+            format!("policy training ({preset}) first-step loss, valuerl"),
+            ours.first_loss,
+            "loss",
+        ),
     ];
     if let Some(py) = python {
         let mut args = model_args(&cfg, dims);
@@ -425,8 +440,9 @@ pub fn run_train(preset: &str, steps: u64, python: Option<&str>) -> Result<Vec<R
             ));
         }
         let theirs = format!(
-            "PyTorch {}, {} threads",
+            "PyTorch {}, {} AdamW, {} threads",
             v["torch_version"].as_str().unwrap_or("?"),
+            v["adamw"].as_str().unwrap_or("?"),
             v["threads"].as_u64().map_or("?".into(), |t| t.to_string())
         );
         rows.push((format!("{what}, {theirs}"), theirs_rate, "steps/s"));
@@ -436,10 +452,53 @@ pub fn run_train(preset: &str, steps: u64, python: Option<&str>) -> Result<Vec<R
             "ms",
         ));
         rows.push((
+            format!("policy training ({preset}) first-step loss, PyTorch"),
+            theirs_loss,
+            "loss",
+        ));
+        rows.push((
             format!("policy training ({preset}) speed-up, valuerl / PyTorch"),
             ours.steps_per_s / theirs_rate,
             "x",
         ));
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The training benchmark runs the real training (two timed steps of `tiny`) and its first
+    /// loss is of the order a random network gives on unit-variance actions.
+    #[test]
+    fn training_bench_times_real_steps() {
+        let mut cfg = PolicyConfig::preset("tiny").unwrap();
+        cfg.variant = Variant::VgStrict;
+        let data = synthetic_policy_data(chip_dims());
+        let t = time_training(&cfg, &data, 2).unwrap();
+        assert!(t.steps_per_s.is_finite() && t.steps_per_s > 0.0, "{t:?}");
+        assert!(t.ms_median > 0.0, "{t:?}");
+        assert!((0.1..10.0).contains(&t.first_loss), "{t:?}");
+    }
+
+    /// Every flag the benchmarks pass exists in `bench/policy_torch.py` (no Python needed).
+    #[test]
+    fn twin_flags_exist_in_the_script() {
+        let script = include_str!("../../../bench/policy_torch.py");
+        let cfg = PolicyConfig::preset("tiny").unwrap();
+        let mut flags: Vec<String> = model_args(&cfg, chip_dims())
+            .into_iter()
+            .filter(|a| a.starts_with("--"))
+            .collect();
+        flags.extend(train_args(&cfg, 5, 1).iter().map(|(k, _)| k.to_string()));
+        for flag in flags {
+            let name = flag.trim_start_matches("--").trim_start_matches("no-");
+            assert!(
+                script.contains(&format!("(\"{name}\","))
+                    || script.contains(&format!("\"--{name}\"")),
+                "bench/policy_torch.py has no option {flag}"
+            );
+        }
+    }
 }

@@ -389,7 +389,13 @@ fn one_take(task: Task, first: usize, t: [&'static str; 3]) -> [PaperNumber; 3] 
 }
 
 /// Every number the study quotes from the paper.
-pub fn numbers() -> Vec<PaperNumber> {
+pub fn numbers() -> &'static [PaperNumber] {
+    static NUMBERS: std::sync::LazyLock<Vec<PaperNumber>> = std::sync::LazyLock::new(build);
+    &NUMBERS
+}
+
+/// The table [`numbers`] returns, built once.
+fn build() -> Vec<PaperNumber> {
     let mut out = Vec::new();
     out.extend(rows_table1().into_iter().flatten());
     out.extend(rows_figure5().into_iter().flatten());
@@ -404,7 +410,7 @@ pub fn numbers() -> Vec<PaperNumber> {
 /// The text of the single number that `quantity` names.
 fn text_of(quantity: Quantity) -> Option<&'static str> {
     numbers()
-        .into_iter()
+        .iter()
         .find(|n| n.quantity == quantity)
         .map(|n| n.text)
 }
