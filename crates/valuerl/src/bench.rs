@@ -370,13 +370,13 @@ pub fn run(a: BenchArgs) -> Result<()> {
             .iter()
             .map(|(n, x, u)| serde_json::json!({"name": n, "value": x, "unit": u}))
             .collect();
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        crate::stdout::outln!("{}", serde_json::to_string_pretty(&v)?)?;
     } else {
         for (n, x, u) in &rows {
             if *u == "x" || *u == "ms" || *u == "loss" {
-                println!("{n:<56} {x:>14.2} {u}");
+                crate::stdout::outln!("{n:<56} {x:>14.2} {u}")?;
             } else {
-                println!("{n:<56} {x:>14.0} {u}");
+                crate::stdout::outln!("{n:<56} {x:>14.0} {u}")?;
             }
         }
     }

@@ -110,15 +110,15 @@ pub fn run(cmd: DatasetCmd) -> Result<()> {
         DatasetCmd::Generate(a) => {
             let root = generate(&a, true)?;
             let ds = Dataset::open(&root)?;
-            print!("{}", summary_table(&ds));
+            crate::stdout::out!("{}", summary_table(&ds))?;
             Ok(())
         }
         DatasetCmd::Inspect(a) => {
             let ds = a.success.open(&a.dir)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&summary(&ds))?);
+                crate::stdout::outln!("{}", serde_json::to_string_pretty(&summary(&ds))?)?;
             } else {
-                print!("{}", summary_table(&ds));
+                crate::stdout::out!("{}", summary_table(&ds))?;
             }
             Ok(())
         }
@@ -425,14 +425,14 @@ fn frame(a: &FrameArgs) -> Result<()> {
     };
     let img = img[cam].decode(&ds.root, &key)?;
     valuerl_plot::write_rgb_png(&a.out, img.width, img.height, &img.rgb)?;
-    println!(
+    crate::stdout::outln!(
         "wrote {} ({key}, episode {} frame {}, {}x{})",
         a.out.display(),
         a.episode,
         a.frame,
         img.height,
         img.width
-    );
+    )?;
     Ok(())
 }
 
@@ -444,7 +444,7 @@ fn render(a: &RenderArgs) -> Result<()> {
     }
     let sheet = episode_sheet(&ep, ds.info.fps, a.every);
     valuerl_plot::contact_sheet_png(&a.out, &sheet)?;
-    println!("wrote {}", a.out.display());
+    crate::stdout::outln!("wrote {}", a.out.display())?;
     Ok(())
 }
 

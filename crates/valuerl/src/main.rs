@@ -14,6 +14,7 @@ mod online;
 mod policy;
 mod quality;
 mod serve;
+mod stdout;
 mod study;
 mod value;
 
@@ -94,6 +95,8 @@ fn main() -> std::process::ExitCode {
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader of stdout has gone (`| head`): nothing is left to tell it.
+        Err(e) if stdout::is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE

@@ -219,9 +219,9 @@ pub fn run(cmd: MetricsCmd) -> Result<()> {
                         .or(a.source.input.as_ref())
                         .map(|p| p.display().to_string())
                         .unwrap_or_default();
-                    print!("{}", format_table(&[(name.as_str(), &report)]));
+                    crate::stdout::out!("{}", format_table(&[(name.as_str(), &report)]))?;
                 }
-                Format::Json if a.out.is_none() => println!("{json}"),
+                Format::Json if a.out.is_none() => crate::stdout::outln!("{json}")?,
                 Format::Json => {}
             }
             Ok(())
@@ -276,6 +276,6 @@ pub fn plot_input(
     );
     let fig = valuerl_plot::ValueCurveFigure::from_episode(title, ep, params);
     valuerl_plot::value_curve_png(out, &fig)?;
-    println!("wrote {}", out.display());
+    crate::stdout::outln!("wrote {}", out.display())?;
     Ok(())
 }

@@ -102,8 +102,8 @@ pub fn run(cmd: OnlineCmd) -> Result<()> {
         OnlineCmd::Run(a) => {
             let s = online_run(&a)?;
             match s {
-                Some(s) => print!("{}", table(&s)),
-                None => println!("stopped; rerun the same command to resume"),
+                Some(s) => crate::stdout::out!("{}", table(&s))?,
+                None => crate::stdout::outln!("stopped; rerun the same command to resume")?,
             }
             Ok(())
         }
@@ -294,7 +294,7 @@ pub fn gate_plot(a: &GatePlotArgs) -> Result<()> {
         .context("the episode was not recorded")?;
     let chart = gate_chart(&ep, &gate, round, a.episode);
     line_chart_png(&a.out, &chart)?;
-    println!(
+    crate::stdout::outln!(
         "wrote {} (round {round}, episode {}, {} steps, {}, mean gate {:.3})",
         a.out.display(),
         a.episode,
@@ -305,7 +305,7 @@ pub fn gate_plot(a: &GatePlotArgs) -> Result<()> {
             "failure"
         },
         gate.iter().map(|&g| f64::from(g)).sum::<f64>() / gate.len().max(1) as f64
-    );
+    )?;
     Ok(())
 }
 

@@ -344,9 +344,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         eprintln!("wrote {}", out.display());
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::stdout::outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        print!("{}", format_table(std::slice::from_ref(&report)));
+        crate::stdout::out!("{}", format_table(std::slice::from_ref(&report)))?;
     }
     Ok(())
 }

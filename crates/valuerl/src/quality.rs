@@ -57,9 +57,9 @@ pub fn run(cmd: QualityCmd) -> Result<()> {
         QualityCmd::Label(a) => {
             let report = label_dataset(&a)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                crate::stdout::outln!("{}", serde_json::to_string_pretty(&report)?)?;
             } else {
-                print!("{}", table(&report));
+                crate::stdout::out!("{}", table(&report))?;
             }
             Ok(())
         }

@@ -111,13 +111,13 @@ pub fn run(a: ServeArgs) -> Result<()> {
         .into_iter()
         .map(|f| f.key)
         .collect();
-    println!(
+    crate::stdout::outln!(
         "serving {} on ws://{addr} (health: http://{addr}/healthz); observation keys {keys:?}; \
          Ctrl-C stops",
         a.policy.display()
-    );
+    )?;
     server.run()?;
-    println!("server stopped");
+    crate::stdout::outln!("server stopped")?;
     Ok(())
 }
 

@@ -142,7 +142,7 @@ pub fn run(cmd: ValueCmd) -> Result<()> {
         ValueCmd::Plot(a) => plot(a),
         ValueCmd::Export(a) => {
             let (out, rows) = crate::export::export(&a)?;
-            println!("wrote {} ({rows} frames)", out.display());
+            crate::stdout::outln!("wrote {} ({rows} frames)", out.display())?;
             Ok(())
         }
     }
@@ -178,12 +178,12 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     let outcome = train_with(cfg, &a.dataset, &ratios, &a.out, a.resume, &a.preset)?;
     if let Some(f) = &outcome.features {
-        println!(
+        crate::stdout::outln!(
             "feature cache: {} camera streams read, {} computed ({} frames through the frozen tower)",
             f.hits, f.misses, f.frames_encoded
-        );
+        )?;
     }
-    println!(
+    crate::stdout::outln!(
         "trained {} steps into {}; last validation: loss {}, VOC {}",
         outcome.steps,
         a.out.display(),
@@ -199,7 +199,7 @@ fn train(a: TrainArgs) -> Result<()> {
             .and_then(|v| v.voc)
             .map(|x| format!("{x:.3}"))
             .unwrap_or_else(|| "n/a".into())
-    );
+    )?;
     Ok(())
 }
 
@@ -283,7 +283,7 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let s = annotate_with(&a.model, &a.dataset, overrides)?;
     let secs = t0.elapsed().as_secs_f64();
-    println!(
+    crate::stdout::outln!(
         "annotated {} episodes / {} frames of {} at {} fps (value_raw at every frame; value from every {} frames, smoothing {}; {:.0} frames/s)",
         s.episodes,
         s.frames,
@@ -292,7 +292,7 @@ fn annotate(a: AnnotateArgs) -> Result<()> {
         s.used.every,
         s.used.smoothing,
         s.frames as f64 / secs.max(1e-9)
-    );
+    )?;
     Ok(())
 }
 

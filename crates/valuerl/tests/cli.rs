@@ -366,6 +366,24 @@ fn bad_arguments_fail_cleanly() {
     );
 }
 
+/// A reader that has gone (`valuerl run --list-units | head -1`) ends the command quietly:
+/// exit status 0 and no panic, where `println!` would panic on the broken pipe. The pipe's
+/// read end is closed before the command starts, so its first write fails.
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let dir = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_valuerl"))
+        .args(["run", "--list-units", "--out", s(dir.path())])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{:?}: {err}", o.status);
+    assert!(!err.contains("panicked"), "{err}");
+}
+
 /// The ground-truth value target v*_t = clip(1 - (T - t) / T_max) of a successful episode is
 /// strictly increasing (T < T_max = 5000), so on an expert-only dataset (all episodes succeed)
 /// MOR is 1, the bump ratio 0 and the VOC Spearman correlation 1. `--value-column value` on a

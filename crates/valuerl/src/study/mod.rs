@@ -85,7 +85,7 @@ pub fn run(a: RunArgs) -> Result<()> {
         .collect();
     if a.list_units {
         for (stage, dir) in &units {
-            println!("{} {}", stage.name(), unit_name(&root, dir));
+            crate::stdout::outln!("{} {}", stage.name(), unit_name(&root, dir))?;
         }
         return Ok(());
     }
