@@ -1011,15 +1011,16 @@ fn offline_findings(findings: &mut Vec<Finding>, s: &Section<'_>) {
         ];
         let (rg, (rlo, rhi)) = growth(rate_gap);
         let (mg, (mlo, mhi)) = growth(mean_gap);
-        let (verdict, words) = gap_growth_verdict(rate_gap, largest > smallest);
+        let judged = gap_growth_verdict(rate_gap, largest > smallest);
         let text = format!(
-            "{words} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
+            "{} (gap {:+.0} points at {smallest}, {:+.0} at {largest}; its growth {:+.0} [{:+.0}, {:+.0}]); by subgoals completed (secondary): {} (gap {:+.2} at {smallest}, {:+.2} at {largest}; growth {:+.2} [{:+.2}, {:+.2}])",
+            judged.text,
             100.0 * rate_gap[0].0,
             100.0 * rate_gap[1].0,
             100.0 * rg,
             100.0 * rlo,
             100.0 * rhi,
-            gap_growth_verdict(mean_gap, largest > smallest).1,
+            gap_growth_verdict(mean_gap, largest > smallest).text,
             mean_gap[0].0,
             mean_gap[1].0,
             mg,
@@ -1029,7 +1030,7 @@ fn offline_findings(findings: &mut Vec<Finding>, s: &Section<'_>) {
         findings.push(Finding::new(
             task,
             "the VG-Strict - BC gap grows with data",
-            Judged::new(verdict, text),
+            Judged::new(judged.verdict, text),
         ));
     }
 }
@@ -1505,16 +1506,16 @@ fn growth(gaps: [(f64, f64); 2]) -> (f64, (f64, f64)) {
 /// above zero and value guidance is ahead at the larger size (a negative gap that shrinks is
 /// no growing advantage), `does not hold` when the interval lies at or below zero or the gap
 /// at the larger size is not positive, else `inconclusive`.
-fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> (Verdict, &'static str) {
+fn gap_growth_verdict(gaps: [(f64, f64); 2], sizes_differ: bool) -> Judged {
     let (_, (lo, hi)) = growth(gaps);
     if !sizes_differ {
-        (Verdict::DoesNotHold, "does not hold")
+        Judged::new(Verdict::DoesNotHold, "does not hold")
     } else if lo > 0.0 && gaps[1].0 > 0.0 {
-        (Verdict::Holds, "holds")
+        Judged::new(Verdict::Holds, "holds")
     } else if hi <= 0.0 || gaps[1].0 <= 0.0 {
-        (Verdict::DoesNotHold, "does not hold")
+        Judged::new(Verdict::DoesNotHold, "does not hold")
     } else {
-        (Verdict::Inconclusive, "inconclusive (interval spans zero)")
+        Judged::new(Verdict::Inconclusive, "inconclusive (interval spans zero)")
     }
 }
 
@@ -1692,12 +1693,12 @@ mod tests {
         let v = |p: f64| 2.0 * p * (1.0 - p) / 200.0;
         assert_eq!(
             gap_growth_verdict([(0.0, v(0.1)), (0.01, v(0.1))], true),
-            (Verdict::Inconclusive, "inconclusive (interval spans zero)")
+            Judged::new(Verdict::Inconclusive, "inconclusive (interval spans zero)")
         );
         // +0 -> +30 points at the same variance: the interval is about +-8.3 points.
         assert_eq!(
             gap_growth_verdict([(0.0, v(0.1)), (0.3, v(0.1))], true),
-            (Verdict::Holds, "holds")
+            Judged::new(Verdict::Holds, "holds")
         );
         let (d, (lo, hi)) = growth([(0.0, v(0.1)), (0.3, v(0.1))]);
         assert!(
@@ -1706,15 +1707,15 @@ mod tests {
         // A gap that stays negative, or clearly shrinks, does not hold.
         assert_eq!(
             gap_growth_verdict([(-0.3, v(0.1)), (-0.05, v(0.1))], true),
-            (Verdict::DoesNotHold, "does not hold")
+            Judged::new(Verdict::DoesNotHold, "does not hold")
         );
         assert_eq!(
             gap_growth_verdict([(0.3, v(0.1)), (0.0, v(0.1))], true),
-            (Verdict::DoesNotHold, "does not hold")
+            Judged::new(Verdict::DoesNotHold, "does not hold")
         );
         assert_eq!(
             gap_growth_verdict([(0.0, 0.0), (0.3, 0.0)], false),
-            (Verdict::DoesNotHold, "does not hold")
+            Judged::new(Verdict::DoesNotHold, "does not hold")
         );
     }
 }
