@@ -141,6 +141,19 @@ pub struct PolicyModelConfig {
     /// alone), BC 0/30 either way. Off in the paper's preset and in checkpoints written before
     /// the field.
     pub context_to_actions: bool,
+    /// Action modes K: the head outputs K candidate chunks and a distribution over them
+    /// (multiple-choice learning, Guzman-Rivera et al. 2012; relaxed winner-take-all, Rupprecht
+    /// et al. 2017): `L_act` is taken on the candidate nearest the demonstrated chunk (plus
+    /// `mode_relax` of the mean over all), a classifier on the pooled context learns which
+    /// candidate wins, and inference samples a candidate from it. 1 (the paper's single
+    /// chunk) regresses the demonstrations' mean chunk, which on mixed operators is a move no
+    /// operator makes (docs/policy.md).
+    pub modes: usize,
+    /// Weight of the mean over every candidate in the relaxed winner-take-all `L_act`
+    /// (keeps losing candidates trained), with `modes > 1`.
+    pub mode_relax: f64,
+    /// Weight of the mode classifier's cross-entropy, with `modes > 1`.
+    pub mode_loss_weight: f64,
 }
 
 impl Default for PolicyModelConfig {
@@ -169,6 +182,9 @@ impl Default for PolicyModelConfig {
             sigma_features: 32,
             symlog: false,
             context_to_actions: false,
+            modes: 1,
+            mode_relax: 0.05,
+            mode_loss_weight: 0.1,
         }
     }
 }
@@ -406,6 +422,21 @@ impl PolicyConfig {
             m.width > 0 && m.heads > 0 && m.width.is_multiple_of(m.heads),
             "model.heads",
             "must divide model.width",
+        )?;
+        check(
+            (1..=64).contains(&m.modes),
+            "model.modes",
+            "must be in 1..=64",
+        )?;
+        check(
+            (0.0..=1.0).contains(&m.mode_relax),
+            "model.mode_relax",
+            "must be in [0, 1]",
+        )?;
+        check(
+            m.mode_loss_weight >= 0.0 && m.mode_loss_weight.is_finite(),
+            "model.mode_loss_weight",
+            "must be finite and non-negative",
         )?;
         check(
             m.sigma_features >= 2 && m.sigma_features.is_multiple_of(2),

@@ -54,6 +54,7 @@ pub struct ConsistencyNet {
     head: Vec<CrossBlock>,
     head_norm: LayerNorm,
     action_out: Linear,
+    mode_head: Option<Linear>,
 }
 
 impl ConsistencyNet {
@@ -128,7 +129,12 @@ impl ConsistencyNet {
             )?,
             head,
             head_norm: LayerNorm::new(pb.pp("head_norm"), w)?,
-            action_out: Linear::new(pb.pp("action_out"), w, action_dim)?,
+            action_out: Linear::new(pb.pp("action_out"), w, action_dim * m.modes)?,
+            mode_head: if m.modes > 1 {
+                Some(Linear::new(pb.pp("mode_head"), w, m.modes)?)
+            } else {
+                None
+            },
         })
     }
 
@@ -254,7 +260,7 @@ impl ConsistencyNet {
     }
 
     /// The raw network output `F`. Shapes: `x: [b, H, A]`, `sigmas: b` values,
-    /// `context: [b, T, width]`, `mask: [b, T]` -> `[b, H, A]`. Action tokens: the projected
+    /// `context: [b, T, width]`, `mask: [b, T]` -> `[b, K, H, A]` for `K = model.modes`. Action tokens: the projected
     /// noisy actions + step position + noise-level embedding (+ the masked mean of the context
     /// under `context_to_actions`), then the cross-attention head.
     fn raw(
@@ -281,13 +287,45 @@ impl ConsistencyNet {
         for blk in &self.head {
             t = blk.forward(&t, context, None, Some(mask))?;
         }
-        Ok(self.action_out.forward(&self.head_norm.forward(&t)?)?)
+        let out = self.action_out.forward(&self.head_norm.forward(&t)?)?; // [b, H, K A]
+        let k = self.cfg.model.modes;
+        Ok(out
+            .reshape((b, h, k, self.action_dim))?
+            .transpose(1, 2)?
+            .contiguous()?)
+    }
+
+    /// Logits of the action modes from the pooled context. Shapes: `context [b, T, width]`,
+    /// `mask [b, T]` -> `[b, K]`; `None` with one mode.
+    pub fn mode_logits(&self, context: &Tensor, mask: &Tensor) -> Result<Option<Tensor>, PolicyError> {
+        match &self.mode_head {
+            Some(head) => {
+                let pooled = valuerl_nn::text::masked_mean_pool(context, mask)?; // [b, width]
+                Ok(Some(head.forward(&pooled)?))
+            }
+            None => Ok(None),
+        }
     }
 
     /// The clean-chunk estimate `x0_hat = f(x_sigma, sigma, s_t, c^a_t)` under the configured
-    /// parameterisation. Shapes: `x: [b, H, A]` (normalised actions plus noise), `sigmas: b`
-    /// values, `context [b, T, width]`, `mask [b, T]` -> `[b, H, A]`.
+    /// parameterisation, of mode `modes[i]` for sample `i` (all zero, or `None`, with one
+    /// mode). Shapes: `x: [b, H, A]` (normalised actions plus noise), `sigmas: b` values,
+    /// `context [b, T, width]`, `mask [b, T]` -> `[b, H, A]`.
     pub fn denoise(
+        &self,
+        x: &Tensor,
+        sigmas: &[f64],
+        context: &Tensor,
+        mask: &Tensor,
+        modes: Option<&[usize]>,
+    ) -> Result<Tensor, PolicyError> {
+        let all = self.denoise_modes(x, sigmas, context, mask)?;
+        pick_modes(&all, modes)
+    }
+
+    /// Every mode's clean-chunk estimate. Shapes as [`ConsistencyNet::denoise`] ->
+    /// `[b, K, H, A]`.
+    pub fn denoise_modes(
         &self,
         x: &Tensor,
         sigmas: &[f64],
@@ -318,10 +356,31 @@ impl ConsistencyNet {
                     Ok(Tensor::from_vec(v, (b, 1, 1), x.device())?.to_dtype(x.dtype())?)
                 };
                 let f = self.raw(&x.broadcast_mul(&col(cin)?)?, sigmas, context, mask)?;
-                Ok((x.broadcast_mul(&col(skip)?)? + f.broadcast_mul(&col(out)?)?)?)
+                let skip = x.broadcast_mul(&col(skip)?)?.unsqueeze(1)?; // [b, 1, H, A]
+                Ok(skip.broadcast_add(&f.broadcast_mul(&col(out)?.unsqueeze(1)?)?)?)
             }
         }
     }
+}
+
+/// Sample `i`'s chunk of mode `modes[i]`: `all [b, K, H, A]` -> `[b, H, A]`; mode 0 of every
+/// sample when `modes` is `None`. The selection is a product with a one-hot mask, so the
+/// gradient reaches the picked mode only.
+pub fn pick_modes(all: &Tensor, modes: Option<&[usize]>) -> Result<Tensor, PolicyError> {
+    let (b, k, _, _) = all.dims4()?;
+    if k == 1 {
+        return Ok(all.squeeze(1)?);
+    }
+    let mut onehot = vec![0f32; b * k];
+    for i in 0..b {
+        let m = modes.and_then(|m| m.get(i)).copied().unwrap_or(0);
+        if m >= k {
+            return Err(PolicyError::config("modes", format!("mode {m} of {k}")));
+        }
+        onehot[i * k + m] = 1.0;
+    }
+    let w = Tensor::from_vec(onehot, (b, k, 1, 1), all.device())?.to_dtype(all.dtype())?;
+    Ok(all.broadcast_mul(&w)?.sum(1)?)
 }
 
 #[cfg(test)]
@@ -380,7 +439,7 @@ mod tests {
             &d,
         )
         .unwrap();
-        let x0 = net.denoise(&noisy, &[5.0, 0.5], &ctx, &mask).unwrap();
+        let x0 = net.denoise(&noisy, &[5.0, 0.5], &ctx, &mask, None).unwrap();
         assert_eq!(x0.dims(), &[2, 4, 5]);
         let loss = x0.sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
@@ -400,6 +459,71 @@ mod tests {
     }
 
     #[test]
+    fn action_modes_shapes_gradients_and_boundary() {
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.modes = 3;
+        let mut store = ParamStore::new(3, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let x = inputs(&net, &d);
+        let (ctx, mask) = net.context(&x).unwrap();
+        let noisy = Tensor::from_vec(
+            (0..40).map(|i| (i as f32 * 0.37).sin()).collect(),
+            (2, 4, 5),
+            &d,
+        )
+        .unwrap();
+        let all = net.denoise_modes(&noisy, &[5.0, 0.5], &ctx, &mask).unwrap();
+        assert_eq!(all.dims(), &[2, 3, 4, 5]);
+        // `denoise` picks each sample's mode out of `denoise_modes`.
+        let picked = net
+            .denoise(&noisy, &[5.0, 0.5], &ctx, &mask, Some(&[2, 0]))
+            .unwrap();
+        use candle_core::IndexOp;
+        let want = Tensor::stack(&[all.i((0, 2)).unwrap(), all.i((1, 0)).unwrap()], 0).unwrap();
+        let diff = (picked - want).unwrap().abs().unwrap().sum_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
+        assert!(net
+            .denoise(&noisy, &[5.0, 0.5], &ctx, &mask, Some(&[3, 0]))
+            .is_err());
+        // The training loss (winner-take-all plus the mode classifier) reaches every parameter.
+        let target = Tensor::zeros((2, 4, 5), DType::F32, &d).unwrap();
+        let m = Tensor::ones((2, 4, 1), DType::F32, &d).unwrap();
+        let (l_act, winners) = crate::train::winner_take_all(&all, &target, &m, 0.05).unwrap();
+        let logits = net.mode_logits(&ctx, &mask).unwrap().unwrap();
+        assert_eq!(logits.dims(), &[2, 3]);
+        let ce = crate::train::mode_cross_entropy(&logits, &winners).unwrap();
+        let grads = (l_act + ce).unwrap().backward().unwrap();
+        for (name, var) in store.named_trainable() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let n = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(n > 0.0, "{name}: zero gradient");
+        }
+        // Every mode is the identity at sigma_min (the consistency boundary condition).
+        let s = cfg.consistency.sigma_min;
+        let at_min = net.denoise_modes(&noisy, &[s, s], &ctx, &mask).unwrap();
+        let diff = at_min
+            .broadcast_sub(&noisy.unsqueeze(1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "f(x, sigma_min) != x: {diff}");
+        // One mode has no mode head.
+        let one = ConsistencyNet::new(ParamStore::new(3, &d).root(), &small_cfg(), 5, 3, 2, 2)
+            .unwrap();
+        let (c1, m1) = one.context(&inputs(&one, &d)).unwrap();
+        assert!(one.mode_logits(&c1, &m1).unwrap().is_none());
+    }
+
+    #[test]
     fn preconditioning_is_the_identity_at_sigma_min() {
         let d = Device::Cpu;
         let cfg = small_cfg();
@@ -410,7 +534,7 @@ mod tests {
         let noisy =
             Tensor::from_vec((0..40).map(|i| i as f32 * 0.1).collect(), (2, 4, 5), &d).unwrap();
         let s = cfg.consistency.sigma_min;
-        let x0 = net.denoise(&noisy, &[s, s], &ctx, &mask).unwrap();
+        let x0 = net.denoise(&noisy, &[s, s], &ctx, &mask, None).unwrap();
         let diff = (x0 - &noisy)
             .unwrap()
             .abs()
@@ -451,7 +575,7 @@ mod tests {
         );
         let loss_of = |net: &ConsistencyNet| -> Tensor {
             let (ctx, mask) = net.context(&x).unwrap();
-            net.denoise(&noisy, &[3.0, 0.7], &ctx, &mask)
+            net.denoise(&noisy, &[3.0, 0.7], &ctx, &mask, None)
                 .unwrap()
                 .sqr()
                 .unwrap()

@@ -8,6 +8,7 @@ use crate::data::{push_chw, Normalizer, ZScore};
 use crate::error::PolicyError;
 use crate::karras::{euler_step, karras_sigmas};
 use crate::model::{ConsistencyNet, ContextInputs};
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -181,7 +182,39 @@ pub fn read_normalizer(store: &ParamStore) -> Result<Normalizer, PolicyError> {
     })
 }
 
-/// Sample clean normalised chunks `[b, H, A]` for a computed context.
+/// One action mode per sample, drawn from the network's mode distribution
+/// (`model.modes > 1`); `None`, and no draw from `rng`, with one mode.
+pub fn sample_modes(
+    net: &ConsistencyNet,
+    context: &Tensor,
+    mask: &Tensor,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<Vec<usize>>, PolicyError> {
+    let Some(logits) = net.mode_logits(context, mask)? else {
+        return Ok(None);
+    };
+    let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    let mut modes = Vec::with_capacity(rows.len());
+    for row in rows {
+        let top = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let p: Vec<f64> = row.iter().map(|&l| f64::from(l - top).exp()).collect();
+        let total: f64 = p.iter().sum();
+        let mut u = rng.gen::<f64>() * total;
+        let mut pick = p.len() - 1;
+        for (i, &pi) in p.iter().enumerate() {
+            if u < pi {
+                pick = i;
+                break;
+            }
+            u -= pi;
+        }
+        modes.push(pick);
+    }
+    Ok(Some(modes))
+}
+
+/// Sample clean normalised chunks `[b, H, A]` for a computed context (with several action
+/// modes, each sample's mode is drawn first, then denoised like a single chunk).
 pub fn sample_chunk(
     net: &ConsistencyNet,
     context: &Tensor,
@@ -195,17 +228,19 @@ pub fn sample_chunk(
     let device = context.device();
     let dtype = context.dtype();
     let noise = |rng: &mut ChaCha8Rng| normal_tensor(rng, &shape, device, dtype);
+    let modes = sample_modes(net, context, mask, rng)?;
+    let modes = modes.as_deref();
     match sampler {
         Sampler::Consistency { steps } => {
             let x = (noise(rng)? * k.sigma_max)?;
-            let mut x0 = net.denoise(&x, &vec![k.sigma_max; b], context, mask)?;
+            let mut x0 = net.denoise(&x, &vec![k.sigma_max; b], context, mask, modes)?;
             if steps > 1 {
                 // Multistep consistency sampling (Song et al. 2023, alg. 1) on the Karras grid.
                 let grid = karras_sigmas(steps + 1, k.sigma_min, k.sigma_max, k.rho);
                 for &s in &grid[1..steps] {
                     let std = (s * s - k.sigma_min * k.sigma_min).max(0.0).sqrt();
                     let x = (&x0 + (noise(rng)? * std)?)?;
-                    x0 = net.denoise(&x, &vec![s; b], context, mask)?;
+                    x0 = net.denoise(&x, &vec![s; b], context, mask, modes)?;
                 }
             }
             Ok(x0)
@@ -215,7 +250,7 @@ pub fn sample_chunk(
             let mut x = (noise(rng)? * k.sigma_max)?;
             let mut x0 = x.clone();
             for (i, &s) in grid.iter().enumerate() {
-                x0 = net.denoise(&x, &vec![s; b], context, mask)?;
+                x0 = net.denoise(&x, &vec![s; b], context, mask, modes)?;
                 let next = grid.get(i + 1).copied().unwrap_or(0.0);
                 let xv = x.flatten_all()?.to_vec1::<f32>()?;
                 let cv = x0.flatten_all()?.to_vec1::<f32>()?;

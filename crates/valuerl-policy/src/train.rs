@@ -26,7 +26,7 @@ use serde::Serialize;
 use std::path::Path;
 use valuerl_nn::trainer::{Event as TrainEvent, Fields};
 use valuerl_nn::{
-    named_rng, normal_tensor, AdamW, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss,
+    named_rng, normal_tensor, AdamW, DType, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss,
     Tensor, Trainer,
 };
 
@@ -112,6 +112,58 @@ pub fn masked_mse(a: &Tensor, b: &Tensor, mask: &Tensor) -> Result<Tensor, Polic
     let dims = a.dims3()?.2 as f64;
     let n = (mask.sum_all()?.to_scalar::<f32>()? as f64 * dims).max(1.0);
     Ok((d.sum_all()? / n)?)
+}
+
+/// Relaxed winner-take-all action loss over `K` candidate chunks (multiple-choice learning):
+/// per sample, `(1 - relax)` times the masked squared error of the nearest candidate plus
+/// `relax` times the mean over all candidates, averaged over the batch. Shapes: `all [b, K,
+/// H, A]`, `target [b, H, A]`, `mask [b, H, 1]` -> (scalar, each sample's winning mode).
+pub fn winner_take_all(
+    all: &Tensor,
+    target: &Tensor,
+    mask: &Tensor,
+    relax: f64,
+) -> Result<(Tensor, Vec<usize>), PolicyError> {
+    let (b, k, _, a) = all.dims4()?;
+    let d = all
+        .broadcast_sub(&target.unsqueeze(1)?)?
+        .sqr()?
+        .broadcast_mul(&mask.unsqueeze(1)?)?;
+    let per = d.sum(3)?.sum(2)?; // [b, K]
+    let valid = (mask.sum(2)?.sum(1)? * a as f64)?.clamp(1.0, f64::INFINITY)?; // [b]
+    let per = per.broadcast_div(&valid.unsqueeze(1)?)?;
+    let rows = per.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    let winners: Vec<usize> = rows
+        .iter()
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .fold((0, f32::INFINITY), |best, (i, &e)| if e < best.1 { (i, e) } else { best })
+                .0
+        })
+        .collect();
+    let mut w = vec![(relax / k as f64) as f32; b * k];
+    for (i, &m) in winners.iter().enumerate() {
+        w[i * k + m] += (1.0 - relax) as f32;
+    }
+    let w = Tensor::from_vec(w, (b, k), all.device())?.to_dtype(all.dtype())?;
+    let loss = (per.mul(&w)?.sum_all()? / b as f64)?;
+    Ok((loss, winners))
+}
+
+/// Cross-entropy of the mode logits `[b, K]` against each sample's winning mode, averaged.
+pub fn mode_cross_entropy(logits: &Tensor, winners: &[usize]) -> Result<Tensor, PolicyError> {
+    let (b, k) = logits.dims2()?;
+    let top = logits.max_keepdim(1)?.detach();
+    let shifted = logits.broadcast_sub(&top)?;
+    let lse = shifted.exp()?.sum_keepdim(1)?.log()?; // [b, 1]
+    let log_p = shifted.broadcast_sub(&lse)?;
+    let mut onehot = vec![0f32; b * k];
+    for (i, &m) in winners.iter().enumerate() {
+        onehot[i * k + m] = 1.0;
+    }
+    let onehot = Tensor::from_vec(onehot, (b, k), logits.device())?.to_dtype(logits.dtype())?;
+    Ok((log_p.mul(&onehot)?.sum_all()?.neg()? / b as f64)?)
 }
 
 /// The self-consistency term `||student - sg[target]||^2` (masked); zero when they agree.
@@ -397,8 +449,21 @@ impl Stage for PolicyStage<'_> {
         };
         let x = (&b.actions + eps.broadcast_mul(&col(&s_i)?)?)?;
         let (ctx, mask) = net.context(&b.context)?;
-        let x0 = net.denoise(&x, &s_i, &ctx, &mask)?;
-        let loss_act = masked_mse(&x0, &b.actions, &b.mask)?;
+        let all = net.denoise_modes(&x, &s_i, &ctx, &mask)?;
+        let (x0, loss_act, winners, loss_mode) = if cfg.model.modes > 1 {
+            let (loss_act, winners) = winner_take_all(&all, &b.actions, &b.mask, cfg.model.mode_relax)?;
+            let x0 = crate::model::pick_modes(&all, Some(&winners))?;
+            let logits = net
+                .mode_logits(&ctx, &mask)?
+                .ok_or_else(|| PolicyError::config("model.modes", "no mode head"))?;
+            let ce = mode_cross_entropy(&logits, &winners)?;
+            let total = (&loss_act + (&ce * cfg.model.mode_loss_weight)?)?;
+            (x0, total, Some(winners), Some(ce))
+        } else {
+            let x0 = all.squeeze(1)?;
+            let l = masked_mse(&x0, &b.actions, &b.mask)?;
+            (x0, l, None, None)
+        };
         let (loss, loss_cons) = if k.lambda_cons > 0.0 {
             // Euler step of the detached estimate to sigma_{i+1}, then the EMA target there.
             let x0d = x0.detach();
@@ -407,7 +472,7 @@ impl Stage for PolicyStage<'_> {
             let target = {
                 let (ectx, emask) = self.ema_net.context(&b.context)?;
                 self.ema_net
-                    .denoise(&x_next, &s_next, &ectx, &emask)?
+                    .denoise(&x_next, &s_next, &ectx, &emask, winners.as_deref())?
                     .detach()
             };
             let lc = consistency_loss(&x0, &target, &b.mask)?;
@@ -428,6 +493,12 @@ impl Stage for PolicyStage<'_> {
         );
         fields.insert("loss/cons".into(), serde_json::json!(lc));
         fields.insert("n_grid".into(), n.into());
+        if let Some(ce) = &loss_mode {
+            fields.insert(
+                "loss/mode".into(),
+                f64::from(ce.to_scalar::<f32>()?).into(),
+            );
+        }
         Ok(StepLoss {
             loss,
             value,
@@ -642,6 +713,47 @@ fn validate(
 mod tests {
     use super::*;
     use valuerl_nn::Init;
+
+    #[test]
+    fn winner_take_all_trains_the_nearest_candidate() {
+        let d = Device::Cpu;
+        // Two samples, three candidates of one step of two actions each.
+        let all = Tensor::from_vec(
+            vec![
+                1f32, 1.0, 0.0, 0.0, 5.0, 5.0, // sample 0: candidate 1 matches its target
+                0.0, 0.0, 2.0, 2.0, -1.0, -1.0, // sample 1: candidate 2 is nearest
+            ],
+            (2, 3, 1, 2),
+            &d,
+        )
+        .unwrap();
+        let target = Tensor::from_vec(vec![0f32, 0.0, -1.0, -2.0], (2, 1, 2), &d).unwrap();
+        let mask = Tensor::ones((2, 1, 1), DType::F32, &d).unwrap();
+        let (loss, winners) = winner_take_all(&all, &target, &mask, 0.3).unwrap();
+        assert_eq!(winners, vec![1, 2]);
+        // Per-candidate mean squared errors: sample 0 [1, 0, 25], sample 1 [2.5, 12.5, 0.5].
+        let want = (0.7 * 0.0 + 0.3 * (1.0 + 0.0 + 25.0) / 3.0
+            + 0.7 * 0.5
+            + 0.3 * (2.5 + 12.5 + 0.5) / 3.0)
+            / 2.0;
+        let got = f64::from(loss.to_scalar::<f32>().unwrap());
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        // A masked-out step counts for nothing.
+        let half = Tensor::from_vec(vec![1f32, 0.0], (2, 1, 1), &d).unwrap();
+        let (masked, _) = winner_take_all(&all, &target, &half, 0.0).unwrap();
+        assert!(masked.to_scalar::<f32>().unwrap().abs() < 1e-6);
+    }
+
+    #[test]
+    fn mode_cross_entropy_is_the_negative_log_softmax_of_the_winner() {
+        let d = Device::Cpu;
+        let logits = Tensor::from_vec(vec![1f32, 2.0, 3.0, 0.0, 0.0, 0.0], (2, 3), &d).unwrap();
+        let ce = mode_cross_entropy(&logits, &[2, 0]).unwrap();
+        let lse0 = (1f64.exp() + 2f64.exp() + 3f64.exp()).ln();
+        let want = ((lse0 - 3.0) + 3f64.ln()) / 2.0;
+        let got = f64::from(ce.to_scalar::<f32>().unwrap());
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
 
     #[test]
     fn consistency_loss_is_zero_when_student_and_target_agree() {
