@@ -188,7 +188,9 @@ class ConsistencyNet(nn.Module):
         self.step_pos = normal_param(a.horizon, w)
         self.sigma_mlp = Mlp(a.sigma_features, w, w)  # Mlp::with_out(sigma_features, w, w)
         self.head_norm = layer_norm(w)
-        self.action_out = linear(w, a.action_dim)
+        self.modes = a.modes  # model.modes: K candidate chunks and a mode classifier
+        self.action_out = linear(w, a.action_dim * a.modes)
+        self.mode_head = linear(w, a.modes) if a.modes > 1 else None
 
     def encode_prompt(self, ids, mask):
         """[u, L] ids and mask -> (prompt tokens [u, L', W], mask [u, L']); L' = 1 with
@@ -242,10 +244,27 @@ class ConsistencyNet(nn.Module):
         r = (sigma * sigma + sd2).sqrt()
         return col(sd2 / (d * d + sd2)), col(d * self.sigma_data / r), col(1.0 / r)
 
-    def denoise(self, x, sigma, ctx, bias):
-        """Clean-chunk estimate x0 [b, H, A] of the noisy chunk x [b, H, A] at sigma (a float
-        for a batch-1 call, or one f64 value per sample [b]): Consistency Policy's
-        x0 = c_skip x + c_out F(c_in x, sigma), or with raw-x0 F(x, sigma) itself."""
+    def pooled(self, ctx, bias):
+        """Masked mean of the context [b, T, W] -> [b, W] (text::masked_mean_pool)."""
+        keep = (bias.view(bias.shape[0], -1) == 0).to(ctx.dtype).unsqueeze(2)  # [b, T, 1]
+        return (ctx * keep).sum(1) / keep.sum(1).clamp(min=1.0)
+
+    def mode_logits(self, ctx, bias):
+        """ConsistencyNet::mode_logits: [b, K] from the pooled context."""
+        return self.mode_head(self.pooled(ctx, bias))
+
+    def denoise(self, x, sigma, ctx, bias, modes=None):
+        """Clean-chunk estimate x0 [b, H, A] of mode `modes` [b] (mode 0 when None)."""
+        allm = self.denoise_modes(x, sigma, ctx, bias)
+        if self.modes == 1:
+            return allm[:, 0]
+        m = torch.zeros(x.shape[0], dtype=torch.long) if modes is None else modes
+        return allm[torch.arange(x.shape[0]), m]
+
+    def denoise_modes(self, x, sigma, ctx, bias):
+        """Every mode's clean-chunk estimate [b, K, H, A] of the noisy chunk x [b, H, A] at
+        sigma (a float for a batch-1 call, or one f64 value per sample [b]): Consistency
+        Policy's x0 = c_skip x + c_out F(c_in x, sigma), or with raw-x0 F(x, sigma) itself."""
         b = x.shape[0]
         if self.preconditioned:
             c_skip, c_out, c_in = self.precondition(sigma)
@@ -257,8 +276,12 @@ class ConsistencyNet(nn.Module):
             t = t + ((ctx * keep).sum(1) / keep.sum(1).clamp(min=1.0)).unsqueeze(1)
         for blk in self.head:
             t = blk(t, None, ctx, bias)  # head tokens unmasked (x_mask None), context masked
-        f = self.action_out(self.head_norm(t))
-        return x * c_skip + f * c_out if self.preconditioned else f
+        f = self.action_out(self.head_norm(t))  # [b, H, K A]
+        f = f.view(b, x.shape[1], self.modes, -1).transpose(1, 2)  # [b, K, H, A]
+        if not self.preconditioned:
+            return f
+        col = lambda c: c.unsqueeze(1) if torch.is_tensor(c) else c  # noqa: E731
+        return (x * c_skip).unsqueeze(1) + f * col(c_out)
 
 
 def karras_sigmas(n, sigma_min=SIGMA_MIN, sigma_max=SIGMA_MAX, rho=RHO):
@@ -400,14 +423,26 @@ def train(a, net):
         eps = torch.randn(b, h, dims, generator=gen)
         x = actions + eps * s_i.float().view(b, 1, 1)
         ctx, bias = net.encode_context(state, env, ids, pmask, index=index)
-        x0 = net.denoise(x, s_i, ctx, bias)
-        loss = masked_mse(x0, actions, mask)
+        winners = None
+        if a.modes > 1:  # train::winner_take_all and train::mode_cross_entropy
+            allm = net.denoise_modes(x, s_i, ctx, bias)  # [b, K, H, A]
+            per = ((allm - actions.unsqueeze(1)).square() * mask.unsqueeze(1)).sum((2, 3))
+            per = per / (mask.sum((1, 2)) * dims).clamp(min=1.0).unsqueeze(1)  # [b, K]
+            winners = per.detach().argmin(1)
+            w = torch.full_like(per, a.mode_relax / a.modes)
+            w[torch.arange(b), winners] += 1.0 - a.mode_relax
+            ce = torch.nn.functional.cross_entropy(net.mode_logits(ctx, bias), winners)
+            loss = (per * w).sum() / b + a.mode_loss_weight * ce
+            x0 = allm[torch.arange(b), winners]
+        else:
+            x0 = net.denoise(x, s_i, ctx, bias)
+            loss = masked_mse(x0, actions, mask)
         if a.lambda_cons > 0:
             with torch.no_grad():  # Euler step of the detached estimate, the EMA target there
                 x0d = x0.detach()
                 x_next = x0d + (x - x0d) * (s_next / s_i).float().view(b, 1, 1)
                 ectx, ebias = ema.encode_context(state, env, ids, pmask, index=index)
-                target = ema.denoise(x_next, s_next, ectx, ebias)
+                target = ema.denoise(x_next, s_next, ectx, ebias, winners)
             loss = loss + a.lambda_cons * masked_mse(x0, target, mask)
         value = loss.item()
         assert math.isfinite(value), f"step {done + 1}: training loss {value}"
@@ -457,6 +492,9 @@ def main():
         ("env-dim", int, 38, "chip-insertion's object state; 0 = no object-state token"),
         ("sigma-features", int, 32, None), ("ddim-steps", int, 10, "k of the DDIM sampler"),
         ("context-to-actions", int, 1, "1: add the pooled context to the action tokens"),
+        ("modes", int, 1, "model.modes: candidate chunks (1: one chunk, the paper's)"),
+        ("mode-relax", float, 0.05, "model.mode_relax"),
+        ("mode-loss-weight", float, 0.1, "model.mode_loss_weight"),
         ("calls", int, 100, "timed calls per sampler"),
         ("warmup", int, 10, "untimed calls per sampler (training: untimed steps) first"),
         ("threads", int, 1, "torch.set_num_threads"),

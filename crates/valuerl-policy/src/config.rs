@@ -379,6 +379,11 @@ impl PolicyConfig {
                 c.model.n_action_steps = 2;
                 c.model.symlog = true;
                 c.model.context_to_actions = true;
+                // Four action modes: one chunk regresses the mixed operators' mean, which
+                // freezes over the fixture (BC, 400 episodes of the study's mix, 20000 steps,
+                // seeds 0 / 1 / 2 on 100 layouts: 31 / 0 / 13% with one mode, 81 / 67 / 77%
+                // with four; docs/policy.md).
+                c.model.modes = 4;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 c.train.lr = 2e-3;

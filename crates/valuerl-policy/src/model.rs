@@ -479,8 +479,8 @@ mod tests {
         let picked = net
             .denoise(&noisy, &[5.0, 0.5], &ctx, &mask, Some(&[2, 0]))
             .unwrap();
-        use candle_core::IndexOp;
-        let want = Tensor::stack(&[all.i((0, 2)).unwrap(), all.i((1, 0)).unwrap()], 0).unwrap();
+        let pick = |i: usize, m: usize| all.get(i).unwrap().get(m).unwrap();
+        let want = Tensor::stack(&[pick(0, 2), pick(1, 0)], 0).unwrap();
         let diff = (picked - want).unwrap().abs().unwrap().sum_all().unwrap();
         assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
         assert!(net
