@@ -297,7 +297,11 @@ impl ConsistencyNet {
 
     /// Logits of the action modes from the pooled context. Shapes: `context [b, T, width]`,
     /// `mask [b, T]` -> `[b, K]`; `None` with one mode.
-    pub fn mode_logits(&self, context: &Tensor, mask: &Tensor) -> Result<Option<Tensor>, PolicyError> {
+    pub fn mode_logits(
+        &self,
+        context: &Tensor,
+        mask: &Tensor,
+    ) -> Result<Option<Tensor>, PolicyError> {
         match &self.mode_head {
             Some(head) => {
                 let pooled = valuerl_nn::text::masked_mean_pool(context, mask)?; // [b, width]
@@ -498,7 +502,13 @@ mod tests {
             let g = grads
                 .get(var.as_tensor())
                 .unwrap_or_else(|| panic!("{name}: no gradient"));
-            let n = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            let n = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(n > 0.0, "{name}: zero gradient");
         }
         // Every mode is the identity at sigma_min (the consistency boundary condition).
@@ -517,8 +527,8 @@ mod tests {
             .unwrap();
         assert!(diff < 1e-5, "f(x, sigma_min) != x: {diff}");
         // One mode has no mode head.
-        let one = ConsistencyNet::new(ParamStore::new(3, &d).root(), &small_cfg(), 5, 3, 2, 2)
-            .unwrap();
+        let one =
+            ConsistencyNet::new(ParamStore::new(3, &d).root(), &small_cfg(), 5, 3, 2, 2).unwrap();
         let (c1, m1) = one.context(&inputs(&one, &d)).unwrap();
         assert!(one.mode_logits(&c1, &m1).unwrap().is_none());
     }

@@ -26,8 +26,8 @@ use serde::Serialize;
 use std::path::Path;
 use valuerl_nn::trainer::{Event as TrainEvent, Fields};
 use valuerl_nn::{
-    named_rng, normal_tensor, AdamW, DType, Device, LoopConfig, LrSchedule, ParamStore, Stage, StepLoss,
-    Tensor, Trainer,
+    named_rng, normal_tensor, AdamW, DType, Device, LoopConfig, LrSchedule, ParamStore, Stage,
+    StepLoss, Tensor, Trainer,
 };
 
 /// What the trainer reports as it goes.
@@ -138,7 +138,10 @@ pub fn winner_take_all(
         .map(|r| {
             r.iter()
                 .enumerate()
-                .fold((0, f32::INFINITY), |best, (i, &e)| if e < best.1 { (i, e) } else { best })
+                .fold(
+                    (0, f32::INFINITY),
+                    |best, (i, &e)| if e < best.1 { (i, e) } else { best },
+                )
                 .0
         })
         .collect();
@@ -412,7 +415,10 @@ impl Stage for PolicyStage<'_> {
     type Val = (u64, f64);
 
     /// `L = L_act + lambda_cons L_cons` (§3.2) on the batch, noise levels and noise of step
-    /// `done`, all drawn from one generator seeded by `(seed, done)`.
+    /// `done`, all drawn from one generator seeded by `(seed, done)`. With `model.modes > 1`,
+    /// `L_act` is the relaxed winner-take-all loss over the candidates plus
+    /// `mode_loss_weight` times the mode classifier's cross-entropy, and `L_cons` compares the
+    /// winning candidate with the EMA target's same candidate.
     fn loss(&mut self, done: u64) -> Result<StepLoss<()>, PolicyError> {
         let (cfg, tr, k, device) = (
             self.cfg,
@@ -451,18 +457,22 @@ impl Stage for PolicyStage<'_> {
         let (ctx, mask) = net.context(&b.context)?;
         let all = net.denoise_modes(&x, &s_i, &ctx, &mask)?;
         let (x0, loss_act, winners, loss_mode) = if cfg.model.modes > 1 {
-            let (loss_act, winners) = winner_take_all(&all, &b.actions, &b.mask, cfg.model.mode_relax)?;
+            let (loss_act, winners) =
+                winner_take_all(&all, &b.actions, &b.mask, cfg.model.mode_relax)?;
             let x0 = crate::model::pick_modes(&all, Some(&winners))?;
             let logits = net
                 .mode_logits(&ctx, &mask)?
                 .ok_or_else(|| PolicyError::config("model.modes", "no mode head"))?;
             let ce = mode_cross_entropy(&logits, &winners)?;
-            let total = (&loss_act + (&ce * cfg.model.mode_loss_weight)?)?;
-            (x0, total, Some(winners), Some(ce))
+            (x0, loss_act, Some(winners), Some(ce))
         } else {
             let x0 = all.squeeze(1)?;
             let l = masked_mse(&x0, &b.actions, &b.mask)?;
             (x0, l, None, None)
+        };
+        let supervised = match &loss_mode {
+            Some(ce) => (&loss_act + (ce * cfg.model.mode_loss_weight)?)?,
+            None => loss_act.clone(),
         };
         let (loss, loss_cons) = if k.lambda_cons > 0.0 {
             // Euler step of the detached estimate to sigma_{i+1}, then the EMA target there.
@@ -476,9 +486,9 @@ impl Stage for PolicyStage<'_> {
                     .detach()
             };
             let lc = consistency_loss(&x0, &target, &b.mask)?;
-            ((&loss_act + (&lc * k.lambda_cons)?)?, Some(lc))
+            ((&supervised + (&lc * k.lambda_cons)?)?, Some(lc))
         } else {
-            (loss_act.clone(), None)
+            (supervised, None)
         };
         let value = f64::from(loss.to_scalar::<f32>()?);
         let lc = match &loss_cons {
@@ -494,10 +504,7 @@ impl Stage for PolicyStage<'_> {
         fields.insert("loss/cons".into(), serde_json::json!(lc));
         fields.insert("n_grid".into(), n.into());
         if let Some(ce) = &loss_mode {
-            fields.insert(
-                "loss/mode".into(),
-                f64::from(ce.to_scalar::<f32>()?).into(),
-            );
+            fields.insert("loss/mode".into(), f64::from(ce.to_scalar::<f32>()?).into());
         }
         Ok(StepLoss {
             loss,
@@ -732,7 +739,8 @@ mod tests {
         let (loss, winners) = winner_take_all(&all, &target, &mask, 0.3).unwrap();
         assert_eq!(winners, vec![1, 2]);
         // Per-candidate mean squared errors: sample 0 [1, 0, 25], sample 1 [2.5, 12.5, 0.5].
-        let want = (0.7 * 0.0 + 0.3 * (1.0 + 0.0 + 25.0) / 3.0
+        let want = (0.7 * 0.0
+            + 0.3 * (1.0 + 0.0 + 25.0) / 3.0
             + 0.7 * 0.5
             + 0.3 * (2.5 + 12.5 + 0.5) / 3.0)
             / 2.0;
