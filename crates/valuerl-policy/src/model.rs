@@ -394,6 +394,8 @@ mod tests {
 
     fn small_cfg() -> PolicyConfig {
         let mut c = PolicyConfig::preset("tiny").unwrap();
+        // One chunk (the paper's head); `action_modes_shapes_gradients_and_boundary` sets more.
+        c.model.modes = 1;
         c.model.use_images = true;
         c.model.vit.image_size = 16;
         c.model.vit.patch = 8;
