@@ -405,7 +405,9 @@ fn trained_policy_beats_random_actions() {
 /// 65% [58, 71] vs BC 27% [21, 34]; at 6000 steps both were near 0. On the simulator of
 /// 2026-12-22 the same VG-Strict training (through the CLI, same data, labels, steps and
 /// layouts) gave 47.5% [40.7, 54.4] (seeds 1 and 2: 4.5%, 27.5%; docs/policy.md); BC was not
-/// re-measured. About 4 minutes on 2
+/// re-measured. With the `tiny` preset's four action modes (2026-12-23) BC no longer freezes
+/// and the test **fails**: BC 76.5% [70.2, 81.8], VG-Strict 73.0% [66.5, 78.7] (322 s): on
+/// these data ideal labels no longer beat BC. About 5 minutes on 2
 /// cores (the two trainings run at once), so gated:
 /// `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// quality_conditioning`.
