@@ -272,8 +272,7 @@ class ConsistencyNet(nn.Module):
         x_in = x * c_in if self.preconditioned else x
         t = self.action_in(x_in) + self.step_pos[: x.shape[1]] + emb.view(b, 1, self.width)
         if self.context_to_actions:  # model.context_to_actions: + masked mean of the context
-            keep = (bias.view(bias.shape[0], -1) == 0).to(ctx.dtype).unsqueeze(2)  # [b, T, 1]
-            t = t + ((ctx * keep).sum(1) / keep.sum(1).clamp(min=1.0)).unsqueeze(1)
+            t = t + self.pooled(ctx, bias).unsqueeze(1)
         for blk in self.head:
             t = blk(t, None, ctx, bias)  # head tokens unmasked (x_mask None), context masked
         f = self.action_out(self.head_norm(t))  # [b, H, K A]

@@ -390,7 +390,7 @@ pub fn pick_modes(all: &Tensor, modes: Option<&[usize]>) -> Result<Tensor, Polic
 #[cfg(test)]
 mod tests {
     use super::*;
-    use valuerl_nn::{ParamStore, D};
+    use valuerl_nn::ParamStore;
 
     fn small_cfg() -> PolicyConfig {
         let mut c = PolicyConfig::preset("tiny").unwrap();
@@ -406,6 +406,37 @@ mod tests {
         c.model.n_action_steps = 2;
         c.model.pool_text = false;
         c
+    }
+
+    /// Every trainable parameter of `store` has a non-zero gradient in `grads`.
+    fn assert_every_parameter_has_a_gradient(store: &ParamStore, grads: &valuerl_nn::GradStore) {
+        for (name, var) in store.named_trainable() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
+            let n = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(n > 0.0, "{name}: zero gradient");
+        }
+    }
+
+    /// `max |a - b|` over every entry (`b` broadcast to `a`'s shape).
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        a.broadcast_sub(b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     }
 
     fn inputs(net: &ConsistencyNet, d: &Device) -> ContextInputs {
@@ -449,19 +480,7 @@ mod tests {
         assert_eq!(x0.dims(), &[2, 4, 5]);
         let loss = x0.sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
-        for (name, var) in store.named_trainable() {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{name}: no gradient"));
-            let n = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(n > 0.0, "{name}: zero gradient");
-        }
+        assert_every_parameter_has_a_gradient(&store, &grads);
     }
 
     #[test]
@@ -500,33 +519,11 @@ mod tests {
         assert_eq!(logits.dims(), &[2, 3]);
         let ce = crate::train::mode_cross_entropy(&logits, &winners).unwrap();
         let grads = (l_act + ce).unwrap().backward().unwrap();
-        for (name, var) in store.named_trainable() {
-            let g = grads
-                .get(var.as_tensor())
-                .unwrap_or_else(|| panic!("{name}: no gradient"));
-            let n = g
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(n > 0.0, "{name}: zero gradient");
-        }
+        assert_every_parameter_has_a_gradient(&store, &grads);
         // Every mode is the identity at sigma_min (the consistency boundary condition).
         let s = cfg.consistency.sigma_min;
         let at_min = net.denoise_modes(&noisy, &[s, s], &ctx, &mask).unwrap();
-        let diff = at_min
-            .broadcast_sub(&noisy.unsqueeze(1).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&at_min, &noisy.unsqueeze(1).unwrap());
         assert!(diff < 1e-5, "f(x, sigma_min) != x: {diff}");
         // One mode has no mode head.
         let one =
@@ -547,19 +544,7 @@ mod tests {
             Tensor::from_vec((0..40).map(|i| i as f32 * 0.1).collect(), (2, 4, 5), &d).unwrap();
         let s = cfg.consistency.sigma_min;
         let x0 = net.denoise(&noisy, &[s, s], &ctx, &mask, None).unwrap();
-        let diff = (x0 - &noisy)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_keepdim(D::Minus1)
-            .unwrap();
-        let m = diff
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let m = max_abs_diff(&x0, &noisy);
         assert!(m < 1e-5, "f(x, sigma_min) != x: {m}");
     }
 
