@@ -376,6 +376,7 @@ pub fn evaluate_online(
         record: 0,
         image_size,
         guidance: policy.base.guidance,
+        mode_choice: policy.base.mode_choice,
     };
     let (report, _) = valuerl_policy::summarize("online", true, &ecfg, eps)?;
     Ok((report, traces))

@@ -402,7 +402,14 @@ impl Stage for AdapterStage<'_> {
         // The frozen base: its context and its one-step chunk, outside autograd.
         let (ctx, mask, base_chunk) = valuerl_nn::inference(|| {
             let (ctx, mask) = bnet.context(&b.context)?;
-            let chunk = sample_chunk(bnet, &ctx, &mask, self.base.sampler, &mut rng)?;
+            let chunk = sample_chunk(
+                bnet,
+                &ctx,
+                &mask,
+                self.base.sampler,
+                self.base.mode_choice,
+                &mut rng,
+            )?;
             Ok::<_, valuerl_policy::PolicyError>((ctx, mask, chunk))
         })?;
         let y = self

@@ -5,7 +5,7 @@
 //! subject meets the same layouts, and results do not depend on the thread count.
 
 use crate::error::PolicyError;
-use crate::policy::{Policy, PolicyAgent, Quality, Sampler};
+use crate::policy::{ModeChoice, Policy, PolicyAgent, Quality, Sampler};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -64,6 +64,14 @@ pub struct EvalConfig {
     /// 1 (the paper's plain conditioning) is left out of the serialised config.
     #[serde(skip_serializing_if = "is_one")]
     pub guidance: f64,
+    /// How a policy with several action modes picks its candidate ([`Policy::mode_choice`]);
+    /// the default (sample) is left out of the serialised config.
+    #[serde(default, skip_serializing_if = "is_sample")]
+    pub mode_choice: ModeChoice,
+}
+
+fn is_sample(c: &ModeChoice) -> bool {
+    *c == ModeChoice::Sample
 }
 
 fn is_one(w: &f64) -> bool {
@@ -82,6 +90,7 @@ impl Default for EvalConfig {
             record: 0,
             image_size: 64,
             guidance: 1.0,
+            mode_choice: ModeChoice::Sample,
         }
     }
 }
@@ -253,6 +262,7 @@ fn rollouts(
             p.sampler = cfg.sampler;
             p.quality = cfg.quality;
             p.guidance = cfg.guidance;
+            p.mode_choice = cfg.mode_choice;
             Loaded::Policy(Box::new(p))
         }
         EvalSubject::Scripted(p) => Loaded::Scripted(*p),

@@ -34,5 +34,5 @@ pub use eval::{
     evaluate, evaluate_shard, summarize, EpisodeResult, EvalConfig, EvalReport, EvalSubject,
 };
 pub use model::ConsistencyNet;
-pub use policy::{BaseOutput, Policy, PolicyAgent, Quality, Sampler};
+pub use policy::{BaseOutput, ModeChoice, Policy, PolicyAgent, Quality, Sampler};
 pub use train::{train, train_from, Control, Event, TrainOutcome};

@@ -533,6 +533,37 @@ mod tests {
     }
 
     #[test]
+    fn mode_choice_argmax_takes_the_most_probable_mode_without_a_draw() {
+        use crate::policy::{sample_modes, ModeChoice};
+        use rand::Rng;
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.modes = 4;
+        let mut store = ParamStore::new(5, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let (ctx, mask) = net.context(&inputs(&net, &d)).unwrap();
+        let logits = net.mode_logits(&ctx, &mask).unwrap().unwrap();
+        let want: Vec<usize> = logits
+            .to_vec2::<f32>()
+            .unwrap()
+            .iter()
+            .map(|r| (0..r.len()).max_by(|&a, &b| r[a].total_cmp(&r[b])).unwrap())
+            .collect();
+        let mut rng = valuerl_nn::named_rng(7, "test");
+        let untouched = rng.clone().gen::<u64>();
+        let got = sample_modes(&net, &ctx, &mask, ModeChoice::Argmax, &mut rng).unwrap();
+        assert_eq!(got, Some(want));
+        assert_eq!(rng.gen::<u64>(), untouched, "argmax drew from the noise");
+        // Sampling draws, and every drawn mode is in range.
+        let drawn = sample_modes(&net, &ctx, &mask, ModeChoice::Sample, &mut rng)
+            .unwrap()
+            .unwrap();
+        assert!(drawn.iter().all(|&m| m < 4));
+        assert_eq!("argmax".parse::<ModeChoice>().unwrap(), ModeChoice::Argmax);
+        assert!("best".parse::<ModeChoice>().is_err());
+    }
+
+    #[test]
     fn preconditioning_is_the_identity_at_sigma_min() {
         let d = Device::Cpu;
         let cfg = small_cfg();

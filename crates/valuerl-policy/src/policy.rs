@@ -72,6 +72,42 @@ impl std::fmt::Display for Sampler {
     }
 }
 
+/// How a policy with several action modes (`model.modes > 1`) picks the candidate chunk it
+/// executes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModeChoice {
+    /// Draw a candidate from the mode classifier's distribution (the operators' frequencies).
+    #[default]
+    Sample,
+    /// Take the classifier's most probable candidate (no draw from the noise generator).
+    Argmax,
+}
+
+impl std::str::FromStr for ModeChoice {
+    type Err = PolicyError;
+    /// `sample` or `argmax`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "sample" => Ok(ModeChoice::Sample),
+            "argmax" => Ok(ModeChoice::Argmax),
+            _ => Err(PolicyError::config(
+                "mode choice",
+                format!("{s:?} (expected sample or argmax)"),
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for ModeChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ModeChoice::Sample => "sample",
+            ModeChoice::Argmax => "argmax",
+        })
+    }
+}
+
 /// Widths of the data a policy is built for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Dims {
@@ -182,12 +218,14 @@ pub fn read_normalizer(store: &ParamStore) -> Result<Normalizer, PolicyError> {
     })
 }
 
-/// One action mode per sample, drawn from the network's mode distribution
-/// (`model.modes > 1`); `None`, and no draw from `rng`, with one mode.
+/// One action mode per sample from the network's mode distribution (`model.modes > 1`):
+/// drawn from it, or its most probable mode (first on ties), as `choice` says; `None`, and
+/// no draw from `rng`, with one mode or with [`ModeChoice::Argmax`].
 pub fn sample_modes(
     net: &ConsistencyNet,
     context: &Tensor,
     mask: &Tensor,
+    choice: ModeChoice,
     rng: &mut ChaCha8Rng,
 ) -> Result<Option<Vec<usize>>, PolicyError> {
     let Some(logits) = net.mode_logits(context, mask)? else {
@@ -197,6 +235,10 @@ pub fn sample_modes(
     let mut modes = Vec::with_capacity(rows.len());
     for row in rows {
         let top = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        if choice == ModeChoice::Argmax {
+            modes.push(row.iter().position(|&l| l == top).unwrap_or(0));
+            continue;
+        }
         let p: Vec<f64> = row.iter().map(|&l| f64::from(l - top).exp()).collect();
         let total: f64 = p.iter().sum();
         let mut u = rng.gen::<f64>() * total;
@@ -214,12 +256,14 @@ pub fn sample_modes(
 }
 
 /// Sample clean normalised chunks `[b, H, A]` for a computed context (with several action
-/// modes, each sample's mode is drawn first, then denoised like a single chunk).
+/// modes, each sample's mode is chosen first, as `choice` says, then denoised like a single
+/// chunk).
 pub fn sample_chunk(
     net: &ConsistencyNet,
     context: &Tensor,
     mask: &Tensor,
     sampler: Sampler,
+    choice: ModeChoice,
     rng: &mut ChaCha8Rng,
 ) -> Result<Tensor, PolicyError> {
     let k = &net.config().consistency;
@@ -228,7 +272,7 @@ pub fn sample_chunk(
     let device = context.device();
     let dtype = context.dtype();
     let noise = |rng: &mut ChaCha8Rng| normal_tensor(rng, &shape, device, dtype);
-    let modes = sample_modes(net, context, mask, rng)?;
+    let modes = sample_modes(net, context, mask, choice, rng)?;
     let modes = modes.as_deref();
     match sampler {
         Sampler::Consistency { steps } => {
@@ -297,6 +341,9 @@ pub struct Policy {
     /// the paper's plain conditioning, one network call; any other `w` costs a second call. Ignored
     /// by policies without a quality prompt.
     pub guidance: f64,
+    /// How a policy with several action modes picks its candidate chunk ([`ModeChoice`]);
+    /// ignored with one mode.
+    pub mode_choice: ModeChoice,
     queue: VecDeque<Vec<f32>>,
     rng: ChaCha8Rng,
     device: Device,
@@ -346,6 +393,7 @@ impl Policy {
             sampler: Sampler::default(),
             quality: Quality::High,
             guidance: 1.0,
+            mode_choice: ModeChoice::default(),
             queue: VecDeque::new(),
             rng: valuerl_nn::named_rng(0, "policy/noise"),
             device,
@@ -491,6 +539,7 @@ impl Policy {
             self.prompt_cache = Some((p, t, m));
         }
         let sampler = self.sampler;
+        let choice = self.mode_choice;
         let guided = self.guidance != 1.0
             && self.quality != Quality::Medium
             && self.meta.config.variant.quality_conditioned();
@@ -509,10 +558,10 @@ impl Policy {
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
             let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
             let mut same_noise = rng.clone();
-            let mut chunk = sample_chunk(net, &context, &mask, sampler, rng)?;
+            let mut chunk = sample_chunk(net, &context, &mask, sampler, choice, rng)?;
             if let Some(xu) = &unconditional {
                 let (cu, mu) = net.context(xu)?;
-                let base = sample_chunk(net, &cu, &mu, sampler, &mut same_noise)?;
+                let base = sample_chunk(net, &cu, &mu, sampler, choice, &mut same_noise)?;
                 chunk = (&base + ((&chunk - &base)? * w)?)?;
             }
             Ok(BaseOutput {

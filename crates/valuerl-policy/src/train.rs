@@ -704,6 +704,7 @@ fn validate(
                 &ctx,
                 &mask,
                 crate::policy::Sampler::default(),
+                crate::policy::ModeChoice::default(),
                 &mut noise,
             )?;
             Ok(f64::from(

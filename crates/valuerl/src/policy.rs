@@ -9,7 +9,8 @@ use std::str::FromStr;
 use valuerl_core::OperatorProfile;
 use valuerl_policy::eval::format_table;
 use valuerl_policy::{
-    evaluate, Control, EvalConfig, EvalReport, EvalSubject, Event, PolicyConfig, Sampler, Variant,
+    evaluate, Control, EvalConfig, EvalReport, EvalSubject, Event, ModeChoice, PolicyConfig,
+    Sampler, Variant,
 };
 use valuerl_sim::Task;
 
@@ -109,6 +110,10 @@ pub struct EvalArgs {
     /// (chunk = Medium + W (quality - Medium), same noise; 1 = plain conditioning).
     #[arg(long, default_value_t = 1.0)]
     pub guidance: f64,
+    /// How a policy with several action modes picks its candidate chunk: sample (from the
+    /// mode classifier) or argmax (its most probable mode).
+    #[arg(long, default_value = "sample")]
+    pub mode_choice: String,
     /// Write contact sheets of the first K rollouts, and the rollouts as a LeRobot dataset
     /// (`<out>.rollouts/dataset`, or `rollouts/dataset` without `--out`).
     #[arg(long, default_value_t = 0)]
@@ -331,6 +336,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         record: a.record,
         image_size: 64,
         guidance: a.guidance,
+        mode_choice: ModeChoice::from_str(&a.mode_choice)?,
     };
     let record_dir = a.out.as_ref().map(|o| o.with_extension("rollouts"));
     let record_dir = if a.record > 0 {

@@ -1024,6 +1024,16 @@ fn policy_train_and_eval_from_the_cli() {
         "1",
     ]);
     assert!(e.contains("--guidance"), "{e}");
+    let e = fails(&[
+        "eval",
+        "--policy",
+        s(&run),
+        "--mode-choice",
+        "best",
+        "--episodes",
+        "1",
+    ]);
+    assert!(e.contains("best") && e.contains("argmax"), "{e}");
 }
 
 /// `valuerl value train --backbone siglip:PATH`: a frozen upstream-named tower is loaded and
