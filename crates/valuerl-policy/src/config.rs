@@ -386,7 +386,10 @@ impl PolicyConfig {
                 c.model.modes = 4;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
-                c.train.lr = 2e-3;
+                // Peak 1e-3: with four modes, BC on the same data, seeds 0 / 1 / 2 on 200
+                // layouts succeed 85 / 63.5 / 64% at 2e-3 and 79.5 / 82.5 / 72.5% at 1e-3
+                // (docs/policy.md).
+                c.train.lr = 1e-3;
                 c.train.final_lr = 1e-5;
                 c.train.warmup_steps = 50;
                 c.train.val_every = 200;
