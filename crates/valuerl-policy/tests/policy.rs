@@ -407,7 +407,9 @@ fn trained_policy_beats_random_actions() {
 /// layouts) gave 47.5% [40.7, 54.4] (seeds 1 and 2: 4.5%, 27.5%; docs/policy.md); BC was not
 /// re-measured. With the `tiny` preset's four action modes (2026-12-23) BC no longer freezes
 /// and the test **fails**: BC 76.5% [70.2, 81.8], VG-Strict 73.0% [66.5, 78.7] (322 s): on
-/// these data ideal labels no longer beat BC. About 5 minutes on 2
+/// these data ideal labels no longer beat BC. At the `tiny` preset's peak learning rate of
+/// 1e-3 (same day) it fails further apart: BC 81.0% [75.0, 85.8], VG-Strict 68.0% [61.2,
+/// 74.1] (317 s). About 5 minutes on 2
 /// cores (the two trainings run at once), so gated:
 /// `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// quality_conditioning`.
@@ -500,9 +502,13 @@ fn training_from_the_initial_policy_is_training() {
 /// recipe on its data that differ only in the last bit of every initial weight (what a CPU
 /// with other matmul kernels does to the first step's rounding) succeed at rates inside each
 /// other's 95% Wilson intervals on 200 layouts. Outputs are byte-identical only on CPUs that
-/// round alike. Measured 2026-12-23 (2-core AMD EPYC, four action modes): 85.0% [79.4, 89.3]
-/// and 86.5% [81.1, 90.6]; the one-mode recipe failed it (33.0% and 0.0%). About 4 minutes on
-/// 2 cores, so gated:
+/// round alike. Measured 2026-12-23 (2-core AMD EPYC, four action modes): at the peak learning
+/// rate of 2e-3, 85.0% [79.4, 89.3] and 86.5% [81.1, 90.6], a pass; at the `tiny` preset's
+/// 1e-3 it **fails**, narrowly: 79.5% [73.4, 84.5] and 87.5% [82.2, 91.4] (337 s, another job
+/// on one core). Two runs of one recipe with the same success probability land outside each
+/// other's intervals about one time in six from the evaluation's sampling alone, so one
+/// failure does not tell the recipes apart; the one-mode recipe failed it by 33 points (33.0%
+/// and 0.0%). About 4 minutes on 2 cores, so gated:
 /// `VALUERL_POLICY_ROUNDING_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// float_rounding`.
 #[test]
