@@ -9,20 +9,8 @@ Reads `valuerl eval --json` reports; plots with matplotlib.
 """
 
 import argparse
-import json
-import math
 
-
-def rate(path):
-    r = json.load(open(path))
-    return r["success_rate"], r["episodes"]
-
-
-def wilson(p, n, z=1.96):
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return c - h, c + h
+from seed_spread import rate, wilson
 
 
 def main():
