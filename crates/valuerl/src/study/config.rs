@@ -60,8 +60,17 @@ pub struct StudyConfig {
     pub value_image_only_preset: Option<String>,
     /// Policy preset (`tiny`, `low-dim`, `paper`).
     pub policy_preset: String,
-    /// Policy training steps.
+    /// Policy training steps (BC, and every variant when `guided_policy_steps` is unset).
     pub policy_steps: u64,
+    /// Training steps of the quality-conditioned variants (every variant but BC), which learn
+    /// one action distribution per quality prompt, each from the share of frames labelled with
+    /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (three
+    /// seeds 24-49%) and levels out by 30000 (48.5-55%), while 30000 steps leave BC's mean
+    /// where it was and widen its spread (docs/policy.md, "Five seeds on the study's own
+    /// data"). Left out of a config file (unlike the other fields, which take `quick`'s
+    /// values): `policy_steps` for every variant.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guided_policy_steps: Option<u64>,
     /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
     /// directory gets a `-s{k}` suffix from `k = 1` on), every replicate is evaluated on the
     /// same layouts and the report pools them, its intervals then covering the seeds' spread
@@ -116,6 +125,7 @@ impl Default for StudyConfig {
             value_image_only_preset: Some("sim-image-only".into()),
             policy_preset: "tiny".into(),
             policy_steps: 20000,
+            guided_policy_steps: Some(30000),
             policy_seeds: 2,
             variants: vec![
                 Variant::Bc,
@@ -351,6 +361,15 @@ impl StudyConfig {
         self.episodes.iter().copied().max().unwrap_or(0)
     }
 
+    /// The training steps of variant `v`: `guided_policy_steps` for a quality-conditioned
+    /// variant where it is set, `policy_steps` otherwise.
+    pub fn policy_steps_of(&self, v: Variant) -> u64 {
+        match self.guided_policy_steps {
+            Some(n) if v.quality_conditioned() => n,
+            _ => self.policy_steps,
+        }
+    }
+
     /// Whether variant `v` is trained at `n` episodes.
     pub fn trains(&self, v: Variant, n: usize) -> bool {
         n == self.largest()
@@ -424,6 +443,10 @@ impl StudyConfig {
             ("value_steps", self.value_steps as usize),
             ("value_eval_episodes", self.value_eval_episodes),
             ("policy_steps", self.policy_steps as usize),
+            (
+                "guided_policy_steps",
+                self.guided_policy_steps.unwrap_or(self.policy_steps) as usize,
+            ),
             ("eval_episodes", self.eval_episodes),
         ];
         sizes.extend(self.episodes.iter().map(|&n| ("episodes", n)));
@@ -620,6 +643,30 @@ mod tests {
         assert_eq!(back, cfg);
     }
 
+    /// BC trains `policy_steps`, the value-guided variants `guided_policy_steps`; a config
+    /// that leaves the latter out trains every variant `policy_steps`.
+    #[test]
+    fn guided_variants_train_their_own_steps() {
+        let quick = StudyConfig::default();
+        assert_eq!(quick.policy_steps_of(Variant::Bc), 20000);
+        for v in [
+            Variant::VgSoft,
+            Variant::VgStrict,
+            Variant::VgNh,
+            Variant::VgLh,
+        ] {
+            assert_eq!(quick.policy_steps_of(v), 30000, "{v}");
+        }
+        let plain = read("policy_steps = 50\n").unwrap();
+        assert_eq!(plain.guided_policy_steps, None);
+        for v in Variant::ALL {
+            assert_eq!(plain.policy_steps_of(v), 50, "{v}");
+        }
+        let both = read("policy_steps = 50\nguided_policy_steps = 70\n").unwrap();
+        assert_eq!(both.policy_steps_of(Variant::Bc), 50);
+        assert_eq!(both.policy_steps_of(Variant::VgNh), 70);
+    }
+
     /// Every mistake is refused before anything runs, naming the field.
     #[test]
     fn bad_configs_are_refused_naming_the_field() {
@@ -638,6 +685,7 @@ mod tests {
             ("mix = \"expert=x\"\n", "mix"),
             ("histories = [\"none\"]\n", "variant"),
             ("eval_episodes = 0\n", "eval_episodes"),
+            ("guided_policy_steps = 0\n", "guided_policy_steps"),
             ("value_preset = \"huge\"\n", "value_preset"),
         ] {
             let err = format!("{:#}", read(text).unwrap_err());

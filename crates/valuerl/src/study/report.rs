@@ -618,11 +618,18 @@ fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
              over evaluation episodes and do not cover the training seed's variation"
         )
     };
+    let steps = match cfg.guided_policy_steps {
+        Some(g) if g != cfg.policy_steps => format!(
+            "{} steps for BC, {g} for the quality-conditioned variants",
+            cfg.policy_steps
+        ),
+        _ => format!("{} steps", cfg.policy_steps),
+    };
     let _ = writeln!(
         md,
         "Seed {} (every stage derives its draws from it); tasks {:?}; dataset sizes {:?} episodes \
          (mix {}); value preset `{}` ({} steps, T_max {} frames, C_fail {}); policy preset `{}` \
-         ({} steps); {} evaluation episodes per policy, on the same layouts for every subject. \
+         ({steps}); {} evaluation episodes per policy, on the same layouts for every subject. \
          {intervals}. Reliability metrics come with 95% percentile-bootstrap intervals over the \
          scored episodes (200 resamples, seeded).\n",
         cfg.seed,
@@ -634,7 +641,6 @@ fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
         cfg.t_max,
         cfg.c_fail,
         cfg.policy_preset,
-        cfg.policy_steps,
         cfg.eval_episodes
     );
     if let Some(m) = &res.machine {

@@ -262,11 +262,12 @@ pub fn policy(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()
     let mut units = Vec::new();
     for p in &s.plan.policies {
         let afp = fp.copy(&p.copy)?;
-        let inputs = (afp, p.variant, &cfg.policy_preset, cfg.policy_steps, p.seed);
+        let steps = cfg.policy_steps_of(p.variant);
+        let inputs = (afp, p.variant, &cfg.policy_preset, steps, p.seed);
         let mut pc = PolicyConfig::preset(&cfg.policy_preset)?;
         pc.variant = p.variant;
         pc.quality_column = p.column.to_string();
-        pc.train.steps = cfg.policy_steps;
+        pc.train.steps = steps;
         pc.train.seed = p.seed;
         pc.validate()?;
         let data = vec![s
