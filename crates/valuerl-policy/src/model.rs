@@ -563,6 +563,64 @@ mod tests {
         assert!("best".parse::<ModeChoice>().is_err());
     }
 
+    /// Guidance with several action modes draws one mode per sample from the guided logits
+    /// `l_u + w (l_c - l_u)` and denoises both prompts' chunks under it from the same noise;
+    /// `w = 0` is the unconditional context's own sample.
+    #[test]
+    fn guidance_extrapolates_along_one_mode() {
+        use crate::policy::{
+            denoise_chunk, guided_chunk, modes_from_logits, sample_chunk, ModeChoice, Sampler,
+        };
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.modes = 4;
+        let mut store = ParamStore::new(5, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let (cc, mc) = net.context(&inputs(&net, &d)).unwrap();
+        let cu = (&cc * -0.7).unwrap();
+        let sampler = Sampler::Consistency { steps: 1 };
+        let choice = ModeChoice::Sample;
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let rng = || valuerl_nn::named_rng(11, "guidance");
+        let w = 2.5;
+        let got = guided_chunk(
+            &net,
+            [(&cc, &mc), (&cu, &mc)],
+            w,
+            sampler,
+            choice,
+            &mut rng(),
+        )
+        .unwrap();
+        // The same draws by hand: the mode from the guided logits, then one noise for both.
+        let lc = net.mode_logits(&cc, &mc).unwrap().unwrap();
+        let lu = net.mode_logits(&cu, &mc).unwrap().unwrap();
+        let mut r = rng();
+        let guided = (&lu + ((&lc - &lu).unwrap() * w).unwrap()).unwrap();
+        let modes = modes_from_logits(&guided, choice, &mut r).unwrap();
+        let mut same = r.clone();
+        let xc = flat(&denoise_chunk(&net, &cc, &mc, sampler, Some(&modes), &mut r).unwrap());
+        let xu = flat(&denoise_chunk(&net, &cu, &mc, sampler, Some(&modes), &mut same).unwrap());
+        for ((g, c), u) in flat(&got).iter().zip(&xc).zip(&xu) {
+            assert!(
+                (g - (u + w as f32 * (c - u))).abs() < 1e-4,
+                "{g} vs {u} + w ({c} - {u})"
+            );
+        }
+        // w = 0: the unconditional context's own sample, mode and noise alike.
+        let zero = guided_chunk(
+            &net,
+            [(&cc, &mc), (&cu, &mc)],
+            0.0,
+            sampler,
+            choice,
+            &mut rng(),
+        )
+        .unwrap();
+        let plain = sample_chunk(&net, &cu, &mc, sampler, choice, &mut rng()).unwrap();
+        assert_eq!(flat(&zero), flat(&plain));
+    }
+
     #[test]
     fn preconditioning_is_the_identity_at_sigma_min() {
         let d = Device::Cpu;

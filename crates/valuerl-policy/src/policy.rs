@@ -228,9 +228,18 @@ pub fn sample_modes(
     choice: ModeChoice,
     rng: &mut ChaCha8Rng,
 ) -> Result<Option<Vec<usize>>, PolicyError> {
-    let Some(logits) = net.mode_logits(context, mask)? else {
-        return Ok(None);
-    };
+    match net.mode_logits(context, mask)? {
+        Some(logits) => Ok(Some(modes_from_logits(&logits, choice, rng)?)),
+        None => Ok(None),
+    }
+}
+
+/// One mode per row of `logits` `[b, K]`, as `choice` says (see [`sample_modes`]).
+pub fn modes_from_logits(
+    logits: &Tensor,
+    choice: ModeChoice,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<usize>, PolicyError> {
     let rows = logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
     let mut modes = Vec::with_capacity(rows.len());
     for row in rows {
@@ -252,7 +261,7 @@ pub fn sample_modes(
         }
         modes.push(pick);
     }
-    Ok(Some(modes))
+    Ok(modes)
 }
 
 /// Sample clean normalised chunks `[b, H, A]` for a computed context (with several action
@@ -266,14 +275,54 @@ pub fn sample_chunk(
     choice: ModeChoice,
     rng: &mut ChaCha8Rng,
 ) -> Result<Tensor, PolicyError> {
+    let modes = sample_modes(net, context, mask, choice, rng)?;
+    denoise_chunk(net, context, mask, sampler, modes.as_deref(), rng)
+}
+
+/// Classifier-free guidance with weight `w` between a conditional and an unconditional
+/// context (`[conditional, unconditional]`, each `(context, mask)`): with several action
+/// modes the mode is drawn once, from the guided logits `l_u + w (l_c - l_u)` (guidance of a
+/// discrete choice, `p_c^w p_u^(1-w)` renormalised), and both chunks are denoised under it
+/// from the same noise, so the chunk `x_u + w (x_c - x_u)` extrapolates along one operator's
+/// move rather than between two. `w = 0` is the unconditional policy's own sample.
+pub fn guided_chunk(
+    net: &ConsistencyNet,
+    contexts: [(&Tensor, &Tensor); 2],
+    w: f64,
+    sampler: Sampler,
+    choice: ModeChoice,
+    rng: &mut ChaCha8Rng,
+) -> Result<Tensor, PolicyError> {
+    let [(cc, mc), (cu, mu)] = contexts;
+    let modes = match (net.mode_logits(cc, mc)?, net.mode_logits(cu, mu)?) {
+        (Some(lc), Some(lu)) => {
+            let guided = (&lu + ((&lc - &lu)? * w)?)?;
+            Some(modes_from_logits(&guided, choice, rng)?)
+        }
+        _ => None,
+    };
+    let mut same_noise = rng.clone();
+    let conditional = denoise_chunk(net, cc, mc, sampler, modes.as_deref(), rng)?;
+    let base = denoise_chunk(net, cu, mu, sampler, modes.as_deref(), &mut same_noise)?;
+    Ok((&base + ((&conditional - &base)? * w)?)?)
+}
+
+/// Denoise clean normalised chunks `[b, H, A]` for a computed context under given action
+/// modes (`None` with one mode): the sampler's noise is drawn from `rng`.
+pub fn denoise_chunk(
+    net: &ConsistencyNet,
+    context: &Tensor,
+    mask: &Tensor,
+    sampler: Sampler,
+    modes: Option<&[usize]>,
+    rng: &mut ChaCha8Rng,
+) -> Result<Tensor, PolicyError> {
     let k = &net.config().consistency;
     let b = context.dims3()?.0;
     let shape = [b, net.config().model.horizon, net.action_dim()];
     let device = context.device();
     let dtype = context.dtype();
     let noise = |rng: &mut ChaCha8Rng| normal_tensor(rng, &shape, device, dtype);
-    let modes = sample_modes(net, context, mask, choice, rng)?;
-    let modes = modes.as_deref();
     match sampler {
         Sampler::Consistency { steps } => {
             let x = (noise(rng)? * k.sigma_max)?;
@@ -336,8 +385,10 @@ pub struct Policy {
     pub quality: Quality,
     /// Classifier-free guidance weight `w` over the quality prompt (Ho & Salimans 2022; as a
     /// policy-improvement operator, Frans et al. 2025): a value-guided policy's chunk becomes
-    /// `x_Medium + w (x_quality - x_Medium)`, both sampled from the same noise, Medium being
-    /// the prompt that quality dropout trains as the unconditional one. `1` (the default) is
+    /// `x_Medium + w (x_quality - x_Medium)`, both sampled from the same noise (and, with
+    /// several action modes, under one mode drawn from the guided mode logits:
+    /// [`guided_chunk`]), Medium being the prompt that quality dropout trains as the
+    /// unconditional one. `1` (the default) is
     /// the paper's plain conditioning, one network call; any other `w` costs a second call. Ignored
     /// by policies without a quality prompt.
     pub guidance: f64,
@@ -557,13 +608,20 @@ impl Policy {
         };
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
             let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
-            let mut same_noise = rng.clone();
-            let mut chunk = sample_chunk(net, &context, &mask, sampler, choice, rng)?;
-            if let Some(xu) = &unconditional {
-                let (cu, mu) = net.context(xu)?;
-                let base = sample_chunk(net, &cu, &mu, sampler, choice, &mut same_noise)?;
-                chunk = (&base + ((&chunk - &base)? * w)?)?;
-            }
+            let chunk = match &unconditional {
+                None => sample_chunk(net, &context, &mask, sampler, choice, rng)?,
+                Some(xu) => {
+                    let (cu, mu) = net.context(xu)?;
+                    guided_chunk(
+                        net,
+                        [(&context, &mask), (&cu, &mu)],
+                        w,
+                        sampler,
+                        choice,
+                        rng,
+                    )?
+                }
+            };
             Ok(BaseOutput {
                 context,
                 mask,

@@ -186,7 +186,8 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     assert_eq!(high.len(), cfg.model.horizon);
     assert_ne!(high, low, "the quality prompt does not change the output");
     // Classifier-free guidance over the quality prompt, in normalised units: w = 0 gives the
-    // Medium prompt's chunk, w = 2 extrapolates High away from it, from the same noise.
+    // Medium prompt's chunk, w = 2 extrapolates High away from it (under one action mode,
+    // from the same noise: `guidance_extrapolates_along_one_mode` checks the formula).
     let chunk = |p: &mut valuerl_policy::Policy, q: Quality, w: f64| -> Vec<f32> {
         p.quality = q;
         p.guidance = w;
@@ -200,10 +201,9 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     );
     assert_eq!(chunk(&mut p, Quality::High, 0.0), m1);
     let h2 = chunk(&mut p, Quality::High, 2.0);
-    for ((g, h), m) in h2.iter().zip(&h1).zip(&m1) {
-        assert!((g - (2.0 * h - m)).abs() < 1e-5, "{g} vs 2 * {h} - {m}");
-    }
+    assert!(h2.iter().all(|g| g.is_finite()));
     assert_ne!(h2, h1);
+    assert_ne!(h2, m1);
     p.guidance = 1.0;
     // The cached prompt encoding changes nothing: a fresh policy gives the same chunk.
     let mut fresh = valuerl_policy::Policy::load(&full).unwrap();
