@@ -80,6 +80,64 @@ pub struct TrainArgs {
     pub overwrite: bool,
 }
 
+/// How a policy turns an observation into an action chunk (`valuerl eval` and `valuerl serve`).
+#[derive(Args, Debug, Clone)]
+pub struct SamplingArgs {
+    /// Sampler: consistency, consistency:K or ddim:K.
+    #[arg(long, default_value = "consistency")]
+    pub sampler: String,
+    /// Quality prompt of value-guided policies (the paper deploys high).
+    #[arg(long, default_value = "high")]
+    pub quality: String,
+    /// Classifier-free guidance weight over the quality prompt of value-guided policies
+    /// (chunk = Medium + W (quality - Medium), same noise and action mode; 1 = plain
+    /// conditioning).
+    #[arg(long, default_value_t = 1.0)]
+    pub guidance: f64,
+    /// How a policy with several action modes picks its candidate chunk: sample (from the
+    /// mode classifier) or argmax (its most probable mode).
+    #[arg(long, default_value = "sample")]
+    pub mode_choice: String,
+}
+
+/// [`SamplingArgs`] parsed.
+#[derive(Debug, Clone, Copy)]
+pub struct Sampling {
+    /// `--sampler`.
+    pub sampler: Sampler,
+    /// `--quality`.
+    pub quality: valuerl_policy::policy::Quality,
+    /// `--guidance`.
+    pub guidance: f64,
+    /// `--mode-choice`.
+    pub mode_choice: ModeChoice,
+}
+
+impl SamplingArgs {
+    /// The typed settings; each error names its flag.
+    pub fn parse(&self) -> Result<Sampling> {
+        if !self.guidance.is_finite() {
+            bail!("--guidance {}: must be a finite number", self.guidance);
+        }
+        Ok(Sampling {
+            sampler: Sampler::from_str(&self.sampler).context("--sampler")?,
+            quality: valuerl_policy::policy::parse_quality(&self.quality).context("--quality")?,
+            guidance: self.guidance,
+            mode_choice: ModeChoice::from_str(&self.mode_choice).context("--mode-choice")?,
+        })
+    }
+}
+
+impl Sampling {
+    /// Sets `policy` to sample this way.
+    pub fn apply(&self, policy: &mut valuerl_policy::Policy) {
+        policy.sampler = self.sampler;
+        policy.quality = self.quality;
+        policy.guidance = self.guidance;
+        policy.mode_choice = self.mode_choice;
+    }
+}
+
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// Run directory of a trained policy.
@@ -100,20 +158,8 @@ pub struct EvalArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Sampler: consistency, consistency:K or ddim:K.
-    #[arg(long, default_value = "consistency")]
-    pub sampler: String,
-    /// Quality prompt of value-guided policies (the paper deploys high).
-    #[arg(long, default_value = "high")]
-    pub quality: String,
-    /// Classifier-free guidance weight over the quality prompt of value-guided policies
-    /// (chunk = Medium + W (quality - Medium), same noise; 1 = plain conditioning).
-    #[arg(long, default_value_t = 1.0)]
-    pub guidance: f64,
-    /// How a policy with several action modes picks its candidate chunk: sample (from the
-    /// mode classifier) or argmax (its most probable mode).
-    #[arg(long, default_value = "sample")]
-    pub mode_choice: String,
+    #[command(flatten)]
+    pub sampling: SamplingArgs,
     /// Write contact sheets of the first K rollouts, and the rollouts as a LeRobot dataset
     /// (`<out>.rollouts/dataset`, or `rollouts/dataset` without `--out`).
     #[arg(long, default_value_t = 0)]
@@ -323,20 +369,18 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         (None, Some(b)) => baseline(b)?,
         _ => bail!("give --policy DIR or --baseline random|expert|average|novice"),
     };
-    if !a.guidance.is_finite() {
-        bail!("--guidance {}: must be a finite number", a.guidance);
-    }
+    let sampling = a.sampling.parse()?;
     let cfg = EvalConfig {
         task: Task::from_str(&a.task)?,
         episodes: a.episodes,
         seed: a.seed,
         threads: a.threads,
-        sampler: Sampler::from_str(&a.sampler)?,
-        quality: valuerl_policy::policy::parse_quality(&a.quality)?,
+        sampler: sampling.sampler,
+        quality: sampling.quality,
         record: a.record,
         image_size: 64,
-        guidance: a.guidance,
-        mode_choice: ModeChoice::from_str(&a.mode_choice)?,
+        guidance: sampling.guidance,
+        mode_choice: sampling.mode_choice,
     };
     let record_dir = a.out.as_ref().map(|o| o.with_extension("rollouts"));
     let record_dir = if a.record > 0 {

@@ -47,9 +47,12 @@ pub struct ServeArgs {
     /// training dataset's fps).
     #[arg(long)]
     pub fps: Option<f64>,
+    #[command(flatten)]
+    pub sampling: crate::policy::SamplingArgs,
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
+    let sampling = a.sampling.parse()?;
     let fps = match a.fps {
         Some(f) if f > 0.0 && f.is_finite() => f,
         Some(f) => bail!("--fps {f}: must be a positive number"),
@@ -68,6 +71,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
         a.seed,
     )
     .with_context(|| format!("loading the models to serve from {}", a.policy.display()))?;
+    let mut engine = engine;
+    sampling.apply(&mut engine.policy.base);
     let meta = engine.policy.base.meta().clone();
     let cfg = ServeConfig {
         host: a.host,
@@ -91,6 +96,15 @@ pub fn run(a: ServeArgs) -> Result<()> {
             (
                 "sampler".into(),
                 Item::Str(engine.policy.base.sampler.to_string()),
+            ),
+            (
+                "quality".into(),
+                Item::Str(engine.policy.base.quality.name().to_lowercase()),
+            ),
+            ("guidance".into(), Item::Float(engine.policy.base.guidance)),
+            (
+                "mode_choice".into(),
+                Item::Str(engine.policy.base.mode_choice.to_string()),
             ),
             ("adapter".into(), Item::Bool(a.adapter.is_some())),
             ("value".into(), Item::Bool(a.value.is_some())),

@@ -1763,9 +1763,15 @@ impl Drop for Served {
 
 /// `valuerl serve` on a free loopback port: the child and the address it printed.
 fn spawn_server(policy: &Path) -> (Served, std::net::SocketAddr) {
+    spawn_server_with(policy, &[])
+}
+
+/// [`spawn_server`] with more flags.
+fn spawn_server_with(policy: &Path, flags: &[&str]) -> (Served, std::net::SocketAddr) {
     use std::io::BufRead;
     let mut child = Command::new(env!("CARGO_BIN_EXE_valuerl"))
         .args(["serve", "--policy", s(policy), "--port", "0", "--seed", "7"])
+        .args(flags)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -1853,7 +1859,7 @@ fn serve_and_env_from_the_cli() {
     let e = fails(&["env", "--image-size", "50"]);
     assert!(e.contains("image size 50"), "{e}");
 
-    let (child, addr) = spawn_server(&policy);
+    let (child, addr) = spawn_server_with(&policy, &["--mode-choice", "argmax"]);
     let mut h = std::net::TcpStream::connect(addr).unwrap();
     h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         .unwrap();
@@ -1877,6 +1883,14 @@ fn serve_and_env_from_the_cli() {
         meta.get("preset"),
         Some(&valuerl_serve::msgpack::Item::Str("tiny".into()))
     );
+    // The sampling flags reach the served policy and its metadata.
+    for (key, want) in [("mode_choice", "argmax"), ("quality", "high")] {
+        assert_eq!(
+            meta.get(key),
+            Some(&valuerl_serve::msgpack::Item::Str(want.into())),
+            "{key}"
+        );
+    }
     let (shutdown_ok, rest) = interrupt(child);
     assert!(shutdown_ok && rest.contains("server stopped"), "{rest}");
     let e = fails(&[
@@ -1889,6 +1903,8 @@ fn serve_and_env_from_the_cli() {
         "0",
     ]);
     assert!(e.contains("--api-key"), "{e}");
+    let e = fails(&["serve", "--policy", s(&policy), "--mode-choice", "best"]);
+    assert!(e.contains("--mode-choice"), "{e}");
 }
 
 /// openpi's own client against `valuerl serve`: the metadata, action chunks equal to the
