@@ -64,11 +64,11 @@ pub struct StudyConfig {
     pub policy_steps: u64,
     /// Training steps of the quality-conditioned variants (every variant but BC), which learn
     /// one action distribution per quality prompt, each from the share of frames labelled with
-    /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (three
-    /// seeds 24-49%) and levels out by 30000 (48.5-55%), while 30000 steps leave BC's mean
-    /// where it was and widen its spread (docs/policy.md, "Five seeds on the study's own
-    /// data"). Left out of a config file (unlike the other fields, which take `quick`'s
-    /// values): `policy_steps` for every variant.
+    /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (five
+    /// seeds 23.5-49%) and levels out by 30000 (45-57%; runs of 40000 and 60000 steps vary
+    /// within one run's spread), while BC gains nothing from more steps (docs/policy.md,
+    /// "Seeds on the study's own data"). Left out of a config file (unlike the other fields,
+    /// which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
     /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
