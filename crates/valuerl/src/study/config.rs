@@ -65,9 +65,9 @@ pub struct StudyConfig {
     /// Training steps of the quality-conditioned variants (every variant but BC), which learn
     /// one action distribution per quality prompt, each from the share of frames labelled with
     /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (five
-    /// seeds 23.5-49%) and levels out by 30000 (45-57%; runs of 40000 and 60000 steps vary
-    /// within one run's spread), while BC gains nothing from more steps (docs/policy.md,
-    /// "Seeds on the study's own data"). Left out of a config file (unlike the other fields,
+    /// seeds 23.5-49%) and levels out by 30000 (45-57%; five seeds at 40000 give 32.5-74.5%),
+    /// while BC gains nothing from more steps (docs/policy.md, "Seeds on the study's own
+    /// data"). Left out of a config file (unlike the other fields,
     /// which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
