@@ -10,7 +10,7 @@ Reads `valuerl eval --json` reports; plots with matplotlib.
 
 import argparse
 
-from seed_spread import rate, wilson
+from seed_spread import seeds_of, summary, wilson
 
 
 def main():
@@ -22,14 +22,9 @@ def main():
     rows = []
     for spec in a.row:
         label, files = spec.split("=", 1)
-        seeds = [rate(f) for f in files.split(",") if f]
+        seeds = seeds_of(files)
         rows.append((label, seeds))
-        rates = [100 * p for p, _ in seeds]
-        print(
-            f"{label:40s} "
-            + " / ".join(f"{r:.1f}" for r in rates)
-            + f"  mean {sum(rates) / len(rates):.1f}  spread {max(rates) - min(rates):.1f}"
-        )
+        print(f"{label:40s} " + summary(seeds))
     import matplotlib
 
     matplotlib.use("Agg")

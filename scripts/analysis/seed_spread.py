@@ -19,6 +19,20 @@ def rate(path):
     return r["success_rate"], r["episodes"]
 
 
+def seeds_of(files):
+    """(rate, episodes) of each report in a comma-separated list of paths."""
+    return [rate(f) for f in files.split(",") if f]
+
+
+def summary(seeds):
+    """The seeds' rates in percent, their mean and spread, on one line."""
+    rates = [100 * p for p, _ in seeds]
+    return (
+        " / ".join(f"{r:.1f}" for r in rates)
+        + f"  mean {sum(rates) / len(rates):.1f}  spread {max(rates) - min(rates):.1f}"
+    )
+
+
 def wilson(p, n, z=1.96):
     d = 1 + z * z / n
     c = (p + z * z / (2 * n)) / d

@@ -10,7 +10,7 @@ Reads `valuerl eval --json` reports; plots with matplotlib.
 
 import argparse
 
-from seed_spread import rate, wilson
+from seed_spread import seeds_of, summary, wilson
 
 
 def parse(spec):
@@ -18,7 +18,7 @@ def parse(spec):
     curve = []
     for point in points.split(";"):
         steps, files = point.split(":", 1)
-        curve.append((int(steps), [rate(f) for f in files.split(",") if f]))
+        curve.append((int(steps), seeds_of(files)))
     return label, sorted(curve)
 
 
@@ -31,12 +31,7 @@ def main():
     curves = [parse(c) for c in a.curve]
     for label, curve in curves:
         for steps, seeds in curve:
-            rates = [100 * p for p, _ in seeds]
-            print(
-                f"{label:12s} {steps:6d} steps: "
-                + " / ".join(f"{r:.1f}" for r in rates)
-                + f"  mean {sum(rates) / len(rates):.1f}  spread {max(rates) - min(rates):.1f}"
-            )
+            print(f"{label:12s} {steps:6d} steps: " + summary(seeds))
     import matplotlib
 
     matplotlib.use("Agg")
