@@ -532,16 +532,21 @@ mod tests {
         assert!(one.mode_logits(&c1, &m1).unwrap().is_none());
     }
 
+    /// A four-mode network of [`small_cfg`] (weights seed 5) and the context of [`inputs`].
+    fn four_mode_net() -> (ConsistencyNet, Tensor, Tensor) {
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.modes = 4;
+        let net = ConsistencyNet::new(ParamStore::new(5, &d).root(), &cfg, 5, 3, 2, 2).unwrap();
+        let (ctx, mask) = net.context(&inputs(&net, &d)).unwrap();
+        (net, ctx, mask)
+    }
+
     #[test]
     fn mode_choice_argmax_takes_the_most_probable_mode_without_a_draw() {
         use crate::policy::{sample_modes, ModeChoice};
         use rand::Rng;
-        let d = Device::Cpu;
-        let mut cfg = small_cfg();
-        cfg.model.modes = 4;
-        let mut store = ParamStore::new(5, &d);
-        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
-        let (ctx, mask) = net.context(&inputs(&net, &d)).unwrap();
+        let (net, ctx, mask) = four_mode_net();
         let logits = net.mode_logits(&ctx, &mask).unwrap().unwrap();
         let want: Vec<usize> = logits
             .to_vec2::<f32>()
@@ -571,12 +576,7 @@ mod tests {
         use crate::policy::{
             denoise_chunk, guided_chunk, modes_from_logits, sample_chunk, ModeChoice, Sampler,
         };
-        let d = Device::Cpu;
-        let mut cfg = small_cfg();
-        cfg.model.modes = 4;
-        let mut store = ParamStore::new(5, &d);
-        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
-        let (cc, mc) = net.context(&inputs(&net, &d)).unwrap();
+        let (net, cc, mc) = four_mode_net();
         let cu = (&cc * -0.7).unwrap();
         let sampler = Sampler::Consistency { steps: 1 };
         let choice = ModeChoice::Sample;
