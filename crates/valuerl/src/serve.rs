@@ -63,7 +63,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
             )
         })?,
     };
-    let engine = Engine::load(
+    let mut engine = Engine::load(
         &a.policy,
         a.adapter.as_deref(),
         a.value.as_deref(),
@@ -71,7 +71,6 @@ pub fn run(a: ServeArgs) -> Result<()> {
         a.seed,
     )
     .with_context(|| format!("loading the models to serve from {}", a.policy.display()))?;
-    let mut engine = engine;
     sampling.apply(&mut engine.policy.base);
     let meta = engine.policy.base.meta().clone();
     let cfg = ServeConfig {
