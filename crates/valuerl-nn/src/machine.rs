@@ -68,12 +68,12 @@ impl std::fmt::Display for Machine {
 }
 
 /// The microkernel family `gemm` 0.19 dispatches to (its `init_gemm_fn`): AVX-512F when the
-/// CPU has it (the workspace enables `gemm`'s `x86-v4` feature), else FMA, else scalar on
-/// x86; NEON or scalar on AArch64.
+/// CPU has it and this build has the `avx512` feature (`gemm`'s `x86-v4`), else FMA, else
+/// scalar on x86; NEON or scalar on AArch64.
 fn gemm_kernel() -> &'static str {
     #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if cfg!(feature = "avx512") && std::arch::is_x86_feature_detected!("avx512f") {
             "avx512f"
         } else if std::arch::is_x86_feature_detected!("fma") {
             "fma"

@@ -22,7 +22,8 @@ pub struct BenchArgs {
     /// Image size.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
-    /// Print JSON.
+    /// Print JSON: `{"machine": {...}, "figures": [{"name", "value", "unit"}, ...]}`, the
+    /// ratios to the reference stack among the figures (unit `x`).
     #[arg(long)]
     pub json: bool,
     /// Python with lerobot 0.4.4: also time `bench/lerobot_write.py` on the same data shape
@@ -365,13 +366,17 @@ pub fn run(a: BenchArgs) -> Result<()> {
             a.adapter_steps,
         )?);
     }
+    // The CPU and the matmul kernels decide both the speed and the rounding of the figures.
+    let machine = valuerl_nn::Machine::current();
     if a.json {
-        let v: Vec<_> = rows
+        let figures: Vec<_> = rows
             .iter()
             .map(|(n, x, u)| serde_json::json!({"name": n, "value": x, "unit": u}))
             .collect();
+        let v = serde_json::json!({"machine": machine, "figures": figures});
         crate::stdout::outln!("{}", serde_json::to_string_pretty(&v)?)?;
     } else {
+        crate::stdout::outln!("machine: {machine}")?;
         for (n, x, u) in &rows {
             if *u == "x" || *u == "ms" || *u == "loss" {
                 crate::stdout::outln!("{n:<56} {x:>14.2} {u}")?;

@@ -1,6 +1,6 @@
 //! End-to-end tests of the `valuerl` binary: dataset generation (determinism across thread
 //! counts, `--hours`), `dataset inspect` / `render`, argument errors, and `metrics compute` /
-//! `plot`. Each test works in its own temporary directory.
+//! `plot`, `bench --json`. Each test works in its own temporary directory.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -2011,4 +2011,66 @@ fn openpi_client_drives_the_served_policy() {
     assert!(l["episodes"][0]["steps"].as_u64().unwrap() > 0);
     let (shutdown_ok, _) = interrupt(child);
     assert!(shutdown_ok);
+}
+
+#[test]
+fn bench_json_names_the_machine_and_every_figure_with_its_unit() {
+    let out = ok(&[
+        "bench",
+        "--steps",
+        "10",
+        "--renders",
+        "1",
+        "--episodes",
+        "1",
+        "--value-steps",
+        "0",
+        "--policy-calls",
+        "0",
+        "--policy-train-steps",
+        "0",
+        "--online-rollouts",
+        "0",
+        "--video-frames",
+        "0",
+        "--json",
+    ]);
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let kernel = v["machine"]["gemm_kernel"].as_str().unwrap();
+    assert!(
+        ["avx512f", "fma", "neon", "scalar"].contains(&kernel),
+        "{kernel}"
+    );
+    assert!(v["machine"]["threads"].as_u64().unwrap() >= 1);
+    let figures = v["figures"].as_array().unwrap();
+    assert!(figures.len() >= 4, "{figures:?}");
+    for f in figures {
+        assert!(!f["name"].as_str().unwrap().is_empty(), "{f}");
+        assert!(f["value"].as_f64().unwrap() > 0.0, "{f}");
+        assert!(!f["unit"].as_str().unwrap().is_empty(), "{f}");
+    }
+    let text = ok(&[
+        "bench",
+        "--steps",
+        "10",
+        "--renders",
+        "1",
+        "--episodes",
+        "1",
+        "--value-steps",
+        "0",
+        "--policy-calls",
+        "0",
+        "--policy-train-steps",
+        "0",
+        "--online-rollouts",
+        "0",
+        "--video-frames",
+        "0",
+    ]);
+    let first = text.lines().next().unwrap();
+    assert!(
+        first.starts_with("machine: ") && first.contains(&format!("gemm {kernel} kernels")),
+        "{first}"
+    );
 }
