@@ -409,7 +409,9 @@ fn trained_policy_beats_random_actions() {
 /// and the test **fails**: BC 76.5% [70.2, 81.8], VG-Strict 73.0% [66.5, 78.7] (322 s): on
 /// these data ideal labels no longer beat BC. At the `tiny` preset's peak learning rate of
 /// 1e-3 (same day) it fails further apart: BC 81.0% [75.0, 85.8], VG-Strict 68.0% [61.2,
-/// 74.1] (317 s). About 5 minutes on 2
+/// 74.1] (317 s). BC on 160 expert episodes alone, the High prompt's ceiling, succeeds 75.0 /
+/// 59.5 / 46.5% (seeds 0-2, same layouts, 2026-12-24; docs/policy.md): the assertion asks the
+/// expert's behaviour to beat BC on the mixture, which it no longer does. About 5 minutes on 2
 /// cores (the two trainings run at once), so gated:
 /// `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// quality_conditioning`.
