@@ -510,7 +510,9 @@ fn training_from_the_initial_policy_is_training() {
 /// on one core). Two runs of one recipe with the same success probability land outside each
 /// other's intervals about one time in six from the evaluation's sampling alone, so one
 /// failure does not tell the recipes apart; the one-mode recipe failed it by 33 points (33.0%
-/// and 0.0%). About 4 minutes on 2 cores, so gated:
+/// and 0.0%). Five seeds of the recipe (2026-12-24, docs/policy.md) put about 4.8 points of
+/// standard deviation on each run beyond the evaluation's 2.8, so this check passes about one
+/// time in two for any perturbation. About 4 minutes on 2 cores, so gated:
 /// `VALUERL_POLICY_ROUNDING_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// float_rounding`.
 #[test]
