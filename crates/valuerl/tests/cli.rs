@@ -2015,7 +2015,8 @@ fn openpi_client_drives_the_served_policy() {
 
 #[test]
 fn bench_json_names_the_machine_and_every_figure_with_its_unit() {
-    let out = ok(&[
+    // Every figure of the cheapest kind: no value model, policy, online or video timing.
+    let quick = [
         "bench",
         "--steps",
         "10",
@@ -2033,8 +2034,8 @@ fn bench_json_names_the_machine_and_every_figure_with_its_unit() {
         "0",
         "--video-frames",
         "0",
-        "--json",
-    ]);
+    ];
+    let out = ok(&[&quick[..], &["--json"]].concat());
     let v: Value = serde_json::from_str(&out).unwrap();
     let kernel = v["machine"]["gemm_kernel"].as_str().unwrap();
     assert!(
@@ -2049,25 +2050,7 @@ fn bench_json_names_the_machine_and_every_figure_with_its_unit() {
         assert!(f["value"].as_f64().unwrap() > 0.0, "{f}");
         assert!(!f["unit"].as_str().unwrap().is_empty(), "{f}");
     }
-    let text = ok(&[
-        "bench",
-        "--steps",
-        "10",
-        "--renders",
-        "1",
-        "--episodes",
-        "1",
-        "--value-steps",
-        "0",
-        "--policy-calls",
-        "0",
-        "--policy-train-steps",
-        "0",
-        "--online-rollouts",
-        "0",
-        "--video-frames",
-        "0",
-    ]);
+    let text = ok(&quick);
     let first = text.lines().next().unwrap();
     assert!(
         first.starts_with("machine: ") && first.contains(&format!("gemm {kernel} kernels")),

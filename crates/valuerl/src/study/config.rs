@@ -66,10 +66,9 @@ pub struct StudyConfig {
     /// one action distribution per quality prompt, each from the share of frames labelled with
     /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (five
     /// seeds 23.5-49%) and its mean levels out by 30000 (seven seeds 24-57%, mean 45%; five
-    /// seeds at 40000 give 32.5-74.5%),
-    /// while BC gains nothing from more steps (docs/policy.md, "Seeds on the study's own
-    /// data"). Left out of a config file (unlike the other fields,
-    /// which take `quick`'s values): `policy_steps` for every variant.
+    /// seeds at 40000 give 32.5-74.5%), while BC gains nothing from more steps
+    /// (docs/policy.md, "Seeds on the study's own data"). Left out of a config file (unlike
+    /// the other fields, which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
     /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
