@@ -154,6 +154,15 @@ pub struct PolicyModelConfig {
     pub mode_relax: f64,
     /// Weight of the mode classifier's cross-entropy, with `modes > 1`.
     pub mode_loss_weight: f64,
+    /// With `modes > 1` and a value-guided variant, let the quality prompt choose among the
+    /// candidates instead of shaping them: the candidate chunks read a context built from the
+    /// bare instruction (the same for every label, so each candidate learns one operator's
+    /// move from every demonstration, as BC's do), and only the mode classifier reads the
+    /// context with the quality prompt (one extra token, masked from the action head).
+    /// Without it a value-guided policy's High candidates learn from the High frames alone,
+    /// about a third of the data (docs/policy.md). No effect on BC, whose prompt has no
+    /// quality, or with one mode. Off in checkpoints written before the field.
+    pub quality_picks_mode: bool,
 }
 
 impl Default for PolicyModelConfig {
@@ -185,6 +194,7 @@ impl Default for PolicyModelConfig {
             modes: 1,
             mode_relax: 0.05,
             mode_loss_weight: 0.1,
+            quality_picks_mode: false,
         }
     }
 }
@@ -384,6 +394,11 @@ impl PolicyConfig {
                 // seeds 0 / 1 / 2 on 100 layouts: 31 / 0 / 13% with one mode, 81 / 67 / 77%
                 // with four; docs/policy.md).
                 c.model.modes = 4;
+                // The quality prompt picks among the four candidates, which learn from every
+                // demonstration: VG-Strict on the default study's labels, 30000 steps, seven
+                // seeds on 200 layouts, 45.1% on average without it, 63.8% with it
+                // (docs/policy.md; BC is unchanged, its prompt has no quality).
+                c.model.quality_picks_mode = true;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 // Peak 1e-3: with four modes, BC on the same data, seeds 0 / 1 / 2 on 200
@@ -406,6 +421,13 @@ impl PolicyConfig {
             }
         }
         Ok(c)
+    }
+
+    /// Whether the quality prompt only picks the action mode: `model.quality_picks_mode` with
+    /// several modes on a quality-conditioned variant (BC's prompt has no quality and one
+    /// mode has no choice to make, so either computes what it computes without the option).
+    pub fn quality_picks_mode(&self) -> bool {
+        self.model.quality_picks_mode && self.model.modes > 1 && self.variant.quality_conditioned()
     }
 
     /// Checks every field that could make training meaningless or panic.

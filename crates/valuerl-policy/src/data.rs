@@ -468,6 +468,17 @@ pub struct Batch {
 /// Turns prompts into `(ids, mask)` tensors.
 pub type Tokenize<'a> = dyn Fn(&[&str]) -> Result<(Tensor, Tensor), PolicyError> + 'a;
 
+/// The index of `p` among the batch's distinct `prompts`, appending it when new.
+pub fn prompt_slot(prompts: &mut Vec<String>, p: String) -> u32 {
+    match prompts.iter().position(|x| *x == p) {
+        Some(i) => i as u32,
+        None => {
+            prompts.push(p);
+            (prompts.len() - 1) as u32
+        }
+    }
+}
+
 /// Assemble the batch for `samples` with per-sample prompt qualities (`None`: no prompt, BC).
 pub fn batch(
     data: &PolicyData,
@@ -488,6 +499,7 @@ pub fn batch(
     let mut imgs = Vec::new();
     let mut prompts: Vec<String> = Vec::new();
     let mut index = Vec::with_capacity(b);
+    let mut instruction_index = Vec::with_capacity(b);
     for (s, q) in samples.iter().zip(qualities) {
         let ep = &data.episodes[s.episode];
         state.extend(norm.state.normalize(&ep.state[s.t]));
@@ -505,15 +517,13 @@ pub fn batch(
                 push_chw(&mut imgs, v, data.image_size);
             }
         }
-        let p = prompt(&ep.meta.instruction, *q);
-        let i = match prompts.iter().position(|x| *x == p) {
-            Some(i) => i,
-            None => {
-                prompts.push(p);
-                prompts.len() - 1
-            }
-        };
-        index.push(i as u32);
+        let i = prompt_slot(&mut prompts, prompt(&ep.meta.instruction, *q));
+        index.push(i);
+        instruction_index.push(if cfg.quality_picks_mode() {
+            prompt_slot(&mut prompts, prompt(&ep.meta.instruction, None))
+        } else {
+            i
+        });
     }
     let refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
     let (prompt_ids, prompt_mask) = tokenize(&refs)?;
@@ -537,6 +547,7 @@ pub fn batch(
         prompt_ids,
         prompt_mask,
         prompt_index: Tensor::from_vec(index, b, device)?,
+        instruction_index: Tensor::from_vec(instruction_index, b, device)?,
     };
     Ok(Batch {
         context,

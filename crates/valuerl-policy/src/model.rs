@@ -32,6 +32,10 @@ pub struct ContextInputs {
     pub prompt_mask: Tensor,
     /// Which prompt each sample uses `[b]` (u32 indices into the `u` prompts).
     pub prompt_index: Tensor,
+    /// Each sample's bare instruction (its prompt without the quality) `[b]` (u32 indices
+    /// into the `u` prompts; the same as `prompt_index` for BC). Read only under
+    /// `model.quality_picks_mode`.
+    pub instruction_index: Tensor,
 }
 
 /// The policy network; see the module documentation.
@@ -184,27 +188,43 @@ impl ConsistencyNet {
 
     /// [`ConsistencyNet::context`] with the prompts already encoded by
     /// [`ConsistencyNet::encode_prompts`] (`x.prompt_ids` and `x.prompt_mask` are not read;
-    /// `x.prompt_index` picks each sample's prompt).
+    /// `x.prompt_index` picks each sample's prompt). Under `model.quality_picks_mode` the
+    /// context is built from each sample's bare instruction (`x.instruction_index`) and one
+    /// more token follows it: the mean of the context built from the quality prompt, masked
+    /// out (mask 0) so that only [`ConsistencyNet::mode_logits`] reads it; `T` grows by one.
     pub fn context_with_prompts(
         &self,
         x: &ContextInputs,
         text: &Tensor,
         text_mask: &Tensor,
     ) -> Result<(Tensor, Tensor), PolicyError> {
+        let observed = self.observation_tokens(x)?;
+        let with_prompt = self.encode_context(&observed, text, text_mask, &x.prompt_index)?;
+        if !self.cfg.quality_picks_mode() {
+            return Ok(with_prompt);
+        }
+        let (ctx, mask) = self.encode_context(&observed, text, text_mask, &x.instruction_index)?;
+        let b = ctx.dims3()?.0;
+        let mode_token = valuerl_nn::text::masked_mean_pool(&with_prompt.0, &with_prompt.1)?;
+        let ctx = Tensor::cat(&[&ctx, &mode_token.unsqueeze(1)?], 1)?;
+        let mask = Tensor::cat(
+            &[&mask, &Tensor::zeros((b, 1), mask.dtype(), mask.device())?],
+            1,
+        )?;
+        Ok((ctx, mask))
+    }
+
+    /// The context tokens that do not depend on the prompt: one token of robot state, one of
+    /// object state (when used) and the patch tokens of every view (when used).
+    /// Shape: `[b, 1 + [1] + [V * patches], width]`.
+    fn observation_tokens(&self, x: &ContextInputs) -> Result<Tensor, PolicyError> {
         let b = x.state.dims2()?.0;
-        let dtype = x.state.dtype();
-        let device = x.state.device().clone();
-        let text = text.index_select(&x.prompt_index, 0)?;
-        let text_mask = text_mask.index_select(&x.prompt_index, 0)?;
-        let mut tokens = vec![text, self.state_proj.forward(&x.state)?.unsqueeze(1)?];
-        let mut masks = vec![text_mask];
-        let mut extra = 1usize;
+        let mut tokens = vec![self.state_proj.forward(&x.state)?.unsqueeze(1)?];
         if let Some(proj) = &self.env_proj {
             let e = x.environment_state.as_ref().ok_or_else(|| {
                 PolicyError::Observation("the model needs observation.environment_state".into())
             })?;
             tokens.push(proj.forward(e)?.unsqueeze(1)?);
-            extra += 1;
         }
         if let (Some(vit), Some(proj), Some(ve)) = (&self.vit, &self.vit_proj, &self.view_embed) {
             let img = x
@@ -221,13 +241,27 @@ impl ConsistencyNet {
                 .broadcast_add(&ve.reshape((1, v, 1, w))?)?
                 .reshape((b, v * p, w))?;
             tokens.push(patches);
-            extra += v * p;
         }
-        masks.push(Tensor::ones((b, extra), dtype, &device)?);
         let refs: Vec<&Tensor> = tokens.iter().collect();
-        let mut ctx = Tensor::cat(&refs, 1)?;
-        let mrefs: Vec<&Tensor> = masks.iter().collect();
-        let mask = Tensor::cat(&mrefs, 1)?;
+        Ok(Tensor::cat(&refs, 1)?)
+    }
+
+    /// The prompt tokens `text [u, L', width]` picked per sample by `index [b]`, followed by
+    /// the observation tokens `[b, O, width]`, through the context blocks and the final norm:
+    /// `(context [b, L' + O, width], mask [b, L' + O])`.
+    fn encode_context(
+        &self,
+        observed: &Tensor,
+        text: &Tensor,
+        text_mask: &Tensor,
+        index: &Tensor,
+    ) -> Result<(Tensor, Tensor), PolicyError> {
+        let (b, o, _) = observed.dims3()?;
+        let text = text.index_select(index, 0)?;
+        let text_mask = text_mask.index_select(index, 0)?;
+        let mut ctx = Tensor::cat(&[&text, observed], 1)?;
+        let ones = Tensor::ones((b, o), text_mask.dtype(), observed.device())?;
+        let mask = Tensor::cat(&[&text_mask, &ones], 1)?;
         for blk in &self.context_blocks {
             ctx = blk.forward(&ctx, Some(&mask))?;
         }
@@ -295,8 +329,9 @@ impl ConsistencyNet {
             .contiguous()?)
     }
 
-    /// Logits of the action modes from the pooled context. Shapes: `context [b, T, width]`,
-    /// `mask [b, T]` -> `[b, K]`; `None` with one mode.
+    /// Logits of the action modes from the pooled context (under `model.quality_picks_mode`,
+    /// from its last token, the pooled context of the quality prompt). Shapes:
+    /// `context [b, T, width]`, `mask [b, T]` -> `[b, K]`; `None` with one mode.
     pub fn mode_logits(
         &self,
         context: &Tensor,
@@ -304,7 +339,12 @@ impl ConsistencyNet {
     ) -> Result<Option<Tensor>, PolicyError> {
         match &self.mode_head {
             Some(head) => {
-                let pooled = valuerl_nn::text::masked_mean_pool(context, mask)?; // [b, width]
+                let pooled = if self.cfg.quality_picks_mode() {
+                    let t = context.dims3()?.1;
+                    context.narrow(1, t - 1, 1)?.squeeze(1)?
+                } else {
+                    valuerl_nn::text::masked_mean_pool(context, mask)? // [b, width]
+                };
                 Ok(Some(head.forward(&pooled)?))
             }
             None => Ok(None),
@@ -441,7 +481,7 @@ mod tests {
 
     fn inputs(net: &ConsistencyNet, d: &Device) -> ContextInputs {
         let (ids, mask) = net
-            .tokenize(&["go Quality: High", "go Quality: Low"])
+            .tokenize(&["go Quality: High", "go Quality: Low", "go"])
             .unwrap();
         let img: Vec<f32> = (0..2 * 2 * 3 * 16 * 16)
             .map(|i| (i % 7) as f32 / 7.0)
@@ -455,6 +495,7 @@ mod tests {
             prompt_ids: ids,
             prompt_mask: mask,
             prompt_index: Tensor::from_vec(vec![0u32, 1], 2, d).unwrap(),
+            instruction_index: Tensor::from_vec(vec![2u32, 2], 2, d).unwrap(),
         }
     }
 
@@ -530,6 +571,83 @@ mod tests {
             ConsistencyNet::new(ParamStore::new(3, &d).root(), &small_cfg(), 5, 3, 2, 2).unwrap();
         let (c1, m1) = one.context(&inputs(&one, &d)).unwrap();
         assert!(one.mode_logits(&c1, &m1).unwrap().is_none());
+    }
+
+    /// Under `model.quality_picks_mode` the candidates read the bare instruction and only the
+    /// mode classifier reads the quality: two samples with the same observation and different
+    /// prompts get the same candidates and different mode logits; every parameter still gets
+    /// a gradient; with a sample's prompt equal to its instruction (BC) the network computes
+    /// what it computes without the option.
+    #[test]
+    fn quality_picks_mode_conditions_only_the_mode_classifier() {
+        let d = Device::Cpu;
+        let mut cfg = small_cfg();
+        cfg.model.modes = 3;
+        cfg.model.quality_picks_mode = true;
+        let mut store = ParamStore::new(4, &d);
+        let net = ConsistencyNet::new(store.root(), &cfg, 5, 3, 2, 2).unwrap();
+        let mut x = inputs(&net, &d);
+        // The same observation twice, under "go Quality: High" and "go Quality: Low".
+        fn same(t: &Tensor) -> Tensor {
+            Tensor::cat(&[&t.narrow(0, 0, 1).unwrap(); 2], 0).unwrap()
+        }
+        x.state = same(&x.state);
+        x.environment_state = x.environment_state.as_ref().map(same);
+        x.images = x.images.as_ref().map(same);
+        let (ctx, mask) = net.context(&x).unwrap();
+        let t_plain = {
+            let mut plain = cfg.clone();
+            plain.model.quality_picks_mode = false;
+            let p = ConsistencyNet::new(ParamStore::new(4, &d).root(), &plain, 5, 3, 2, 2).unwrap();
+            p.context(&x).unwrap().0.dims3().unwrap().1
+        };
+        assert_eq!(ctx.dims3().unwrap().1, t_plain + 1, "one mode token more");
+        let last = mask.narrow(1, t_plain, 1).unwrap().sum_all().unwrap();
+        assert_eq!(
+            last.to_scalar::<f32>().unwrap(),
+            0.0,
+            "the mode token is masked"
+        );
+        let noisy = Tensor::from_vec(
+            (0..20).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(),
+            (1, 4, 5),
+            &d,
+        )
+        .unwrap();
+        let noisy = Tensor::cat(&[&noisy, &noisy], 0).unwrap();
+        let all = net.denoise_modes(&noisy, &[5.0, 5.0], &ctx, &mask).unwrap();
+        let gap = max_abs_diff(&all.get(0).unwrap(), &all.get(1).unwrap());
+        assert!(gap < 1e-6, "the candidates read the quality: {gap}");
+        let logits = net.mode_logits(&ctx, &mask).unwrap().unwrap();
+        let gap = max_abs_diff(&logits.get(0).unwrap(), &logits.get(1).unwrap());
+        assert!(gap > 1e-4, "the mode classifier ignores the quality: {gap}");
+        // The training loss reaches every parameter.
+        let target = Tensor::zeros((2, 4, 5), DType::F32, &d).unwrap();
+        let m = Tensor::ones((2, 4, 1), DType::F32, &d).unwrap();
+        let (l_act, winners) = crate::train::winner_take_all(&all, &target, &m, 0.05).unwrap();
+        let ce = crate::train::mode_cross_entropy(&logits, &winners).unwrap();
+        let grads = (l_act + ce).unwrap().backward().unwrap();
+        assert_every_parameter_has_a_gradient(&store, &grads);
+        // BC's prompt has no quality: the option leaves its network exactly as it is.
+        let mut bc = cfg.clone();
+        bc.variant = crate::config::Variant::Bc;
+        let mut bc_plain = bc.clone();
+        bc_plain.model.quality_picks_mode = false;
+        let with = ConsistencyNet::new(ParamStore::new(4, &d).root(), &bc, 5, 3, 2, 2).unwrap();
+        let without =
+            ConsistencyNet::new(ParamStore::new(4, &d).root(), &bc_plain, 5, 3, 2, 2).unwrap();
+        x.prompt_index = x.instruction_index.clone();
+        let (c1, m1) = with.context(&x).unwrap();
+        let (c0, m0) = without.context(&x).unwrap();
+        assert_eq!(c1.dims(), c0.dims());
+        assert_eq!(max_abs_diff(&c1, &c0), 0.0, "BC's context moved");
+        let l1 = with.mode_logits(&c1, &m1).unwrap().unwrap();
+        let l0 = without.mode_logits(&c0, &m0).unwrap().unwrap();
+        assert_eq!(max_abs_diff(&l1, &l0), 0.0, "BC's mode logits moved");
+        // One mode has no choice for the quality to make: the option is off.
+        let mut one = cfg.clone();
+        one.model.modes = 1;
+        assert!(cfg.quality_picks_mode() && !one.quality_picks_mode() && !bc.quality_picks_mode());
     }
 
     /// A four-mode network of [`small_cfg`] (weights seed 5) and the context of [`inputs`].

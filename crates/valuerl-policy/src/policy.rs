@@ -4,7 +4,7 @@
 //! over the same network for the comparison.
 
 use crate::config::PolicyConfig;
-use crate::data::{push_chw, Normalizer, ZScore};
+use crate::data::{prompt_slot, push_chw, Normalizer, ZScore};
 use crate::error::PolicyError;
 use crate::karras::{euler_step, karras_sigmas};
 use crate::model::{ConsistencyNet, ContextInputs};
@@ -560,15 +560,26 @@ impl Policy {
         } else {
             None
         };
-        let p = self.prompt_for(instruction, quality);
-        let (prompt_ids, prompt_mask) = self.net.tokenize(&[p.as_str()])?;
+        // The prompt, then under `model.quality_picks_mode` the bare instruction (when it
+        // differs); the prompt cache of `base_output` is keyed by the prompt, which contains
+        // the instruction.
+        let mut prompts = Vec::with_capacity(2);
+        let prompt_index = prompt_slot(&mut prompts, self.prompt_for(instruction, quality));
+        let instruction_index = if self.meta.config.quality_picks_mode() {
+            prompt_slot(&mut prompts, prompt(instruction, None))
+        } else {
+            prompt_index
+        };
+        let refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
+        let (prompt_ids, prompt_mask) = self.net.tokenize(&refs)?;
         Ok(ContextInputs {
             state,
             environment_state,
             images,
             prompt_ids,
             prompt_mask,
-            prompt_index: Tensor::from_vec(vec![0u32], 1, &self.device)?,
+            prompt_index: Tensor::from_vec(vec![prompt_index], 1, &self.device)?,
+            instruction_index: Tensor::from_vec(vec![instruction_index], 1, &self.device)?,
         })
     }
 
