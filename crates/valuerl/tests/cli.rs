@@ -1469,6 +1469,19 @@ fn smoke_study_runs_end_to_end() {
     assert!(std::fs::read_to_string(&cfg_path)
         .unwrap()
         .contains("policy_steps = 31"));
+    // Every setting a unit reads is part of its inputs: another human operator makes the
+    // online units unfinished.
+    assert!(
+        cfg_text.contains("online_human = \"average\""),
+        "{cfg_text}"
+    );
+    std::fs::write(
+        &cfg_path,
+        cfg_text.replace("online_human = \"average\"", "online_human = \"expert\""),
+    )
+    .unwrap();
+    let e = fails(&["report", s(&run)]);
+    assert!(e.contains("not finished") && e.contains("online/"), "{e}");
     std::fs::write(&cfg_path, cfg_text).unwrap();
     let e = fails(&[
         "run",

@@ -130,21 +130,15 @@ pub fn value(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()>
     for v in &s.plan.values {
         let preset = cfg.value_preset_of(v.estimator).to_string();
         let mode = v.estimator.history().mode(cfg.history_timing, s.spec.fps)?;
-        let inputs = (
-            &data_fp,
-            &mode,
-            &preset,
-            cfg.value_steps,
-            cfg.t_max,
-            cfg.c_fail,
-            cfg.seed,
-        );
         let mut vc = ValueConfig::preset(&preset).map_err(|e| anyhow::anyhow!("{e}"))?;
         vc.target.t_max = cfg.t_max;
         vc.target.c_fail = cfg.c_fail;
         vc.model.history = mode;
         vc.train.steps = cfg.value_steps;
         vc.train.seed = cfg.seed;
+        // The resolved configuration, not the preset's name: a preset changed by an upgrade
+        // retrains the estimator instead of reusing one trained to the old preset.
+        let inputs = (&data_fp, vc.clone());
         let (datasets, out) = (vec![big.clone()], v.dir.join("model"));
         let name = preset.clone();
         let unit = Unit::new(Stage::Value, &v.dir, &inputs, move || {
@@ -160,7 +154,16 @@ pub fn value(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()>
 pub fn annotate(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()> {
     let mut units = Vec::new();
     for c in &s.plan.copies {
-        let inputs = (fp.data(c.data)?, fp.value(c.estimator)?);
+        // The label presets as resolved (at the reference frame rate), so a changed preset
+        // relabels.
+        let labels =
+            [Preset::Strict, Preset::Soft].map(|p| p.config_at(valuerl_core::time::Fps::REFERENCE));
+        let inputs = (
+            fp.data(c.data)?,
+            fp.value(c.estimator)?,
+            labels,
+            s.cfg.t_max,
+        );
         let src = s
             .plan
             .data
@@ -263,13 +266,14 @@ pub fn policy(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()
     for p in &s.plan.policies {
         let afp = fp.copy(&p.copy)?;
         let steps = cfg.policy_steps_of(p.variant);
-        let inputs = (afp, p.variant, &cfg.policy_preset, steps, p.seed);
         let mut pc = PolicyConfig::preset(&cfg.policy_preset)?;
         pc.variant = p.variant;
         pc.quality_column = p.column.to_string();
         pc.train.steps = steps;
         pc.train.seed = p.seed;
         pc.validate()?;
+        // The resolved configuration, not the preset's name (as for the estimators).
+        let inputs = (afp, pc.clone());
         let data = vec![s
             .plan
             .copy(&p.copy)
@@ -361,17 +365,6 @@ pub fn online(r: &Runner, s: &TaskStudy<'_>, fp: &Fingerprints) -> Result<()> {
             .estimator
             .map(|h| fp.value(Estimator::History(h)).cloned())
             .transpose()?;
-        let inputs = (
-            &pfp,
-            &vfp,
-            o.variant,
-            cfg.online_rounds,
-            cfg.online_rollouts,
-            cfg.online_steps,
-            cfg.online_value_steps,
-            cfg.eval_episodes,
-            o.seed,
-        );
         let mut oc = OnlineConfig {
             variant: o.variant,
             task: s.plan.task,
@@ -386,6 +379,9 @@ pub fn online(r: &Runner, s: &TaskStudy<'_>, fp: &Fingerprints) -> Result<()> {
         oc.eval_episodes = cfg.eval_episodes;
         oc.train.steps = cfg.online_steps;
         oc.seed = o.seed;
+        // The resolved configuration (it holds the human operator, the rounds and the
+        // preset's values), as for the estimators and policies.
+        let inputs = (&pfp, &vfp, oc.clone());
         let inputs_of_run = OnlineInputs {
             policy: base.dir.join("model"),
             value: o
