@@ -67,7 +67,9 @@ pub struct StudyConfig {
     /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (five
     /// seeds 23.5-49%) and its mean levels out by 30000 (seven seeds 24-57%, mean 45%; five
     /// seeds at 40000 give 32.5-74.5%), while BC gains nothing from more steps
-    /// (docs/policy.md, "Seeds on the study's own data"). Left out of a config file (unlike
+    /// (docs/policy.md, "Seeds on the study's own data"); measured before the `tiny` preset's
+    /// `model.quality_picks_mode`, with which seven seeds at 30000 give 38-78% (mean 64%) and
+    /// 20000 is not re-measured. Left out of a config file (unlike
     /// the other fields, which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
