@@ -150,6 +150,10 @@ fn resume_gives_the_same_weights_and_prompts_change_the_output() {
     cfg.train.steps = 8;
     cfg.train.checkpoint_every = 4;
     cfg.train.val_every = 4;
+    // The paper's conditioning, where the prompt shapes the chunk (with `quality_picks_mode`
+    // it only moves the mode probabilities, which 8 steps barely separate:
+    // `model::tests::quality_picks_mode_conditions_only_the_mode_classifier`).
+    cfg.model.quality_picks_mode = false;
     let data = load(&[root], &mut cfg).unwrap();
     let full = dir.path().join("full");
     train(&cfg, &data, &full, false, &mut go).unwrap();
