@@ -69,7 +69,7 @@ pub struct StudyConfig {
     /// seeds at 40000 give 32.5-74.5%), while BC gains nothing from more steps
     /// (docs/policy.md, "Seeds on the study's own data"); measured before the `tiny` preset's
     /// `model.quality_picks_mode`, with which seven seeds at 30000 give 38-78% (mean 64%) and
-    /// 20000 is not re-measured. Left out of a config file (unlike
+    /// six at 20000 give 69-78% (mean 74%). Left out of a config file (unlike
     /// the other fields, which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
