@@ -153,11 +153,11 @@ pub fn value(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()>
 /// Stage 3: Annotated and labelled copies (strict into `quality`, soft into `quality_soft`).
 pub fn annotate(r: &Runner, s: &TaskStudy<'_>, fp: &mut Fingerprints) -> Result<()> {
     let mut units = Vec::new();
+    // The label presets as resolved (at the reference frame rate), so a changed preset
+    // relabels.
+    let labels =
+        [Preset::Strict, Preset::Soft].map(|p| p.config_at(valuerl_core::time::Fps::REFERENCE));
     for c in &s.plan.copies {
-        // The label presets as resolved (at the reference frame rate), so a changed preset
-        // relabels.
-        let labels =
-            [Preset::Strict, Preset::Soft].map(|p| p.config_at(valuerl_core::time::Fps::REFERENCE));
         let inputs = (
             fp.data(c.data)?,
             fp.value(c.estimator)?,
