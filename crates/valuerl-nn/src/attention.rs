@@ -161,12 +161,19 @@ impl TransformerBlock {
     }
 
     /// Shapes: `x: [b, t, dim]`, `mask: [b, t]` (1 = keep) -> `[b, t, dim]`.
+    ///
+    /// For f32 CPU tensors with a tanh-GELU MLP and biased projections the block runs fused
+    /// ([`kernels::FusedBlock`]): on plain buffers in inference, as one autograd op with its
+    /// own backward pass in training; otherwise layer by layer.
     pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
-        if crate::mode::in_inference() {
-            if let Some(y) = self.forward_fused_inference(x, mask)? {
-                return Ok(y);
-            }
+        if let Some(y) = self.forward_fused(x, mask)? {
+            return Ok(y);
         }
+        self.forward_layers(x, mask)
+    }
+
+    /// [`TransformerBlock::forward`] layer by layer, each layer its own autograd node.
+    fn forward_layers(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
         let h = self.layer_norm1.forward(x)?;
         let x = kernels::add_in_place(self.self_attn.forward(&h, &h, mask)?, x)?;
         let h = self.layer_norm2.forward(&x)?;
@@ -175,13 +182,14 @@ impl TransformerBlock {
 }
 
 impl TransformerBlock {
-    /// The whole block as one [`kernels::BlockInference`] call (inference mode, f32 CPU,
-    /// tanh-GELU, biased projections); `None` when that path does not apply.
-    fn forward_fused_inference(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Option<Tensor>> {
+    /// The whole block as one [`kernels::FusedBlock`] call (f32 CPU, tanh-GELU, biased
+    /// projections): [`kernels::FusedBlock::forward`] in inference mode,
+    /// [`kernels::block_train`] otherwise; `None` when that path does not apply.
+    fn forward_fused(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Option<Tensor>> {
         let Some(qkv) = self.stacked_qkv()? else {
             return Ok(None);
         };
-        let Some(blk) = self.inference_parts(&qkv) else {
+        let Some(blk) = self.fused_parts(&qkv) else {
             return Ok(None);
         };
         let (b, t, _) = x.dims3()?;
@@ -189,29 +197,33 @@ impl TransformerBlock {
         if !blk.applies(x, bias.as_ref()) {
             return Ok(None);
         }
-        blk.forward(x, bias.as_ref()).map(Some)
+        if crate::mode::in_inference() {
+            blk.forward(x, bias.as_ref()).map(Some)
+        } else {
+            kernels::block_train(&blk, x, bias.as_ref()).map(Some)
+        }
     }
 
     /// The `[q | k | v]` projection weight `[3d, d]` and bias `[3d]` stacked, for
-    /// [`TransformerBlock::inference_parts`]; `None` if a projection has no bias.
+    /// [`TransformerBlock::fused_parts`]; `None` if a projection has no bias.
     pub(crate) fn stacked_qkv(&self) -> Result<Option<(Tensor, Tensor)>> {
         let att = &self.self_attn;
         stack(&[&att.q_proj, &att.k_proj, &att.v_proj])
     }
 
-    /// The block as a [`kernels::BlockInference`] over `qkv` (from
+    /// The block as a [`kernels::FusedBlock`] over `qkv` (from
     /// [`TransformerBlock::stacked_qkv`]); `None` unless the MLP is tanh-GELU and every
     /// layer has a bias.
-    pub(crate) fn inference_parts<'a>(
+    pub(crate) fn fused_parts<'a>(
         &'a self,
         qkv: &'a (Tensor, Tensor),
-    ) -> Option<kernels::BlockInference<'a>> {
+    ) -> Option<kernels::FusedBlock<'a>> {
         let (fc1, fc2, act) = self.mlp.parts();
         let att = &self.self_attn;
         if act != Activation::GeluTanh {
             return None;
         }
-        Some(kernels::BlockInference {
+        Some(kernels::FusedBlock {
             ln1: self.layer_norm1.parts(),
             qkv: (&qkv.0, &qkv.1),
             out: (att.out_proj.weight(), att.out_proj.bias()?),
@@ -280,7 +292,7 @@ mod tests {
     use super::*;
     use crate::init::ParamStore;
     use crate::test_util::max_abs_diff;
-    use candle_core::{DType, Device, IndexOp};
+    use candle_core::{DType, Device, IndexOp, Var};
 
     #[test]
     fn fused_inference_block_matches_the_layer_path() {
@@ -311,14 +323,97 @@ mod tests {
             (&big, None),
             (&big, Some(&big_mask)),
         ] {
-            let want = blk.forward(x, m).unwrap();
-            let fused = crate::mode::inference(|| blk.forward_fused_inference(x, m)).unwrap();
+            let want = blk.forward_layers(x, m).unwrap();
+            let fused = crate::mode::inference(|| blk.forward_fused(x, m)).unwrap();
             let got = fused.expect("the fused path applies");
             let d = max_abs_diff(&want, &got);
             assert!(d < 1e-5, "{d}");
         }
-        // Outside inference mode it does not apply.
-        assert!(blk.forward_fused_inference(&x, None).unwrap().is_none());
+    }
+
+    /// `sum(y * r)` for a fixed random `r`: a loss with a non-uniform upstream gradient.
+    fn weighted_loss(y: &Tensor, seed: u64) -> Tensor {
+        let mut rng = crate::init::named_rng(seed, "block-loss");
+        let r = crate::init::normal_tensor(&mut rng, y.dims(), y.device(), DType::F32).unwrap();
+        (y * r).unwrap().sum_all().unwrap()
+    }
+
+    /// The block's output and the gradients of [`weighted_loss`] to `x` and to every
+    /// parameter (in `store` order), through the fused training op or layer by layer.
+    fn block_grads(
+        blk: &TransformerBlock,
+        store: &ParamStore,
+        x: &Tensor,
+        mask: Option<&Tensor>,
+        fused: bool,
+    ) -> Vec<Vec<f32>> {
+        let xv = Var::from_tensor(x).unwrap();
+        let y = if fused {
+            blk.forward_fused(xv.as_tensor(), mask)
+                .unwrap()
+                .expect("fused path")
+        } else {
+            blk.forward_layers(xv.as_tensor(), mask).unwrap()
+        };
+        let grads = weighted_loss(&y, 5).backward().unwrap();
+        let mut out = vec![y.flatten_all().unwrap().to_vec1::<f32>().unwrap()];
+        let mut tensors = vec![xv.as_tensor().clone()];
+        tensors.extend(store.all_vars().iter().map(|v| v.as_tensor().clone()));
+        for t in &tensors {
+            let g = grads.get(t).expect("every input gets a gradient");
+            out.push(g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        }
+        out
+    }
+
+    #[test]
+    fn fused_training_block_matches_the_layer_path_values_and_gradients() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(7, &dev);
+        let blk = TransformerBlock::new(s.pp("b"), 16, 4, 40, Activation::GeluTanh).unwrap();
+        let mut rng = crate::init::named_rng(2, "block-train-test");
+        // 3 elements: one chunk; 40 of 9 tokens: two chunks; 300: eleven chunks in six
+        // groups of the backward pass. Element i keeps its first 1 + i % 9 tokens.
+        for (b, masked) in [(3, false), (3, true), (40, true), (300, false), (300, true)] {
+            let x = crate::init::normal_tensor(&mut rng, &[b, 9, 16], &dev, DType::F32).unwrap();
+            let keep: Vec<f32> = (0..b)
+                .flat_map(|i| (0..9).map(move |j| if j <= i % 9 { 1.0 } else { 0.0 }))
+                .collect();
+            let mask = Tensor::from_vec(keep, (b, 9), &dev).unwrap();
+            let m = masked.then_some(&mask);
+            let want = block_grads(&blk, &s, &x, m, false);
+            let got = block_grads(&blk, &s, &x, m, true);
+            // Relative to the largest gradient of all (the key bias's is zero up to
+            // rounding: softmax ignores a constant added to every score).
+            let top = want[1..].iter().flatten().fold(0f32, |a, v| a.max(v.abs()));
+            for (i, (w, g)) in want.iter().zip(&got).enumerate() {
+                let scale = w.iter().fold(0f32, |a, v| a.max(v.abs())).max(top);
+                let diff = w.iter().zip(g).fold(0f32, |a, (u, v)| a.max((u - v).abs()));
+                assert!(
+                    diff <= 1e-5 * scale,
+                    "b {b}, mask {masked}, output {i}: {diff} of {scale}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn fused_training_block_does_not_depend_on_the_thread_count() {
+        let dev = Device::Cpu;
+        let mut s = ParamStore::new(8, &dev);
+        let blk = TransformerBlock::new(s.pp("b"), 16, 4, 40, Activation::GeluTanh).unwrap();
+        let mut rng = crate::init::named_rng(3, "block-train-threads");
+        let x = crate::init::normal_tensor(&mut rng, &[300, 9, 16], &dev, DType::F32).unwrap();
+        let run = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| block_grads(&blk, &s, &x, None, true))
+        };
+        let one = run(1);
+        assert_eq!(one, run(3));
+        assert_eq!(one, run(2));
     }
 
     #[test]

@@ -219,7 +219,7 @@ impl VisionEncoder {
         }
         let mut blocks = Vec::with_capacity(self.layers.len());
         for (layer, w) in self.layers.iter().zip(&qkv) {
-            match layer.inference_parts(w) {
+            match layer.fused_parts(w) {
                 Some(blk) => blocks.push(blk),
                 None => return Ok(None),
             }

@@ -285,7 +285,7 @@ impl AttnGeom {
     /// from the incoming gradient `g [b, tq, d]`, the weights `P` recomputed:
     /// `dV = P^T dO`, `dP = dO V^T`, `dS = scale P (dP - rowsum(dP P))`, `dQ = dS K`,
     /// `dK = dS^T Q`.
-    fn backward_batch(
+    pub(super) fn backward_batch(
         &self,
         (q, k, v): (&[f32], &[f32], &[f32]),
         g: &[f32],

@@ -1,13 +1,14 @@
-//! A whole pre-norm transformer block on plain buffers, inference only (`BlockInference`).
+//! A whole pre-norm transformer block's parameters (`FusedBlock`), computed on plain buffers
+//! in inference (`FusedBlock::apply`; training: [`super::block_train`]).
 
 use super::scratch::Scratch;
 use super::*;
 
-/// One pre-norm transformer block, `x + attn(ln1(x))` then `+ mlp(ln2(.))`, computed on plain
-/// buffers in inference mode: five allocations per block instead of one per op, the residual
+/// One pre-norm transformer block, `x + attn(ln1(x))` then `+ mlp(ln2(.))`, for the fused
+/// paths. In inference mode ([`FusedBlock::forward`]) it is computed on plain buffers: five allocations per block instead of one per op, the residual
 /// adds folded into the output projections (the product is accumulated onto `x + bias`) and
 /// the GELU applied in place. Same maths as the layer-by-layer path (tested against it).
-pub(crate) struct BlockInference<'a> {
+pub(crate) struct FusedBlock<'a> {
     /// Layer norm 1 `(weight, bias, eps)`.
     pub ln1: (&'a Tensor, &'a Tensor, f64),
     /// `[q | k | v]` projection weight `[3d, d]` and bias `[3d]`.
@@ -24,15 +25,22 @@ pub(crate) struct BlockInference<'a> {
     pub heads: usize,
 }
 
-impl BlockInference<'_> {
-    /// Whether every tensor is f32 on the CPU (the only case this path handles).
+impl FusedBlock<'_> {
+    /// Whether every tensor is f32 on the CPU (the only case the fused paths handle).
     pub fn applies(&self, x: &Tensor, bias: Option<&Tensor>) -> bool {
-        let mut ts = vec![
-            x, self.ln1.0, self.ln1.1, self.qkv.0, self.qkv.1, self.out.0, self.out.1, self.ln2.0,
-            self.ln2.1, self.fc1.0, self.fc1.1, self.fc2.0, self.fc2.1,
-        ];
+        let mut ts = vec![x];
+        ts.extend(self.tensors());
         ts.extend(bias);
-        crate::mode::in_inference() && fused_ok(&ts)
+        fused_ok(&ts)
+    }
+
+    /// The parameters in a fixed order: `ln1 w, b, qkv w, b, out w, b, ln2 w, b, fc1 w, b,
+    /// fc2 w, b`.
+    pub fn tensors(&self) -> [&Tensor; 12] {
+        [
+            self.ln1.0, self.ln1.1, self.qkv.0, self.qkv.1, self.out.0, self.out.1, self.ln2.0,
+            self.ln2.1, self.fc1.0, self.fc1.1, self.fc2.0, self.fc2.1,
+        ]
     }
 
     /// Shapes: `x: [b, t, d]`, `bias: [b, t]` -> `[b, t, d]`.
@@ -74,11 +82,7 @@ impl BlockInference<'_> {
             )));
         }
         let op = "valuerl-block";
-        let g = [
-            self.ln1.0, self.ln1.1, self.qkv.0, self.qkv.1, self.out.0, self.out.1, self.ln2.0,
-            self.ln2.1, self.fc1.0, self.fc1.1, self.fc2.0, self.fc2.1,
-        ]
-        .map(Tensor::storage_and_layout);
+        let g = self.tensors().map(Tensor::storage_and_layout);
         let v = slices(&g, op)?;
         // Attention mixes tokens only within a batch element, so the whole block runs chunk
         // by chunk of whole elements: every work buffer of a chunk stays in the core's L2
@@ -93,7 +97,7 @@ impl BlockInference<'_> {
             })
     }
 
-    /// [`BlockInference::apply`] on one chunk `x [b * t * d]` of whole batch elements, the
+    /// [`FusedBlock::apply`] on one chunk `x [b * t * d]` of whole batch elements, the
     /// weights' slices in `v` (`ln1 w, b, qkv w, b, out w, b, ln2 w, b, fc1 w, b, fc2 w, b`).
     fn apply_chunk(
         &self,
@@ -152,7 +156,7 @@ fn slices<'a>(
 /// `out = (residual ? out : 0) + bias + inp @ w^T` for the `n` rows of `inp [n, k]`, with
 /// `w [m, k]` and `out [n, m]`: the rows start as the bias (or get it added), then the
 /// product is accumulated onto them, as the linear kernel rounds it.
-fn biased_matmul(
+pub(super) fn biased_matmul(
     out: &mut [f32],
     residual: bool,
     inp: &[f32],
@@ -179,7 +183,7 @@ fn biased_matmul(
     )
 }
 
-/// Rows (tokens) per chunk of [`BlockInference::apply`]: about 1 MB of work buffers at width
+/// Rows (tokens) per chunk of [`FusedBlock::apply`]: about 1 MB of work buffers at width
 /// 128, inside a core's L2 cache. Fixed, so results never depend on the thread count.
 pub(crate) const CHUNK_ROWS: usize = 256;
 
@@ -193,7 +197,7 @@ pub(crate) struct EncoderInference<'a> {
     /// Position embedding `[P, d]`.
     pub position: &'a Tensor,
     /// The transformer blocks.
-    pub blocks: Vec<BlockInference<'a>>,
+    pub blocks: Vec<FusedBlock<'a>>,
     /// The final layer norm.
     pub post_ln: (&'a Tensor, &'a Tensor, f64),
 }

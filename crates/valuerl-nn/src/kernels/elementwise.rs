@@ -22,6 +22,15 @@ pub(super) fn gelu_tanh_scalar(x: f32) -> f32 {
     0.5 * x * (1.0 + tanh_fast(GELU_K * (x + GELU_C * x * x * x)))
 }
 
+/// The tanh-GELU's derivative at `x`:
+/// `0.5 (1 + t) + 0.5 x (1 - t^2) sqrt(2/pi) (1 + 3 * 0.044715 x^2)`, `t = tanh(..)`.
+#[inline(always)]
+pub(super) fn gelu_tanh_grad(x: f32) -> f32 {
+    let t = tanh_fast(GELU_K * (x + GELU_C * x * x * x));
+    let du = GELU_K * (1.0 + 3.0 * GELU_C * x * x);
+    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
+}
+
 /// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))` (PyTorch's `gelu(approximate="tanh")`)
 /// with a backward pass.
 ///
@@ -87,11 +96,8 @@ impl CustomOp2 for GeluTanhBwdOp {
         out.par_chunks_mut(ELEM_BLOCK)
             .zip(x.par_chunks(ELEM_BLOCK).zip(g.par_chunks(ELEM_BLOCK)))
             .for_each(|(o, (xs, gs))| {
-                for (o, (&x, &g)) in o.iter_mut().zip(xs.iter().zip(gs)) {
-                    let t = tanh_fast(GELU_K * (x + GELU_C * x * x * x));
-                    let du = GELU_K * (1.0 + 3.0 * GELU_C * x * x);
-                    *o = g * (0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du);
-                }
+                o.copy_from_slice(gs);
+                super::simd::gelu_tanh_bwd_in_place(o, xs);
             });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }

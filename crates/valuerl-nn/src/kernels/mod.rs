@@ -2,12 +2,13 @@
 //! (optionally scaled and with an additive per-key bias), linear-with-bias, multi-head
 //! attention (separate or packed `[q|k|v]` / `[k|v]` projections, heads read in place), a
 //! parallel residual add and the tanh-GELU; plus, for inference only, in-place GELU and
-//! residual add and a whole pre-norm transformer block on plain buffers
-//! (`BlockInference`, used by [`crate::TransformerBlock`]). Matmuls go through [`crate::gemm`].
+//! residual add; and a whole pre-norm transformer block on plain buffers (`FusedBlock`, used
+//! by [`crate::TransformerBlock`]), in inference and, as one autograd op with a written-out
+//! backward pass, in training (`block_train`). Matmuls go through [`crate::gemm`].
 //!
 //! Layout: `norm` (layer norm), `softmax`, `elementwise` (GELU, residual add, in-place ops),
-//! `linear`, `attention` (including the shared `AttnGeom`), `block` (`BlockInference`),
-//! `tests`; this file holds the shared row helpers (`exp_fast`, `softmax_row`, storage access).
+//! `linear`, `attention` (including the shared `AttnGeom`), `block` (`FusedBlock`),
+//! `block_train`, `tests`; this file holds the shared row helpers (`exp_fast`, `softmax_row`, storage access).
 //!
 //! Why: composed from candle primitives, one layer norm is seven tensor ops (mean,
 //! broadcast-sub, square, mean, add, sqrt, recip, two broadcast-muls, a broadcast-add),
@@ -197,6 +198,7 @@ pub(super) fn last_dim(l: &Layout, op: &str) -> candle_core::Result<usize> {
 
 mod attention;
 mod block;
+mod block_train;
 mod elementwise;
 mod linear;
 mod norm;
@@ -210,7 +212,8 @@ mod tests;
 use {attention::*, norm::*};
 
 pub use attention::{attention, cross_attention_packed, self_attention_packed};
-pub(crate) use block::{BlockInference, EncoderInference};
+pub(crate) use block::{EncoderInference, FusedBlock};
+pub(crate) use block_train::block_train;
 pub(crate) use elementwise::slice_mut;
 pub use elementwise::{add, add_in_place, gelu_tanh, gelu_tanh_in_place, GeluTanhOp};
 pub use linear::linear;

@@ -42,6 +42,38 @@ pub(super) fn layer_norm_rows(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], 
         .for_each(|(o, xs)| super::simd::layer_norm_rows_seq(o, xs, w, b, eps));
 }
 
+/// The layer norm's backward for one row `x` with incoming gradient `g`: writes
+/// `dx = rstd (dxh - mean(dxh) - xh mean(dxh xh))` (`xh = (x - mean) rstd`, `dxh = g w`)
+/// and adds the row's `g xh` to `dw` and `g` to `db`; `work` is a work row of twice the
+/// length. The two means are lane reductions ([`sum_lanes`], [`dot_lanes`]), so every loop
+/// vectorises.
+#[inline(always)]
+pub(super) fn layer_norm_bwd_row(
+    (dx, x, g): (&mut [f32], &[f32], &[f32]),
+    w: &[f32],
+    eps: f32,
+    work: &mut [f32],
+    (dw, db): (&mut [f32], &mut [f32]),
+) {
+    let d = w.len();
+    let inv_d = 1.0 / d as f32;
+    let (mean, rstd) = row_stats(x, eps);
+    let (xh, dxh) = work[..2 * d].split_at_mut(d);
+    for ((((h, dh), xv), gv), wv) in xh.iter_mut().zip(dxh.iter_mut()).zip(x).zip(g).zip(w) {
+        *h = (xv - mean) * rstd;
+        *dh = gv * wv;
+    }
+    for (((a, b), gv), h) in dw.iter_mut().zip(db.iter_mut()).zip(g).zip(&*xh) {
+        *a += gv * h;
+        *b += gv;
+    }
+    let m1 = sum_lanes(dxh) * inv_d;
+    let m2 = dot_lanes(dxh, xh) * inv_d;
+    for ((o, dh), h) in dx.iter_mut().zip(&*dxh).zip(&*xh) {
+        *o = rstd * (dh - m1 - h * m2);
+    }
+}
+
 /// One row of [`layer_norm_rows`]: `out = (x - mean) * rstd * w + b`.
 #[inline(always)]
 pub(super) fn layer_norm_row(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], eps: f32) {
@@ -138,7 +170,6 @@ impl CustomOp3 for LayerNormBwdOp {
         }
         let n = x.len();
         let eps = self.eps;
-        let inv_d = 1.0 / d as f32;
         let mut out = vec![0f32; n + 2 * d];
         let (dx_all, _) = out.split_at_mut(n);
         // Per block: dx rows written in place, partial (dweight, dbias) returned in order.
@@ -148,24 +179,8 @@ impl CustomOp3 for LayerNormBwdOp {
             .zip(g.par_chunks(ROW_BLOCK * d))
             .map(|((dxs, xs), gs)| {
                 let mut part = vec![0f32; 2 * d];
-                let mut xh = vec![0f32; d];
-                for ((dxrow, xrow), grow) in dxs.chunks_mut(d).zip(xs.chunks(d)).zip(gs.chunks(d)) {
-                    let (mean, rstd) = row_stats(xrow, eps);
-                    let (mut m1, mut m2) = (0f32, 0f32);
-                    for k in 0..d {
-                        xh[k] = (xrow[k] - mean) * rstd;
-                        let dxh = grow[k] * w[k];
-                        m1 += dxh;
-                        m2 += dxh * xh[k];
-                        part[k] += grow[k] * xh[k];
-                        part[d + k] += grow[k];
-                    }
-                    m1 *= inv_d;
-                    m2 *= inv_d;
-                    for k in 0..d {
-                        dxrow[k] = rstd * (grow[k] * w[k] - m1 - xh[k] * m2);
-                    }
-                }
+                let (dw, db) = part.split_at_mut(d);
+                super::simd::layer_norm_bwd_rows_seq(dxs, xs, gs, w, eps, (dw, db));
                 part
             })
             .collect();

@@ -1,5 +1,5 @@
-//! A process-wide pool of `f32` work buffers for the inference-only kernels
-//! ([`super::BlockInference`], [`super::EncoderInference`]).
+//! A process-wide pool of `f32` work buffers for the whole-block kernels
+//! ([`super::FusedBlock`], [`super::EncoderInference`], [`super::block_train`]).
 //!
 //! Why: a ViT block over a 16-row annotation block needs five buffers of 2-8 MB. Freshly
 //! allocated each call, every one of them is new pages from the OS (mimalloc returns freed

@@ -11,8 +11,8 @@
 
 use multiversion::multiversion;
 
-use super::elementwise::gelu_tanh_scalar;
-use super::norm::layer_norm_row;
+use super::elementwise::{gelu_tanh_grad, gelu_tanh_scalar};
+use super::norm::{layer_norm_bwd_row, layer_norm_row};
 use super::softmax_row;
 
 /// In-place tanh-GELU of every element.
@@ -74,5 +74,40 @@ pub(super) fn scaled_softmax_rows_in_place(
             None => row.iter_mut().for_each(|v| *v *= scale),
         }
         softmax_row(row);
+    }
+}
+
+/// `g[j] *= gelu_tanh'(x[j])` over the common length: the GELU's backward in place.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512dq+avx512vl",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+pub(super) fn gelu_tanh_bwd_in_place(g: &mut [f32], x: &[f32]) {
+    for (gv, &xv) in g.iter_mut().zip(x) {
+        *gv *= gelu_tanh_grad(xv);
+    }
+}
+
+/// The layer norm's backward for every row of `x` (row length `w.len()`) with incoming
+/// gradient `g`: `dx` written, each row's weight and bias gradients added to `dw` / `db` in
+/// row order (see [`layer_norm_bwd_row`]).
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512dq+avx512vl",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
+pub(super) fn layer_norm_bwd_rows_seq(
+    dx: &mut [f32],
+    x: &[f32],
+    g: &[f32],
+    w: &[f32],
+    eps: f32,
+    (dw, db): (&mut [f32], &mut [f32]),
+) {
+    let d = w.len().max(1);
+    let mut work = vec![0f32; 2 * d];
+    for ((dxrow, xrow), grow) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
+        layer_norm_bwd_row((dxrow, xrow, grow), w, eps, &mut work, (&mut *dw, &mut *db));
     }
 }
