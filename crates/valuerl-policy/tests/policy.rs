@@ -462,6 +462,56 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
     );
 }
 
+/// Issue 25's bar with ideal labels: VG-Strict on the quick study's mixed data (as in the
+/// test above), trained as the default study trains it (the `tiny` preset, 20000 steps, the
+/// quality prompt picking the mode), succeeds on at least half of 200 layouts from each of
+/// seeds 0, 1 and 2. Measured on a dataset of other layouts (seed 1) at 2b95512's parent:
+/// 85.0 / 63.5 / 64.0% (docs/policy.md). Three trainings of about 7 minutes, two at a time on
+/// 2 cores, so gated: `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy
+/// --test policy every_seed`.
+#[test]
+fn every_seed_of_the_quality_conditioned_recipe_succeeds_half_the_time() {
+    if std::env::var_os("VALUERL_POLICY_QUALITY_TEST").is_none() {
+        eprintln!(
+            "every_seed_of_the_quality_conditioned_recipe_succeeds_half_the_time: skipped (set \
+             VALUERL_POLICY_QUALITY_TEST=1)"
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let root = study_dataset(&dir.path().join("ds"));
+    let seeds = [0u64, 1, 2];
+    let jobs: Vec<valuerl_core::PoolJob<'_, PathBuf>> = seeds
+        .iter()
+        .map(|&seed| {
+            let root = root.clone();
+            let run = dir.path().join(format!("vg-strict-s{seed}"));
+            Box::new(move || {
+                let mut cfg = tiny(Variant::VgStrict);
+                cfg.train.steps = STUDY_POLICY_STEPS;
+                cfg.train.seed = seed;
+                let data = load(&[root], &mut cfg).unwrap();
+                train(&cfg, &data, &run, false, &mut go).unwrap();
+                run
+            }) as valuerl_core::PoolJob<'_, _>
+        })
+        .collect();
+    let runs = valuerl_core::run_on_pools(jobs, 2, 1).unwrap();
+    let ecfg = study_eval();
+    let rates: Vec<f64> = runs
+        .iter()
+        .map(|run| {
+            let (r, _) = evaluate(&EvalSubject::Policy(run.clone()), &ecfg, &|_| {}).unwrap();
+            r.success_rate
+        })
+        .collect();
+    eprintln!("VG-Strict, ideal labels, seeds {seeds:?}: {rates:?}");
+    assert!(
+        rates.iter().all(|&r| r >= 0.5),
+        "VG-Strict seeds {seeds:?} succeed {rates:?}; every one should reach 50%"
+    );
+}
+
 /// `train_from` the [`initial_policy`] is `train`: the same weights byte for byte, so a
 /// perturbed start (the rounding test below) differs from a plain run by the perturbation
 /// alone. Also: snapshots are complete policy directories, one per `snapshot_every` steps.
