@@ -62,15 +62,12 @@ pub struct StudyConfig {
     pub policy_preset: String,
     /// Policy training steps (BC, and every variant when `guided_policy_steps` is unset).
     pub policy_steps: u64,
-    /// Training steps of the quality-conditioned variants (every variant but BC), which learn
-    /// one action distribution per quality prompt, each from the share of frames labelled with
-    /// it: on the default study's labels VG-Strict is undertrained at BC's 20000 steps (five
-    /// seeds 23.5-49%) and its mean levels out by 30000 (seven seeds 24-57%, mean 45%; five
-    /// seeds at 40000 give 32.5-74.5%), while BC gains nothing from more steps
-    /// (docs/policy.md, "Seeds on the study's own data"); measured before the `tiny` preset's
-    /// `model.quality_picks_mode`, with which seven seeds at 30000 give 38-78% (mean 64%) and
-    /// six at 20000 give 69-78% (mean 74%). Left out of a config file (unlike
-    /// the other fields, which take `quick`'s values): `policy_steps` for every variant.
+    /// Training steps of the quality-conditioned variants (every variant but BC), where they
+    /// should differ from `policy_steps`. Unset in the default study: with the `tiny` preset's
+    /// `model.quality_picks_mode` VG-Strict trains as reliably as BC at BC's 20000 steps (six
+    /// seeds 69-78% on the default study's labels), while without it, it needed 30000 (seven
+    /// seeds 24-57%; docs/policy.md). Left out of a config file (unlike the other fields,
+    /// which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
     /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
@@ -127,7 +124,7 @@ impl Default for StudyConfig {
             value_image_only_preset: Some("sim-image-only".into()),
             policy_preset: "tiny".into(),
             policy_steps: 20000,
-            guided_policy_steps: Some(30000),
+            guided_policy_steps: None,
             policy_seeds: 2,
             variants: vec![
                 Variant::Bc,
