@@ -642,19 +642,14 @@ mod tests {
         assert_eq!(back, cfg);
     }
 
-    /// BC trains `policy_steps`, the value-guided variants `guided_policy_steps`; a config
-    /// that leaves the latter out trains every variant `policy_steps`.
+    /// The default trains every variant `policy_steps`; a config that sets
+    /// `guided_policy_steps` trains the value-guided variants that many instead.
     #[test]
     fn guided_variants_train_their_own_steps() {
         let quick = StudyConfig::default();
-        assert_eq!(quick.policy_steps_of(Variant::Bc), 20000);
-        for v in [
-            Variant::VgSoft,
-            Variant::VgStrict,
-            Variant::VgNh,
-            Variant::VgLh,
-        ] {
-            assert_eq!(quick.policy_steps_of(v), 30000, "{v}");
+        assert_eq!(quick.guided_policy_steps, None);
+        for v in Variant::ALL {
+            assert_eq!(quick.policy_steps_of(v), 20000, "{v}");
         }
         let plain = read("policy_steps = 50\n").unwrap();
         assert_eq!(plain.guided_policy_steps, None);
