@@ -5,9 +5,10 @@ use super::scratch::Scratch;
 use super::*;
 
 /// One pre-norm transformer block, `x + attn(ln1(x))` then `+ mlp(ln2(.))`, for the fused
-/// paths. In inference mode ([`FusedBlock::forward`]) it is computed on plain buffers: five allocations per block instead of one per op, the residual
-/// adds folded into the output projections (the product is accumulated onto `x + bias`) and
-/// the GELU applied in place. Same maths as the layer-by-layer path (tested against it).
+/// paths. In inference mode ([`FusedBlock::forward`]) it is computed on plain buffers: five
+/// allocations per block instead of one per op, the residual adds folded into the output
+/// projections (the product is accumulated onto `x + bias`) and the GELU applied in place.
+/// Same maths as the layer-by-layer path (tested against it).
 pub(crate) struct FusedBlock<'a> {
     /// Layer norm 1 `(weight, bias, eps)`.
     pub ln1: (&'a Tensor, &'a Tensor, f64),
