@@ -466,8 +466,9 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
 /// test above), trained as the default study trains it (the `tiny` preset, 20000 steps, the
 /// quality prompt picking the mode), succeeds on at least half of 200 layouts from each of
 /// seeds 0, 1 and 2. Measured on a dataset of other layouts (seed 1) at 2b95512's parent:
-/// 85.0 / 63.5 / 64.0% (docs/policy.md). Three trainings of about 7 minutes, two at a time on
-/// 2 cores, so gated: `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy
+/// 85.0 / 63.5 / 64.0% (docs/policy.md). This test at 2b363ae (2026-12-24, 2-core AMD EPYC,
+/// the whole-block training op's rounding) **fails**, narrowly: 56.0 / 84.5 / 49.5% (488 s).
+/// Three trainings of about 4 minutes, two at a time on 2 cores, so gated: `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy
 /// --test policy every_seed`.
 #[test]
 fn every_seed_of_the_quality_conditioned_recipe_succeeds_half_the_time() {
