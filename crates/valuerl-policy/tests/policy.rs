@@ -567,7 +567,9 @@ fn training_from_the_initial_policy_is_training() {
 /// failure does not tell the recipes apart; the one-mode recipe failed it by 33 points (33.0%
 /// and 0.0%). Five seeds of the recipe (2026-12-24, docs/policy.md) put about 4.8 points of
 /// standard deviation on each run beyond the evaluation's 2.8, so this check passes about one
-/// time in two for any perturbation. About 4 minutes on 2 cores, so gated:
+/// time in two for any perturbation. At 2b363ae (2026-12-24, the whole-block training op's
+/// rounding) it **fails**: 92.0% [87.4, 95.0] against 81.5% [75.5, 86.3] (174 s). About 3-4
+/// minutes on 2 cores, so gated:
 /// `VALUERL_POLICY_ROUNDING_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// float_rounding`.
 #[test]
