@@ -358,16 +358,26 @@ pub(super) fn interleave(
     let mut out = vec![0f32; per.len() * rows * width];
     out.par_chunks_mut((rows * width).max(1))
         .zip(per.par_iter())
-        .for_each(|(o, grads)| {
-            for (i, orow) in o.chunks_mut(width.max(1)).enumerate() {
-                let mut c = 0;
-                for (&j, &w) in parts.iter().zip(&widths) {
-                    orow[c..c + w].copy_from_slice(&grads[j][i * w..(i + 1) * w]);
-                    c += w;
-                }
-            }
-        });
+        .for_each(|(o, grads)| interleave_rows(o, grads, parts, &widths));
     Tensor::from_vec(out, shape, &candle_core::Device::Cpu)
+}
+
+/// One batch element of [`interleave`]: row `i` of `o` (row length `sum(widths)`) becomes
+/// the rows `i` of `grads[j]` (width `widths[k]` for `j = parts[k]`) side by side.
+pub(super) fn interleave_rows(
+    o: &mut [f32],
+    grads: &[Vec<f32>; 3],
+    parts: &[usize],
+    widths: &[usize],
+) {
+    let width: usize = widths.iter().sum();
+    for (i, orow) in o.chunks_mut(width.max(1)).enumerate() {
+        let mut c = 0;
+        for (&j, &w) in parts.iter().zip(widths) {
+            orow[c..c + w].copy_from_slice(&grads[j][i * w..(i + 1) * w]);
+            c += w;
+        }
+    }
 }
 
 /// [`attention`]: separate `q`, `k`, `v` tensors `[b, t, dim]`.

@@ -88,12 +88,13 @@ impl FusedBlock<'_> {
         // Attention mixes tokens only within a batch element, so the whole block runs chunk
         // by chunk of whole elements: every work buffer of a chunk stays in the core's L2
         // cache between the ops, and the chunks run in parallel (each op on one thread).
-        let per = (CHUNK_ROWS / t).max(1);
-        x.par_chunks_mut(per * t * d)
+        let ch = Chunking::new(b, t);
+        x.par_chunks_mut(ch.per * t * d)
             .enumerate()
             .try_for_each(|(ci, xc)| {
-                let bc = xc.len() / (t * d);
-                let bias = bias.map(|m| &m[ci * per * t..(ci * per + bc) * t]);
+                let rows = ch.rows(ci);
+                let bc = rows.len() / t;
+                let bias = bias.map(|m| &m[rows]);
                 self.apply_chunk(xc, (bc, t, d, h), bias, &v)
             })
     }
@@ -187,6 +188,40 @@ pub(super) fn biased_matmul(
 /// Rows (tokens) per chunk of [`FusedBlock::apply`]: about 1 MB of work buffers at width
 /// 128, inside a core's L2 cache. Fixed, so results never depend on the thread count.
 pub(crate) const CHUNK_ROWS: usize = 256;
+
+/// How a `[b, t, d]` input is cut into chunks of whole batch elements, at most
+/// [`CHUNK_ROWS`] rows each (one element per chunk where an element is longer), for
+/// [`FusedBlock::apply`] and [`super::block_train`].
+#[derive(Clone, Copy)]
+pub(super) struct Chunking {
+    /// Batch elements.
+    pub b: usize,
+    /// Tokens per element.
+    pub t: usize,
+    /// Elements per chunk (the last chunk may hold fewer).
+    pub per: usize,
+    /// Number of chunks.
+    pub chunks: usize,
+}
+
+impl Chunking {
+    pub(super) fn new(b: usize, t: usize) -> Self {
+        let per = (CHUNK_ROWS / t.max(1)).max(1);
+        Chunking {
+            b,
+            t,
+            per,
+            chunks: b.div_ceil(per),
+        }
+    }
+
+    /// The rows (tokens) of chunk `ci`.
+    pub(super) fn rows(&self, ci: usize) -> std::ops::Range<usize> {
+        let start = (ci * self.per).min(self.b);
+        let end = ((ci + 1) * self.per).min(self.b);
+        start * self.t..end * self.t
+    }
+}
 
 /// A SigLIP-style ViT ([`crate::VisionEncoder`]) on plain buffers, inference only: the patch
 /// embedding with the bias and the position embedding folded into its product, the blocks

@@ -13,7 +13,7 @@
 
 use std::sync::Mutex;
 
-use super::block::{biased_matmul, FusedBlock, CHUNK_ROWS};
+use super::block::{biased_matmul, Chunking, FusedBlock};
 use super::scratch::Scratch;
 use super::simd::{
     gelu_tanh_bwd_in_place, gelu_tanh_into, layer_norm_bwd_rows_seq, layer_norm_rows_seq,
@@ -150,38 +150,6 @@ fn mat(s: &[f32], rows: usize, cols: usize) -> MatRef<'_> {
     MatRef::rows(s, 0, rows, cols, cols)
 }
 
-/// How a `[b, t, d]` input is cut into chunks of whole batch elements.
-#[derive(Clone, Copy)]
-struct Chunking {
-    /// Batch elements.
-    b: usize,
-    /// Tokens per element.
-    t: usize,
-    /// Elements per chunk (the last chunk may hold fewer).
-    per: usize,
-    /// Number of chunks.
-    chunks: usize,
-}
-
-impl Chunking {
-    fn new(b: usize, t: usize) -> Self {
-        let per = (CHUNK_ROWS / t.max(1)).max(1);
-        Chunking {
-            b,
-            t,
-            per,
-            chunks: b.div_ceil(per),
-        }
-    }
-
-    /// The rows (tokens) of chunk `ci`.
-    fn rows(&self, ci: usize) -> std::ops::Range<usize> {
-        let start = (ci * self.per).min(self.b);
-        let end = ((ci + 1) * self.per).min(self.b);
-        start * self.t..end * self.t
-    }
-}
-
 /// [`block_train`]'s op. Inputs: `x [b, t, d]` and the flat parameter vector (the
 /// [`FusedBlock::tensors`] flattened and concatenated).
 struct BlockTrainOp {
@@ -293,14 +261,9 @@ impl BlockTrainOp {
         mm(da, d, false, (mat(dx1, rc, d), mat(p[4], d, d)), threads)?;
         // a = attention(qkv): dqkv, element by element, the weights recomputed.
         let geom = self.geom(bc, t);
-        for bi in 0..bc {
-            let [gq, gk, gv] = geom.backward_batch((qkv, qkv, qkv), da, bias, bi)?;
-            let rows = dqkv[bi * t * 3 * d..(bi + 1) * t * 3 * d].chunks_mut(3 * d);
-            for (i, row) in rows.enumerate() {
-                row[..d].copy_from_slice(&gq[i * d..(i + 1) * d]);
-                row[d..2 * d].copy_from_slice(&gk[i * d..(i + 1) * d]);
-                row[2 * d..].copy_from_slice(&gv[i * d..(i + 1) * d]);
-            }
+        for (bi, o) in dqkv.chunks_mut(t * 3 * d).enumerate() {
+            let grads = geom.backward_batch((qkv, qkv, qkv), da, bias, bi)?;
+            interleave_rows(o, &grads, &[0, 1, 2], &[d, d, d]);
         }
         // qkv = h1 Wqkv^T + bqkv: dWqkv += dqkv^T h1, dbqkv += sum dqkv, dh1 = dqkv Wqkv.
         add_col_sums(dbqkv, dqkv);

@@ -7,8 +7,8 @@
 //! backward pass, in training (`block_train`). Matmuls go through [`crate::gemm`].
 //!
 //! Layout: `norm` (layer norm), `softmax`, `elementwise` (GELU, residual add, in-place ops),
-//! `linear`, `attention` (including the shared `AttnGeom`), `block` (`FusedBlock`),
-//! `block_train`, `tests`; this file holds the shared row helpers (`exp_fast`, `softmax_row`, storage access).
+//! `linear`, `attention` (including the shared `AttnGeom`), `block` (`FusedBlock`), `block_train`,
+//! `tests`; this file holds the shared row helpers (`exp_fast`, `softmax_row`, storage access).
 //!
 //! Why: composed from candle primitives, one layer norm is seven tensor ops (mean,
 //! broadcast-sub, square, mean, add, sqrt, recip, two broadcast-muls, a broadcast-add),
