@@ -23,7 +23,6 @@ use valuerl_nn::{
     Trainer,
 };
 use valuerl_policy::data::{batch, draw_samples, PolicyData, Sample};
-use valuerl_policy::policy::sample_chunk;
 use valuerl_policy::{Policy, Quality};
 
 /// Optimisation of the adapter.
@@ -400,18 +399,9 @@ impl Stage for AdapterStage<'_> {
             &Device::Cpu,
         )?;
         // The frozen base: its context and its one-step chunk, outside autograd.
-        let (ctx, mask, base_chunk) = valuerl_nn::inference(|| {
-            let (ctx, mask) = bnet.context(&b.context)?;
-            let chunk = sample_chunk(
-                bnet,
-                &ctx,
-                &mask,
-                self.base.sampler,
-                self.base.mode_choice,
-                &mut rng,
-            )?;
-            Ok::<_, valuerl_policy::PolicyError>((ctx, mask, chunk))
-        })?;
+        // (An ensemble's chunks come from members drawn per sample, its context from member 0,
+        // as the deployed base gives them.)
+        let (ctx, mask, base_chunk) = self.base.batch_base(&b.context, &mut rng)?;
         let y = self
             .net
             .forward(&ctx, Some(&mask), &b.context.state, &base_chunk)?;

@@ -163,6 +163,18 @@ pub struct PolicyModelConfig {
     /// about a third of the data (docs/policy.md). No effect on BC, whose prompt has no
     /// quality, or with one mode. Off in checkpoints written before the field.
     pub quality_picks_mode: bool,
+    /// Networks M of the policy (a deep ensemble, Lakshminarayanan et al. 2017): M copies of
+    /// the network, trained one after another on the same split from their own initial
+    /// weights, batches and noise (member 0 from `train.seed`, member m from
+    /// [`crate::train::member_seed`]), and at inference every chunk is drawn from one member
+    /// chosen uniformly at random: a mixture of the members' action distributions, never an
+    /// average of their actions. Training costs M times one network's; a chunk costs one
+    /// network call, as with one member. One network's closed-loop success moves by several
+    /// points with its seed (a trap one network falls into at the fixture or the slot is
+    /// where another acts differently), and the mixture escapes what one member repeats:
+    /// BC on the default study's data, nine seeds of one network 52-93.5%, three mixtures
+    /// of three of them 95.5-98% (docs/policy.md). 1 is the paper's single network.
+    pub members: usize,
 }
 
 impl Default for PolicyModelConfig {
@@ -195,6 +207,7 @@ impl Default for PolicyModelConfig {
             mode_relax: 0.05,
             mode_loss_weight: 0.1,
             quality_picks_mode: false,
+            members: 1,
         }
     }
 }
@@ -278,6 +291,10 @@ pub struct PolicyTrainConfig {
     pub average_decay: f64,
     /// Seed of initial weights, batches, noise and dropout.
     pub seed: u64,
+    /// Seed of the validation split (which episodes are held out); `None` takes `seed`.
+    /// Fixing it compares seeds on the same training episodes; an ensemble's members share
+    /// the run's split (`model.members`).
+    pub split_seed: Option<u64>,
     /// Fraction of episodes held out for validation.
     pub val_fraction: f64,
     /// Log every this many steps.
@@ -290,6 +307,13 @@ pub struct PolicyTrainConfig {
     /// policy directory that `valuerl eval --policy` loads), for learning curves
     /// (`valuerl policy curve`); 0 keeps none. Bookkeeping only: training is the same.
     pub snapshot_every: u64,
+}
+
+impl PolicyTrainConfig {
+    /// The seed of the validation split: `split_seed`, else `seed`.
+    pub fn split_seed(&self) -> u64 {
+        self.split_seed.unwrap_or(self.seed)
+    }
 }
 
 impl Default for PolicyTrainConfig {
@@ -305,6 +329,7 @@ impl Default for PolicyTrainConfig {
             grad_clip: 1.0,
             average_decay: 0.0,
             seed: 0,
+            split_seed: None,
             val_fraction: 0.1,
             log_every: 50,
             val_every: 1000,
@@ -399,6 +424,11 @@ impl PolicyConfig {
                 // seeds on 200 layouts, 45.1% on average without it, 63.8% with it
                 // (docs/policy.md; BC is unchanged, its prompt has no quality).
                 c.model.quality_picks_mode = true;
+                // Three networks, one drawn per chunk: BC on the default study's data, 20000
+                // steps, 200 of its layouts: nine seeds of one network succeed 52-93.5%
+                // (spread 41.5), three ensembles of three of them 95.5 / 97.5 / 98%
+                // (docs/policy.md). Training costs three networks'.
+                c.model.members = 3;
                 c.train.steps = 600;
                 c.train.batch_size = 32;
                 // Peak 1e-3: with four modes, BC on the same data, seeds 0 / 1 / 2 on 200
@@ -457,6 +487,11 @@ impl PolicyConfig {
             (1..=64).contains(&m.modes),
             "model.modes",
             "must be in 1..=64",
+        )?;
+        check(
+            (1..=16).contains(&m.members),
+            "model.members",
+            "must be in 1..=16",
         )?;
         check(
             (0.0..=1.0).contains(&m.mode_relax),

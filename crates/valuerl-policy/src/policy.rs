@@ -357,17 +357,33 @@ pub fn denoise_chunk(
 /// The frozen policy's computation for one observation (batch 1, normalised units).
 #[derive(Debug, Clone)]
 pub struct BaseOutput {
-    /// Context tokens `[1, T, width]`.
+    /// Context tokens `[1, T, width]` of member 0 (an ensemble's reference network, whose
+    /// context a residual adapter reads whichever member drew the chunk).
     pub context: Tensor,
     /// Context mask `[1, T]` (1 = token).
     pub mask: Tensor,
     /// Normalised robot state `[1, S]`.
     pub state: Tensor,
-    /// Normalised action chunk `[1, H, A]`.
+    /// Normalised action chunk `[1, H, A]` of the member drawn for this chunk.
     pub chunk: Tensor,
 }
 
+/// One network of a policy (an ensemble has `model.members` of them).
+#[derive(Debug, Clone)]
+struct Member {
+    net: ConsistencyNet,
+    store: std::sync::Arc<ParamStore>,
+    /// The member's own `policy.json` (its seed; the run's for a one-network policy).
+    meta: PolicyMeta,
+    /// The encoding of the last prompt (the prompt is the same every step of an episode).
+    prompt_cache: Option<(String, Tensor, Tensor)>,
+}
+
 /// A trained policy ready to act (see the module documentation).
+///
+/// With `model.members` M > 1 the policy is an ensemble: every chunk comes from one member
+/// drawn uniformly at random (from its own seeded generator), so a chunk costs one network
+/// call; the members share the normalisation statistics (one validation split).
 ///
 /// Latency: the tensor backend runs CPU kernels through rayon, so on a latency-critical path
 /// call the policy from a rayon worker (`rayon::ThreadPool::install`); called from a thread
@@ -375,8 +391,8 @@ pub struct BaseOutput {
 /// one-step chunk on one core, see BENCHMARKS.md).
 #[derive(Debug, Clone)]
 pub struct Policy {
-    net: ConsistencyNet,
-    store: std::sync::Arc<ParamStore>,
+    /// The networks, member 0 first (never empty).
+    members: Vec<Member>,
     meta: PolicyMeta,
     norm: Normalizer,
     /// Sampler used by [`Policy::predict_action_chunk`].
@@ -397,32 +413,55 @@ pub struct Policy {
     pub mode_choice: ModeChoice,
     queue: VecDeque<Vec<f32>>,
     rng: ChaCha8Rng,
+    /// Draws the member of each chunk (unused with one member).
+    member_rng: ChaCha8Rng,
     device: Device,
-    /// The last prompt and its encoding (the prompt is the same every step of an episode).
-    prompt_cache: Option<(String, Tensor, Tensor)>,
+}
+
+/// One network's run directory: its metadata and the deployed weights (the final ones, else
+/// the last checkpoint's, its weight average when the run keeps one).
+fn load_network(dir: &Path) -> Result<(PolicyMeta, ConsistencyNet, ParamStore), PolicyError> {
+    let meta = PolicyMeta::read(dir)?;
+    let device = Device::Cpu;
+    let (net, mut store) = build(&meta.config, meta.dims, &device)?;
+    let final_path = dir.join("model.safetensors");
+    let average = dir.join("checkpoint/average.safetensors");
+    let path = if final_path.exists() {
+        final_path
+    } else if meta.config.train.average_decay > 0.0 && average.exists() {
+        average
+    } else {
+        dir.join("checkpoint/model.safetensors")
+    };
+    valuerl_nn::load(&mut store, &path)?;
+    Ok((meta, net, store))
 }
 
 impl Policy {
     /// Load from a run directory (`policy.json` + `model.safetensors`, or the latest
-    /// checkpoint of an unfinished run).
+    /// checkpoint of an unfinished run; an ensemble's members from `members/m/`).
     pub fn load(dir: &Path) -> Result<Policy, PolicyError> {
         let meta = PolicyMeta::read(dir)?;
-        let device = Device::Cpu;
-        let (net, mut store) = build(&meta.config, meta.dims, &device)?;
-        // The deployed weights: the final ones, else the last checkpoint's (its weight average
-        // when the run keeps one).
-        let final_path = dir.join("model.safetensors");
-        let average = dir.join("checkpoint/average.safetensors");
-        let path = if final_path.exists() {
-            final_path
-        } else if meta.config.train.average_decay > 0.0 && average.exists() {
-            average
-        } else {
-            dir.join("checkpoint/model.safetensors")
-        };
-        valuerl_nn::load(&mut store, &path)?;
-        let norm = read_normalizer(&store)?;
-        Ok(Policy::from_parts(net, store, meta, norm))
+        let m = meta.config.model.members;
+        if m <= 1 {
+            let (meta, net, store) = load_network(dir)?;
+            let norm = read_normalizer(&store)?;
+            return Ok(Policy::from_parts(net, store, meta, norm));
+        }
+        if m > 16 {
+            return Err(PolicyError::data(
+                dir.join("policy.json"),
+                format!("config.model.members is {m}, at most 16"),
+            ));
+        }
+        let mut members = Vec::with_capacity(m);
+        for k in 0..m {
+            let mdir = crate::train::member_dir(dir, k);
+            let (mmeta, net, store) = load_network(&mdir)?;
+            let norm = read_normalizer(&store)?;
+            members.push(Policy::from_parts(net, store, mmeta, norm));
+        }
+        Policy::ensemble(meta, members)
     }
 
     /// A policy from its parts (used by training and tests); the normaliser's symlog flags
@@ -437,8 +476,12 @@ impl Policy {
         norm.action.symlog = meta.config.model.symlog;
         let device = store.device().clone();
         Policy {
-            net,
-            store: std::sync::Arc::new(store),
+            members: vec![Member {
+                net,
+                store: std::sync::Arc::new(store),
+                meta: meta.clone(),
+                prompt_cache: None,
+            }],
             meta,
             norm,
             sampler: Sampler::default(),
@@ -447,9 +490,56 @@ impl Policy {
             mode_choice: ModeChoice::default(),
             queue: VecDeque::new(),
             rng: valuerl_nn::named_rng(0, "policy/noise"),
+            member_rng: valuerl_nn::named_rng(0, "policy/member"),
             device,
-            prompt_cache: None,
         }
+    }
+
+    /// The ensemble of one-network `members` (member 0 first) under `meta` (whose
+    /// `model.members` is their number): each must have `meta`'s data widths and the same
+    /// normalisation statistics as member 0.
+    pub fn ensemble(meta: PolicyMeta, members: Vec<Policy>) -> Result<Policy, PolicyError> {
+        if members.len() != meta.config.model.members || members.is_empty() {
+            return Err(PolicyError::config(
+                "model.members",
+                format!(
+                    "{} member networks for model.members = {}",
+                    members.len(),
+                    meta.config.model.members
+                ),
+            ));
+        }
+        let mut nets = Vec::with_capacity(members.len());
+        let mut first: Option<Policy> = None;
+        for (k, p) in members.into_iter().enumerate() {
+            if p.members.len() != 1 || p.meta.dims != meta.dims {
+                return Err(PolicyError::config(
+                    "model.members",
+                    format!("member {k} is not one network of the policy's data widths"),
+                ));
+            }
+            if let Some(f) = &first {
+                if p.norm != f.norm {
+                    return Err(PolicyError::config(
+                        "model.members",
+                        format!(
+                            "member {k} has other normalisation statistics than member 0 \
+                             (the members of an ensemble share one validation split)"
+                        ),
+                    ));
+                }
+            }
+            nets.extend(p.members.iter().cloned());
+            if first.is_none() {
+                first = Some(p);
+            }
+        }
+        let Some(mut policy) = first else {
+            return Err(PolicyError::config("model.members", "no member networks"));
+        };
+        policy.members = nets;
+        policy.meta = meta;
+        Ok(policy)
     }
 
     /// Training metadata.
@@ -457,14 +547,39 @@ impl Policy {
         &self.meta
     }
 
-    /// The network.
-    pub fn net(&self) -> &ConsistencyNet {
-        &self.net
+    /// The networks of the policy (`model.members`; 1 for the paper's single network).
+    pub fn members(&self) -> usize {
+        self.members.len()
     }
 
-    /// The parameters.
+    /// Member `k` as a one-network policy of its own (its seed's metadata, the same
+    /// normalisation and settings).
+    pub fn member(&self, k: usize) -> Result<Policy, PolicyError> {
+        let Some(m) = self.members.get(k) else {
+            return Err(PolicyError::config(
+                "model.members",
+                format!("no member {k} in a policy of {}", self.members.len()),
+            ));
+        };
+        let mut p = self.clone();
+        p.members = vec![m.clone()];
+        p.meta = m.meta.clone();
+        Ok(p)
+    }
+
+    /// The network (member 0's).
+    pub fn net(&self) -> &ConsistencyNet {
+        &self.members[0].net
+    }
+
+    /// The parameters (member 0's).
     pub fn store(&self) -> &ParamStore {
-        &self.store
+        &self.members[0].store
+    }
+
+    /// Every member's parameters, member 0 first.
+    pub fn stores(&self) -> impl Iterator<Item = &ParamStore> {
+        self.members.iter().map(|m| m.store.as_ref())
     }
 
     /// Normalisation statistics.
@@ -472,10 +587,12 @@ impl Policy {
         &self.norm
     }
 
-    /// Clear the action queue and reseed the sampling noise (call at every episode start).
+    /// Clear the action queue and reseed the sampling noise and the draw of ensemble members
+    /// (call at every episode start).
     pub fn reset(&mut self, seed: u64) {
         self.queue.clear();
         self.rng = valuerl_nn::named_rng(seed, "policy/noise");
+        self.member_rng = valuerl_nn::named_rng(seed, "policy/member");
     }
 
     /// The prompt the policy is conditioned on for `instruction`.
@@ -571,7 +688,7 @@ impl Policy {
             prompt_index
         };
         let refs: Vec<&str> = prompts.iter().map(String::as_str).collect();
-        let (prompt_ids, prompt_mask) = self.net.tokenize(&refs)?;
+        let (prompt_ids, prompt_mask) = self.net().tokenize(&refs)?;
         Ok(ContextInputs {
             state,
             environment_state,
@@ -585,21 +702,61 @@ impl Policy {
 
     /// The context, the normalised state and a sampled normalised chunk for `obs` (what a
     /// residual adapter on this frozen policy reads, paper §3.3), under [`Policy::sampler`]
-    /// and the prompt [`Policy::quality`].
+    /// and the prompt [`Policy::quality`]; an ensemble draws the chunk's member first and
+    /// returns member 0's context (see [`BaseOutput`]).
     pub fn base_output(
         &mut self,
         obs: &Observation,
         instruction: &str,
     ) -> Result<BaseOutput, PolicyError> {
+        self.sample(obs, instruction, true)
+    }
+
+    /// The member drawn for the next chunk (0 with one member, without a draw).
+    fn draw_member(&mut self) -> usize {
+        match self.members.len() {
+            1 => 0,
+            n => self.member_rng.gen_range(0..n),
+        }
+    }
+
+    /// The encoded prompt of member `k` for the inputs `x` (cached per member).
+    fn encoded_prompt(
+        &mut self,
+        k: usize,
+        x: &ContextInputs,
+        prompt: &str,
+    ) -> Result<(Tensor, Tensor), PolicyError> {
+        let m = &mut self.members[k];
+        if let Some((p, t, mask)) = &m.prompt_cache {
+            if p == prompt {
+                return Ok((t.clone(), mask.clone()));
+            }
+        }
+        let net = &m.net;
+        let (t, mask) =
+            valuerl_nn::inference(|| net.encode_prompts(&x.prompt_ids, &x.prompt_mask))?;
+        m.prompt_cache = Some((prompt.to_string(), t.clone(), mask.clone()));
+        Ok((t, mask))
+    }
+
+    /// [`Policy::base_output`]; with `reference_context` false an ensemble's context is the
+    /// drawing member's (no second context for a plain rollout).
+    fn sample(
+        &mut self,
+        obs: &Observation,
+        instruction: &str,
+        reference_context: bool,
+    ) -> Result<BaseOutput, PolicyError> {
         let x = self.context_inputs(obs, instruction, self.quality)?;
         let p = self.prompt_for(instruction, self.quality);
-        let cached = matches!(&self.prompt_cache, Some((q, _, _)) if *q == p);
-        if !cached {
-            let net = &self.net;
-            let (t, m) =
-                valuerl_nn::inference(|| net.encode_prompts(&x.prompt_ids, &x.prompt_mask))?;
-            self.prompt_cache = Some((p, t, m));
-        }
+        let k = self.draw_member();
+        let (text, text_mask) = self.encoded_prompt(k, &x, &p)?;
+        let reference = if reference_context && k != 0 {
+            Some(self.encoded_prompt(0, &x, &p)?)
+        } else {
+            None
+        };
         let sampler = self.sampler;
         let choice = self.mode_choice;
         let guided = self.guidance != 1.0
@@ -611,14 +768,11 @@ impl Policy {
             None
         };
         let w = self.guidance;
-        let net = &self.net;
+        let net = &self.members[k].net;
+        let net0 = &self.members[0].net;
         let rng = &mut self.rng;
-        let (text, text_mask) = match &self.prompt_cache {
-            Some((_, t, m)) => (t, m),
-            None => return Err(PolicyError::Observation("prompt encoding missing".into())),
-        };
         valuerl_nn::inference(|| -> Result<BaseOutput, PolicyError> {
-            let (context, mask) = net.context_with_prompts(&x, text, text_mask)?;
+            let (context, mask) = net.context_with_prompts(&x, &text, &text_mask)?;
             let chunk = match &unconditional {
                 None => sample_chunk(net, &context, &mask, sampler, choice, rng)?,
                 Some(xu) => {
@@ -633,12 +787,60 @@ impl Policy {
                     )?
                 }
             };
+            let (context, mask) = match &reference {
+                Some((t0, m0)) => net0.context_with_prompts(&x, t0, m0)?,
+                None => (context, mask),
+            };
             Ok(BaseOutput {
                 context,
                 mask,
                 state: x.state.clone(),
                 chunk,
             })
+        })
+    }
+
+    /// The frozen base of a residual adapter on a batch (paper §3.3), in normalised units:
+    /// member 0's context `[b, T, width]` and mask `[b, T]`, and one sampled chunk
+    /// `[b, H, A]` per sample, each from a member drawn uniformly at random from `rng` (with
+    /// one member: member 0's chunk, no draw), as [`Policy::base_output`] gives one at a time.
+    /// Runs every member on the whole batch.
+    pub fn batch_base(
+        &self,
+        x: &ContextInputs,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor, Tensor, Tensor), PolicyError> {
+        let (sampler, choice) = (self.sampler, self.mode_choice);
+        valuerl_nn::inference(|| {
+            let net0 = &self.members[0].net;
+            let (ctx, mask) = net0.context(x)?;
+            let chunk0 = sample_chunk(net0, &ctx, &mask, sampler, choice, rng)?;
+            let n = self.members.len();
+            if n == 1 {
+                return Ok((ctx, mask, chunk0));
+            }
+            let b = chunk0.dim(0)?;
+            let picks: Vec<usize> = (0..b).map(|_| rng.gen_range(0..n)).collect();
+            let mut chunk: Option<Tensor> = None;
+            for (k, m) in self.members.iter().enumerate() {
+                let ck = if k == 0 {
+                    chunk0.clone()
+                } else {
+                    let (c, mk) = m.net.context(x)?;
+                    sample_chunk(&m.net, &c, &mk, sampler, choice, rng)?
+                };
+                let sel: Vec<f32> = picks.iter().map(|&p| f32::from(p == k)).collect();
+                let sel = Tensor::from_vec(sel, (b, 1, 1), &self.device)?.to_dtype(ck.dtype())?;
+                let part = ck.broadcast_mul(&sel)?;
+                chunk = Some(match chunk {
+                    None => part,
+                    Some(c) => (c + part)?,
+                });
+            }
+            match chunk {
+                Some(c) => Ok((ctx, mask, c)),
+                None => Err(PolicyError::config("model.members", "no member networks")),
+            }
         })
     }
 
@@ -666,7 +868,7 @@ impl Policy {
         obs: &Observation,
         instruction: &str,
     ) -> Result<Vec<Vec<f32>>, PolicyError> {
-        let out = self.base_output(obs, instruction)?;
+        let out = self.sample(obs, instruction, false)?;
         self.unnormalize_chunk(&out.chunk)
     }
 

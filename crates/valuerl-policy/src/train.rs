@@ -14,6 +14,12 @@
 //! come from generators seeded by `(seed, s)`, so `resume` continues a killed run exactly.
 //! The loop itself is the shared [`valuerl_nn::trainer`]; this module supplies the policy's
 //! step loss, its target and average updates, validation and weights (`PolicyStage`).
+//!
+//! An ensemble (`model.members` M > 1) trains its members one after another, each a complete
+//! one-network run directory `members/m/` of the layout above (member m's seed from
+//! [`member_seed`], every member on the run's validation split), under `policy.json` of the
+//! whole policy; the run directory's lock is held throughout, and a resume continues the
+//! member that was interrupted after the finished ones.
 
 use crate::config::PolicyConfig;
 use crate::data::{batch, draw_samples, split, Normalizer, PolicyData, Sample};
@@ -42,6 +48,14 @@ pub enum Event {
         /// Learning rate used.
         lr: f64,
     },
+    /// Member `index` of an ensemble of `members` networks starts (or resumes) training; the
+    /// steps that follow count from 0 again. Not sent for a one-network policy.
+    Member {
+        /// Which member (from 0).
+        index: usize,
+        /// Members of the policy (`model.members`).
+        members: usize,
+    },
     /// A validation finished: mean squared error (normalised units, real steps only) of
     /// one-step chunks against the recorded ones.
     Val {
@@ -62,8 +76,34 @@ pub struct TrainOutcome {
     pub steps: u64,
     /// Whether every configured step is done.
     pub finished: bool,
-    /// Last validation error.
+    /// Last validation error (an ensemble's: the mean over its members).
     pub val_action_mse: Option<f64>,
+}
+
+/// The seed of ensemble member `m` of a run seeded `seed` (`model.members`): member 0 trains
+/// from `seed` itself, so a one-network policy is member 0 of any ensemble of its seed, and
+/// member `m > 0` from a SplitMix64 mix of `seed` and `m`.
+pub fn member_seed(seed: u64, m: usize) -> u64 {
+    if m == 0 {
+        seed
+    } else {
+        valuerl_core::rng::mix64(seed ^ (m as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+    }
+}
+
+/// The run directory of ensemble member `m` under the run directory `out`.
+pub fn member_dir(out: &Path, m: usize) -> std::path::PathBuf {
+    out.join("members").join(m.to_string())
+}
+
+/// The one-network configuration of ensemble member `m` of `cfg`: its own seed
+/// ([`member_seed`]), the run's validation split.
+pub fn member_config(cfg: &PolicyConfig, m: usize) -> PolicyConfig {
+    let mut c = cfg.clone();
+    c.model.members = 1;
+    c.train.split_seed = Some(cfg.train.split_seed());
+    c.train.seed = member_seed(cfg.train.seed, m);
+    c
 }
 
 /// What a resume of a run of `cfg` on `data` must match: every setting, the datasets and
@@ -243,9 +283,19 @@ fn meta_of(cfg: &PolicyConfig, data: &PolicyData) -> PolicyMeta {
 /// last bit of every weight, to see what a change of float rounding does to the outcome).
 pub fn initial_policy(cfg: &PolicyConfig, data: &PolicyData) -> Result<crate::Policy, PolicyError> {
     cfg.validate()?;
+    if cfg.model.members > 1 {
+        let members = (0..cfg.model.members)
+            .map(|m| initial_policy(&member_config(cfg, m), data))
+            .collect::<Result<Vec<_>, _>>()?;
+        return crate::Policy::ensemble(meta_of(cfg, data), members);
+    }
     let device = Device::Cpu;
     let (net, store) = build(cfg, dims_of(data), &device)?;
-    let (train_eps, _) = split(data.episodes.len(), cfg.train.seed, cfg.train.val_fraction);
+    let (train_eps, _) = split(
+        data.episodes.len(),
+        cfg.train.split_seed(),
+        cfg.train.val_fraction,
+    );
     let norm = Normalizer::fit(data, &train_eps, cfg.model.symlog);
     write_normalizer(&store, &norm)?;
     Ok(crate::Policy::from_parts(
@@ -269,8 +319,8 @@ pub fn train(
 
 /// [`train`], starting from the weights and the normalisation statistics of `init` (fine-tuning,
 /// as DAgger retrains the pretrained policy on aggregated data) instead of a fresh
-/// initialisation and statistics fitted to `data`. `init` must have the same architecture and
-/// data widths as `cfg` and `data`.
+/// initialisation and statistics fitted to `data`. `init` must have the same architecture,
+/// members and data widths as `cfg` and `data`; member m starts from `init`'s member m.
 pub fn train_from(
     cfg: &PolicyConfig,
     data: &PolicyData,
@@ -280,6 +330,102 @@ pub fn train_from(
     on_event: &mut dyn FnMut(&Event) -> Control,
 ) -> Result<TrainOutcome, PolicyError> {
     cfg.validate()?;
+    let members = cfg.model.members;
+    if let Some(p) = init {
+        if p.members() != members {
+            return Err(PolicyError::config(
+                "init",
+                format!(
+                    "the initial policy has {} members, model.members is {members}",
+                    p.members()
+                ),
+            ));
+        }
+    }
+    if members == 1 {
+        return train_network(cfg, data, out, resume, init, on_event);
+    }
+    train_ensemble(cfg, data, out, resume, init, on_event)
+}
+
+/// The members of an ensemble one after another (module documentation), under the run
+/// directory's lock.
+fn train_ensemble(
+    cfg: &PolicyConfig,
+    data: &PolicyData,
+    out: &Path,
+    resume: bool,
+    init: Option<&crate::Policy>,
+    on_event: &mut dyn FnMut(&Event) -> Control,
+) -> Result<TrainOutcome, PolicyError> {
+    let members = cfg.model.members;
+    std::fs::create_dir_all(out).map_err(PolicyError::io(out))?;
+    let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
+    if !resume {
+        let started = (0..members).map(|m| {
+            valuerl_nn::run_dir::holds_run(&member_dir(out, m), "state.json")
+        });
+        for held in started {
+            if held? {
+                return Err(valuerl_nn::NnError::RunExists {
+                    path: out.to_path_buf(),
+                }
+                .into());
+            }
+        }
+        valuerl_nn::run_dir::clear(out, &[])?;
+    }
+    let meta = meta_of(cfg, data);
+    write_atomic(
+        &out.join("policy.json"),
+        &serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?,
+    )?;
+    let mut outcome = TrainOutcome {
+        steps: 0,
+        finished: true,
+        val_action_mse: None,
+    };
+    let mut vals = Vec::with_capacity(members);
+    for m in 0..members {
+        if on_event(&Event::Member { index: m, members }) == Control::Stop {
+            outcome.finished = false;
+            return Ok(outcome);
+        }
+        let start = match init {
+            Some(p) => Some(p.member(m)?),
+            None => None,
+        };
+        let dir = member_dir(out, m);
+        let o = train_network(
+            &member_config(cfg, m),
+            data,
+            &dir,
+            resume,
+            start.as_ref(),
+            on_event,
+        )?;
+        outcome.steps = o.steps;
+        if !o.finished {
+            outcome.finished = false;
+            return Ok(outcome);
+        }
+        vals.extend(o.val_action_mse);
+    }
+    if !vals.is_empty() {
+        outcome.val_action_mse = Some(vals.iter().sum::<f64>() / vals.len() as f64);
+    }
+    Ok(outcome)
+}
+
+/// One network's run in `out` ([`train_from`] with `model.members` 1).
+fn train_network(
+    cfg: &PolicyConfig,
+    data: &PolicyData,
+    out: &Path,
+    resume: bool,
+    init: Option<&crate::Policy>,
+    on_event: &mut dyn FnMut(&Event) -> Control,
+) -> Result<TrainOutcome, PolicyError> {
     let trainer = Trainer::open(out, resume, &[])?;
     let identity = run_identity(cfg, data, init.is_some());
     let device = Device::Cpu;
@@ -295,7 +441,7 @@ pub fn train_from(
     } else {
         None
     };
-    let (train_eps, val_eps) = split(data.episodes.len(), tr.seed, tr.val_fraction);
+    let (train_eps, val_eps) = split(data.episodes.len(), tr.split_seed(), tr.val_fraction);
     if train_eps.is_empty() {
         return Err(PolicyError::data(
             out,

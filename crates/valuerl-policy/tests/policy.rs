@@ -98,7 +98,16 @@ fn go(_: &Event) -> Control {
     Control::Continue
 }
 
+/// The `tiny` preset with one network (the mechanism tests; the recipe tests use
+/// [`tiny_recipe`], the preset's ensemble).
 fn tiny(variant: Variant) -> PolicyConfig {
+    let mut c = tiny_recipe(variant);
+    c.model.members = 1;
+    c
+}
+
+/// The `tiny` preset as the default study trains it.
+fn tiny_recipe(variant: Variant) -> PolicyConfig {
     let mut c = PolicyConfig::preset("tiny").unwrap();
     c.variant = variant;
     c
@@ -437,7 +446,7 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
             let root = root.clone();
             let run = dir.path().join(v.name());
             Box::new(move || {
-                let mut cfg = tiny(v);
+                let mut cfg = tiny_recipe(v);
                 cfg.train.steps = 30_000;
                 let data = load(&[root], &mut cfg).unwrap();
                 train(&cfg, &data, &run, false, &mut go).unwrap();
@@ -488,7 +497,7 @@ fn every_seed_of_the_quality_conditioned_recipe_succeeds_half_the_time() {
             let root = root.clone();
             let run = dir.path().join(format!("vg-strict-s{seed}"));
             Box::new(move || {
-                let mut cfg = tiny(Variant::VgStrict);
+                let mut cfg = tiny_recipe(Variant::VgStrict);
                 cfg.train.steps = STUDY_POLICY_STEPS;
                 cfg.train.seed = seed;
                 let data = load(&[root], &mut cfg).unwrap();
@@ -583,7 +592,7 @@ fn float_rounding_moves_success_only_within_the_intervals() {
     }
     let dir = tempfile::tempdir().unwrap();
     let root = study_dataset(&dir.path().join("ds"));
-    let mut cfg = tiny(Variant::Bc);
+    let mut cfg = tiny_recipe(Variant::Bc);
     cfg.train.steps = STUDY_POLICY_STEPS;
     let data = load(&[root], &mut cfg).unwrap();
     let jobs: Vec<valuerl_core::PoolJob<'_, PathBuf>> = [false, true]
@@ -594,7 +603,8 @@ fn float_rounding_moves_success_only_within_the_intervals() {
             Box::new(move || {
                 let start = initial_policy(cfg, data).unwrap();
                 if perturb {
-                    for (_, var) in start.store().named_trainable() {
+                    let vars = start.stores().flat_map(|s| s.named_trainable());
+                    for (_, var) in vars {
                         let t = var.as_tensor();
                         let bits: Vec<f32> = t
                             .flatten_all()
@@ -671,4 +681,115 @@ fn the_weight_average_is_deployed_and_resumes_exactly() {
     // The early steps use (1 + s) / (10 + s) below the configured decay.
     assert_eq!(valuerl_policy::train::average_decay_at(0.999, 0), 0.1);
     assert_eq!(valuerl_policy::train::average_decay_at(0.9, 1_000_000), 0.9);
+}
+
+/// An ensemble (`model.members`) trains each member as a one-network run of its own seed on
+/// the run's validation split: member 0 is the one-network run of the same seed byte for
+/// byte, member 1 differs; an ensemble interrupted inside member 1 resumes to the same
+/// weights; a fresh start refuses a trained ensemble; every chunk is one member's (both are
+/// drawn); fine-tuning from it trains every member from its own weights; a missing member is
+/// an error naming it.
+#[test]
+fn an_ensemble_trains_its_members_and_draws_one_per_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dataset(
+        &dir.path().join("ds"),
+        Task::ChipInsertion,
+        6,
+        "expert=0.5,novice=0.5",
+        4,
+    );
+    let mut one = tiny(Variant::Bc);
+    one.train.steps = 8;
+    one.train.checkpoint_every = 4;
+    one.train.seed = 3;
+    let mut ens = one.clone();
+    ens.model.members = 2;
+    let data = load(&[root], &mut ens).unwrap();
+    let single = dir.path().join("one");
+    train(&one, &data, &single, false, &mut go).unwrap();
+    let full = dir.path().join("ens");
+    let mut seen = Vec::new();
+    let o = train(&ens, &data, &full, false, &mut |e: &Event| {
+        if let Event::Member { index, members } = e {
+            seen.push((*index, *members));
+        }
+        Control::Continue
+    })
+    .unwrap();
+    assert!(o.finished && o.steps == 8);
+    assert_eq!(seen, vec![(0, 2), (1, 2)]);
+    let weights = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
+    let m0 = valuerl_policy::train::member_dir(&full, 0);
+    let m1 = valuerl_policy::train::member_dir(&full, 1);
+    assert_eq!(weights(&m0), weights(&single), "member 0 is the seed's network");
+    assert_ne!(weights(&m1), weights(&m0));
+    let meta1 = valuerl_policy::policy::PolicyMeta::read(&m1).unwrap();
+    assert_eq!(
+        meta1.config.train.seed,
+        valuerl_policy::train::member_seed(3, 1)
+    );
+    assert_eq!(meta1.config.train.split_seed, Some(3));
+    assert_eq!(meta1.config.model.members, 1);
+
+    // Interrupted in member 1, resumed.
+    let part = dir.path().join("part");
+    let mut member = 0;
+    let o = train(&ens, &data, &part, false, &mut |e: &Event| match e {
+        Event::Member { index, .. } => {
+            member = *index;
+            Control::Continue
+        }
+        Event::Step { step: 4, .. } if member == 1 => Control::Stop,
+        _ => Control::Continue,
+    })
+    .unwrap();
+    assert!(!o.finished);
+    let o = train(&ens, &data, &part, true, &mut go).unwrap();
+    assert!(o.finished);
+    for m in 0..2 {
+        let d = |r: &Path| valuerl_policy::train::member_dir(r, m);
+        assert_eq!(weights(&d(&part)), weights(&d(&full)), "member {m}");
+    }
+    let err = train(&ens, &data, &full, false, &mut go).unwrap_err();
+    assert!(err.to_string().contains("ens"), "{err}");
+
+    // Every chunk is the drawn member's, and both members are drawn.
+    let p = valuerl_policy::Policy::load(&full).unwrap();
+    assert_eq!(p.members(), 2);
+    let (mut env, instr) = (
+        valuerl_sim::chip::ChipEnv::new(valuerl_sim::chip::ChipConfig::default()),
+        "Insert the chip into the slot of the PCB.",
+    );
+    let (obs, _) = valuerl_core::Env::reset(&mut env, 1);
+    let chunk = |p: &mut valuerl_policy::Policy, seed: u64| {
+        p.reset(seed);
+        p.predict_action_chunk(&obs, instr).unwrap()
+    };
+    let mut drawn = [0usize; 2];
+    for seed in 0..16 {
+        let c = chunk(&mut p.clone(), seed);
+        let from: Vec<usize> = (0..2)
+            .filter(|&m| chunk(&mut p.member(m).unwrap(), seed) == c)
+            .collect();
+        assert_eq!(from.len(), 1, "seed {seed}: the chunk is one member's");
+        drawn[from[0]] += 1;
+    }
+    assert!(drawn.iter().all(|&n| n > 0), "members drawn {drawn:?}");
+
+    // Fine-tuning from the ensemble trains every member from its own weights.
+    let mut tune = ens.clone();
+    tune.train.steps = 2;
+    let tuned = dir.path().join("tuned");
+    train_from(&tune, &data, &tuned, false, Some(&p), &mut go).unwrap();
+    let q = valuerl_policy::Policy::load(&tuned).unwrap();
+    assert_eq!(q.members(), 2);
+    let err = train_from(&tune, &data, &tuned, false, Some(&p.member(0).unwrap()), &mut go)
+        .unwrap_err();
+    assert!(err.to_string().contains("members"), "{err}");
+
+    // A member removed.
+    std::fs::remove_dir_all(&m1).unwrap();
+    let err = valuerl_policy::Policy::load(&full).unwrap_err();
+    assert!(err.to_string().contains("members/1"), "{err}");
 }

@@ -322,6 +322,8 @@ pub fn time_training(cfg: &PolicyConfig, data: &PolicyData, steps: u64) -> Resul
     let steps = steps.max(1);
     let total = TRAIN_WARMUP + steps;
     let mut cfg = cfg.clone();
+    // One network (an ensemble trains its members one after another, each like this one).
+    cfg.model.members = 1;
     let tr = &mut cfg.train;
     tr.steps = total;
     tr.val_fraction = 0.0;

@@ -243,6 +243,10 @@ pub fn train_with(
                     "step {step}: val one-step action MSE {action_mse:.4}"
                 ));
             }
+            Event::Member { index, members } => {
+                pb.set_position(0);
+                pb.println(format!("member {}/{members}", index + 1));
+            }
         }
         Control::Continue
     };
