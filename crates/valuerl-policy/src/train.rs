@@ -362,9 +362,8 @@ fn train_ensemble(
     std::fs::create_dir_all(out).map_err(PolicyError::io(out))?;
     let _lock = valuerl_nn::run_dir::lock_and_tidy(out)?;
     if !resume {
-        let started = (0..members).map(|m| {
-            valuerl_nn::run_dir::holds_run(&member_dir(out, m), "state.json")
-        });
+        let started =
+            (0..members).map(|m| valuerl_nn::run_dir::holds_run(&member_dir(out, m), "state.json"));
         for held in started {
             if held? {
                 return Err(valuerl_nn::NnError::RunExists {

@@ -722,7 +722,11 @@ fn an_ensemble_trains_its_members_and_draws_one_per_chunk() {
     let weights = |d: &Path| std::fs::read(d.join("model.safetensors")).unwrap();
     let m0 = valuerl_policy::train::member_dir(&full, 0);
     let m1 = valuerl_policy::train::member_dir(&full, 1);
-    assert_eq!(weights(&m0), weights(&single), "member 0 is the seed's network");
+    assert_eq!(
+        weights(&m0),
+        weights(&single),
+        "member 0 is the seed's network"
+    );
     assert_ne!(weights(&m1), weights(&m0));
     let meta1 = valuerl_policy::policy::PolicyMeta::read(&m1).unwrap();
     assert_eq!(
@@ -784,8 +788,15 @@ fn an_ensemble_trains_its_members_and_draws_one_per_chunk() {
     train_from(&tune, &data, &tuned, false, Some(&p), &mut go).unwrap();
     let q = valuerl_policy::Policy::load(&tuned).unwrap();
     assert_eq!(q.members(), 2);
-    let err = train_from(&tune, &data, &tuned, false, Some(&p.member(0).unwrap()), &mut go)
-        .unwrap_err();
+    let err = train_from(
+        &tune,
+        &data,
+        &tuned,
+        false,
+        Some(&p.member(0).unwrap()),
+        &mut go,
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("members"), "{err}");
 
     // A member removed.

@@ -70,7 +70,8 @@ pub struct StudyConfig {
     /// which take `quick`'s values): `policy_steps` for every variant.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guided_policy_steps: Option<u64>,
-    /// Training seeds per policy (replicates; default 2): replicate `k` trains with `seed + k` (its
+    /// Training seeds per policy (replicates; default 1, each policy being the `tiny` preset's
+    /// ensemble of three networks): replicate `k` trains with `seed + k` (its
     /// directory gets a `-s{k}` suffix from `k = 1` on), every replicate is evaluated on the
     /// same layouts and the report pools them, its intervals then covering the seeds' spread
     /// as well as the evaluation's (see `pool.rs`). The online runs start from VG-Strict's
@@ -100,9 +101,9 @@ pub struct StudyConfig {
     pub online_steps: u64,
     /// Value fine-tuning steps per round.
     pub online_value_steps: u64,
-    /// Online runs per variant (replicates, at most `policy_seeds`): replicate `k` starts from
-    /// VG-Strict's replicate `k` with seed `seed + k` (directory suffix `-s{k}` from `k = 1` on);
-    /// the report pools them per round as it pools the offline policies.
+    /// Online runs per variant (replicates): replicate `k` starts from VG-Strict's replicate
+    /// `k` modulo `policy_seeds` with seed `seed + k` (directory suffix `-s{k}` from `k = 1`
+    /// on); the report pools them per round as it pools the offline policies.
     pub online_seeds: usize,
 }
 
@@ -125,7 +126,7 @@ impl Default for StudyConfig {
             policy_preset: "tiny".into(),
             policy_steps: 20000,
             guided_policy_steps: None,
-            policy_seeds: 2,
+            policy_seeds: 1,
             variants: vec![
                 Variant::Bc,
                 Variant::VgSoft,
@@ -134,7 +135,7 @@ impl Default for StudyConfig {
                 Variant::VgLh,
             ],
             scaling_variants: Some(vec![Variant::Bc, Variant::VgStrict]),
-            eval_episodes: 200,
+            eval_episodes: 400,
             online_variants: OnlineVariant::ALL.to_vec(),
             online_rounds: 2,
             online_rollouts: 20,
@@ -394,13 +395,8 @@ impl StudyConfig {
         if self.policy_seeds == 0 {
             bail!("policy_seeds must be at least 1");
         }
-        if self.online_seeds == 0 || self.online_seeds > self.policy_seeds {
-            bail!(
-                "online_seeds is {} but must be from 1 to policy_seeds ({}): each online \
-                 replicate starts from its own VG-Strict replicate",
-                self.online_seeds,
-                self.policy_seeds
-            );
+        if self.online_seeds == 0 {
+            bail!("online_seeds must be at least 1");
         }
         if let Some(bad) = self
             .scaling_variants

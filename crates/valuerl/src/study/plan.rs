@@ -312,10 +312,14 @@ impl TaskPlan {
         self.values.iter().find(|v| v.estimator == e)
     }
 
-    /// VG-Strict's replicate `k` at the largest size (where the online runs start).
+    /// The VG-Strict policy at the largest size where online replicate `k` starts: VG-Strict's
+    /// replicate `k`, or with fewer policy replicates `k` modulo their number (the online
+    /// replicates then differ in their own seed only).
     pub fn online_base(&self, cfg: &StudyConfig, k: usize) -> Option<&PolicyUnit> {
         self.policies.iter().find(|p| {
-            p.variant == Variant::VgStrict && p.episodes == cfg.largest() && p.replicate == k
+            p.variant == Variant::VgStrict
+                && p.episodes == cfg.largest()
+                && p.replicate == k % cfg.policy_seeds.max(1)
         })
     }
 
