@@ -18,8 +18,9 @@
 //! An ensemble (`model.members` M > 1) trains its members one after another, each a complete
 //! one-network run directory `members/m/` of the layout above (member m's seed from
 //! [`member_seed`], every member on the run's validation split), under `policy.json` of the
-//! whole policy; the run directory's lock is held throughout, and a resume continues the
-//! member that was interrupted after the finished ones.
+//! whole policy (written when every member is trained); the run directory's lock is held
+//! throughout, and a resume continues the member that was interrupted after the finished
+//! ones.
 
 use crate::config::PolicyConfig;
 use crate::data::{batch, draw_samples, split, Normalizer, PolicyData, Sample};
@@ -342,6 +343,23 @@ pub fn train_from(
             ));
         }
     }
+    // A run directory holds one kind of policy: neither run may clear or bury the other.
+    let ensemble_there = out.join("members").exists();
+    let network_there = valuerl_nn::run_dir::holds_run(out, "state.json")?;
+    if members == 1 && ensemble_there || members > 1 && network_there {
+        let (now, was) = if members == 1 {
+            ("one network", "an ensemble (members/)")
+        } else {
+            ("an ensemble", "a one-network run")
+        };
+        return Err(PolicyError::config(
+            "model.members",
+            format!(
+                "{} holds {was}; this run trains {now} (--overwrite starts afresh)",
+                out.display()
+            ),
+        ));
+    }
     if members == 1 {
         return train_network(cfg, data, out, resume, init, on_event);
     }
@@ -374,11 +392,6 @@ fn train_ensemble(
         }
         valuerl_nn::run_dir::clear(out, &[])?;
     }
-    let meta = meta_of(cfg, data);
-    write_atomic(
-        &out.join("policy.json"),
-        &serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?,
-    )?;
     let mut outcome = TrainOutcome {
         steps: 0,
         finished: true,
@@ -413,6 +426,12 @@ fn train_ensemble(
     if !vals.is_empty() {
         outcome.val_action_mse = Some(vals.iter().sum::<f64>() / vals.len() as f64);
     }
+    // Last, so a directory with it holds every member.
+    let meta = meta_of(cfg, data);
+    write_atomic(
+        &out.join("policy.json"),
+        &serde_json::to_vec_pretty(&meta).map_err(|e| PolicyError::data(out, e.to_string()))?,
+    )?;
     Ok(outcome)
 }
 

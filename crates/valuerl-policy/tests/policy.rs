@@ -757,6 +757,12 @@ fn an_ensemble_trains_its_members_and_draws_one_per_chunk() {
     }
     let err = train(&ens, &data, &full, false, &mut go).unwrap_err();
     assert!(err.to_string().contains("ens"), "{err}");
+    // Neither kind of run resumes into, or clears, the other's directory.
+    let err = train(&one, &data, &full, true, &mut go).unwrap_err();
+    assert!(err.to_string().contains("an ensemble"), "{err}");
+    let err = train(&ens, &data, &single, true, &mut go).unwrap_err();
+    assert!(err.to_string().contains("a one-network run"), "{err}");
+    assert!(m1.join("model.safetensors").exists());
 
     // Every chunk is the drawn member's, and both members are drawn.
     let p = valuerl_policy::Policy::load(&full).unwrap();

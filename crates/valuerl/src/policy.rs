@@ -245,7 +245,12 @@ pub fn train_with(
             }
             Event::Member { index, members } => {
                 pb.set_position(0);
-                pb.println(format!("member {}/{members}", index + 1));
+                crate::common::note(format!(
+                    "policy {}: network {} of {members} -> {}",
+                    cfg.variant,
+                    index + 1,
+                    valuerl_policy::train::member_dir(out, *index).display()
+                ));
             }
         }
         Control::Continue
@@ -432,6 +437,17 @@ pub fn curve(a: &CurveArgs) -> Result<()> {
     let mut points = Vec::new();
     for run in &a.run {
         let snaps = valuerl_policy::train::snapshots(run)?;
+        let members = valuerl_policy::policy::PolicyMeta::read(run)
+            .map(|m| m.config.model.members)
+            .unwrap_or(1);
+        if snaps.is_empty() && members > 1 {
+            bail!(
+                "{}: an ensemble of {members} networks keeps its snapshots in its members' run \
+                 directories: --run {}",
+                run.display(),
+                valuerl_policy::train::member_dir(run, 0).display()
+            );
+        }
         if snaps.is_empty() {
             bail!(
                 "{}: no snapshots (train with a config setting train.snapshot_every, e.g. \

@@ -251,11 +251,20 @@ fn online_section(
         return Ok(());
     }
     let rounds = runs.iter().map(|s| s.rounds.len()).max().unwrap_or(0);
+    let from = if cfg.policy_seeds >= cfg.online_seeds {
+        "run k from VG-Strict's training replicate k".to_string()
+    } else if cfg.policy_seeds == 1 {
+        "every run from the one VG-Strict policy".to_string()
+    } else {
+        format!(
+            "run k from VG-Strict's training replicate k modulo {}",
+            cfg.policy_seeds
+        )
+    };
     let replicates = if cfg.online_seeds > 1 {
         format!(
-            "{} online runs per variant (seeds {}), run k from VG-Strict's training replicate k; \
-             each round's success is pooled over them with the offline policies' two-level \
-             bootstrap interval",
+            "{} online runs per variant (seeds {}), {from}; each round's success is pooled \
+             over them with the offline policies' two-level bootstrap interval",
             cfg.online_seeds,
             seed_list(&cfg.replicate_seeds(cfg.online_seeds))
         )
@@ -617,6 +626,18 @@ fn preamble(md: &mut String, res: &StudyResults, tasks: &[String]) {
             "Each policy is trained once (seed {seeds}); success intervals are 95% Wilson intervals \
              over evaluation episodes and do not cover the training seed's variation"
         )
+    };
+    let members = valuerl_policy::PolicyConfig::preset(&cfg.policy_preset)
+        .map(|c| c.model.members)
+        .unwrap_or(1);
+    let intervals = if members > 1 {
+        format!(
+            "{intervals}. Each policy (preset `{}`) is an ensemble of {members} networks trained \
+             from seeds derived from its own, one drawn per action chunk",
+            cfg.policy_preset
+        )
+    } else {
+        intervals
     };
     let steps = match cfg.guided_policy_steps {
         Some(g) if g != cfg.policy_steps => format!(
