@@ -4,7 +4,8 @@
 //! context; a consistency action head maps a noisy action chunk straight to the clean chunk,
 //! so inference is one network call. The same network trained without a quality prompt is
 //! the paper's BC baseline, and [`Sampler::Ddim`] runs it as a multi-step sampler for the
-//! speed comparison. [`eval`] rolls policies out in the simulated tasks.
+//! speed comparison. A policy can be an ensemble of such networks (`model.members`), each
+//! chunk drawn from one of them. [`eval`] rolls policies out in the simulated tasks.
 //!
 //! Modules, in the paper's order: [`karras`] (noise grid, curriculum, preconditioning,
 //! solver steps), [`model`] (the network), [`data`] (action chunks and normalisation),

@@ -1,7 +1,8 @@
 //! Using a trained policy: LeRobot-style `reset()`, `select_action(obs)` with an action
 //! queue (receding horizon) and `predict_action_chunk(obs)`; one-step consistency sampling
 //! (§3.2: `x ~ N(0, sigma_max^2 I)`, one network call), optional k-step chaining, and DDIM
-//! over the same network for the comparison.
+//! over the same network for the comparison. An ensemble's chunk comes from one member,
+//! drawn per chunk.
 
 use crate::config::PolicyConfig;
 use crate::data::{prompt_slot, push_chw, Normalizer, ZScore};
