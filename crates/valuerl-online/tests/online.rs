@@ -34,7 +34,25 @@ struct Fixture {
     inputs: OnlineInputs,
 }
 
-/// A tiny BC base policy and a tiny value estimator trained for a few steps on 6 episodes.
+/// The deployed weights of a policy run directory, every member's in order for an ensemble
+/// (the `tiny` preset's three networks).
+fn policy_weights(dir: &std::path::Path) -> Vec<u8> {
+    let p = valuerl_policy::Policy::load(dir).unwrap();
+    let files: Vec<std::path::PathBuf> = if p.members() > 1 {
+        (0..p.members())
+            .map(|m| valuerl_policy::train::member_dir(dir, m).join("model.safetensors"))
+            .collect()
+    } else {
+        vec![dir.join("model.safetensors")]
+    };
+    files
+        .iter()
+        .flat_map(|f| std::fs::read(f).unwrap())
+        .collect()
+}
+
+/// A tiny BC base policy (the `tiny` preset's ensemble) and a tiny value estimator trained
+/// for a few steps on 6 episodes.
 fn fixture() -> Fixture {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().to_path_buf();
@@ -124,7 +142,7 @@ fn files_under(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
 fn one_value_guided_round_trains_an_adapter_evaluates_and_resumes_exactly() {
     let f = fixture();
     let cfg = small(OnlineVariant::OnlineStrict);
-    let base_before = std::fs::read(f.inputs.policy.join("model.safetensors")).unwrap();
+    let base_before = policy_weights(&f.inputs.policy);
 
     // Uninterrupted.
     let full = f.root.join("full");
@@ -175,10 +193,7 @@ fn one_value_guided_round_trains_an_adapter_evaluates_and_resumes_exactly() {
     }
     assert_eq!(human, c.intervention_frames);
     // Only the adapter trained: the base policy's file is unchanged.
-    assert_eq!(
-        std::fs::read(f.inputs.policy.join("model.safetensors")).unwrap(),
-        base_before
-    );
+    assert_eq!(policy_weights(&f.inputs.policy), base_before);
 
     // Interrupted twice (after collection, then mid-adapter training), then resumed.
     let part = f.root.join("part");
@@ -261,11 +276,11 @@ fn one_dagger_round_retrains_the_policy() {
         .unwrap()
         .expect("finished");
     assert_eq!(s.rounds.len(), 2);
-    assert!(out.join("round-1/policy/model.safetensors").exists());
+    assert!(out.join("round-1/policy/policy.json").exists());
     assert!(!out.join("round-1/adapter").exists());
     assert_ne!(
-        std::fs::read(out.join("round-1/policy/model.safetensors")).unwrap(),
-        std::fs::read(inputs.policy.join("model.safetensors")).unwrap(),
+        policy_weights(&out.join("round-1/policy")),
+        policy_weights(&inputs.policy),
         "DAgger retrained the policy"
     );
     // The offline evaluation of the base policy with the run's settings (what `valuerl run`

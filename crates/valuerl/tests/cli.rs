@@ -959,7 +959,8 @@ fn policy_train_and_eval_from_the_cli() {
         "--out",
         s(&run),
     ]);
-    assert!(run.join("model.safetensors").exists() && run.join("policy.json").exists());
+    // The `tiny` preset's policy is three networks, each a run of its own under `members/`.
+    assert!(run.join("members/2/model.safetensors").exists() && run.join("policy.json").exists());
     let report = dir.path().join("eval.json");
     let table = ok(&[
         "eval",
@@ -1580,7 +1581,10 @@ fn video_dataset_trains_annotates_and_exports() {
         pcfg["config"]["model"]["cameras"],
         serde_json::json!(["front", "wrist"])
     );
-    assert!(dir.path().join("policy/model.safetensors").exists());
+    assert!(dir
+        .path()
+        .join("policy/members/0/model.safetensors")
+        .exists());
 
     let lengths = [6usize, 8, 5];
     let n: usize = lengths.iter().sum();
