@@ -477,8 +477,11 @@ fn quality_conditioning_beats_bc_on_mixed_data() {
 /// seeds 0, 1 and 2. Measured on a dataset of other layouts (seed 1) at 2b95512's parent:
 /// 85.0 / 63.5 / 64.0% (docs/policy.md). This test at 2b363ae (2026-12-24, 2-core AMD EPYC,
 /// the whole-block training op's rounding) **fails**, narrowly: 56.0 / 84.5 / 49.5% (488 s).
-/// Three trainings of about 4 minutes, two at a time on 2 cores, so gated: `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy
-/// --test policy every_seed`.
+/// With the `tiny` preset's three-network ensembles (18df99e, 2026-12-24, same machine) it
+/// **passes**: 79.5 / 89.5 / 68.0% (about 40 minutes, sharing the 2 cores with other jobs).
+/// Three policies of three networks, two at a time on 2 cores (about 25 minutes alone, estimated from the study's training times), so
+/// gated: `VALUERL_POLICY_QUALITY_TEST=1 cargo test --release -p valuerl-policy --test policy
+/// every_seed`.
 #[test]
 fn every_seed_of_the_quality_conditioned_recipe_succeeds_half_the_time() {
     if std::env::var_os("VALUERL_POLICY_QUALITY_TEST").is_none() {
@@ -577,8 +580,9 @@ fn training_from_the_initial_policy_is_training() {
 /// and 0.0%). Five seeds of the recipe (2026-12-24, docs/policy.md) put about 4.8 points of
 /// standard deviation on each run beyond the evaluation's 2.8, so this check passes about one
 /// time in two for any perturbation. At 2b363ae (2026-12-24, the whole-block training op's
-/// rounding) it **fails**: 92.0% [87.4, 95.0] against 81.5% [75.5, 86.3] (174 s). About 3-4
-/// minutes on 2 cores, so gated:
+/// rounding) it **fails**: 92.0% [87.4, 95.0] against 81.5% [75.5, 86.3] (174 s). Not yet run
+/// with the `tiny` preset's three-network ensembles (which it now trains, every member's
+/// initial weights perturbed: about 10 minutes on 2 cores). Gated:
 /// `VALUERL_POLICY_ROUNDING_TEST=1 cargo test --release -p valuerl-policy --test policy
 /// float_rounding`.
 #[test]
