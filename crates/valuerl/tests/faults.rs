@@ -44,13 +44,18 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Every file under `root` (lock files beside it excluded), by relative path, with its
-/// bytes; `skip` names files whose bytes vary between runs by design (timings).
+/// Every file under `root` (lock files excluded: beside it, and an ensemble's members' in
+/// `members/`, holding a pid), by relative path, with its bytes; `skip` names files whose
+/// bytes vary between runs by design (timings).
 fn tree(root: &Path, skip: &[&str]) -> BTreeMap<PathBuf, Vec<u8>> {
     fn walk(root: &Path, dir: &Path, skip: &[&str], out: &mut BTreeMap<PathBuf, Vec<u8>>) {
         for e in std::fs::read_dir(dir).unwrap() {
             let p = e.unwrap().path();
             let rel = p.strip_prefix(root).unwrap().to_path_buf();
+            let name = p.file_name().unwrap().to_string_lossy();
+            if name.starts_with('.') && name.ends_with(".lock") {
+                continue;
+            }
             if p.is_dir() {
                 walk(root, &p, skip, out);
             } else if skip.iter().any(|k| rel == Path::new(k)) {
@@ -117,12 +122,34 @@ fn kill_everywhere(
 }
 
 /// A training run directory interrupted before it finished: no final weights, and any
-/// checkpoint complete.
+/// checkpoint complete; for an ensemble (`members/m/`), no `policy.json` yet and every
+/// member's directory finished or such a partial run.
 fn is_partial_run(t: &BTreeMap<PathBuf, Vec<u8>>) -> bool {
     let has = |p: &str| t.contains_key(Path::new(p));
-    !has("model.safetensors")
-        && (!has("checkpoint/state.json")
-            || has("checkpoint/model.safetensors") && has("checkpoint/optimizer.safetensors"))
+    let partial = |at: &str| {
+        !has(&format!("{at}model.safetensors"))
+            && (!has(&format!("{at}checkpoint/state.json"))
+                || has(&format!("{at}checkpoint/model.safetensors"))
+                    && has(&format!("{at}checkpoint/optimizer.safetensors")))
+    };
+    let members: std::collections::BTreeSet<String> = t
+        .keys()
+        .filter_map(|k| {
+            let mut c = k.components();
+            (c.next()?.as_os_str() == "members").then(|| {
+                c.next()
+                    .map(|m| m.as_os_str().to_string_lossy().into_owned())
+            })?
+        })
+        .collect();
+    if members.is_empty() {
+        return partial("");
+    }
+    !has("policy.json")
+        && members.iter().all(|m| {
+            let at = format!("members/{m}/");
+            has(&format!("{at}model.safetensors")) || partial(&at)
+        })
 }
 
 fn strings(v: &[&str]) -> Vec<String> {
@@ -276,6 +303,15 @@ fn kills_at_every_durable_operation_lose_nothing() {
         &annotate,
         &annotate,
     );
+    // Two networks of 5 steps (the `tiny` preset trains an ensemble; its members are runs of
+    // their own under `members/`).
+    let pcfg = w.join("policy-ckpt.json");
+    std::fs::write(
+        &pcfg,
+        r#"{"train": {"checkpoint_every": 1}, "model": {"members": 2}}"#,
+    )
+    .unwrap();
+    let policy_timing = ["members/0/metrics.jsonl", "members/1/metrics.jsonl"];
     let policy = |out: &Path, resume: bool| {
         let mut a = strings(&[
             "policy",
@@ -287,9 +323,9 @@ fn kills_at_every_durable_operation_lose_nothing() {
             "--preset",
             "tiny",
             "--steps",
-            "10",
+            "5",
             "--config",
-            s(&cfg),
+            s(&pcfg),
             "--out",
             s(out),
         ]);
@@ -310,8 +346,8 @@ fn kills_at_every_durable_operation_lose_nothing() {
         w,
         "policy",
         None,
-        &tree(&pref, &timing),
-        &timing,
+        &tree(&pref, &policy_timing),
+        &policy_timing,
         &|o| policy(o, false),
         &|o| policy(o, true),
     );
