@@ -263,6 +263,9 @@ impl Default for ConsistencyConfig {
     }
 }
 
+/// The most networks a policy holds (`model.members`).
+pub const MAX_MEMBERS: usize = 16;
+
 /// Optimisation and bookkeeping.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -489,7 +492,7 @@ impl PolicyConfig {
             "must be in 1..=64",
         )?;
         check(
-            (1..=16).contains(&m.members),
+            (1..=MAX_MEMBERS).contains(&m.members),
             "model.members",
             "must be in 1..=16",
         )?;

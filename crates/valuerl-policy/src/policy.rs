@@ -419,9 +419,9 @@ pub struct Policy {
     device: Device,
 }
 
-/// One network's run directory: its metadata and the deployed weights (the final ones, else
-/// the last checkpoint's, its weight average when the run keeps one).
-fn load_network(dir: &Path) -> Result<(PolicyMeta, ConsistencyNet, ParamStore), PolicyError> {
+/// One network's run directory as a policy: its metadata and the deployed weights (the final
+/// ones, else the last checkpoint's, its weight average when the run keeps one).
+fn load_network(dir: &Path) -> Result<Policy, PolicyError> {
     let meta = PolicyMeta::read(dir)?;
     let device = Device::Cpu;
     let (net, mut store) = build(&meta.config, meta.dims, &device)?;
@@ -435,7 +435,8 @@ fn load_network(dir: &Path) -> Result<(PolicyMeta, ConsistencyNet, ParamStore), 
         dir.join("checkpoint/model.safetensors")
     };
     valuerl_nn::load(&mut store, &path)?;
-    Ok((meta, net, store))
+    let norm = read_normalizer(&store)?;
+    Ok(Policy::from_parts(net, store, meta, norm))
 }
 
 impl Policy {
@@ -445,23 +446,20 @@ impl Policy {
         let meta = PolicyMeta::read(dir)?;
         let m = meta.config.model.members;
         if m <= 1 {
-            let (meta, net, store) = load_network(dir)?;
-            let norm = read_normalizer(&store)?;
-            return Ok(Policy::from_parts(net, store, meta, norm));
+            return load_network(dir);
         }
-        if m > 16 {
+        if m > crate::config::MAX_MEMBERS {
             return Err(PolicyError::data(
                 dir.join("policy.json"),
-                format!("config.model.members is {m}, at most 16"),
+                format!(
+                    "config.model.members is {m}, at most {}",
+                    crate::config::MAX_MEMBERS
+                ),
             ));
         }
-        let mut members = Vec::with_capacity(m);
-        for k in 0..m {
-            let mdir = crate::train::member_dir(dir, k);
-            let (mmeta, net, store) = load_network(&mdir)?;
-            let norm = read_normalizer(&store)?;
-            members.push(Policy::from_parts(net, store, mmeta, norm));
-        }
+        let members = (0..m)
+            .map(|k| load_network(&crate::train::member_dir(dir, k)))
+            .collect::<Result<Vec<_>, _>>()?;
         Policy::ensemble(meta, members)
     }
 
@@ -499,7 +497,7 @@ impl Policy {
     /// The ensemble of one-network `members` (member 0 first) under `meta` (whose
     /// `model.members` is their number): each must have `meta`'s data widths and the same
     /// normalisation statistics as member 0.
-    pub fn ensemble(meta: PolicyMeta, members: Vec<Policy>) -> Result<Policy, PolicyError> {
+    pub fn ensemble(meta: PolicyMeta, mut members: Vec<Policy>) -> Result<Policy, PolicyError> {
         if members.len() != meta.config.model.members || members.is_empty() {
             return Err(PolicyError::config(
                 "model.members",
@@ -511,33 +509,25 @@ impl Policy {
             ));
         }
         let mut nets = Vec::with_capacity(members.len());
-        let mut first: Option<Policy> = None;
-        for (k, p) in members.into_iter().enumerate() {
+        for (k, p) in members.iter().enumerate() {
             if p.members.len() != 1 || p.meta.dims != meta.dims {
                 return Err(PolicyError::config(
                     "model.members",
                     format!("member {k} is not one network of the policy's data widths"),
                 ));
             }
-            if let Some(f) = &first {
-                if p.norm != f.norm {
-                    return Err(PolicyError::config(
-                        "model.members",
-                        format!(
-                            "member {k} has other normalisation statistics than member 0 \
-                             (the members of an ensemble share one validation split)"
-                        ),
-                    ));
-                }
+            if p.norm != members[0].norm {
+                return Err(PolicyError::config(
+                    "model.members",
+                    format!(
+                        "member {k} has other normalisation statistics than member 0 \
+                         (the members of an ensemble share one validation split)"
+                    ),
+                ));
             }
             nets.extend(p.members.iter().cloned());
-            if first.is_none() {
-                first = Some(p);
-            }
         }
-        let Some(mut policy) = first else {
-            return Err(PolicyError::config("model.members", "no member networks"));
-        };
+        let mut policy = members.swap_remove(0);
         policy.members = nets;
         policy.meta = meta;
         Ok(policy)
@@ -822,26 +812,19 @@ impl Policy {
             }
             let b = chunk0.dim(0)?;
             let picks: Vec<usize> = (0..b).map(|_| rng.gen_range(0..n)).collect();
-            let mut chunk: Option<Tensor> = None;
-            for (k, m) in self.members.iter().enumerate() {
-                let ck = if k == 0 {
-                    chunk0.clone()
-                } else {
-                    let (c, mk) = m.net.context(x)?;
-                    sample_chunk(&m.net, &c, &mk, sampler, choice, rng)?
-                };
+            // Member k's chunk on the rows that drew k, zero elsewhere.
+            let rows_of = |k: usize, ck: &Tensor| -> Result<Tensor, PolicyError> {
                 let sel: Vec<f32> = picks.iter().map(|&p| f32::from(p == k)).collect();
                 let sel = Tensor::from_vec(sel, (b, 1, 1), &self.device)?.to_dtype(ck.dtype())?;
-                let part = ck.broadcast_mul(&sel)?;
-                chunk = Some(match chunk {
-                    None => part,
-                    Some(c) => (c + part)?,
-                });
+                Ok(ck.broadcast_mul(&sel)?)
+            };
+            let mut chunk = rows_of(0, &chunk0)?;
+            for (k, m) in self.members.iter().enumerate().skip(1) {
+                let (c, mk) = m.net.context(x)?;
+                let ck = sample_chunk(&m.net, &c, &mk, sampler, choice, rng)?;
+                chunk = (chunk + rows_of(k, &ck)?)?;
             }
-            match chunk {
-                Some(c) => Ok((ctx, mask, c)),
-                None => Err(PolicyError::config("model.members", "no member networks")),
-            }
+            Ok((ctx, mask, chunk))
         })
     }
 
